@@ -1,0 +1,176 @@
+"""Assemble a cell from its config: drivers, safety, kinematics, perception, the planner.
+
+The dry run builds the mock cell on one ``SimClock``: the mock UR5e, the mock
+gripper whose listener attaches the simulated strip (``cell.world.SimWorld``),
+and the mock camera rendering that strip through a pinhole camera looking at
+the job's placement plane. The real cell reads the tray and camera registration
+named in the config. Either way every command goes through
+``safety.gate.GatedRobot`` and the monitors watch the state.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+from pathlib import Path
+
+import numpy as np
+
+from cell.closed_loop import LoopParams
+from cell.config import CellConfig
+from cell.runtime import CellParts
+from planning.validate import ConfigError
+
+
+def file_sha256(path) -> str:
+    p = Path(path)
+    if not p.is_file():
+        return "absent"
+    h = hashlib.sha256()
+    with open(p, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def mock_camera_model(job, cfg: CellConfig):
+    """A webcam looking at the job's plane in profile, framing the tray span and the hanging strip."""
+    from drivers.camera_model import looking_at_plane
+    L = job.dlo.length
+    sign = 1.0 if job.direction == "right" else -1.0
+    start_x = (job.start.x - job.plane.x) * math.cos(job.plane.yaw) + (job.start.y - job.plane.y) * math.sin(
+        job.plane.yaw)
+    xs = [job.target.x, job.target.x + sign * L * 1.05, start_x]
+    h = job.surface.height
+    top = job.start.z - job.plane.z + 0.03
+    region = (min(xs) - 0.04, max(xs) + 0.04, h - 0.02, max(top, h + 0.05))
+    cam = cfg.camera
+    return looking_at_plane(region, width=int(cam.get("width", 640)), height=int(cam.get("height", 480)),
+                            elevation=math.radians(8.0))
+
+
+def _real_geometry_and_camera(job, cfg: CellConfig):
+    from vision.registration import camera_for_job, load_tray_yaml
+    from planning.frames import matrix_to_pose
+    geometry = cfg.geometry
+    checks = {}
+    tray = cfg.calibration.get("tray")
+    if tray is not None and Path(tray).is_file():
+        reg = load_tray_yaml(tray)
+        geometry = dataclasses.replace(geometry, base_T_tray=tuple(matrix_to_pose(reg.base_T_tray)))
+        checks["tray registration"] = "ok"
+    else:
+        checks["tray registration"] = f"missing {tray} (fix: run 'dlo-cell register tray')"
+    cam = cfg.calibration.get("camera")
+    if cam is None or not Path(cam).is_file():
+        raise ConfigError(f"{cfg.source}: calibration.camera: missing file {cam} "
+                          f"(fix: run 'dlo-cell calibrate camera' and 'dlo-cell register camera')")
+    from planning.frames import pose_to_matrix
+    model = camera_for_job(cam, pose_to_matrix(geometry.base_T_tray), job.plane)
+    checks["camera calibration"] = "ok"
+    return geometry, model, checks
+
+
+def loop_params(cfg: CellConfig, perception) -> tuple[LoopParams, dict]:
+    """Weights, eps and N from thresholds.yaml (checked against the loaded regressor), config overrides."""
+    from vision import thresholds as th
+    t = getattr(perception, "thresholds", None)
+    src = "perception"
+    if t is None:
+        path = cfg.perception.thresholds
+        if not Path(path).is_file():
+            raise ConfigError(f"perception.thresholds: no file {path} (fix: run 'dlo-cell eval-vision DATASET' "
+                              f"to write it for the shipped model)")
+        t = th.load(path)
+        reg = getattr(perception, "regressor", None)
+        if reg is not None:
+            t.check_model(reg.sha256, str(path))
+        src = str(path)
+    p = cfg.perception
+    params = LoopParams(weights=dict(t.weights), eps=p.eps or float(t.eps), n_frames=p.n_frames or int(t.n_frames),
+                        max_age=p.max_age, min_confidence=p.min_confidence)
+    info = {"source": src, "model_sha256": t.model_sha256, "eps_file": float(t.eps), "n_frames_file": int(t.n_frames),
+            "eps": params.eps, "n_frames": params.n_frames, "weights": params.weights}
+    return params, info
+
+
+def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None, render=None,
+                loop: LoopParams | None = None) -> CellParts:
+    from drivers.clock import SimClock, WallClock
+    from drivers.factory import make_camera, make_gripper, make_robot
+    from planning.planner import Planner
+    from planning.ur5e import UR5e, flange_T_tcp_for
+    from safety.gate import GatedRobot, SafetyGate
+    from safety.limits import limits_from_config
+    from safety.monitors import CameraStalenessMonitor, MonitorSet
+
+    src = f"{Path(cfg.source).name}: " if cfg.source else ""
+    clock = WallClock() if realtime else SimClock()
+    mock = cfg.robot.get("type") == "mock"
+    checks: dict = {}
+    world = None
+    if cfg.is_mock:
+        geometry = cfg.geometry
+        camera_model = mock_camera_model(job, cfg)
+        checks["calibration present"] = "ok"   # the mock cell's transforms are the true ones
+    else:
+        geometry, camera_model, c = _real_geometry_and_camera(job, cfg)
+        checks.update(c)
+    kin = UR5e(flange_T_tcp_for(geometry.gripper))
+    robot = make_robot(cfg.robot, clock, kin, src)
+    limits = limits_from_config(cfg.limits, geometry, kin, src)
+    gated = GatedRobot(robot, SafetyGate(limits, kin))
+    monitors = MonitorSet.from_limits(limits, camera=False)
+    if cfg.is_mock or (mock and cfg.gripper.get("type") == "mock"):
+        from drivers.sim.model_error import ModelError
+        from drivers.sim.strip import SimStrip
+        from cell.world import SimWorld
+        sim = cfg.sim
+        me = ModelError.from_config(dict(sim.model_error) if sim else {}, src.rstrip(": "),
+                                    rng=np.random.default_rng(sim.seed if sim else 0))
+        strip = SimStrip(job.dlo, job.surface, me)
+        world = SimWorld(job, geometry, robot, kin, strip, clock)
+        gripper = make_gripper(cfg.gripper, clock, listener=world.on_gripper, object_width=world.object_width,
+                               source=src)
+    else:
+        gripper = make_gripper(cfg.gripper, clock, source=src)
+    camera = make_camera(cfg.camera, clock, camera_model=camera_model, world=world, dlo=job.dlo, render=render,
+                         source=src)
+    if perception is None:
+        from vision.pipeline import Perception
+        perception = Perception(cfg.perception.models_dir, camera_model, threads=1 if not realtime else None)
+    thr_info = {}
+    if loop is None:
+        loop, thr_info = loop_params(cfg, perception)
+    reg = getattr(perception, "regressor", None)
+    models = cfg.perception.models_dir
+    provenance = {
+        "model_error": dataclasses.asdict(world.strip.model_error) if world is not None else None,
+        "hashes": {
+            "regressor": getattr(reg, "sha256", None) or file_sha256(Path(models) / "regressor.pt"),
+            "segmenter": file_sha256(Path(models) / "segmenter.pt"),
+            "thresholds": file_sha256(cfg.perception.thresholds),
+            **{f"calibration.{k}": file_sha256(v) if v is not None else "none"
+               for k, v in cfg.calibration.items()},
+        },
+        "thresholds": thr_info,
+        "loop_params": dataclasses.asdict(loop),
+        "camera_model": camera_model.to_dict(),
+        "geometry": dataclasses.asdict(geometry),
+    }
+
+    def close():
+        for fn in (getattr(camera, "stop", None), getattr(gripper, "disconnect", None),
+                   getattr(robot, "disconnect", None)):
+            try:
+                if fn is not None:
+                    fn()
+            except Exception:
+                pass
+
+    parts = CellParts(clock=clock, robot=robot, gated=gated, gripper=gripper, camera=camera, kin=kin,
+                      perception=perception, planner_factory=lambda j: Planner(j, geometry, kin),
+                      loop_params=loop, monitors=monitors, world=world, camera_model=camera_model,
+                      geometry=geometry, camera_monitor=CameraStalenessMonitor(limits.camera_timeout),
+                      provenance=provenance, checks=checks, close=close)
+    return parts

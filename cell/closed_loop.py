@@ -1,0 +1,94 @@
+"""The low-level layer's decision (the paper's Algorithm 1, last step), one frame at a time.
+
+Per estimate: the weighted accuracy error
+``e = w_shape*shape_err + w_elastica*elastica_err + w_tangent*tangent_err``
+(weights, eps and N from thresholds.yaml) is compared with eps; N consecutive
+usable frames above eps ask for a recovery (rest, re-plan from the observed
+state, resume). An estimate older than ``max_age`` (its frame timestamp against
+the clock), below ``min_confidence`` or not finite is never acted on: it
+neither counts towards a recovery nor clears the count. The controller is a
+pure function of the estimates it is fed, so replay reproduces it exactly.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+
+
+class Verdict(str, Enum):
+    OK = "ok"              # e <= eps
+    HIGH = "high"          # e > eps, fewer than N in a row
+    RECOVER = "recover"    # e > eps for N frames in a row
+    STALE = "stale"        # estimate too old: ignored
+    UNUSABLE = "unusable"  # low confidence or NaN: ignored
+
+
+@dataclass(frozen=True)
+class LoopParams:
+    weights: dict            # {"shape": w, "elastica": w, "tangent": w}
+    eps: float
+    n_frames: int
+    max_age: float = 0.2
+    min_confidence: float = 0.5
+
+
+@dataclass(frozen=True)
+class Decision:
+    t: float                 # frame timestamp
+    verdict: Verdict
+    error: float             # weighted accuracy error (nan when not computed)
+    run: int                 # consecutive frames above eps after this one
+    reason: str = ""
+
+    def to_json(self) -> dict:
+        return {"t": self.t, "verdict": self.verdict.value, "error": self.error, "run": self.run,
+                "reason": self.reason}
+
+
+def accuracy_error(errors: dict, weights: dict) -> float:
+    """Weighted sum of the shape, elastica and tangent errors (nan if one is missing or not finite)."""
+    total = 0.0
+    for name, w in weights.items():
+        v = errors.get(name)
+        if v is None:
+            return math.nan
+        v = float(v)
+        if not math.isfinite(v):
+            return math.nan
+        total += float(w) * v
+    return total
+
+
+@dataclass
+class ClosedLoop:
+    params: LoopParams
+    run: int = 0
+    decisions: list = field(default_factory=list)
+
+    def reset(self) -> None:
+        """After a re-plan the reference changes: the count starts again."""
+        self.run = 0
+
+    def update(self, now: float, frame_t: float, errors: dict, confidence: float,
+               reason: str = "") -> Decision:
+        p = self.params
+        age = now - frame_t
+        if not math.isfinite(frame_t) or age > p.max_age:
+            d = Decision(frame_t, Verdict.STALE, math.nan, self.run, f"estimate {age:.3f} s old > {p.max_age} s")
+        else:
+            e = accuracy_error(errors, p.weights)
+            conf = float(confidence) if confidence is not None else math.nan
+            if not math.isfinite(e) or not math.isfinite(conf) or conf < p.min_confidence:
+                why = reason or ("error not finite" if not math.isfinite(e) else f"confidence {conf:.2f}")
+                d = Decision(frame_t, Verdict.UNUSABLE, e, self.run, why)
+            elif e > p.eps:
+                self.run += 1
+                v = Verdict.RECOVER if self.run >= p.n_frames else Verdict.HIGH
+                d = Decision(frame_t, v, e, self.run,
+                             f"accuracy error {e:.3g} > eps {p.eps:.3g} for {self.run} frame(s)")
+            else:
+                self.run = 0
+                d = Decision(frame_t, Verdict.OK, e, 0)
+        self.decisions.append(d)
+        return d

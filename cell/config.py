@@ -1,0 +1,245 @@
+"""The cell configuration: config/cell.yaml (the lab cell) and config/mock.yaml (the same cell on mocks).
+
+A config may start with ``base: cell.yaml`` and override sections (deep merge),
+which is how mock.yaml stays the lab cell with its drivers swapped. Every field
+the cell reads goes through ``planning.validate.Fields`` so a bad file fails
+with one line naming the field. The driver sections (robot, gripper, camera)
+are validated here for the keys the cell itself needs (``type``, host) and
+passed whole to ``drivers.factory``, which owns the rest.
+"""
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from planning.frames import CellGeometry, GripperGeometry
+from planning.validate import ConfigError, Fields, load_yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_CONFIG = ROOT / "config" / "cell.yaml"
+MOCK_CONFIG = ROOT / "config" / "mock.yaml"
+
+TOP_KEYS = {"base", "name", "robot", "gripper", "camera", "calibration", "geometry", "limits", "control",
+            "perception", "recovery", "session", "sim", "wire"}
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    rate_hz: float = 500.0
+    lookahead: float = 0.1        # s, servoJ lookahead
+    gain: float = 300.0           # servoJ gain
+    speed_scale: float = 0.5      # fraction of the UR5e's joint v/a/j limits ruckig may use
+    home_speed: float = 0.5       # rad/s, moveJ to home
+    rest_speed: float = 1e-3      # rad/s: below this on every joint the arm is at rest
+    plan_speed: float = 0.05      # m/s, gripper speed along the plan when nodes carry no time
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    models_dir: Path
+    thresholds: Path
+    eps: float | None = None      # override of thresholds.yaml (documented in the session provenance)
+    n_frames: int | None = None
+    max_age: float = 0.2          # s: an estimate older than this is stale and never acted on
+    min_confidence: float = 0.5   # below: the frame does not count towards a recovery
+
+
+@dataclass(frozen=True)
+class RecoveryConfig:
+    max_recoveries: int = 3
+    length_tolerance: float = 0.02  # LOAD: re-plan when the measured hanging length is > 2 % off
+    rest_timeout: float = 3.0       # s: the arm must reach rest within this after a stop request
+    stale_limit: float = 1.0        # s without a usable estimate while placing -> FAULT (camera lost)
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    flush_s: float = 1.0
+    image_format: str = "jpeg"     # what perception sees is what is logged, so replay is exact
+    jpeg_quality: int = 90
+    state_rate_hz: float = 50.0    # robot state / command decimation for the log
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Model error of the simulated strip (mock cell only) and the campaign's random bounds."""
+
+    model_error: dict = field(default_factory=dict)
+    bounds: dict = field(default_factory=dict)
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    name: str
+    source: str
+    robot: dict
+    gripper: dict
+    camera: dict
+    calibration: dict               # name -> Path (camera, tray, ...); None entries are absent
+    geometry: CellGeometry
+    limits: dict
+    control: ControlConfig
+    perception: PerceptionConfig
+    recovery: RecoveryConfig
+    session: SessionConfig
+    sim: SimConfig | None
+    raw: dict = field(default_factory=dict, compare=False)
+
+    @property
+    def is_mock(self) -> bool:
+        return all(d.get("type") == "mock" for d in (self.robot, self.gripper, self.camera))
+
+
+def deep_merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        # a driver section that changes its type is replaced whole: the real driver's keys
+        # (host, port) mean nothing to the mock
+        same_kind = not (isinstance(v, dict) and isinstance(out.get(k), dict)
+                         and "type" in v and v.get("type") != out[k].get("type"))
+        if isinstance(v, dict) and isinstance(out.get(k), dict) and same_kind:
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def _resolve_doc(path: Path, seen: tuple = ()) -> dict:
+    doc = load_yaml(path)
+    base = doc.pop("base", None)
+    if base is None:
+        return doc
+    if not isinstance(base, str):
+        raise ConfigError(f"{path.name}: base: must be a file name, got {base!r}")
+    bpath = (path.parent / base).resolve()
+    if bpath in seen:
+        raise ConfigError(f"{path.name}: base: {base} includes itself (fix: remove the cycle)")
+    return deep_merge(_resolve_doc(bpath, seen + (path.resolve(),)), doc)
+
+
+def _path(v: str | None, rel: Path) -> Path | None:
+    if v is None:
+        return None
+    p = Path(v)
+    return p if p.is_absolute() else (rel / p)
+
+
+def _driver(f: Fields, key: str, kinds: tuple[str, ...], need_host: bool) -> dict:
+    d = f.sub(key)
+    kind = d.string("type", choices=kinds)
+    if kind != "mock" and need_host:
+        d.string("host")
+    return dict(d.data)
+
+
+def _geometry(f: Fields) -> CellGeometry:
+    g = f.sub("geometry", {})
+    g.unknown({"base_T_tray", "tray_size", "workspace", "gripper"})
+    gr = g.sub("gripper", {})
+    defaults = GripperGeometry()
+    gr.unknown(set(defaults.__dataclass_fields__))
+    grip = GripperGeometry(**{k: gr.num(k, getattr(defaults, k), ge=0.0) for k in defaults.__dataclass_fields__})
+    d = CellGeometry()
+    ws = g.vector("workspace", 6, list(d.workspace))
+    if not all(ws[i] < ws[i + 3] for i in range(3)):
+        raise g.error("workspace", f"min must be below max on every axis, got {ws}")
+    size = g.vector("tray_size", 2, list(d.tray_size))
+    if min(size) <= 0:
+        raise g.error("tray_size", f"must be > 0, got {size}")
+    return CellGeometry(base_T_tray=tuple(g.vector("base_T_tray", 6, list(d.base_T_tray))), gripper=grip,
+                        tray_size=tuple(size), workspace=tuple(ws))
+
+
+def _limits(f: Fields) -> dict:
+    lim = f.sub("limits", {})
+    out = dict(lim.data)
+    lim.num("tcp_speed", 0.25, gt=0.0, le=1.0)
+    lim.num("tcp_force", 40.0, gt=0.0)
+    lim.num("joint_speed_scale", 1.0, gt=0.0, le=1.0)
+    lim.num("state_timeout", 0.05, gt=0.0)
+    lim.num("camera_timeout", 0.5, gt=0.0)
+    return out
+
+
+def _sim(f: Fields) -> SimConfig | None:
+    if not f.has("sim"):
+        return None
+    from drivers.sim.model_error import ModelErrorBounds  # owns the model-error keys and their ranges
+
+    s = f.sub("sim")
+    s.unknown({"model_error", "bounds", "seed"})
+    me = s.sub("model_error", {})
+    b = s.sub("bounds", {})
+    where = f"{f.source.rstrip(': ')}: sim" if f.source else "sim"
+    for sec in (me, b):
+        ModelErrorBounds.from_config(sec.data, where)
+    return SimConfig(model_error=dict(me.data), bounds=dict(b.data), seed=s.integer("seed", 0, ge=0))
+
+
+def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
+    src = f"{Path(source).name}: " if source else ""
+    f = Fields(doc, "", src)
+    f.unknown(TOP_KEYS)
+    robot = _driver(f, "robot", ("ur_rtde", "mock"), need_host=True)
+    gripper = _driver(f, "gripper", ("robotiq", "mock"), need_host=True)
+    camera = _driver(f, "camera", ("opencv", "mock"), need_host=False)
+    cal = f.sub("calibration", {})
+    cal_paths = {str(k): _path(cal.string(str(k)), rel) if cal.has(str(k)) else None for k in cal.data}
+    c = f.sub("control", {})
+    c.unknown(set(ControlConfig.__dataclass_fields__))
+    dc = ControlConfig()
+    control = ControlConfig(
+        rate_hz=c.num("rate_hz", dc.rate_hz, ge=50.0, le=1000.0),
+        lookahead=c.num("lookahead", dc.lookahead, ge=0.03, le=0.2),
+        gain=c.num("gain", dc.gain, ge=100.0, le=2000.0),
+        speed_scale=c.num("speed_scale", dc.speed_scale, gt=0.0, le=1.0),
+        home_speed=c.num("home_speed", dc.home_speed, gt=0.0, le=3.0),
+        rest_speed=c.num("rest_speed", dc.rest_speed, gt=0.0),
+        plan_speed=c.num("plan_speed", dc.plan_speed, gt=0.0, le=0.25),
+    )
+    p = f.sub("perception", {})
+    p.unknown({"models_dir", "thresholds", "eps", "n_frames", "max_age", "min_confidence"})
+    perception = PerceptionConfig(
+        models_dir=_path(p.string("models_dir", "models"), ROOT),
+        thresholds=_path(p.string("thresholds", "models/thresholds.yaml"), ROOT),
+        eps=p.num("eps", gt=0.0) if p.has("eps") else None,
+        n_frames=p.integer("n_frames", ge=1) if p.has("n_frames") else None,
+        max_age=p.num("max_age", 0.2, gt=0.0),
+        min_confidence=p.num("min_confidence", 0.5, ge=0.0, le=1.0),
+    )
+    r = f.sub("recovery", {})
+    r.unknown(set(RecoveryConfig.__dataclass_fields__))
+    dr = RecoveryConfig()
+    recovery = RecoveryConfig(
+        max_recoveries=r.integer("max_recoveries", dr.max_recoveries, ge=0, le=20),
+        length_tolerance=r.num("length_tolerance", dr.length_tolerance, gt=0.0, lt=0.5),
+        rest_timeout=r.num("rest_timeout", dr.rest_timeout, gt=0.0),
+        stale_limit=r.num("stale_limit", dr.stale_limit, gt=0.0),
+    )
+    se = f.sub("session", {})
+    se.unknown(set(SessionConfig.__dataclass_fields__))
+    ds = SessionConfig()
+    session = SessionConfig(
+        flush_s=se.num("flush_s", ds.flush_s, gt=0.0, le=10.0),
+        image_format=se.string("image_format", ds.image_format, choices=("jpeg", "png")),
+        jpeg_quality=se.integer("jpeg_quality", ds.jpeg_quality, ge=10, le=100),
+        state_rate_hz=se.num("state_rate_hz", ds.state_rate_hz, gt=0.0, le=500.0),
+    )
+    return CellConfig(name=f.string("name", Path(source).stem if source else "cell"), source=str(source),
+                      robot=robot, gripper=gripper, camera=camera, calibration=cal_paths,
+                      geometry=_geometry(f), limits=_limits(f), control=control, perception=perception,
+                      recovery=recovery, session=session, sim=_sim(f), raw=doc)
+
+
+def load_config(path: str | Path | None = None, *, dry_run: bool = False) -> CellConfig:
+    """cell.yaml by default, mock.yaml for a dry run; relative paths resolve against the repository."""
+    p = Path(path) if path is not None else (MOCK_CONFIG if dry_run else DEFAULT_CONFIG)
+    doc = _resolve_doc(p)
+    cfg = config_from_dict(doc, str(p), ROOT)
+    if dry_run and not cfg.is_mock:
+        raise ConfigError(f"{p.name}: --dry-run needs robot, gripper and camera of type mock "
+                          f"(fix: use config/mock.yaml or drop --dry-run)")
+    return cfg

@@ -1,0 +1,751 @@
+"""Runs one placement job: the supervisor's states driving the control loop, vision and the planner.
+
+Dry run (default on the mock cell): one deterministic loop on the lock-step
+``SimClock``. Each control period it ticks the 500 Hz ``ControlLoop`` (ruckig ->
+safety gate -> servoJ) and checks the monitors; when a camera frame is due the
+mock camera renders the simulated strip, perception runs on the frame and the
+closed loop decides. Nothing depends on the wall clock, so the same job, config
+and seed give the same session.
+
+``realtime=True``: the control loop runs in its own thread on the wall clock
+(``ControlLoop.run_realtime``), perception in another (``VisionWorker``), and the
+supervisor in the caller's thread reads the latest estimate with its frame
+timestamp from a shared slot; an estimate older than ``perception.max_age`` is
+never acted on.
+
+Logging goes through ``SessionWriter`` (its own thread); the control loop never
+logs.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from cell.closed_loop import ClosedLoop, Decision, LoopParams, Verdict
+from cell.supervisor import PLACING, STAGE_EVENT, STAGE_STATE, Event, State, Supervisor, Transition
+from cell.tracking import PlanStreamer, path_from_nodes
+
+RETREAT_HEIGHT = 0.05   # m, straight up after the release
+
+
+class CellFault(Exception):
+    """A condition that ends the job in FAULT (with the event that reports it)."""
+
+    def __init__(self, event: Event, reason: str):
+        super().__init__(reason)
+        self.event = event
+        self.reason = reason
+
+
+class OperatorStop(Exception):
+    """Ctrl-C or a stop request: bring the arm to rest and ABORT."""
+
+
+@dataclass
+class CellParts:
+    """Everything a run needs, built from the config (``build_parts``) or given by a test."""
+
+    clock: object
+    robot: object              # the driver (state, connect, reset); commands go through ``gated``
+    gated: object              # safety.gate.GatedRobot: the only path for commands
+    gripper: object
+    camera: object
+    kin: object                # planning.ur5e.UR5e
+    perception: object         # .process(frame, planned_node, job) -> Estimate
+    planner_factory: Callable  # job -> Planner with .plan() and .replan(observed)
+    loop_params: LoopParams
+    monitors: object | None = None   # safety.monitors.MonitorSet: .check(now, state, camera_t, stats)
+    world: object | None = None      # dry run: the simulated strip (placement report)
+    camera_model: object | None = None
+    geometry: object | None = None   # planning.frames.CellGeometry (registered tray pose on the real cell)
+    camera_monitor: object | None = None   # safety.monitors.CameraStalenessMonitor, while placing
+    provenance: dict = field(default_factory=dict)
+    checks: dict = field(default_factory=dict)   # connect-check results (name -> "ok" | reason)
+    close: Callable[[], None] = lambda: None
+
+
+@dataclass
+class RunResult:
+    state: State
+    reason: str
+    success: bool
+    elapsed: float                 # s on the run's clock, START to the end
+    recoveries: int
+    placement_error: float | None  # m, tip to target along the plane (nan when unknown)
+    placement: dict = field(default_factory=dict)   # the simulated strip's report (dry run)
+    transitions: list = field(default_factory=list)
+    frames: int = 0
+    session: str = ""
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["state"] = self.state.value
+        d["transitions"] = [t.to_json() if hasattr(t, "to_json") else t for t in self.transitions]
+        return d
+
+
+class LatestEstimate:
+    """The vision side's latest estimate with its frame timestamp, shared with the supervisor."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._item = None
+        self.seq = 0
+
+    def publish(self, frame_t: float, item) -> None:
+        with self._lock:
+            self._item = (frame_t, item)
+            self.seq += 1
+
+    def latest(self):
+        with self._lock:
+            return self.seq, self._item
+
+
+@dataclass
+class Status:
+    """What the live status line shows."""
+
+    state: str = "IDLE"
+    stage: int = 0
+    progress: float = 0.0
+    error: float = math.nan
+    eps: float = math.nan
+    fps: float = 0.0
+    loop_p99_us: float = math.nan
+    loop_missed: int = 0
+    recoveries: int = 0
+    t: float = 0.0
+
+
+def _finite(x) -> bool:
+    try:
+        return bool(np.all(np.isfinite(np.asarray(x, dtype=float))))
+    except (TypeError, ValueError):
+        return False
+
+
+class CellRun:
+    """One job on one cell; ``run()`` returns a RunResult and always leaves the arm at rest."""
+
+    def __init__(self, job, cfg, parts: CellParts, session=None, *, realtime: bool = False,
+                 confirm: Callable[[str], bool] | None = None, on_status: Callable[[Status], None] | None = None,
+                 faults: list | None = None):
+        from drivers.control_loop import ControlLoop
+        from planning.motion import JointStreamer
+
+        self.job = job
+        self.cfg = cfg
+        self.p = parts
+        self.session = session
+        self.realtime = realtime
+        self.confirm = confirm
+        self.on_status = on_status
+        self.clock = parts.clock
+        self.sup = Supervisor(clock=self.clock.now, on_transition=self._on_transition)
+        c = cfg.control
+        kin = parts.kin
+        scale = c.speed_scale
+        js = JointStreamer(dof=6, dt=1.0 / c.rate_hz, v_max=np.asarray(kin.v_max) * scale,
+                           a_max=np.asarray(kin.a_max) * scale)
+        self.streamer = PlanStreamer(js, kin=kin, tcp_speed=float(cfg.limits.get("tcp_speed", 0.25)) * 0.7)
+        self.loop = ControlLoop(parts.gated, self.streamer, self.clock, period=1.0 / c.rate_hz,
+                                lookahead=c.lookahead, gain=c.gain)
+        self.closed = ClosedLoop(parts.loop_params)
+        self.status = Status(eps=parts.loop_params.eps)
+        self.shared = LatestEstimate()
+        self.plan = None
+        self.planner = None
+        self.recoveries = 0
+        self.frames = 0
+        self.stop_requested = ""
+        self.faults = sorted(faults or [], key=lambda f: f[0])   # (t, callable) injected at sim times
+        self._last_frame_index = -1
+        self._last_frame_t = -math.inf
+        self._frame_digest = None
+        self._frozen_count = 0
+        self._last_good_estimate_t = -math.inf
+        self._last_estimate = None
+        self._last_decision: Decision | None = None
+        self._t_start = 0.0
+        self._next_state_log = -math.inf
+        self._fps_window: list[float] = []
+        self._status_wall = 0.0
+        self._vision_thread = None
+        self._control_thread = None
+        self._stop_event = threading.Event()
+
+    # ------------------------------------------------------------------ recording
+    def _on_transition(self, tr: Transition) -> None:
+        self.status.state = tr.dst.value
+        if self.session is not None:
+            level = "error" if tr.dst in (State.FAULT,) else "warning" if tr.dst in (
+                State.RECOVER, State.ABORT, State.PAUSED) else "info"
+            self.session.log(tr.t, level, f"{tr.src.value} -> {tr.dst.value} on {tr.event.value}: {tr.cause}")
+            self.session.write("/cell/events", tr.t, {"kind": "transition", **tr.to_json()})
+        self._push_status(force=True)
+
+    def _event(self, kind: str, **data) -> None:
+        if self.session is not None:
+            t = self.clock.now()
+            self.session.write("/cell/events", t, {"kind": kind, "t": t, **data})
+
+    def _push_status(self, force: bool = False) -> None:
+        if self.on_status is None:
+            return
+        w = time.monotonic()
+        if force or w - self._status_wall > 0.2:
+            self._status_wall = w
+            s = self.status
+            s.t = self.clock.now() - self._t_start
+            s.recoveries = self.recoveries
+            if self.loop.stats.n > 10:
+                summ = self.loop.stats.summary()
+                s.loop_p99_us, s.loop_missed = summ.p99 * 1e6, summ.missed
+            self.on_status(s)
+
+    def _log_state(self, force: bool = False) -> None:
+        if self.session is None:
+            return
+        now = self.clock.now()
+        if not force and now < self._next_state_log:
+            return
+        self._next_state_log = now + 1.0 / self.cfg.session.state_rate_hz
+        st = self.loop.last_state
+        if st is not None:
+            self.session.write("/robot/state", now, {
+                "t": st.t, "q": st.q, "dq": st.dq, "tcp_pose": st.tcp_pose, "tcp_speed": st.tcp_speed,
+                "tcp_force": st.tcp_force, "robot_mode": st.robot_mode, "safety_mode": st.safety_mode,
+                "safety_status_bits": st.safety_status_bits, "runtime_state": st.runtime_state})
+            from planning.frames import pose_to_matrix
+            self.session.transform(now, "base", "tcp", pose_to_matrix(st.tcp_pose))
+        cmd = self.loop.last_command
+        if cmd is not None:
+            self.session.write("/robot/command", now, {"q": cmd[0], "dq": cmd[1], "done": bool(cmd[3]),
+                                                       "node": self.streamer.node_index(),
+                                                       "fraction": self.streamer.fraction()})
+
+    # ------------------------------------------------------------------ time and safety
+    def _check_stop(self) -> None:
+        if self.stop_requested:
+            raise OperatorStop(self.stop_requested)
+
+    def _inject_due(self) -> None:
+        now = self.clock.now()
+        while self.faults and self.faults[0][0] <= now:
+            t, fn, name = self.faults.pop(0)
+            self._event("fault_injected", name=name, at=t)
+            fn()
+
+    def _check_safety(self) -> None:
+        """Loop faults and monitor trips -> SAFETY_TRIP / LINK_LOST (raised as CellFault)."""
+        fault = self.loop.fault
+        if fault:
+            ev = Event.LINK_LOST if "link" in fault.lower() or "connection" in fault.lower() else Event.SAFETY_TRIP
+            raise CellFault(ev, fault)
+        mon = self.p.monitors
+        if mon is not None and self.loop.last_state is not None:
+            trip = mon.check(self.clock.now(), self.loop.last_state, self._last_frame_t, self.loop.stats)
+            if trip is not None:
+                reason = getattr(trip, "reason", str(trip))
+                kind = str(getattr(trip, "kind", "")).lower()
+                link = kind in ("link_lost", "state_stale", "camera_stale")
+                raise CellFault(Event.LINK_LOST if link else Event.SAFETY_TRIP, reason)
+        cam = self.p.camera_monitor
+        if cam is not None and self.sup.state in PLACING | {State.RECOVER}:
+            t_cam = self._last_frame_t if math.isfinite(self._last_frame_t) else None
+            trip = cam.check(self.clock.now(), None, t_cam, None)
+            if trip is not None:
+                raise CellFault(Event.LINK_LOST, f"camera: {trip.reason}")
+
+    def _tick(self) -> None:
+        """One control period (dry run) or a short wait (real time), then the safety checks."""
+        self._check_stop()
+        if self.realtime:
+            time.sleep(0.005)
+        else:
+            self._inject_due()
+            self.clock.sleep_until(self.clock.now() + self.loop.period)
+            self.loop.tick()
+        self._check_safety()
+        self._log_state()
+
+    def _at_rest(self) -> bool:
+        st = self.loop.last_state
+        return st is not None and float(np.max(np.abs(st.dq))) < self.cfg.control.rest_speed * 10 and \
+            self.streamer.js.done
+
+    def _wait(self, cond: Callable[[], bool], timeout: float, what: str, vision: bool = False) -> None:
+        t_end = self.clock.now() + timeout
+        while not cond():
+            if self.clock.now() > t_end:
+                raise CellFault(Event.SAFETY_TRIP, f"{what}: not done after {timeout:.1f} s")
+            self._tick()
+            if vision:
+                self._vision_step(act=False)
+
+    def _move_to(self, q, what: str, timeout: float = 60.0) -> None:
+        self.streamer.goto(q, self.streamer.js.q)
+        self._wait(lambda: not self.streamer.pending and self.streamer.finished(), timeout, what)
+        self._wait(self._at_rest, self.cfg.recovery.rest_timeout, f"{what}: settle")
+
+    def _to_rest(self, timeout: float | None = None) -> bool:
+        """Decelerate to rest with ruckig; True once the arm is at rest (False on a fault or timeout)."""
+        self.streamer.stop()
+        t_end = self.clock.now() + (timeout or self.cfg.recovery.rest_timeout)
+        while self.clock.now() < t_end:
+            if self.realtime:
+                time.sleep(0.005)
+            else:
+                self.clock.sleep_until(self.clock.now() + self.loop.period)
+                self.loop.tick()
+            if self.loop.fault:
+                return False
+            if not self.streamer.pending and self.streamer.js.done and self._at_rest():
+                return True
+        return False
+
+    # ------------------------------------------------------------------ vision
+    def _planned_node(self, q_meas=None):
+        """The plan node to compare with: the one nearest the measured arm near the track's index."""
+        if self.plan is None:
+            return None
+        nodes = self.plan.nodes
+        i = min(self.streamer.node_index(), len(nodes) - 1)
+        if q_meas is None:
+            return nodes[i]
+        lo, hi = max(0, i - 8), min(len(nodes), i + 2)
+        qs = np.array([n.q for n in nodes[lo:hi]], dtype=float)
+        j = int(np.argmin(np.linalg.norm(qs - np.asarray(q_meas, dtype=float), axis=1)))
+        return nodes[lo + j]
+
+    def _encode(self, image):
+        import cv2
+        s = self.cfg.session
+        if s.image_format == "png":
+            ok, buf = cv2.imencode(".png", image)
+        else:
+            ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, s.jpeg_quality])
+        if not ok:
+            return None, image
+        data = buf.tobytes()
+        # perception sees exactly what is logged, so replay reproduces its decisions
+        return data, cv2.imdecode(buf, cv2.IMREAD_COLOR)
+
+    def _new_frame(self):
+        frame = self.p.camera.latest()
+        if frame is None or frame.index == self._last_frame_index:
+            return None
+        self._last_frame_index = frame.index
+        if frame.t <= self._last_frame_t:
+            return None  # a repeated timestamp is not a new observation
+        img = np.ascontiguousarray(frame.image)
+        digest = hash(img[::7, ::7].tobytes())
+        self._frozen_count = self._frozen_count + 1 if digest == self._frame_digest else 0
+        self._frame_digest = digest
+        self._last_frame_t = frame.t
+        if self._frozen_count >= 5:
+            raise CellFault(Event.LINK_LOST, f"camera frozen: {self._frozen_count + 1} identical frames")
+        return frame
+
+    def _perceive(self, frame, node):
+        data, img = self._encode(frame.image)
+        f2 = dataclasses.replace(frame, image=img) if dataclasses.is_dataclass(frame) else frame
+        t0 = time.perf_counter()
+        try:
+            est = self.p.perception.process(f2, node, self.job)
+        except Exception as e:  # perception must not crash the cell: the frame is unusable
+            est = None
+            self._event("perception_error", frame=int(frame.index), error=f"{type(e).__name__}: {e}")
+        dt = time.perf_counter() - t0
+        self.frames += 1
+        w = time.monotonic()
+        self._fps_window = [x for x in self._fps_window if w - x < 2.0] + [w]
+        self.status.fps = (len(self._fps_window) - 1) / max(1e-6, self._fps_window[-1] - self._fps_window[0]) \
+            if len(self._fps_window) > 1 else 0.0
+        if self.session is not None and data is not None:
+            self.session.image(frame.t, data, self.cfg.session.image_format, int(frame.index))
+        return est, dt
+
+    def _est_fields(self, est) -> tuple[dict, float, str]:
+        if est is None:
+            return {}, 0.0, "no estimate"
+        errors = dict(getattr(est, "errors", {}) or {})
+        conf = getattr(est, "confidence", 0.0)
+        return errors, conf, getattr(est, "reason", "") or ""
+
+    def _record_estimate(self, frame, node, est, dec: Decision | None, latency: float) -> None:
+        if self.session is None:
+            return
+        t = frame.t
+        errors, conf, reason = self._est_fields(est)
+        shape = None if est is None else getattr(est, "shape", None)
+        obs = None if est is None else getattr(est, "observed", None)
+        self.session.write("/vision/estimate", t, {
+            "frame": int(frame.index), "t": t, "stage": getattr(est, "stage", None),
+            "k": getattr(est, "k", None), "s0": getattr(est, "s0", None), "Ltilde": getattr(est, "Ltilde", None),
+            "l": getattr(est, "l", None), "base": getattr(est, "base", None), "shape": shape,
+            "observed": dataclasses.asdict(obs) if dataclasses.is_dataclass(obs) else obs,
+            "confidence": conf, "reason": reason, "latency": latency,
+            "timings": getattr(est, "timings", None),
+            "planned_node": None if node is None else node.to_json(),
+            "plan_generation": self.streamer.generation})
+        self.session.write("/vision/errors", t, {
+            "frame": int(frame.index), **{k: float(v) if v is not None else None for k, v in errors.items()},
+            "weighted": None if dec is None else dec.error, "eps": self.closed.params.eps,
+            "verdict": None if dec is None else dec.verdict.value, "run": None if dec is None else dec.run,
+            "decision_reason": "" if dec is None else dec.reason, "state": self.sup.state.value,
+            "stage": None if node is None else int(node.stage)})
+        self.session.shapes(t, None if node is None else np.asarray(node.shape),
+                            None if shape is None or not _finite(shape) else np.asarray(shape))
+
+    def _vision_step(self, act: bool = True) -> Decision | None:
+        """Dry run: perceive the frame due now (if any); act: feed the closed loop."""
+        if self.realtime:
+            return self._consume_shared(act)
+        frame = self._new_frame()
+        if frame is None:
+            return None
+        st = self.loop.last_state
+        node = self._planned_node(None if st is None else st.q)
+        est, dt = self._perceive(frame, node)
+        return self._decide(frame, node, est, dt, act)
+
+    def _decide(self, frame, node, est, latency: float, act: bool) -> Decision | None:
+        dec = None
+        if act and node is not None:
+            errors, conf, reason = self._est_fields(est)
+            dec = self.closed.update(self.clock.now(), frame.t, errors, conf, reason)
+            self._last_decision = dec
+            if dec.verdict in (Verdict.OK, Verdict.HIGH, Verdict.RECOVER):
+                self._last_good_estimate_t = frame.t
+                self._last_estimate = est
+                self.status.error = dec.error
+            elif dec.verdict is Verdict.UNUSABLE:
+                self._event("estimate_rejected", frame=int(frame.index), reason=dec.reason)
+        self._record_estimate(frame, node, est, dec, latency)
+        return dec
+
+    # realtime: the vision worker publishes (frame, node, est, latency); the supervisor consumes
+    def _vision_worker(self) -> None:
+        while not self._stop_event.is_set():
+            try:
+                frame = self._new_frame()
+            except CellFault as e:
+                self.shared.publish(math.nan, ("fault", e))
+                return
+            if frame is None:
+                time.sleep(0.002)
+                continue
+            st = self.loop.last_state
+            node = self._planned_node(None if st is None else st.q)
+            est, dt = self._perceive(frame, node)
+            self.shared.publish(frame.t, (frame, node, est, dt))
+
+    def _consume_shared(self, act: bool) -> Decision | None:
+        seq, item = self.shared.latest()
+        if item is None or seq == getattr(self, "_consumed_seq", 0):
+            return None
+        self._consumed_seq = seq
+        frame_t, payload = item
+        if payload[0] == "fault":
+            raise payload[1]
+        frame, node, est, dt = payload
+        return self._decide(frame, node, est, dt, act)
+
+    # ------------------------------------------------------------------ states
+    def _connect(self) -> None:
+        p = self.p
+        checks = {}
+        try:
+            p.robot.connect()
+            st = p.robot.state()
+        except ConnectionError as e:
+            raise CellFault(Event.CONNECT_FAILED, f"robot: {e}")
+        from drivers.robot import describe_stop
+        why = describe_stop(st.safety_mode, st.safety_status_bits, st.runtime_state, st.connected)
+        checks["robot safety mode normal, program running"] = why or "ok"
+        try:
+            p.gripper.connect()
+            p.gripper.activate()
+            gs = p.gripper.state()
+            checks["gripper activated"] = "ok" if gs.activated and not gs.fault else f"fault {gs.fault}"
+        except Exception as e:
+            checks["gripper activated"] = f"{type(e).__name__}: {e}"
+        try:
+            p.camera.start()
+            t_end = self.clock.now() + 2.0
+            fr = None
+            while self.clock.now() < t_end:
+                fr = p.camera.latest()
+                if fr is not None:
+                    break
+                self.clock.sleep_until(self.clock.now() + 0.01) if not self.realtime else time.sleep(0.01)
+            checks["camera frames arriving"] = "ok" if fr is not None else "no frame within 2 s"
+        except Exception as e:
+            checks["camera frames arriving"] = f"{type(e).__name__}: {e}"
+        checks.update(p.checks)
+        self.p.checks = checks
+        self._event("connect_checks", checks=checks)
+        bad = {k: v for k, v in checks.items() if v != "ok"}
+        if bad:
+            raise CellFault(Event.CONNECT_FAILED, "; ".join(f"{k}: {v}" for k, v in bad.items()))
+        self.loop.sync_from_robot()
+        if self.realtime:
+            self._control_thread = self.loop.start_thread(self._stop_event, priority=None, lock_memory=False)
+            self._vision_thread = threading.Thread(target=self._vision_worker, name="vision", daemon=True)
+            self._vision_thread.start()
+        self.sup.fire(Event.CONNECTED, "; ".join(checks))
+
+    def _start_q(self):
+        """Joint angles of the job's start pose (the gripper holding the hanging strip)."""
+        from planning.stages import Setup, nodes_from_batch, stage1
+        setup = Setup(self.job, self.p.geometry or self.cfg.geometry)
+        s = self.job.start
+        batch = stage1(setup, np.array([[s.x, s.y, s.z, s.yaw]]))
+        node = nodes_from_batch(setup, batch)[0]
+        from planning.frames import pose_to_matrix
+        st = self.loop.last_state
+        q = self.p.kin.ik(pose_to_matrix(node.tcp), np.asarray(st.q if st is not None else self.p.kin.HOME_Q))
+        if q is None:
+            raise CellFault(Event.SAFETY_TRIP, "home: the job's start pose is out of reach")
+        node.q = list(q)
+        return np.asarray(q), node
+
+    def _home(self) -> None:
+        q, self._start_node = self._start_q()
+        if self.confirm is not None and not self.confirm(
+                f"first motion: move to the job's start pose (q = {np.round(q, 3).tolist()})"):
+            raise OperatorStop("operator declined the first motion")
+        self._move_to(q, "home")
+        self.sup.fire(Event.HOMED, "at the start pose")
+
+    def _load(self) -> None:
+        g = self.p.gripper
+        gc = self.cfg.raw.get("gripper", {}) or {}
+        force, speed = int(gc.get("force", 20)), int(gc.get("speed", 128))
+        g.open()
+        self._wait(lambda: not g.state().moving, 5.0, "gripper open")
+        world = self.p.world
+        if world is not None and hasattr(world, "insert"):
+            world.insert()          # the dry run's operator puts the strip between the fingers
+        elif self.confirm is not None and not self.confirm("insert the strip between the open fingers"):
+            raise OperatorStop("operator did not insert the strip")
+        g.close(force=force, speed=speed)
+        self._wait(lambda: not g.state().moving, 5.0, "gripper close")
+        gs = g.state()
+        if not gs.object_detected:
+            self.sup.fire(Event.LOAD_FAILED, f"no object detected (pos {gs.pos}, status {gs.object_status})")
+            return
+        # hanging length from vision: the strip seen against the straight stage-I node
+        measured = self._measure_length()
+        L_f = self.job.dlo.free_length
+        if measured is not None and abs(measured - L_f) > self.cfg.recovery.length_tolerance * L_f:
+            from planning.job import DLO
+            new_len = measured + self.job.dlo.grasp_length
+            self._event("length_corrected", planned=L_f, measured=measured)
+            self.job = dataclasses.replace(self.job, dlo=dataclasses.replace(self.job.dlo, length=new_len))
+            cause = f"hanging length {measured:.4f} m vs {L_f:.4f} m: job re-planned with L = {new_len:.4f} m"
+        else:
+            cause = ("hanging length " + (f"{measured:.4f} m" if measured is not None else "not measured")
+                     + f" (planned {L_f:.4f} m)")
+        self.sup.fire(Event.LOADED, cause)
+
+    def _measure_length(self) -> float | None:
+        node = self._start_node
+        vals = []
+        t_end = self.clock.now() + 1.0
+        while self.clock.now() < t_end and len(vals) < 3:
+            self._tick()
+            frame = self._new_frame() if not self.realtime else self._latest_frame_rt()
+            if frame is None:
+                continue
+            est, dt = self._perceive(frame, node)
+            self._record_estimate(frame, node, est, None, dt)
+            if est is None or getattr(est, "confidence", 0.0) < self.closed.params.min_confidence:
+                continue
+            shape = np.asarray(getattr(est, "shape", []), dtype=float)
+            if shape.ndim == 2 and len(shape) > 1 and _finite(shape):
+                grip = np.asarray(node.gripper[:2], dtype=float)
+                vals.append(float(np.linalg.norm(grip - shape[0, :2])))
+        return float(np.median(vals)) if vals else None
+
+    def _latest_frame_rt(self):
+        seq, item = self.shared.latest()
+        if item is None or seq == getattr(self, "_consumed_seq", 0) or item[1][0] == "fault":
+            return None
+        self._consumed_seq = seq
+        return item[1][0]
+
+    def _plan(self) -> None:
+        from planning.planner import PlanningError
+        self.planner = self.p.planner_factory(self.job)
+        t0 = time.perf_counter()
+        try:
+            plan = self.planner.plan()
+        except PlanningError as e:
+            self.sup.fire(Event.PLAN_FAILED, f"no plan: {e}")
+            return
+        self._start_plan(plan, f"planned {len(plan.nodes)} nodes in {time.perf_counter() - t0:.2f} s")
+
+    def _start_plan(self, plan, cause: str) -> None:
+        if not plan.nodes:
+            raise CellFault(Event.PLAN_FAILED, "the planner returned an empty plan")
+        self.plan = plan
+        if self.session is not None:
+            self.session.write("/cell/plan", self.clock.now(), {"generation": self.streamer.generation + 1,
+                                                                "plan": plan.to_json()})
+        self.streamer.load(path_from_nodes(plan.nodes))
+        self.closed.reset()
+        stage = int(plan.nodes[0].stage)
+        self.sup.fire(STAGE_EVENT[stage], cause)
+
+    def _place(self) -> None:
+        """TRANSPORT / TIP_ROLL / LAY: follow the plan, vision each frame, stage changes, recovery."""
+        gen = self.streamer.generation
+        while self.sup.state in PLACING:
+            self._tick()
+            if self.streamer.pending or self.streamer.generation == gen and gen == 0:
+                gen = self.streamer.generation
+                continue
+            dec = self._vision_step(act=True)
+            now = self.clock.now()
+            if now - max(self._last_good_estimate_t, self._placing_since) > self.cfg.recovery.stale_limit:
+                raise CellFault(Event.LINK_LOST, f"no usable estimate for {self.cfg.recovery.stale_limit:.1f} s"
+                                + (f" (last: {self._last_decision.reason})" if self._last_decision else ""))
+            node_i = self.streamer.node_index()
+            stage = int(self.plan.nodes[node_i].stage)
+            self.status.stage, self.status.progress = stage, self.streamer.fraction()
+            self._push_status()
+            if dec is not None and dec.verdict is Verdict.RECOVER:
+                self.sup.fire(Event.DIVERGED, dec.reason)
+                return
+            if STAGE_STATE[stage] is not self.sup.state and self.sup.can(STAGE_EVENT[stage]):
+                self.sup.fire(STAGE_EVENT[stage], f"node {node_i}")
+            if self.streamer.finished():
+                self.sup.fire(Event.PATH_END, f"last node {len(self.plan.nodes) - 1} reached")
+                return
+
+    def _recover(self) -> None:
+        if not self._to_rest():
+            self._check_safety()
+            raise CellFault(Event.SAFETY_TRIP, "recovery: the arm did not come to rest")
+        self.recoveries += 1
+        if self.recoveries > self.cfg.recovery.max_recoveries:
+            self.sup.fire(Event.RECOVERY_EXHAUSTED,
+                          f"{self.recoveries - 1} recoveries used (max {self.cfg.recovery.max_recoveries}); "
+                          f"last: {self._last_decision.reason if self._last_decision else '?'}")
+            return
+        # observe the strip at rest: that is the state to re-plan from
+        est = None
+        t_end = self.clock.now() + 1.0
+        while self.clock.now() < t_end:
+            self._tick()
+            frame = self._new_frame() if not self.realtime else self._latest_frame_rt()
+            if frame is None:
+                continue
+            st = self.loop.last_state
+            node = self._planned_node(None if st is None else st.q)
+            e, dt = self._perceive(frame, node)
+            self._record_estimate(frame, node, e, None, dt)
+            if e is not None and getattr(e, "observed", None) is not None and \
+                    getattr(e, "confidence", 0.0) >= self.closed.params.min_confidence:
+                est = e
+                break
+        est = est or self._last_estimate
+        if est is None or getattr(est, "observed", None) is None:
+            self.sup.fire(Event.PLAN_FAILED, "recovery: no usable observation of the strip to re-plan from")
+            return
+        from planning.planner import PlanningError
+        t0 = time.perf_counter()
+        try:
+            plan = self.planner.replan(est.observed)
+        except PlanningError as e:
+            self.sup.fire(Event.PLAN_FAILED, f"re-plan from the observed state failed: {e}")
+            return
+        self._event("replanned", recovery=self.recoveries, observed=est.observed,
+                    seconds=time.perf_counter() - t0, nodes=len(plan.nodes))
+        self._start_plan(plan, f"recovery {self.recoveries}: re-planned {len(plan.nodes)} nodes from stage "
+                               f"{int(getattr(est.observed, 'stage', plan.nodes[0].stage))} in "
+                               f"{time.perf_counter() - t0:.2f} s")
+
+    def _release(self) -> None:
+        g = self.p.gripper
+        g.open()
+        self._wait(lambda: not g.state().moving, 5.0, "gripper open (release)", vision=True)
+        self.sup.fire(Event.RELEASED, "fingers open")
+
+    def _retreat(self) -> None:
+        st = self.loop.last_state
+        T = self.p.kin.fk(np.asarray(st.q))
+        T[2, 3] += RETREAT_HEIGHT
+        q = self.p.kin.ik(T, np.asarray(st.q))
+        if q is None:
+            raise CellFault(Event.SAFETY_TRIP, "retreat: no IK for the pose above the release")
+        self._move_to(q, "retreat")
+        self.sup.fire(Event.RETRACTED, f"{RETREAT_HEIGHT * 1000:.0f} mm above the release")
+
+    # ------------------------------------------------------------------ the run
+    def request_stop(self, reason: str = "operator stop (Ctrl-C)") -> None:
+        self.stop_requested = reason
+
+    def run(self) -> RunResult:
+        handlers = {State.CONNECT: self._connect, State.HOME: self._home, State.LOAD: self._load,
+                    State.PLAN: self._plan, State.TRANSPORT: self._place, State.TIP_ROLL: self._place,
+                    State.LAY: self._place, State.RECOVER: self._recover, State.RELEASE: self._release,
+                    State.RETREAT: self._retreat}
+        self._t_start = self.clock.now()
+        self._placing_since = self._t_start
+        try:
+            self.sup.fire(Event.START, f"job {self.job.name}")
+            while not self.sup.terminal:
+                state = self.sup.state
+                if state in PLACING:
+                    self._placing_since = self.clock.now()
+                try:
+                    handlers[state]()
+                except CellFault as f:
+                    self._to_rest(1.0)
+                    if not self.sup.try_fire(f.event, f.reason):
+                        self.sup.fire(Event.SAFETY_TRIP, f.reason)
+                except KeyboardInterrupt:
+                    self.request_stop("operator stop (Ctrl-C)")
+                    raise OperatorStop(self.stop_requested)
+        except OperatorStop as s:
+            rested = self._to_rest()
+            self.sup.try_fire(Event.STOP, f"{s}; arm {'at rest' if rested else 'NOT at rest'}")
+        finally:
+            self._stop_event.set()
+            for th in (self._vision_thread, self._control_thread):
+                if th is not None:
+                    th.join(timeout=2.0)
+            self._log_state(force=True)
+        return self._result()
+
+    def _result(self) -> RunResult:
+        placement, err = {}, None
+        world = self.p.world
+        if world is not None and hasattr(world, "placement_report"):
+            try:
+                placement = dict(world.placement_report(self.job))
+                err = placement.get("tip_error")
+            except Exception as e:
+                placement = {"error": f"{type(e).__name__}: {e}"}
+        if err is None and self._last_estimate is not None:
+            base = getattr(self._last_estimate, "base", None)
+            if base is not None and _finite(base):
+                err = abs(float(base[0]) - self.job.target.x)
+        ok_place = placement.get("success", True) if placement else True
+        success = self.sup.state is State.DONE and bool(ok_place)
+        res = RunResult(state=self.sup.state, reason=self.sup.reason(), success=success,
+                        elapsed=self.clock.now() - self._t_start, recoveries=self.recoveries,
+                        placement_error=err, placement=placement, transitions=list(self.sup.history),
+                        frames=self.frames, session=str(self.session.path) if self.session is not None else "")
+        self._event("result", **{k: v for k, v in res.to_json().items() if k != "transitions"})
+        return res

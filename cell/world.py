@@ -1,0 +1,90 @@
+"""The dry run's world: the simulated strip held by the mock gripper on the mock arm.
+
+Glue only (the physics is ``drivers.sim.strip.SimStrip``): when the mock camera
+asks for the scene, the world reads the arm's true joint angles, puts the
+finger exit point and the strip tangent in the job's placement plane (forward
+kinematics, the TCP mounting, the plane's pose) and moves the strip's clamp
+there, so the camera sees the strip the arm actually carries. The mock
+gripper's listener attaches the strip on grasp and lets it lie down on release.
+The "operator" of LOAD is ``insert()``.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from planning import frames
+
+
+class SimWorld:
+    def __init__(self, job, geometry, robot, kin, strip, clock):
+        self.job = job
+        self.geometry = geometry
+        self.robot = robot
+        self.kin = kin
+        self.strip = strip
+        self.clock = clock
+        self.inserted = False      # the operator put the strip between the open fingers
+        self.grasped = False
+        self.released = False
+        self._plane_T_base = np.linalg.inv(frames.base_T_plane(geometry, job.plane))
+        self.gripper_pose = None   # (x, y, phi) in the plane, for the renderer's gripper drawing
+
+    # -- the operator and the gripper ----------------------------------------------
+    def insert(self) -> None:
+        self.inserted = True
+
+    def object_width(self) -> float | None:
+        """What the closing fingers meet: the strip's thickness once it is inserted and not released."""
+        return self.job.dlo.thickness if self.inserted and not self.released else None
+
+    def on_gripper(self, event: str, t: float, width: float) -> None:
+        if event == "grasp" and self.inserted:
+            self.grasped = True
+            self.strip.reset(self.gripper_in_plane())
+            self.strip.t = t
+        elif event == "release" and self.grasped and not self.released:
+            self.sync()
+            self.released = True
+            self.strip.release(t)
+
+    # -- geometry --------------------------------------------------------------------
+    def gripper_in_plane(self) -> np.ndarray:
+        """(x, y, phi) of the finger exit point and the strip tangent there, in the job's plane."""
+        q = self.robot.true_q if hasattr(self.robot, "true_q") else self.robot.state().q
+        T = self._plane_T_base @ self.kin.fk(np.asarray(q, dtype=float))
+        tangent = -T[:3, 2]                       # TCP z points from the fingers into the strip
+        p = T[:3, 3] - self.geometry.gripper.tcp_depth * tangent
+        phi = math.atan2(tangent[1], tangent[0])
+        return np.array([p[0], p[1], phi])
+
+    def sync(self) -> None:
+        if self.grasped and not self.released:
+            g = self.gripper_in_plane()
+            self.gripper_pose = g
+            self.strip.update(g, self.clock.now())
+
+    # -- what the mock camera reads ------------------------------------------------------
+    def shape(self) -> np.ndarray:
+        if not self.grasped:
+            return np.zeros((0, 3))
+        self.sync()
+        return self.strip.full_shape() if self.released else self.strip.shape()
+
+    @property
+    def events(self):
+        return self.strip.events
+
+    def placement_report(self, job) -> dict:
+        """Success as the simulated strip reports it: tip within 5 mm, flat, slip <= 1 mm, no fold."""
+        s = self.strip
+        tip_err = float(s.final_placement_error(job.target.x))
+        flat = bool(s.is_flat())
+        slip = float(s.slip_total)
+        folded = bool(s.folded())
+        return {"tip_error": abs(tip_err), "tip_error_signed": tip_err, "flat": flat, "slip": slip,
+                "folded": folded, "released": self.released,
+                "events": [f"{e.kind}@{e.t:.2f}s" for e in s.events][-20:],
+                "success": bool(self.released and abs(tip_err) <= 0.005 and flat and slip <= 0.001
+                                and not folded)}

@@ -1,0 +1,25 @@
+# The lab cell on mocks: the same geometry, limits and perception, with the mock
+# UR5e, the mock gripper and the mock camera rendering the simulated strip.
+# `sim.model_error` makes the true strip differ from the planner's model the way
+# real food does (stiffer, longer, grasped off-centre), so the closed loop has
+# something to correct: the default job needs at least one recovery.
+base: cell.yaml
+name: mock
+robot: {type: mock, noise: 0.0}
+gripper: {type: mock}
+camera: {type: mock, width: 640, height: 480, fps: 15}
+calibration: {camera: null, tray: null}   # the mock camera's and tray's true models are known
+sim:
+  seed: 0
+  model_error:               # drivers/sim/model_error.py: the true strip vs the planner's model
+    stiffness_scale: 1.6     # EI_true = EI * scale
+    length_scale: 1.0        # L_true = L * scale
+    gravity_scale: 1.0       # the planner's elastica has no gravity; the simulated strip has 9.81 m/s^2
+    grasp_offset: 0.0        # m, more of the strip held (+) than planned
+    friction_scale: 1.0      # mu_true = mu * scale
+  bounds:                    # bench/campaign.py draws model errors uniformly in these ranges
+    stiffness_scale: [0.7, 1.6]
+    length_scale: [0.98, 1.02]
+    gravity_scale: 1.0
+    grasp_offset: [-0.003, 0.003]
+    friction_scale: [0.9, 1.2]

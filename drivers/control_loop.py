@@ -1,0 +1,267 @@
+"""The 500 Hz control loop: read the robot state, step the trajectory streamer, send servoJ.
+
+``ControlLoop(robot, streamer, clock)`` streams ``streamer.step()`` to whatever
+robot object it is given (the cell hands it a ``safety.gate.GatedRobot``, so every
+command passes the gate). Two ways to run it:
+
+- lock-step (dry runs, tests): the owner calls ``tick()`` and then advances the
+  ``SimClock`` by one period (``run_for(seconds)`` does both);
+- real time: ``run_realtime(stop_event)`` in its own thread or process, on the wall
+  clock, with the collector frozen and off, SCHED_FIFO when permitted and
+  sleep-then-spin to each deadline (drivers/rt.py). Nothing in the cycle logs,
+  opens files or grows a container; ``LoopStats`` writes into preallocated rings.
+
+Other threads talk to a running loop through ``set_target``/``request_stop``
+(a mailbox applied at the start of the next cycle), and read ``last_state``,
+``stats`` and ``fault``. The loop stops sending commands (and says why in
+``fault``) when the state read fails (link lost), when the robot reports it may
+not move (protective/emergency stop, program stopped), or when a command raises
+(a safety trip from the gate). Deciding what happens next is the supervisor's job.
+"""
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers import rt
+from drivers.robot import describe_stop
+
+
+@dataclass
+class LoopSummary:
+    cycles: int
+    p50: float          # s, |period error| percentiles over the ring window
+    p99: float
+    p999: float
+    max: float          # s, max |period error| over the whole run
+    over_2x: int        # cycles whose period exceeded 2x the nominal period (whole run)
+    missed: int         # deadlines skipped because a cycle overran (whole run)
+    compute_p99: float  # s, tick duration p99
+    compute_max: float
+
+    def line(self) -> str:
+        us = 1e6
+        return (f"cycles {self.cycles:7d}  period error p50 {self.p50 * us:7.1f} us  p99 {self.p99 * us:7.1f} us  "
+                f"p99.9 {self.p999 * us:7.1f} us  max {self.max * us:8.1f} us  >2x period {self.over_2x:4d}  "
+                f"missed {self.missed:4d}  tick p99 {self.compute_p99 * us:6.1f} us")
+
+
+class LoopStats:
+    """Cycle timing in preallocated rings (no allocation per cycle beyond the float boxes)."""
+
+    def __init__(self, period: float, size: int = 1 << 16):
+        self.period = float(period)
+        self.size = int(size)
+        self.period_err = np.zeros(self.size)   # actual period - nominal (s)
+        self.late = np.zeros(self.size)         # start - deadline (s)
+        self.compute = np.zeros(self.size)      # tick duration (s)
+        self.reset()
+
+    def reset(self) -> None:
+        self.n = 0
+        self.over_2x = 0
+        self.missed = 0
+        self.max_abs_err = 0.0
+        self.max_compute = 0.0
+        self.last_start = None
+        self.last_end = 0.0
+
+    def record(self, start: float, deadline: float, end: float) -> None:
+        i = self.n % self.size
+        if self.last_start is not None:
+            actual = start - self.last_start
+            err = actual - self.period
+            self.period_err[i] = err
+            if err < 0:
+                err = -err
+            self.max_abs_err = max(self.max_abs_err, err)
+            if actual > 2.0 * self.period:
+                self.over_2x += 1
+        else:
+            self.period_err[i] = 0.0
+        self.late[i] = start - deadline
+        c = end - start
+        self.compute[i] = c
+        self.max_compute = max(self.max_compute, c)
+        self.last_start = start
+        self.last_end = end
+        self.n += 1
+
+    def window(self, ring: np.ndarray) -> np.ndarray:
+        k = min(self.n, self.size)
+        if self.n <= self.size:
+            return ring[:k].copy()
+        i = self.n % self.size
+        return np.concatenate([ring[i:], ring[:i]])
+
+    def summary(self) -> LoopSummary:
+        err = np.abs(self.window(self.period_err)[1:]) if self.n > 1 else np.zeros(1)
+        comp = self.window(self.compute) if self.n else np.zeros(1)
+        p50, p99, p999 = np.percentile(err, [50, 99, 99.9])
+        return LoopSummary(self.n, float(p50), float(p99), float(p999), float(self.max_abs_err),
+                           self.over_2x, self.missed, float(np.percentile(comp, 99)), float(self.max_compute))
+
+
+class ControlLoop:
+    def __init__(self, robot, streamer, clock, period: float = 0.002, lookahead: float = 0.1,
+                 gain: float = 300.0, stop_decel: float = 10.0, kick_watchdog: bool = False,
+                 stale_limit: int = 25, stats_size: int = 1 << 16):
+        if not period > 0:
+            raise ValueError(f"ControlLoop: period must be > 0, got {period}")
+        self.robot = robot
+        self.streamer = streamer
+        self.clock = clock
+        self.period = float(period)
+        self.lookahead = float(lookahead)
+        self.gain = float(gain)
+        self.stop_decel = float(stop_decel)
+        self.kick = bool(kick_watchdog)
+        # Cycles without a new state timestamp before the loop stops the arm (25 = 50 ms; 0 = never).
+        self.stale_limit = int(stale_limit)
+        self.stats = LoopStats(period, stats_size)
+        self.fault = ""                 # why streaming stopped ("" while it runs)
+        self.last_state = None
+        self.last_command = None        # (q, dq, ddq, done) of the last cycle
+        self.done = False
+        self.stale_cycles = 0           # consecutive cycles whose state timestamp did not advance
+        self.rt_status: rt.RtStatus | None = None
+        self._mailbox: collections.deque = collections.deque()
+        self._next_deadline = None
+
+    # -- commands from other threads -------------------------------------------
+    def set_target(self, q, dq=None) -> None:
+        self._mailbox.append(("target", np.array(q, dtype=float), None if dq is None else np.array(dq, float)))
+
+    def request_stop(self) -> None:
+        self._mailbox.append(("stop", None, None))
+
+    def sync_from_robot(self) -> None:
+        """Start the streamer at the arm's measured state (call once before the first tick)."""
+        st = self.robot.state()
+        self.streamer.reset(np.asarray(st.q, dtype=float), np.asarray(st.dq, dtype=float))
+        self.last_state = st
+
+    def clear_fault(self) -> None:
+        """After the operator's reset: resume from the arm's state."""
+        self.fault = ""
+        self._mailbox.clear()
+        self.sync_from_robot()
+
+    # -- one cycle -----------------------------------------------------------------
+    def _halt(self, reason: str) -> None:
+        if not self.fault:
+            self.fault = reason
+
+    def tick(self) -> bool:
+        """One cycle; True while commands are being streamed."""
+        start = self.clock.now()
+        deadline = start if self._next_deadline is None else self._next_deadline
+        ok = self._cycle()
+        self.stats.record(start, deadline, self.clock.now())
+        return ok
+
+    def _cycle(self) -> bool:
+        robot = self.robot
+        try:
+            st = robot.state()
+        except ConnectionError as e:
+            self._halt(f"link lost: {e}")
+            return False
+        prev = self.last_state
+        self.last_state = st
+        if prev is not None and st.t <= prev.t:
+            self.stale_cycles += 1
+        else:
+            self.stale_cycles = 0
+        if self.stale_cycles >= self.stale_limit > 0 and not self.fault:
+            # Streaming blind is unsafe: stop the arm (commands still reach the controller).
+            self._halt(f"state stream frozen: timestamp unchanged for {self.stale_cycles} cycles")
+            self._stop_arm()
+            return False
+        if not st.can_move:
+            self._halt(st.reason or describe_stop(st.safety_mode, st.safety_status_bits, st.runtime_state,
+                                                  st.connected))
+            return False
+        if self.fault:
+            return False
+        box = self._mailbox
+        while box:
+            kind, q, dq = box.popleft()
+            if kind == "target":
+                self.streamer.set_target(q, dq)
+                self.done = False
+            else:
+                self.streamer.request_stop()
+        cmd = self.streamer.step()
+        self.last_command = cmd
+        self.done = bool(cmd[3])
+        try:
+            robot.servo_j(cmd[0], self.period, self.lookahead, self.gain)
+            if self.kick:
+                robot.kick_watchdog()
+        except Exception as e:       # a gate trip, a lost link, a refused command: stop streaming
+            self._halt(f"{type(e).__name__}: {e}")
+            self._stop_arm()
+            return False
+        return True
+
+    def _stop_arm(self) -> None:
+        try:
+            self.robot.servo_stop(self.stop_decel)
+        except Exception:   # best effort: the link may be the thing that failed
+            pass
+
+    # -- lock-step -----------------------------------------------------------------
+    def run_for(self, seconds: float, until_done: bool = False) -> int:
+        """Tick and advance the clock one period at a time (a SimClock advances; a WallClock waits)."""
+        n = int(round(seconds / self.period))
+        t = self.clock.now()
+        for i in range(n):
+            self._next_deadline = t + i * self.period
+            self.clock.sleep_until(self._next_deadline)
+            self.tick()
+            if self.fault or (until_done and self.done):
+                self.clock.sleep_until(t + (i + 1) * self.period)
+                return i + 1
+        self.clock.sleep_until(t + n * self.period)
+        return n
+
+    # -- real time -------------------------------------------------------------------
+    def run_realtime(self, stop_event: threading.Event, priority: int | None = 80, spin: float = 0.001,
+                     cpu: int | None = None, lock_memory: bool = True) -> LoopSummary:
+        """Run on the wall clock until ``stop_event`` is set; call from the loop's own thread/process."""
+        if getattr(self.clock, "is_simulated", False):
+            raise ValueError("run_realtime needs the wall clock (a SimClock only moves in lock-step)")
+        now = time.monotonic
+        period = self.period
+        st = rt.enter_realtime(priority, lock_memory=lock_memory, cpu=cpu)
+        self.rt_status = st
+        try:
+            deadline = now() + period
+            while not stop_event.is_set():
+                self._next_deadline = deadline
+                rt.sleep_until(deadline, spin, now)
+                self.tick()
+                deadline += period
+                t = now()
+                if t > deadline:          # overran into the next cycle(s): skip them, do not burst
+                    skipped = int((t - deadline) / period) + 1
+                    self.stats.missed += skipped
+                    deadline += skipped * period
+        finally:
+            rt.exit_realtime(st)
+            try:
+                self.robot.servo_stop(self.stop_decel)
+            except Exception:
+                pass
+        return self.stats.summary()
+
+    def start_thread(self, stop_event: threading.Event, **kw) -> threading.Thread:
+        th = threading.Thread(target=self.run_realtime, args=(stop_event,), kwargs=kw,
+                              name="control-loop", daemon=True)
+        th.start()
+        return th

@@ -1,0 +1,118 @@
+"""How the simulated strip differs from the planner's model (the "real food" error).
+
+The planner assumes the nominal EI, length and grasp, no gravity and the nominal
+friction. The simulated strip applies a ``ModelError``: a fixed setting, or one
+drawn with a seed from configured bounds (``ModelErrorBounds``).
+
+Config (``model_error:`` in mock.yaml; each key a number or a [min, max] range)::
+
+    model_error:
+      seed: 7
+      stiffness_scale: [0.8, 1.25]   # EI_true = EI * scale
+      length_scale: [0.98, 1.02]     # L_true = L * scale
+      gravity_scale: 1.0             # 0 = no gravity (the planner's model), 1 = 9.81 m/s^2
+      grasp_offset: [-0.003, 0.003]  # m, more of the strip held (+) or less (-) than planned
+      friction_scale: [0.8, 1.2]     # mu_true = mu * scale
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+
+from planning.job import DLO, Surface
+from planning.validate import ConfigError, Fields
+
+G = 9.81  # m/s^2
+
+_RANGES = {  # key -> (allowed min, allowed max)
+    "stiffness_scale": (0.05, 20.0),
+    "length_scale": (0.5, 1.5),
+    "gravity_scale": (0.0, 5.0),
+    "grasp_offset": (-0.05, 0.05),
+    "friction_scale": (0.0, 20.0),
+}
+
+
+@dataclass(frozen=True)
+class ModelError:
+    stiffness_scale: float = 1.0
+    length_scale: float = 1.0
+    gravity_scale: float = 1.0     # the real world has gravity; the planner ignores it
+    grasp_offset: float = 0.0      # m
+    friction_scale: float = 1.0
+
+    @classmethod
+    def none(cls) -> "ModelError":
+        """The planner's own model: no gravity, nominal everything."""
+        return cls(gravity_scale=0.0)
+
+    def apply(self, dlo: DLO, surface: Surface) -> tuple[DLO, Surface]:
+        """The true strip and surface the simulation uses."""
+        length = dlo.length * self.length_scale
+        grasp = dlo.grasp_length + self.grasp_offset
+        if not 0.0 < grasp < length:
+            raise ConfigError(f"model_error.grasp_offset: grasp length {grasp:g} m outside (0, {length:g}) "
+                              "(fix: use a smaller offset)")
+        true_dlo = replace(dlo, EI=dlo.EI * self.stiffness_scale, length=length, grasp_length=grasp)
+        true_surface = replace(surface, mu_dlo_tray=surface.mu_dlo_tray * self.friction_scale,
+                               mu_tray_table=surface.mu_tray_table * self.friction_scale)
+        return true_dlo, true_surface
+
+    @property
+    def gravity(self) -> float:
+        return G * self.gravity_scale
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_config(cls, doc: dict | None, source: str = "", rng: np.random.Generator | None = None
+                    ) -> "ModelError":
+        """Fixed values or ranges; ranges are sampled with ``rng`` or the doc's ``seed``."""
+        bounds = ModelErrorBounds.from_config(doc, source)
+        if rng is None:
+            rng = np.random.default_rng(bounds.seed)
+        return bounds.sample(rng)
+
+
+@dataclass(frozen=True)
+class ModelErrorBounds:
+    """Closed intervals per field; a degenerate interval is a fixed value."""
+
+    stiffness_scale: tuple[float, float] = (1.0, 1.0)
+    length_scale: tuple[float, float] = (1.0, 1.0)
+    gravity_scale: tuple[float, float] = (1.0, 1.0)
+    grasp_offset: tuple[float, float] = (0.0, 0.0)
+    friction_scale: tuple[float, float] = (1.0, 1.0)
+    seed: int | None = None
+
+    def sample(self, rng: np.random.Generator) -> ModelError:
+        vals = {}
+        for key in _RANGES:  # fixed order: the same seed gives the same error
+            lo, hi = getattr(self, key)
+            vals[key] = float(lo) if hi == lo else float(rng.uniform(lo, hi))
+        return ModelError(**vals)
+
+    @classmethod
+    def from_config(cls, doc: dict | None, source: str = "") -> "ModelErrorBounds":
+        src = f"{source}: " if source else ""
+        f = Fields(doc or {}, "model_error", src)
+        f.unknown(set(_RANGES) | {"seed"})
+        out = {}
+        for key, (amin, amax) in _RANGES.items():
+            default = getattr(cls, key)
+            v = f.data.get(key)
+            if isinstance(v, (list, tuple)):
+                lo, hi = f.vector(key, 2)
+            elif v is None:
+                lo, hi = default
+            else:
+                lo = hi = f.num(key)
+            if lo > hi:
+                raise f.error(key, f"range must be [min, max] with min <= max, got [{lo:g}, {hi:g}]")
+            if lo < amin or hi > amax:
+                raise f.error(key, f"must lie within [{amin:g}, {amax:g}], got [{lo:g}, {hi:g}]")
+            out[key] = (lo, hi)
+        seed = f.integer("seed", ge=0) if f.has("seed") else None
+        return cls(**out, seed=seed)

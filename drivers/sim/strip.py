@@ -1,0 +1,588 @@
+"""The simulated strip: the true quasi-static shape of the DLO the mock gripper holds.
+
+Independent of the planner's closed form on purpose: a discretised inextensible
+rod whose unknowns are the segment angles (so inextensibility is exact), with
+
+    bending   sum_joints EI / h_q * (theta_{q+1} - theta_q)^2 / 2   (h_q: midpoint spacing)
+    gravity   sum_nodes  w_i y_i                                   (w_i: lumped rho A g ds)
+    contact   sum_nodes  Kc/2 min(0, y_i - h)^2                    (unilateral tray, penalty)
+    stick     sum_stuck  Kt/2 (x_i - a_i)^2                        (Coulomb stick at anchor a_i)
+
+minimised by a modified Newton method (exact Hessian, Levenberg shift when it is
+not positive definite, Armijo backtracking), warm-started from the previous frame.
+Node positions are built from the clamp node (s = L_f, the finger exit) so the
+gripper clamp (position and tangent) is exact; the tangent at s = L_f enters as a
+half-cell bending term. Friction is a return mapping: a node that touches down
+sticks where it touched; if its stick force exceeds mu times its normal force the
+anchor moves to the cone boundary and the move is counted as slip.
+
+Arclength s = 0 is the free tip; nodes 0..N span the free part [0, L_f], nodes
+N..M the grasped part [L_f, L] (rigid at the gripper angle while held).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import LinAlgError, cho_factor, cho_solve, eigh
+
+from drivers.sim.model_error import ModelError
+from planning.job import DLO, Surface
+
+CONTACT_TOL = 1e-5          # m: a node this close to the surface counts as touching
+_STICK_TOL = 1e-7           # m: a node must reach the surface this close to stick
+
+
+@dataclass(frozen=True)
+class StripEvent:
+    kind: str        # touchdown | slip | fold | snap | release
+    t: float         # time of the update that found it (s)
+    s: float         # arclength where it happened (m)
+    value: float     # slip: total slip (m); fold: measure (m or rad); snap: jump (m)
+    detail: str = ""
+
+
+@dataclass
+class _Solve:
+    iterations: int = 0
+    energy: float = 0.0
+    grad_norm: float = 0.0
+
+
+class SimStrip:
+    """Quasi-static discretised rod held by the gripper, resting on a horizontal tray."""
+
+    def __init__(self, dlo: DLO, surface: Surface, model_error: ModelError | None = None,
+                 n_segments: int = 40, *, gripper=None, slip_event_threshold: float = 5e-4,
+                 penalty: float = 1e7):
+        if n_segments < 4:
+            raise ValueError(f"n_segments must be >= 4, got {n_segments}")
+        self.model_error = ModelError() if model_error is None else model_error
+        self.dlo, self.surface = self.model_error.apply(dlo, surface)
+        self.EI = self.dlo.EI
+        self.h = float(self.surface.height)
+        self.mu = self.surface.mu
+        self.N = int(n_segments)
+        self.L = self.dlo.length
+        self.Lf = self.dlo.free_length
+        dsf = self.Lf / self.N
+        self.Ng = max(1, int(round(self.dlo.grasp_length / dsf)))
+        self.M = self.N + self.Ng
+        self.ds = np.concatenate([np.full(self.N, dsf), np.full(self.Ng, self.dlo.grasp_length / self.Ng)])
+        self.s_nodes = np.concatenate([[0.0], np.cumsum(self.ds)])
+        # node i = root + sum_j A[i, j] ds_j (cos theta_j, sin theta_j); root = node N (finger exit)
+        M, N = self.M, self.N
+        A = np.zeros((M + 1, M))
+        for i in range(M + 1):
+            if i < N:
+                A[i, i:N] = -1.0
+            else:
+                A[i, N:i] = 1.0
+        self._A = A
+        mid = 0.5 * (self.ds[1:] + self.ds[:-1])
+        self._c_release = self.EI / mid
+        self._c_clamp = self._c_release.copy()
+        self._c_clamp[N - 1] = self.EI / (0.5 * dsf)      # half cell from the last midpoint to s = L_f
+        self._c_clamp[N:] = 0.0                            # the grasped part is rigid
+        lump = np.zeros(M + 1)
+        lump[:-1] += 0.5 * self.ds
+        lump[1:] += 0.5 * self.ds
+        rho_a = self.dlo.density * self.dlo.width * self.dlo.thickness
+        self.q = rho_a * self.model_error.gravity          # N/m, weight per length
+        self._w = self.q * lump
+        # penalty stiffness: penetration ~1e-5 L_f under the largest elastica forces (~70 EI/L^2)
+        self._hb_clamp = self._bending_hessian(self._c_clamp)
+        self._hb_release = self._bending_hessian(self._c_release)
+        self._stick_key = None
+        self.Kc = penalty * self.EI / self.Lf ** 3
+        self.Kt = self.Kc
+        self.slip_event_threshold = float(slip_event_threshold)
+        self._gtol = 1e-10 * self.EI / self.Lf
+        self.events: list[StripEvent] = []
+        self.t = 0.0
+        self.held = True
+        self.theta = np.full(M, math.pi / 2)
+        self.root = np.array([0.0, self.h + self.Lf])
+        self.gripper = np.array([0.0, self.h + self.Lf, math.pi / 2])
+        self.anchor = np.full(M + 1, np.nan)
+        self.slip = np.zeros(M + 1)
+        self.slip_total = 0.0
+        self._slip_reported = 0.0
+        self._latched: set[str] = set()
+        self._touched = False
+        self._initialised = False
+        self.last_solve = _Solve()
+        if gripper is not None:
+            self.reset(gripper)
+
+    @staticmethod
+    def _bending_hessian(c) -> np.ndarray:
+        n = len(c) + 1
+        H = np.zeros((n, n))
+        d = np.zeros(n)
+        d[:-1] += c
+        d[1:] += c
+        H.flat[:: n + 1] = d
+        i = np.arange(n - 1)
+        H[i, i + 1] = H[i + 1, i] = -c
+        return H
+
+    # -- set-up ---------------------------------------------------------------------
+    def reset(self, gripper_xyphi, shape_xy=None) -> None:
+        """Start held at ``gripper_xyphi``: straight along the gripper tangent (hanging when
+        the gripper is vertical), or from a given free-part polyline (N+1, 2), tip first."""
+        g = np.asarray(gripper_xyphi, dtype=float).reshape(3)
+        self.held = True
+        self.gripper = g.copy()
+        self.root = g[:2].copy()
+        self.theta = np.full(self.M, g[2])
+        if shape_xy is not None:
+            p = np.asarray(shape_xy, dtype=float).reshape(-1, 2)
+            if p.shape[0] != self.N + 1:
+                raise ValueError(f"shape_xy must have {self.N + 1} points (n_segments + 1), got {p.shape[0]}")
+            d = np.diff(p, axis=0)
+            self.theta[: self.N] = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+        self.anchor[:] = np.nan
+        self.slip[:] = 0.0
+        self.slip_total = 0.0
+        self._slip_reported = 0.0
+        self.events.clear()
+        self._latched.clear()
+        self._touched = False
+        self._initialised = True
+        self._equilibrate()
+        self._check_events(0.0)
+
+    # -- geometry -------------------------------------------------------------------
+    def _xy(self, theta, root):
+        return (root[0] + self._A @ (self.ds * np.cos(theta)),
+                root[1] + self._A @ (self.ds * np.sin(theta)))
+
+    def nodes(self) -> np.ndarray:
+        x, y = self._xy(self.theta, self.root)
+        return np.column_stack([x, y])
+
+    def _node_phi(self, upto: int) -> np.ndarray:
+        th = self.theta
+        phi = np.empty(upto + 1)
+        phi[0] = th[0]                                   # zero curvature at the free tip
+        phi[1:upto] = 0.5 * (th[: upto - 1] + th[1:upto])
+        if upto == self.N and self.held:
+            phi[upto] = self.gripper[2]
+        else:
+            phi[upto] = th[upto - 1] if upto == self.M else 0.5 * (th[upto - 1] + th[upto])
+        return phi
+
+    def shape(self) -> np.ndarray:
+        """Free part, (N+1, 3) rows [x, y, phi] from the tip s = 0 to the fingers s = L_f."""
+        p = self.nodes()[: self.N + 1]
+        return np.column_stack([p, self._node_phi(self.N)])
+
+    def full_shape(self) -> np.ndarray:
+        """Whole strip, (M+1, 3) from the tip to s = L (the grasped part included)."""
+        return np.column_stack([self.nodes(), self._node_phi(self.M)])
+
+    @property
+    def s(self) -> np.ndarray:
+        """Arclengths of the free-part nodes (N+1,)."""
+        return self.s_nodes[: self.N + 1]
+
+    @property
+    def contact_mask(self) -> np.ndarray:
+        """Free-part nodes (N+1,) touching the tray (the whole strip once released)."""
+        y = self.nodes()[:, 1]
+        n = self.N + 1 if self.held else self.M + 1
+        return y[:n] <= self.h + CONTACT_TOL
+
+    def tip_position(self) -> np.ndarray:
+        return self.nodes()[0].copy()
+
+    def curvature(self) -> np.ndarray:
+        """Discrete curvature at the interior joints (M-1,), 1/m."""
+        mid = 0.5 * (self.ds[1:] + self.ds[:-1])
+        return np.diff(self.theta) / mid
+
+    def bending_energy(self) -> float:
+        c = self._c_clamp if self.held else self._c_release
+        th = self.theta.copy()
+        if self.held:
+            th[self.N:] = self.gripper[2]
+        return float(0.5 * np.sum(c * np.diff(th) ** 2))
+
+    def is_flat(self, tol: float = 1e-3) -> bool:
+        """Every node of the strip within ``tol`` of the tray, no fold, tangents level."""
+        p = self.nodes()
+        n = self.N + 1 if self.held else self.M + 1
+        level = np.abs(np.sin(self.theta[: n - 1])) <= max(tol / max(self.ds[0], 1e-9), 0.05)
+        return bool(np.all(np.abs(p[:n, 1] - self.h) <= tol) and np.all(level) and not self.folded())
+
+    def folded(self) -> bool:
+        return any(k.startswith("fold") for k in self._latched)
+
+    def final_placement_error(self, target_x: float) -> float:
+        """|tip x - target x| in the placement plane (m)."""
+        return float(abs(self.tip_position()[0] - float(target_x)))
+
+    # -- energy ---------------------------------------------------------------------
+    def _energy(self, theta, root, free_root, c, drag, order: int = 2):
+        """Energy, gradient over (root?, theta) and its Hessian, all terms analytic
+        (``order=0``: the energy alone, for the line search). ``c`` is one of the two
+        joint-stiffness arrays (clamped or released)."""
+        A, ds = self._A, self.ds
+        ct, st = np.cos(theta), np.sin(theta)
+        x = root[0] + A @ (ds * ct)
+        y = root[1] + A @ (ds * st)
+        pen = np.minimum(0.0, y - self.h)
+        stuck, anc = self._stick
+        dx = np.where(stuck, x - anc, 0.0)
+        dth = theta[1:] - theta[:-1]
+        E = 0.5 * np.sum(c * dth * dth) + self._w @ y + 0.5 * self.Kc * pen @ pen + 0.5 * self.Kt * dx @ dx
+        if drag is not None:
+            kd, px, py = drag
+            ex, ey = x - px, y - py
+            E += 0.5 * np.sum(kd * (ex * ex + ey * ey))
+        if order == 0:
+            return E
+        fx = self.Kt * dx
+        fy = self._w + self.Kc * pen
+        kx = self.Kt * stuck
+        ky = self.Kc * (pen < 0.0)
+        if drag is not None:
+            fx = fx + kd * ex
+            fy = fy + kd * ey
+            kx = kx + kd
+            ky = ky + kd
+        Afx, Afy = A.T @ fx, A.T @ fy
+        g_th = -ds * st * Afx + ds * ct * Afy
+        cd = c * dth
+        g_th[:-1] -= cd
+        g_th[1:] += cd
+        sx, sy = -ds * st, ds * ct
+        ix, iy = np.flatnonzero(kx), np.flatnonzero(ky)   # only loaded nodes add stiffness
+        Jx, Jy = A[ix] * sx, A[iy] * sy
+        H = self._hb_clamp.copy() if c is self._c_clamp else self._hb_release.copy()
+        H += (Jx.T * kx[ix]) @ Jx + (Jy.T * ky[iy]) @ Jy
+        H.flat[:: len(theta) + 1] += -ds * ct * Afx - ds * st * Afy
+        if not free_root:
+            return E, g_th, H
+        n = len(theta)
+        G = np.concatenate([[fx.sum(), fy.sum()], g_th])
+        HH = np.zeros((n + 2, n + 2))
+        HH[0, 0], HH[1, 1] = kx.sum(), ky.sum()
+        HH[0, 2:] = HH[2:, 0] = kx[ix] @ Jx
+        HH[1, 2:] = HH[2:, 1] = ky[iy] @ Jy
+        HH[2:, 2:] = H
+        return E, G, HH
+
+    @property
+    def _stick(self):
+        """(stuck mask, anchors with 0 where free), cached until the anchors change."""
+        key = self.anchor.tobytes()
+        if self._stick_key != key:
+            self._stick_key = key
+            st = ~np.isnan(self.anchor)
+            self._stick_val = (st, np.where(st, self.anchor, 0.0))
+        return self._stick_val
+
+    def _pack(self):
+        """Free unknowns z and how to evaluate the energy on them for the current mode."""
+        N = self.N
+        if self.held:
+            th_fixed = self.theta.copy()
+            th_fixed[N:] = self.gripper[2]
+            root = self.gripper[:2].copy()
+
+            def unpack(z):
+                th = th_fixed.copy()
+                th[:N] = z
+                return th, root
+
+            def fun(z, drag, order=2):
+                th, r = unpack(z)
+                if order == 0:
+                    return self._energy(th, r, False, self._c_clamp, drag, 0)
+                E, g, H = self._energy(th, r, False, self._c_clamp, drag)
+                return E, g[:N], H[:N, :N]
+
+            return self.theta[:N].copy(), unpack, fun
+
+        def unpack(z):
+            return z[2:].copy(), z[:2].copy()
+
+        def fun(z, drag, order=2):
+            th, r = unpack(z)
+            return self._energy(th, r, True, self._c_release, drag, order)
+
+        return np.concatenate([self.root, self.theta]), unpack, fun
+
+    def _minimise(self, drag=None, max_iter: int = 60) -> _Solve:
+        z, unpack, fun = self._pack()
+        info = _Solve()
+        escapes = 0
+        E, g, H = fun(z, drag)
+        for it in range(max_iter):
+            info.iterations = it + 1
+            gn = float(np.max(np.abs(g)))
+            definite = True
+            if gn <= self._gtol:
+                # converged: a saddle (e.g. a perfectly straight column) is left along its
+                # negative-curvature direction, as any imperfection of real food would
+                try:
+                    cho_factor(H, check_finite=False)
+                    break
+                except LinAlgError:
+                    definite = False
+                if escapes >= 3 or definite:
+                    break
+                escapes += 1
+                w, V = eigh(H)
+                v = V[:, 0]
+                step = 1e-3 * v / max(np.max(np.abs(v)), 1e-12)
+                trials = [(fun(z + sgn * step, drag, 0), -sgn) for sgn in (1.0, -1.0)]
+                trials.sort()
+                z = z - trials[0][1] * step
+                E, g, H = fun(z, drag)
+                continue
+            lam = 0.0
+            diag_scale = max(float(np.max(np.abs(np.diag(H)))), 1e-12)
+            while True:
+                try:
+                    cf = cho_factor(H + lam * np.eye(len(z)), check_finite=False)
+                    break
+                except LinAlgError:
+                    lam = max(1e-6 * diag_scale, 30.0 * lam)
+            p = -cho_solve(cf, g, check_finite=False)
+            slope = g @ p
+            alpha = 1.0
+            for _ in range(40):
+                zn = z + alpha * p
+                En = fun(zn, drag, 0)
+                if En <= E + 1e-4 * alpha * slope or abs(En - E) <= 1e-14 * max(abs(E), 1e-30):
+                    break
+                alpha *= 0.5
+            small = float(np.max(np.abs(zn - z))) < 1e-13
+            z = zn
+            E, g, H = fun(z, drag)
+            if small:
+                break
+        th, r = unpack(z)
+        self.theta, self.root = th, r
+        info.energy = float(E)
+        info.grad_norm = float(np.max(np.abs(g)))
+        return info
+
+    # -- friction -------------------------------------------------------------------
+    def _equilibrate(self, drag=None, before=None, max_outer: int = 25) -> None:
+        """Minimise, then update stick anchors (touchdown, lift-off, slip) until consistent.
+
+        ``before`` (node positions at the start of the step) places a touchdown anchor
+        where the node crossed the surface, not where the frictionless trial slid it.
+        """
+        n_contact = self.N + 1 if self.held else self.M + 1
+        for _ in range(max_outer):
+            self.last_solve = self._minimise(drag)
+            x, y = self._xy(self.theta, self.root)
+            changed = False
+            stuck = ~np.isnan(self.anchor)
+            touching = y <= self.h + _STICK_TOL
+            touching[n_contact:] = False
+            new = touching & ~stuck
+            if np.any(new):
+                ax = x[new]
+                if before is not None:
+                    bx, by = before[new, 0], before[new, 1]
+                    above = by > self.h
+                    f = np.clip((by - self.h) / np.maximum(by - y[new], 1e-300), 0.0, 1.0)
+                    ax = np.where(above, bx + f * (ax - bx), ax)
+                self.anchor[new] = ax
+                changed = True
+            lift = stuck & (y > self.h + CONTACT_TOL)
+            if np.any(lift):
+                self.anchor[lift] = np.nan
+                changed = True
+            stuck = ~np.isnan(self.anchor)
+            ft = self.Kt * np.where(stuck, x - np.where(stuck, self.anchor, 0.0), 0.0)
+            fn = self.Kc * np.maximum(0.0, self.h - y)
+            over = stuck & (np.abs(ft) > self.mu * fn * (1.0 + 1e-9) + 1e-12 * self.EI / self.Lf ** 2)
+            if np.any(over):
+                target = x[over] - np.sign(ft[over]) * self.mu * fn[over] / self.Kt
+                moved = np.abs(target - self.anchor[over])
+                self.anchor[over] = target
+                self.slip[over] += moved
+                self.slip_total += float(moved.sum())
+                # slip of ~1e-12 m is solver noise, not a physical event: only real moves re-solve
+                changed = changed or bool(np.max(moved) > 1e-9)
+            if not changed:
+                return
+
+    # -- stepping -------------------------------------------------------------------
+    def _predict(self, dg) -> None:
+        """Euler predictor of the equilibrium path: H dtheta = -(dg/dR dR + dg/dphi dphi).
+
+        With stiff stick and contact springs, warm-starting from the old angles would
+        drag stuck nodes by the whole gripper motion; the tangent step avoids that.
+        """
+        N = self.N
+        th = self.theta.copy()
+        th[N:] = self.gripper[2]
+        _, _, HH = self._energy(th, self.gripper[:2], True, self._c_clamp, None)
+        try:
+            cf = cho_factor(HH[2:2 + N, 2:2 + N], check_finite=False)
+        except LinAlgError:
+            return                          # at or past a stability limit: no reliable tangent
+        rhs = HH[2:2 + N, :2] @ dg[:2]
+        rhs[N - 1] -= self._c_clamp[N - 1] * dg[2]
+        dth = -cho_solve(cf, rhs, check_finite=False)
+        big = float(np.max(np.abs(dth)))
+        if big > 0.3:
+            dth *= 0.3 / big
+        self.theta[:N] += dth
+
+    def _project_stuck(self, targets, iters: int = 3) -> None:
+        """Gauss-Newton min-norm correction putting stuck nodes back on ``targets`` (k, 2).
+
+        The tangent predictor is first order; the pinned tip's second-order drift would
+        otherwise load the stiff stick spring with thousands of times the bending energy.
+        """
+        N = self.N
+        stuck = np.flatnonzero(~np.isnan(self.anchor[: N + 1]))
+        if stuck.size == 0:
+            return
+        A = self._A[stuck, :N]
+        ds = self.ds[:N]
+        for _ in range(iters):
+            th = self.theta.copy()
+            th[N:] = self.gripper[2]
+            x, y = self._xy(th, self.gripper[:2])
+            r = np.concatenate([x[stuck] - targets[:, 0], y[stuck] - targets[:, 1]])
+            if float(np.max(np.abs(r))) < 1e-10:
+                return
+            st, ct = np.sin(self.theta[:N]), np.cos(self.theta[:N])
+            C = np.vstack([A * (-ds * st), A * (ds * ct)])
+            dth = -C.T @ np.linalg.lstsq(C @ C.T + 1e-14 * np.eye(len(r)), r, rcond=None)[0]
+            self.theta[:N] += dth
+
+    def update(self, gripper_xyphi, t: float | None = None) -> np.ndarray:
+        """Move the clamp to the gripper pose (x, y, phi) at s = L_f; returns ``shape()``.
+
+        Large moves are split into sub-steps (<= ds/2, <= 2 deg) so contact, stick and
+        slip follow the path rather than jump to its end.
+        """
+        g = np.asarray(gripper_xyphi, dtype=float).reshape(3)
+        if not np.all(np.isfinite(g)):
+            raise ValueError(f"gripper pose must be finite, got {g}")
+        self.t = float(t) if t is not None else self.t
+        if not self._initialised:
+            self.reset(g)
+            return self.shape()
+        if not self.held:
+            return self.shape()
+        start = self.gripper.copy()
+        d = g - start
+        n_sub = int(min(200, max(1, math.ceil(max(np.hypot(d[0], d[1]) / (0.5 * self.ds[0]),
+                                                     abs(d[2]) / math.radians(2.0))))))
+        for i in range(1, n_sub + 1):
+            before = self.nodes()
+            self._predict(d / n_sub)
+            self.gripper = start + d * (i / n_sub)
+            stuck = ~np.isnan(self.anchor[: self.N + 1])
+            self._project_stuck(before[: self.N + 1][stuck])
+            self._equilibrate(before=before)
+            jump = float(np.max(np.linalg.norm(self.nodes() - before, axis=1)))
+            moved = float(np.hypot(*(d[:2] / n_sub))) + abs(d[2] / n_sub) * self.Lf
+            if jump > 5.0 * moved + 0.5 * self.ds[0]:
+                self._event("snap", float(self.s_nodes[int(np.argmax(np.linalg.norm(
+                    self.nodes() - before, axis=1)))]), jump, "the strip jumped to another equilibrium")
+        self._check_events(self.t)
+        return self.shape()
+
+    def release(self, t: float | None = None, step: float = 2e-3, max_steps: int = 600) -> np.ndarray:
+        """Open the gripper: the clamp goes, the strip lays itself down (overdamped flow under
+        gravity and elasticity; nodes stick where they touch down). Returns ``full_shape()``."""
+        self.t = float(t) if t is not None else self.t
+        if not self.held:
+            return self.full_shape()
+        self.held = False
+        self.theta[self.N:] = self.gripper[2]
+        self._event("release", float(self.Lf), 0.0, "gripper opened")
+        # viscous drag per node: a free node moves ~``step`` per flow step under its load
+        load = np.maximum(self._w, (self.EI / self.Lf ** 2) / self.M)
+        kd = load / step
+        for _ in range(max_steps):
+            before = self.nodes()
+            self._equilibrate(drag=(kd, before[:, 0], before[:, 1]), before=before)
+            if float(np.max(np.linalg.norm(self.nodes() - before, axis=1))) < 1e-7:
+                break
+        self._equilibrate()
+        self._check_events(self.t)
+        return self.full_shape()
+
+    # -- events ---------------------------------------------------------------------
+    def _event(self, kind, s, value, detail=""):
+        self.events.append(StripEvent(kind, self.t, float(s), float(value), detail))
+
+    def _latch(self, key: str, active: bool, s: float, value: float, detail: str) -> None:
+        if active and key not in self._latched:
+            self._latched.add(key)
+            self._event("fold" if key.startswith("fold") else key, s, value, detail)
+        elif not active:
+            self._latched.discard(key)
+
+    def fold_checks(self) -> dict[str, tuple[bool, float, float]]:
+        """Each fold test -> (active, s where, measure)."""
+        p = self.nodes()
+        n = self.N + 1 if self.held else self.M + 1
+        p = p[:n]
+        s = self.s_nodes[:n]
+        t = self.dlo.thickness
+        out = {}
+        # self-overlap: parts of the strip far apart along s but closer than its thickness
+        D = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
+        far = np.abs(s[:, None] - s[None, :]) > 2.0 * t + 1.5 * self.ds[0]
+        close = far & (D < 0.9 * t)
+        if np.any(close):
+            i, j = np.argwhere(close)[0]
+            out["fold_overlap"] = (True, float(s[min(i, j)]), float(D[i, j]))
+        else:
+            out["fold_overlap"] = (False, 0.0, 0.0)
+        # kink: bent tighter than the strip's half thickness (food creases there)
+        kap = np.abs(self.curvature()[: n - 2])
+        j = int(np.argmax(kap)) if kap.size else 0
+        out["fold_kink"] = (bool(kap.size and kap[j] > 2.0 / t), float(s[j + 1]) if kap.size else 0.0,
+                            float(kap[j]) if kap.size else 0.0)
+        # folded under: the part lying on the tray doubles back on itself
+        on = p[:, 1] <= self.h + CONTACT_TOL
+        seg_on = on[:-1] & on[1:]
+        cth = np.cos(self.theta[: n - 1])
+        dirs = np.sign(cth[seg_on & (np.abs(cth) > 0.2)])
+        rev = bool(dirs.size and np.any(dirs != dirs[0]))
+        out["fold_under"] = (rev, float(s[int(np.argmax(seg_on))]) if rev else 0.0, 0.0)
+        return out
+
+    def _check_events(self, t: float) -> None:
+        self.t = t
+        tip_on = self.nodes()[0, 1] <= self.h + CONTACT_TOL
+        if tip_on and not self._touched:
+            self._touched = True
+            self._event("touchdown", 0.0, 0.0, "tip touched the tray")
+        if self.slip_total - self._slip_reported >= self.slip_event_threshold:
+            self._slip_reported = self.slip_total
+            where = float(self.s_nodes[int(np.argmax(self.slip))])
+            self._event("slip", where, self.slip_total, f"total slip {self.slip_total * 1e3:.2f} mm")
+        for key, (active, where, value) in self.fold_checks().items():
+            self._latch(key, active, where, value, key.replace("fold_", "fold: "))
+
+    def info(self) -> dict:
+        """Summary for logs: contact span, slip, energy, fold state, solver effort."""
+        cm = self.contact_mask
+        return {
+            "held": self.held,
+            "tip": self.tip_position().tolist(),
+            "contact_nodes": int(cm.sum()),
+            "contact_length": float(np.sum(self.ds[: len(cm) - 1][cm[:-1] & cm[1:]])),
+            "slip_total": self.slip_total,
+            "bending_energy": self.bending_energy(),
+            "folded": self.folded(),
+            "newton_iterations": self.last_solve.iterations,
+        }

@@ -1,0 +1,84 @@
+"""A TCP listener whose accept loop runs in a thread and that can refuse connections for a while
+(a pulled cable: connects fail until it is plugged back in)."""
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+import time
+
+log = logging.getLogger("ursim.net")
+
+
+class Listener:
+    def __init__(self, host: str, port: int, name: str, backlog: int = 8):
+        self.host, self.port, self.name = host, int(port), name
+        self.backlog = backlog
+        self.on_accept = None                # callable(socket) set by the server using it
+        self._sock: socket.socket | None = None
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._refuse_until = 0.0
+        self._thread = threading.Thread(target=self._loop, name=f"accept-{name}", daemon=True)
+
+    def bind(self) -> None:
+        """Bind now (raises OSError when the address is taken) so a caller knows the port is ours."""
+        self._sock = self._open()
+
+    def _open(self) -> socket.socket:
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((self.host, self.port))
+            s.listen(self.backlog)
+        except OSError:
+            s.close()
+            raise
+        s.settimeout(0.1)
+        return s
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def refuse(self, seconds: float) -> None:
+        """Close the listening socket for ``seconds``: new connects are refused meanwhile."""
+        with self._lock:
+            self._refuse_until = time.monotonic() + float(seconds)
+            if self._sock is not None:
+                self._sock.close()
+                self._sock = None
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            with self._lock:
+                sock = self._sock
+                if sock is None and time.monotonic() >= self._refuse_until:
+                    try:
+                        self._sock = sock = self._open()
+                    except OSError as e:        # port briefly unavailable: try again shortly
+                        log.debug("%s: rebind failed: %s", self.name, e)
+            if sock is None:
+                time.sleep(0.02)
+                continue
+            try:
+                conn, _ = sock.accept()
+            except (socket.timeout, TimeoutError):
+                continue
+            except OSError:
+                continue                         # closed under us by refuse() or close()
+            conn.settimeout(None)
+            if self.on_accept is not None:
+                try:
+                    self.on_accept(conn)
+                except Exception:                # a broken handler must not stop the listener
+                    log.exception("%s: accept handler failed", self.name)
+                    conn.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        with self._lock:
+            if self._sock is not None:
+                self._sock.close()
+                self._sock = None
+        if self._thread.is_alive() and threading.current_thread() is not self._thread:
+            self._thread.join(timeout=1.0)

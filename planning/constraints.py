@@ -1,0 +1,263 @@
+"""Constraints on a planned configuration (DESIGN §4-§5).
+
+Each constraint is its own function returning ``None`` when satisfied or a
+one-line reason. ``batch_codes`` evaluates all of them at once on a ``Batch`` of
+stage configurations (numpy, no Python loop over configurations) and returns a
+code per configuration (``OK`` or the first failing constraint), which the
+planner uses in its search; the per-node functions check the final path exactly.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from planning import fasteval, stability
+from planning.frames import GripperGeometry
+from planning.stages import Batch, Setup, tcp_positions_axes
+
+OK = 0
+CODES = ("ok", "stability", "self-intersection", "penetration", "friction", "finger clearance",
+         "workspace", "reachability", "tray footprint")
+STABILITY, SELF_INTERSECTION, PENETRATION, FRICTION, FINGERS, WORKSPACE, REACH, FOOTPRINT = range(1, 9)
+
+PEN_TOL = 1e-5        # m: table interpolation error is ~2e-6 L~
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """Margins of the checks (the planner's safety margins, in SI units)."""
+
+    reach_margin: float = 0.02     # m inside the UR5e's position envelope (exact IK decides at the end)
+    joint_jump: float = 0.35       # rad: the largest joint change between consecutive nodes
+    wrist_margin: float = 0.05     # |sin q5| above this keeps away from the wrist singularity
+    stage1_approach: float = 0.01  # m: the hanging tip keeps this above the tray unless over the target
+
+
+# ---------------------------------------------------------------- single-node checks
+
+def stability_check(stage: int, k: float, Lt: float, suspended: float) -> str | None:
+    """Pinned tip (II) or lift-off inflection (III), clamped gripper: L_s < c_PC(k) L~."""
+    if stage == 1:
+        return None   # straight strip, clamped gripper, free tip, no gravity: stable
+    c = float(stability.c_pc_conservative(k))
+    if not math.isfinite(c) or suspended >= c * Lt:
+        return (f"stability: suspended length {suspended:.4f} m >= c_PC({k:.3f}) L~ = "
+                f"{c:.4f} x {Lt:.4f} m (a conjugate point lies on the arc)")
+    return None
+
+
+def _segments_cross(p: np.ndarray) -> tuple[int, int] | None:
+    a, b = p[:-1], p[1:]
+    i, j = np.triu_indices(len(a), k=2)
+    d1, d2, r = b[i] - a[i], b[j] - a[j], a[j] - a[i]
+    cr = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+    ok = np.abs(cr) > 1e-18
+    den = np.where(ok, cr, 1.0)
+    t = (r[:, 0] * d2[:, 1] - r[:, 1] * d2[:, 0]) / den
+    u = (r[:, 0] * d1[:, 1] - r[:, 1] * d1[:, 0]) / den
+    hit = ok & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+    if not hit.any():
+        return None
+    m = int(np.argmax(hit))
+    return int(i[m]), int(j[m])
+
+
+def self_intersection(shape) -> str | None:
+    """The sampled free part must not cross itself."""
+    p = np.asarray(shape, dtype=float)[:, :2]
+    hit = _segments_cross(p)
+    if hit is None:
+        return None
+    n = len(p) - 1
+    return f"self-intersection: the arc crosses itself between samples {hit[0]}/{n} and {hit[1]}/{n}"
+
+
+def penetration(shape, height: float, tol: float = PEN_TOL) -> str | None:
+    """No point of the strip below the tray surface."""
+    y = np.asarray(shape, dtype=float)[:, 1]
+    i = int(np.argmin(y))
+    if y[i] < height - tol:
+        return (f"penetration: sample {i}/{len(y) - 1} is {height - y[i]:.4f} m below the tray "
+                f"at x = {shape[i][0]:.4f} m")
+    return None
+
+
+def approach(shape, height: float, dist_to_target: float, margin: float) -> str | None:
+    """Stage I: the hanging tip stays ``margin`` above the tray except right over the target."""
+    need = height + min(margin, dist_to_target)
+    tip = float(np.asarray(shape)[0, 1])
+    if tip < need - 1e-9:
+        return f"penetration: the hanging tip is {need - tip:.4f} m too low {dist_to_target:.3f} m from the target"
+    return None
+
+
+def friction(stage: int, psi: float, mu: float, normal_angle: float = math.pi / 2) -> str | None:
+    """Non-slip: the tip (II) or lift-off (III) force +lambda_r (cos psi, sin psi) inside the cone.
+
+    |psi - alpha(n)| <= atan mu with mu = min(mu1, mu2), and it must push (unilateral).
+    """
+    if stage == 1:
+        return None
+    d = math.remainder(psi - normal_angle, 2 * math.pi)
+    if math.cos(d) <= 0:
+        return f"friction: the contact force would pull the strip off the tray (psi = {math.degrees(psi):.1f} deg)"
+    if abs(d) > math.atan(mu) + 1e-12:
+        return (f"friction: the contact force is {math.degrees(abs(d)):.1f} deg off the normal, "
+                f"outside the cone atan({mu:g}) = {math.degrees(math.atan(mu)):.1f} deg")
+    return None
+
+
+def finger_outline(gripper, geom: GripperGeometry, thickness: float) -> np.ndarray:
+    """Plane polygons (3, 4, 2): the two finger pads and the gripper body, from the exit point."""
+    g = np.asarray(gripper, dtype=float)
+    return _outline(g[None, :], geom, thickness)[0]
+
+
+def _outline(g: np.ndarray, geom: GripperGeometry, thickness: float) -> np.ndarray:
+    """Corners (N, 3, 4, 2) of the finger pads and body for gripper poses (N, 3)."""
+    t = np.stack([np.cos(g[:, 2]), np.sin(g[:, 2])], axis=-1)
+    n = np.stack([-t[:, 1], t[:, 0]], axis=-1)
+    b0, b1 = 0.5 * thickness, 0.5 * thickness + geom.finger_width
+    fl, bl, br = geom.finger_length, geom.body_length, geom.body_radius
+    ab = np.array([
+        [[0, b0], [fl, b0], [fl, b1], [0, b1]],
+        [[0, -b0], [fl, -b0], [fl, -b1], [0, -b1]],
+        [[fl, -br], [fl + bl, -br], [fl + bl, br], [fl, br]],
+    ], dtype=float)
+    return (g[:, None, None, :2] + ab[None, :, :, 0:1] * t[:, None, None, :]
+            + ab[None, :, :, 1:2] * n[:, None, None, :])
+
+
+def _strip_in_gripper(shape: np.ndarray, geom: GripperGeometry, thickness: float) -> np.ndarray:
+    """(N,) True where a strip sample (all but the exit point) is inside a finger pad or the body."""
+    g = shape[:, -1, :]
+    t = np.stack([np.cos(g[:, 2]), np.sin(g[:, 2])], axis=-1)
+    d = shape[:, :-1, :2] - g[:, None, :2]
+    a = d[..., 0] * t[:, None, 0] + d[..., 1] * t[:, None, 1]
+    b = -d[..., 0] * t[:, None, 1] + d[..., 1] * t[:, None, 0]
+    r = 0.5 * thickness
+    fl, fw, bl, br = geom.finger_length, geom.finger_width, geom.body_length, geom.body_radius
+    ab = np.abs(b)
+    # Pads (inflated by the strip's half thickness), the gap between them (a fold back into the
+    # grasp) and the body. The strip leaves the fingertips along -t, so its own exit stays clear.
+    pad = (a > -r) & (a < fl + r) & (ab > 0.5 * thickness) & (ab < 0.5 * thickness + fw + r)
+    gap = (a > 0) & (a < fl + r) & (ab <= 0.5 * thickness)
+    body = (a > fl - r) & (a < fl + bl + r) & (ab < br + r)
+    return (pad | gap | body).any(axis=1)
+
+
+def finger_clearance(gripper, shape, geom: GripperGeometry, thickness: float, height: float,
+                     clearance: float) -> str | None:
+    """Fingers and gripper body at least ``clearance`` above the tray and clear of the free strip."""
+    poly = finger_outline(gripper, geom, thickness)
+    low = float(poly[..., 1].min()) - height
+    if low < clearance - 1e-9:
+        return f"finger clearance: the gripper is {low:.4f} m above the tray, needs {clearance:.4f} m"
+    if _strip_in_gripper(np.asarray(shape, dtype=float)[None], geom, thickness)[0]:
+        return "finger clearance: the free strip runs into the fingers or the gripper body"
+    return None
+
+
+def finger_height(gripper, geom: GripperGeometry, thickness: float, height: float) -> np.ndarray:
+    """Lowest point of the fingers/body above the tray for gripper poses (..., 3)."""
+    g = np.atleast_2d(np.asarray(gripper, dtype=float))
+    return _outline(g, geom, thickness)[..., 1].min(axis=(1, 2)) - height
+
+
+def workspace(tcp_xyz, box) -> str | None:
+    """TCP inside the safety workspace box [xmin, ymin, zmin, xmax, ymax, zmax] (base frame)."""
+    p = np.asarray(tcp_xyz, dtype=float)[:3]
+    lo, hi = np.asarray(box[:3]), np.asarray(box[3:])
+    if np.any(p < lo) or np.any(p > hi):
+        return f"workspace: TCP ({p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}) m is outside the box {list(box)}"
+    return None
+
+
+def tray_footprint(points_tray_xy, tray_size) -> str | None:
+    """Points that must lie on the tray (the tip, the flat segment) inside its footprint."""
+    p = np.atleast_2d(np.asarray(points_tray_xy, dtype=float))
+    hx, hy = 0.5 * tray_size[0], 0.5 * tray_size[1]
+    bad = (np.abs(p[:, 0]) > hx + 1e-9) | (np.abs(p[:, 1]) > hy + 1e-9)
+    if bad.any():
+        q = p[int(np.argmax(bad))]
+        return f"tray footprint: the strip would lie at ({q[0]:.3f}, {q[1]:.3f}) m, off the {tray_size} m tray"
+    return None
+
+
+def reach_envelope(p_tcp: np.ndarray, z_tcp: np.ndarray, tcp_offset: float, margin: float) -> np.ndarray:
+    """(N,) True where the UR5e's wrist centre for this TCP position/axis is inside its reach.
+
+    A necessary condition (the exact IK on the final path decides): the wrist
+    centre within the shoulder-elbow reach sqrt((a2 + a3)^2 + d4^2) and outside
+    the d4 cylinder about the base axis.
+    """
+    from planning.ur5e import A, D
+    p05 = p_tcp - (tcp_offset + D[5]) * z_tcp
+    rel = p05 - np.array([0.0, 0.0, D[0]])
+    reach = math.hypot(abs(A[1]) + abs(A[2]), D[3]) - margin
+    radial = np.hypot(p05[:, 0], p05[:, 1])
+    return (np.linalg.norm(rel, axis=1) <= reach) & (radial >= D[3] + margin)
+
+
+def reachability(kin, T, q_seed, q_prev=None, tol: Tolerances = Tolerances()):
+    """IK warm-started from the seed: (q, None) or (None, reason).
+
+    Checks joint limits, the wrist singularity margin and the joint jump from the previous node.
+    """
+    q = kin.ik(T, q_seed)
+    if q is None:
+        return None, "reachability: no IK solution for the TCP pose near the previous joints"
+    q = np.asarray(q, dtype=float)
+    if not (np.all(q >= kin.q_min) and np.all(q <= kin.q_max)):
+        return None, "reachability: the IK solution is outside the joint limits"
+    if abs(math.sin(q[4])) < tol.wrist_margin:
+        return None, f"reachability: wrist singularity (q5 = {math.degrees(q[4]):.1f} deg)"
+    if q_prev is not None:
+        jump = float(np.max(np.abs(q - np.asarray(q_prev))))
+        if jump > tol.joint_jump:
+            j = int(np.argmax(np.abs(q - np.asarray(q_prev))))
+            return None, f"reachability: joint {j + 1} jumps {math.degrees(jump):.1f} deg between nodes"
+    return q, None
+
+
+# ---------------------------------------------------------------- batched codes for the search
+
+def batch_codes(setup: Setup, batch: Batch, tol: Tolerances = Tolerances(),
+                tcp_offset: float = 0.174, target_tray_xy=None) -> np.ndarray:
+    """Code per configuration: OK or the first failing constraint (cheapest checks first)."""
+    n = len(batch)
+    code = np.zeros(n, dtype=np.int8)
+    job, geom = setup.job, setup.geometry
+
+    def mark(bad, c):
+        nonlocal code
+        code = np.where((code == OK) & bad, c, code).astype(np.int8)
+
+    if batch.stage != 1:
+        d = np.remainder(batch.psi - job.surface.normal_angle + np.pi, 2 * np.pi) - np.pi
+        mark((np.abs(d) > math.atan(job.surface.mu) + 1e-12) | (np.cos(d) <= 0), FRICTION)
+        tab = fasteval.table(setup.direction)
+        rows = tab.row(batch.k)
+        off = np.abs(batch.k - tab.ks[rows]) > 1e-9   # off the grid: conservative c_PC
+        cpc = np.where(off, stability.c_pc_conservative(batch.k), tab.c_pc[rows])
+        mark(~(batch.suspended < cpc * batch.Lt), STABILITY)
+        si = tab.si_ratio[np.minimum(rows + off.astype(int), len(tab.ks) - 1)]
+        mark(~(batch.suspended < si * batch.Lt), SELF_INTERSECTION)
+        mark(batch.shape[:, :, 1].min(axis=1) < setup.h - PEN_TOL, PENETRATION)
+    else:
+        tip_y = batch.shape[:, 0, 1]
+        if target_tray_xy is None:
+            target_tray_xy = setup.touch_gripper_tray()[:2]
+        dist = np.hypot(batch.grip_tray[:, 0] - target_tray_xy[0], batch.grip_tray[:, 1] - target_tray_xy[1])
+        mark(tip_y < setup.h + np.minimum(tol.stage1_approach, dist) - 1e-9, PENETRATION)
+    low = _outline(batch.gripper, geom.gripper, job.dlo.thickness)[..., 1].min(axis=(1, 2)) - setup.h
+    mark(low < job.clearance - 1e-9, FINGERS)
+    if batch.stage != 1:
+        mark(_strip_in_gripper(batch.shape, geom.gripper, job.dlo.thickness), FINGERS)
+    p, z = tcp_positions_axes(setup, batch)
+    box = np.asarray(geom.workspace, dtype=float)
+    mark(np.any(p < box[:3], axis=1) | np.any(p > box[3:], axis=1), WORKSPACE)
+    mark(~reach_envelope(p, z, tcp_offset, tol.reach_margin), REACH)
+    return code

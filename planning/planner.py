@@ -1,0 +1,685 @@
+"""A* planner over the three placement stages, with re-planning (DESIGN §5).
+
+Two searches on the paper's grids, chained automatically:
+
+1. Stage I on (x, y, z, yaw) of the gripper in the tray frame, from the start
+   pose until the tip touches the target (the goal is the touch pose itself).
+2. Stages II and III as one graph: stage II nodes (phi(0), k, L~) with the tip
+   pinned, its last layer phi(0) = 0 (right) / pi (left) is stage III's l = 0,
+   stage III nodes (l, k, L~) until the fingers are ``job.clearance`` (+ a
+   tolerance) above the tray. Stage II starts from the straight strip: every L~
+   at the smallest grid k, since the straight strip is the k -> 0 limit of all.
+
+Weighted A* (binary heap, hashed integer grid keys), validity checked for all new
+neighbours of an expansion in one vectorised batch (per-k tables). The exact IK
+runs lazily on the final, smoothed and resampled path; a node that fails it is
+blocked in the grid and the search repeats. Every returned node passed every
+constraint on the closed-form shape.
+"""
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from planning import constraints as C
+from planning import stages as S
+from planning.frames import CellGeometry
+from planning.job import Job
+from planning.plan import ObservedState, Plan
+from planning.stability import K_MAX, K_STEP
+
+
+class PlanningError(RuntimeError):
+    """No plan: ``reason`` names the blocking constraint, ``where`` the stage and coordinates."""
+
+    def __init__(self, reason: str, where: str = ""):
+        super().__init__(f"{reason}" + (f" (at {where})" if where else ""))
+        self.reason = reason
+        self.where = where
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """Grid (the paper's resolutions, relative to the strip length L) and search knobs."""
+
+    dxyz: float = 0.01            # x L
+    dyaw: float = math.radians(2.0)
+    dphi: float = math.radians(2.0)
+    dLt: float = 0.02             # x L
+    dk: float = K_STEP
+    dl: float = 0.05              # x L
+    Lt_max: float = 8.0           # x L: longest period searched
+    k_moves: int = 3              # neighbour reach in k cells per step
+    Lt_moves: int = 2             # ... and in L~ cells
+    weight: float = 2.0           # weighted A*: f = g + weight h (suboptimality bound)
+    eta: float = 0.5              # cost of tip rotation / rolled length vs gripper motion
+    r_rot: float = 0.05           # m per rad of gripper rotation in the cost
+    goal_tol: float = 0.01        # x L above job.clearance where stage III may stop
+    max_expansions: int = 60000
+    repair_rounds: int = 5        # lazy IK: re-searches after blocking unreachable nodes
+    out_step: float = 0.005       # m: gripper travel between output nodes
+    out_rot: float = math.radians(3.0)
+    v_transport: float = 0.08     # m/s planned gripper speed in stage I
+    v_place: float = 0.03         # m/s in stages II/III
+    w_max: float = 0.5            # rad/s gripper rotation
+    qd_frac: float = 0.25         # fraction of the joint speed limits the timing may use
+    tol: C.Tolerances = field(default_factory=C.Tolerances)
+
+
+def _describe(stage: int, cfg) -> str:
+    if stage == 1:
+        x, y, z, yaw = cfg
+        return f"stage I, gripper ({x:.3f}, {y:.3f}, {z:.3f}) m yaw {math.degrees(yaw):.1f} deg (tray frame)"
+    a, k, Lt = cfg
+    if stage == 2:
+        return f"stage II, phi(0) = {math.degrees(a):.1f} deg, k = {k:.3f}, L~ = {Lt:.4f} m"
+    return f"stage III, l = {a:.4f} m, k = {k:.3f}, L~ = {Lt:.4f} m"
+
+
+class _Search:
+    """Weighted A* over integer keys; subclasses define the space."""
+
+    def __init__(self, planner: "Planner"):
+        self.p = planner
+        self.info: dict = {}         # key -> (code, gripper x, y, phi, finger height)
+        self.blocked: set = set()
+        self.evaluated = 0
+
+    # space interface
+    def neighbours(self, key) -> list: ...
+    def configs(self, keys) -> S.Batch: ...
+    def step_cost(self, a, ia, keys, ib) -> np.ndarray: ...
+    def heuristic(self, keys, ib) -> np.ndarray: ...
+    def is_goal(self, key, i) -> bool: ...
+
+    def evaluate(self, keys: list) -> None:
+        new = [k for k in keys if k not in self.info]
+        if not new:
+            return
+        b = self.configs(new)
+        codes = C.batch_codes(self.p.setup, b, self.p.settings.tol, self.p.tcp_offset)
+        fh = C.finger_height(b.gripper, self.p.geometry.gripper, self.p.job.dlo.thickness, self.p.setup.h)
+        for i, k in enumerate(new):
+            c = C.REACH if k in self.blocked else int(codes[i])
+            self.info[k] = (c, b.gripper[i, 0], b.gripper[i, 1], b.gripper[i, 2], fh[i])
+        self.evaluated += len(new)
+
+    def run(self, starts: list[tuple], start_g: list[float]) -> list:
+        self.evaluate(starts)
+        w = self.p.settings.weight
+        heap = []
+        g = {}
+        parent = {}
+        tie = itertools.count()
+        best = None
+        for key, g0 in zip(starts, start_g):
+            if self.info[key][0] != C.OK or g.get(key, np.inf) <= g0:
+                continue
+            g[key] = g0
+            parent[key] = None
+            h = float(self.heuristic([key], [self.info[key]])[0])
+            heapq.heappush(heap, (g0 + w * h, h, next(tie), key))
+        if not heap:
+            self.fail_where = starts[0] if starts else None
+            return []
+        closed = set()
+        expansions = 0
+        while heap:
+            _, h, _, key = heapq.heappop(heap)
+            if key in closed:
+                continue
+            closed.add(key)
+            if best is None or h < best[0]:
+                best = (h, key)
+            ik = self.info[key]
+            if self.is_goal(key, ik):
+                path = [key]
+                while parent[path[-1]] is not None:
+                    path.append(parent[path[-1]])
+                self.expansions = expansions
+                return path[::-1]
+            expansions += 1
+            if expansions > self.p.settings.max_expansions:
+                break
+            nb = [n for n in self.neighbours(key) if n not in closed]
+            self.evaluate(nb)
+            nb = [n for n in nb if self.info[n][0] == C.OK]
+            if not nb:
+                continue
+            ib = [self.info[n] for n in nb]
+            cost = self.step_cost(key, ik, nb, ib)
+            hh = self.heuristic(nb, ib)
+            gk = g[key]
+            for n, c, hn in zip(nb, cost, hh):
+                gn = gk + float(c)
+                if gn < g.get(n, np.inf):
+                    g[n] = gn
+                    parent[n] = key
+                    heapq.heappush(heap, (gn + w * float(hn), float(hn), next(tie), n))
+        self.expansions = expansions
+        self.fail_where = best[1] if best else None
+        return []
+
+    def blocking(self, key) -> Counter:
+        """Histogram of constraint codes among the neighbours of a key."""
+        nb = self.neighbours(key)
+        self.evaluate(nb)
+        return Counter(C.CODES[self.info[n][0]] for n in nb if self.info[n][0] != C.OK)
+
+
+class _Stage1(_Search):
+    """Gripper (x, y, z, yaw) in the tray frame on a grid anchored at the start pose."""
+
+    def __init__(self, planner, start: np.ndarray, goal: np.ndarray):
+        super().__init__(planner)
+        s = planner.settings
+        L = planner.job.dlo.length
+        self.start, self.goal = start, goal
+        self.step = np.array([s.dxyz * L] * 3 + [s.dyaw])
+        self.r_yaw = max(0.5 * planner.job.dlo.width, 0.03)
+        off = np.array(list(itertools.product((-1, 0, 1), repeat=4)))
+        self.off = off[np.any(off != 0, axis=1)]
+        self.goal_cells = (goal - start) / self.step
+        self.goal_key = ("goal",)
+
+    def pose(self, key) -> np.ndarray:
+        if key == self.goal_key:
+            return self.goal
+        return self.start + np.asarray(key, dtype=float) * self.step
+
+    def configs(self, keys) -> S.Batch:
+        return S.stage1(self.p.setup, np.array([self.pose(k) for k in keys]))
+
+    def neighbours(self, key) -> list:
+        if key == self.goal_key:
+            return []
+        a = np.asarray(key) + self.off
+        out = list(map(tuple, a.tolist()))
+        if np.all(np.abs(np.asarray(key) - self.goal_cells) <= 1.0 + 1e-9):
+            out.append(self.goal_key)
+        return out
+
+    def _metric(self, d: np.ndarray) -> np.ndarray:
+        return np.sqrt((d[..., :3] ** 2).sum(-1) + (self.r_yaw * d[..., 3]) ** 2)
+
+    def step_cost(self, a, ia, keys, ib) -> np.ndarray:
+        pa = self.pose(a)
+        return self._metric(np.array([self.pose(k) for k in keys]) - pa) + 1e-5
+
+    def heuristic(self, keys, ib) -> np.ndarray:
+        return self._metric(np.array([self.pose(k) for k in keys]) - self.goal)
+
+    def is_goal(self, key, i) -> bool:
+        return key == self.goal_key
+
+
+class _Stage23(_Search):
+    """Stages II and III: keys (stage, i, ik, iL); i = phi(0) cell (II) or l cell (III)."""
+
+    def __init__(self, planner):
+        super().__init__(planner)
+        s, st = planner.settings, planner.setup
+        L = planner.job.dlo.length
+        self.n_phi = int(round((math.pi / 2) / s.dphi))
+        self.dphi = (math.pi / 2) / self.n_phi
+        self.dLt = s.dLt * L
+        self.dl = s.dl * L
+        self.n_L = int(round(s.Lt_max * L / self.dLt))
+        self.n_k = int(round(K_MAX / s.dk))
+        self.n_l = int(math.floor((st.L_f - 1e-9) / self.dl))
+        km, lm = s.k_moves, s.Lt_moves
+        off = np.array(list(itertools.product((0, 1), range(-km, km + 1), range(-lm, lm + 1))))
+        self.off = off[np.any(off != 0, axis=1)]
+        self.c_goal = planner.job.clearance + s.goal_tol * L
+        self.eta = s.eta
+        self.il_goal = self._goal_l_cell()
+
+    def _goal_l_cell(self) -> int:
+        """The longest rolled length l (cell) at which some valid stage III node has the fingers
+        within the goal band above the tray: "flat up to the fingers"."""
+        st, s = self.p.setup, self.p.settings
+        gam = math.atan(self.p.job.surface.mu)
+        k_lo, k_hi = math.sin(math.pi / 4 - gam / 2), math.sin(math.pi / 4 + gam / 2)
+        ks = np.arange(max(1, math.ceil(k_lo / s.dk)), min(self.n_k, math.floor(k_hi / s.dk)) + 1)
+        for il in range(self.n_l, -1, -1):
+            susp = st.L_f - il * self.dl
+            iL = np.arange(max(1, math.floor(susp / (0.96 * self.dLt))), 
+                           min(self.n_L, math.ceil(6.0 * susp / self.dLt)) + 1)
+            if len(ks) == 0 or len(iL) == 0:
+                continue
+            K, I = np.meshgrid(ks, iL, indexing="ij")
+            keys = [(3, il, int(a), int(b)) for a, b in zip(K.ravel(), I.ravel())]
+            self.evaluate(keys)
+            if any(self.info[k][0] == C.OK and self.info[k][4] <= self.c_goal for k in keys):
+                return il
+        raise PlanningError("finger clearance: no stage III configuration brings the fingers within "
+                            f"{self.c_goal:.3f} m of the tray with the strip in the friction cone",
+                            "stage III, every l")
+
+    def phi0(self, i):
+        return math.pi / 2 - self.p.setup.sign * np.asarray(i, dtype=float) * self.dphi
+
+    def cfg(self, key) -> tuple:
+        st, i, ik, iL = key
+        a = float(self.phi0(i)) if st == 2 else i * self.dl
+        return st, a, ik * self.p.settings.dk, iL * self.dLt
+
+    def configs(self, keys) -> S.Batch:
+        arr = np.asarray(keys, dtype=float)
+        if np.all(arr[:, 0] == arr[0, 0]):
+            return self._batch(arr)
+        # mixed batch (the stage II -> III link): evaluate per stage, splice back in key order
+        order = np.argsort(arr[:, 0], kind="stable")
+        parts = [self._batch(arr[order][arr[order][:, 0] == st]) for st in (2, 3) if np.any(arr[:, 0] == st)]
+        b = _concat(parts)
+        inv = np.empty_like(order)
+        inv[order] = np.arange(len(order))
+        return _take(b, inv)
+
+    def _batch(self, arr) -> S.Batch:
+        k = arr[:, 2] * self.p.settings.dk
+        Lt = arr[:, 3] * self.dLt
+        if arr[0, 0] == 2:
+            return S.stage2(self.p.setup, self.phi0(arr[:, 1]), k, Lt)
+        return S.stage3(self.p.setup, arr[:, 1] * self.dl, k, Lt)
+
+    def neighbours(self, key) -> list:
+        st, i, ik, iL = key
+        a = np.array([i, ik, iL]) + self.off
+        lim = self.n_phi if st == 2 else self.n_l
+        m = (a[:, 0] <= lim) & (a[:, 1] >= 1) & (a[:, 1] <= self.n_k) & (a[:, 2] >= 1) & (a[:, 2] <= self.n_L)
+        out = [(st, *t) for t in a[m].tolist()]
+        if st == 2 and i == self.n_phi:
+            out.append((3, 0, ik, iL))
+        return out
+
+    def step_cost(self, a, ia, keys, ib) -> np.ndarray:
+        s = self.p.settings
+        gb = np.array([(x[1], x[2], x[3]) for x in ib])
+        dg = np.hypot(gb[:, 0] - ia[1], gb[:, 1] - ia[2])
+        dr = np.abs(np.remainder(gb[:, 2] - ia[3] + np.pi, 2 * np.pi) - np.pi)
+        kb = np.asarray(keys)
+        same = kb[:, 0] == a[0]
+        di = np.abs(kb[:, 1] - a[1]) * np.where(kb[:, 0] == 2, self.dphi * self.p.setup.L_f, self.dl)
+        return dg + s.r_rot * dr + self.eta * np.where(same, di, 0.0) + 1e-5
+
+    def heuristic(self, keys, ib) -> np.ndarray:
+        kb = np.asarray(keys)
+        fh = np.array([x[4] for x in ib])
+        down = np.maximum(fh - self.c_goal, 0.0)
+        rot = np.where(kb[:, 0] == 2, (self.n_phi - kb[:, 1]) * self.dphi * self.p.setup.L_f * self.eta, 0.0)
+        roll = self.eta * self.dl * np.where(kb[:, 0] == 2, self.il_goal, np.maximum(self.il_goal - kb[:, 1], 0))
+        return rot + roll + down
+
+    def is_goal(self, key, i) -> bool:
+        return key[0] == 3 and key[1] >= self.il_goal and i[4] <= self.c_goal
+
+    def nearest_key(self, stage: int, a: float, k: float, Lt: float) -> tuple:
+        if stage == 2:
+            i = int(round((math.pi / 2 - a) * self.p.setup.sign / self.dphi))
+        else:
+            i = int(round(a / self.dl))
+        return (stage, i, int(round(k / self.p.settings.dk)), int(round(Lt / self.dLt)))
+
+
+def _concat(bs: list[S.Batch]) -> S.Batch:
+    cat = np.concatenate
+    return S.Batch(stage=bs[0].stage, k=cat([b.k for b in bs]), Lt=cat([b.Lt for b in bs]),
+                   l=cat([b.l for b in bs]), phi0=cat([b.phi0 for b in bs]), shape=cat([b.shape for b in bs]),
+                   psi=cat([b.psi for b in bs]), suspended=cat([b.suspended for b in bs]),
+                   frame=cat([b.frame for b in bs]), s0=cat([b.s0 for b in bs]))
+
+
+def _take(b: S.Batch, idx) -> S.Batch:
+    return S.Batch(stage=b.stage, k=b.k[idx], Lt=b.Lt[idx], l=b.l[idx], phi0=b.phi0[idx], shape=b.shape[idx],
+                   psi=b.psi[idx], suspended=b.suspended[idx], frame=b.frame[idx], s0=b.s0[idx])
+
+
+class Planner:
+    """Plans a job: ``plan()`` from the job's start, ``replan(observed)`` from any observed state."""
+
+    def __init__(self, job: Job, geometry: CellGeometry | None = None, kin=None,
+                 settings: PlannerSettings | None = None):
+        self.job = job
+        self.geometry = geometry or CellGeometry()
+        self.settings = settings or PlannerSettings()
+        if kin is None:
+            from planning.ur5e import UR5e, flange_T_tcp_for
+            kin = UR5e(flange_T_tcp_for(self.geometry.gripper))
+        self.kin = kin
+        self.tcp_offset = float(np.asarray(getattr(kin, "flange_T_tcp", np.eye(4)))[2, 3])
+        self.setup = S.Setup(job, self.geometry)
+
+    # ------------------------------------------------------------------ public
+    def plan(self) -> Plan:
+        s = self.job.start
+        return self._plan(ObservedState(stage=1, gripper=(s.x, s.y, s.z, s.yaw)), replan=False)
+
+    def replan(self, observed: ObservedState) -> Plan:
+        return self._plan(observed, replan=True)
+
+    # ------------------------------------------------------------------ internals
+    def _plan(self, obs: ObservedState, replan: bool) -> Plan:
+        t0 = time.perf_counter()
+        if obs.base is not None and obs.stage in (2, 3):
+            self.setup = S.Setup(self.job, self.geometry, tip_x=float(obs.base[0]))
+        else:
+            self.setup = S.Setup(self.job, self.geometry)
+        self._check_footprint()
+        stats = {"expansions": {}, "evaluated": {}, "repairs": 0}
+        blocked1: set = set()
+        blocked23: set = set()
+        q_start = np.asarray(self.kin.HOME_Q, dtype=float)
+        for round_ in range(self.settings.repair_rounds + 1):
+            stats["repairs"] = round_
+            nodes1, cfgs1 = [], []
+            if obs.stage == 1:
+                raw1, s1 = self._search1(np.asarray(obs.gripper, dtype=float), blocked1)
+                stats["expansions"]["I"], stats["evaluated"]["I"] = s1.expansions, s1.evaluated
+                cfgs1 = self._smooth1(raw1)
+            raw23, s23, first = self._search23(obs, blocked23)
+            stats["expansions"]["II+III"], stats["evaluated"]["II+III"] = s23.expansions, s23.evaluated
+            cfgs23 = self._smooth23(raw23, first)
+            Lt_link = next((c[3] for c in cfgs23 if c[0] == 2), cfgs23[0][3])
+            if cfgs1:
+                nodes1 = S.nodes_from_batch(self.setup, S.stage1(self.setup, np.array(cfgs1)), Lt_link)
+            nodes23 = self._nodes23(cfgs23)
+            nodes = nodes1 + nodes23
+            bad = self._solve_ik(nodes, q_start)
+            if bad is None:
+                break
+            i, reason = bad
+            if nodes[i].stage == 1:
+                cell = np.rint((np.asarray(cfgs1[i]) - np.asarray(obs.gripper)) / s1.step).astype(int)
+                blocked1.update(tuple(cell + d) for d in itertools.product((-1, 0, 1), repeat=4))
+            else:
+                c = cfgs23[i - len(nodes1)]
+                key = s23.nearest_key(c[0], c[1], c[2], c[3])
+                blocked23.update((key[0], key[1] + a, key[2] + b, key[3] + e)
+                                 for a, b, e in itertools.product((-1, 0, 1), repeat=3))
+        else:
+            raise PlanningError(reason, _describe(nodes[i].stage, self._node_cfg(nodes[i])))
+        self._assign_times(nodes)
+        elapsed = time.perf_counter() - t0
+        meta = {
+            "planning_time_s": elapsed, "replan": replan, "from_stage": obs.stage,
+            "nodes_per_stage": {str(st): sum(1 for n in nodes if n.stage == st) for st in (1, 2, 3)},
+            "margins": self.margins(nodes), "search": stats,
+            "grid": {"dxyz": self.settings.dxyz * self.job.dlo.length, "dyaw": self.settings.dyaw,
+                     "dphi": self.settings.dphi, "dLt": self.settings.dLt * self.job.dlo.length,
+                     "dk": self.settings.dk, "dl": self.settings.dl * self.job.dlo.length},
+            "weight": self.settings.weight,
+        }
+        return Plan(job=self.job, nodes=nodes, direction=self.job.direction, meta=meta)
+
+    def _check_footprint(self) -> None:
+        p, st = self.job.plane, self.setup
+        ex = np.array([math.cos(p.yaw), math.sin(p.yaw)])
+        x0 = np.array([p.x, p.y]) + st.x_tip * ex
+        pts = np.array([x0, x0 + st.sign * st.L_f * ex])
+        r = C.tray_footprint(pts, self.geometry.tray_size)
+        if r:
+            raise PlanningError(r, f"the laid strip from x = {st.x_tip:.3f} m along the plane")
+
+    def _node_cfg(self, n):
+        if n.stage == 1:
+            return (n.frame[0], n.frame[1], n.frame[2], n.frame[3])
+        return (n.base[2] if n.stage == 2 else n.l, n.k, n.Ltilde)
+
+    # --- stage I
+    def _search1(self, start: np.ndarray, blocked: set):
+        goal = self.setup.touch_gripper_tray()
+        srch = _Stage1(self, start, goal)
+        srch.blocked = blocked
+        start_key = (0, 0, 0, 0)
+        srch.evaluate([start_key])
+        c0 = srch.info[start_key][0]
+        if c0 != C.OK:
+            b = S.stage1(self.setup, start[None])
+            raise PlanningError(self._reason(b, c0, 0), _describe(1, start))
+        srch.evaluate([srch.goal_key])
+        cg = srch.info[srch.goal_key][0]
+        if cg != C.OK:
+            b = S.stage1(self.setup, goal[None])
+            raise PlanningError(self._reason(b, cg, 0), "the touch pose, " + _describe(1, goal))
+        path = srch.run([start_key], [0.0])
+        if not path:
+            self._fail(srch, 1, lambda k: srch.pose(k))
+        return np.array([srch.pose(k) for k in path]), srch
+
+    def _smooth1(self, raw: np.ndarray) -> list:
+        scale = np.array([self.settings.dxyz * self.job.dlo.length] * 3 + [self.settings.dyaw])
+
+        def valid(seg):
+            return np.all(C.batch_codes(self.setup, S.stage1(self.setup, seg), self.settings.tol,
+                                        self.tcp_offset) == C.OK)
+        pts = _shortcut(raw, scale, valid)
+        out_scale = np.array([self.settings.out_step] * 3 + [self.settings.out_rot])
+        return [tuple(p) for p in _resample(pts, out_scale)]
+
+    # --- stages II and III
+    def _search23(self, obs: ObservedState, blocked: set):
+        srch = _Stage23(self)
+        srch.blocked = blocked
+        dk = self.settings.dk
+        first = None
+        if obs.stage == 1:
+            lo = int(math.ceil(self.setup.L_f / (0.957 * srch.dLt)))
+            starts = [(2, 0, 1, iL) for iL in range(lo, srch.n_L + 1)]
+            g0 = [0.0] * len(starts)
+        else:
+            a = obs.phi0 if obs.stage == 2 else obs.l
+            first = (obs.stage, a, obs.k, obs.Ltilde)
+            fb = self._exact(obs.stage, [a], [obs.k], [obs.Ltilde])
+            f_grip = fb.gripper[0]
+            starts = self._snap(srch, obs.stage, a, obs.k, obs.Ltilde)
+            srch.evaluate(starts)
+            g0 = [float(np.hypot(*(np.array(srch.info[k][1:3]) - f_grip[:2]))) for k in starts]
+        path = srch.run(starts, g0)
+        if not path:
+            self._fail(srch, 2, srch.cfg)
+        cfgs = [srch.cfg(k) for k in path]
+        return cfgs, srch, first
+
+    def _snap(self, srch: _Stage23, stage: int, a: float, k: float, Lt: float) -> list:
+        key = srch.nearest_key(stage, a, k, Lt)
+        st, i, ik, iL = key
+        if stage == 2:
+            lo_i = int(math.floor((math.pi / 2 - a) * self.setup.sign / srch.dphi + 1e-9))
+            cand_i = {min(max(lo_i, 0), srch.n_phi), min(max(lo_i + 1, 0), srch.n_phi)}
+        else:
+            lo_i = int(math.floor(a / srch.dl + 1e-9))
+            cand_i = {min(lo_i, srch.n_l), min(lo_i + 1, srch.n_l)}
+        kk = int(math.floor(k / self.settings.dk))
+        ll = int(math.floor(Lt / srch.dLt))
+        out = []
+        for ci in cand_i:
+            for dk_ in (-1, 0, 1, 2):
+                for dl_ in (-1, 0, 1, 2):
+                    c = (stage, ci, min(max(kk + dk_, 1), srch.n_k), min(max(ll + dl_, 1), srch.n_L))
+                    if c not in out:
+                        out.append(c)
+        return out
+
+    def _exact(self, stage: int, a, k, Lt) -> S.Batch:
+        if stage == 2:
+            return S.stage2(self.setup, a, k, Lt, fast=False)
+        return S.stage3(self.setup, a, k, Lt, fast=False)
+
+    def _smooth23(self, raw: list, first) -> list:
+        """Shortcut and resample each stage's polyline; every sample passes on the closed form."""
+        s, L = self.settings, self.job.dlo.length
+        if first is not None:
+            raw = [first] + raw
+        out = []
+        for stage in (2, 3):
+            seg = np.array([c[1:] for c in raw if c[0] == stage])
+            if len(seg) == 0:
+                continue
+            a_scale = s.dphi if stage == 2 else s.dl * L
+            scale = np.array([a_scale, s.dk, s.dLt * L])
+
+            def valid(pts, stage=stage):
+                b = self._exact(stage, pts[:, 0], pts[:, 1], pts[:, 2])
+                return np.all(C.batch_codes(self.setup, b, s.tol, self.tcp_offset) == C.OK)
+
+            pts = _shortcut(seg, scale, valid)
+            dense = _resample(pts, 0.5 * scale)
+            b = self._exact(stage, dense[:, 0], dense[:, 1], dense[:, 2])
+            keep = _pick_by_gripper(b.gripper, s.out_step, s.out_rot)
+            out += [(stage, *dense[i]) for i in keep]
+        return out
+
+    def _nodes23(self, cfgs: list) -> list:
+        nodes = []
+        for stage in (2, 3):
+            c = np.array([x[1:] for x in cfgs if x[0] == stage])
+            if len(c):
+                nodes += S.nodes_from_batch(self.setup, self._exact(stage, c[:, 0], c[:, 1], c[:, 2]))
+        return nodes
+
+    # --- final checks
+    def _solve_ik(self, nodes: list, q_start: np.ndarray):
+        """IK along the path, warm-started; also re-checks every node exactly. None or (index, reason)."""
+        q_prev = None
+        seed = q_start
+        for i, n in enumerate(nodes):
+            r = self.check_node(n)
+            if r:
+                return i, r
+            q, r = C.reachability(self.kin, _pose_matrix(n.tcp), seed, q_prev, self.settings.tol)
+            if r:
+                return i, r
+            n.q = q.tolist()
+            q_prev = seed = q
+        return None
+
+    def check_node(self, n: S.PlanNode) -> str | None:
+        """Every constraint but reachability on one node (the exact, per-node functions)."""
+        job, st = self.job, self.setup
+        r = C.stability_check(n.stage, n.k, n.Ltilde, st.L_f - n.l if n.stage == 3 else st.L_f)
+        r = r or C.self_intersection(n.shape)
+        if n.stage == 1:
+            g = self.setup.touch_gripper_tray()
+            f = n.frame
+            gt = (f[0] + n.gripper[0] * math.cos(f[3]), f[1] + n.gripper[0] * math.sin(f[3]))
+            r = r or C.approach(n.shape, st.h, math.hypot(gt[0] - g[0], gt[1] - g[1]),
+                                self.settings.tol.stage1_approach)
+        else:
+            r = r or C.penetration(n.shape, st.h)
+        r = r or C.friction(n.stage, n.psi, job.surface.mu, job.surface.normal_angle)
+        r = r or C.finger_clearance(n.gripper, n.shape, self.geometry.gripper, job.dlo.thickness, st.h,
+                                    job.clearance)
+        r = r or C.workspace(n.tcp, self.geometry.workspace)
+        return r
+
+    def margins(self, nodes: list) -> dict:
+        """Smallest margin of each constraint over the plan (SI units; positive = satisfied)."""
+        job, st = self.job, self.setup
+        mu = math.atan(job.surface.mu)
+        stab, fric, fing, pen = [], [], [], []
+        from planning.stability import c_pc_conservative
+        for n in nodes:
+            fing.append(float(C.finger_height(n.gripper, self.geometry.gripper, job.dlo.thickness, st.h)[0])
+                        - job.clearance)
+            if n.stage == 1:
+                continue
+            susp = st.L_f - n.l if n.stage == 3 else st.L_f
+            stab.append(float(c_pc_conservative(n.k)) * n.Ltilde - susp)
+            fric.append(mu - abs(math.remainder(n.psi - job.surface.normal_angle, 2 * math.pi)))
+            pen.append(float(np.min(n.shape[:, 1])) - st.h)
+        mn = (lambda v: float(min(v)) if v else float("nan"))
+        return {"stability_m": mn(stab), "friction_rad": mn(fric), "finger_clearance_m": mn(fing),
+                "penetration_m": mn(pen)}
+
+    def _assign_times(self, nodes: list) -> None:
+        s = self.settings
+        qd = s.qd_frac * np.asarray(getattr(self.kin, "v_max", np.full(6, np.pi)))
+        t = 0.0
+        for a, b in zip(nodes, nodes[1:]):
+            pa, pb = np.asarray(a.tcp[:3]), np.asarray(b.tcp[:3])
+            v = s.v_transport if b.stage == 1 else s.v_place
+            dt = max(np.linalg.norm(pb - pa) / v,
+                     abs(math.remainder(b.gripper[2] - a.gripper[2], 2 * math.pi)) / s.w_max,
+                     abs(b.frame[3] - a.frame[3]) / s.w_max,
+                     float(np.max(np.abs(np.asarray(b.q) - np.asarray(a.q)) / qd)), 1e-3)
+            t += dt
+            b.t = t
+        if nodes:
+            nodes[0].t = 0.0
+
+    def _reason(self, batch: S.Batch, code: int, i: int) -> str:
+        """The exact one-line reason for a code (re-evaluated on the node)."""
+        nodes = S.nodes_from_batch(self.setup, batch)
+        r = self.check_node(nodes[i])
+        return r or f"{C.CODES[code]}: violated"
+
+    def _fail(self, srch: _Search, stage: int, cfg_of) -> None:
+        key = srch.fail_where
+        hist = srch.blocking(key) if key is not None else Counter()
+        top = ", ".join(f"{name} ({n})" for name, n in hist.most_common(3)) or "no valid neighbour"
+        if key is None:
+            where = f"stage {'I' if stage == 1 else 'II'} start"
+        elif stage == 1:
+            where = _describe(1, cfg_of(key))
+        else:
+            c = cfg_of(key)
+            where = _describe(c[0], c[1:])
+        what = "stage I transport" if stage == 1 else "stages II-III"
+        raise PlanningError(f"no {what} path: blocked by {top}", where)
+
+
+def _pose_matrix(pose) -> np.ndarray:
+    from planning.frames import pose_to_matrix
+    return pose_to_matrix(pose)
+
+
+def _shortcut(pts: np.ndarray, scale: np.ndarray, valid) -> np.ndarray:
+    """Greedy shortcutting: from each kept point jump to the farthest point reachable in a straight,
+    densely checked segment (steps <= half a grid cell)."""
+    if len(pts) <= 2:
+        return pts
+    out = [pts[0]]
+    i = 0
+    n = len(pts) - 1
+    while i < n:
+        j = n
+        while j > i + 1:
+            seg = _resample(np.array([pts[i], pts[j]]), 0.5 * scale)
+            if valid(seg):
+                break
+            j = i + (j - i) // 2 if j - i > 8 else j - 1
+        out.append(pts[j])
+        i = j
+    return np.array(out)
+
+
+def _resample(pts: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """Points along the polyline with every coordinate step <= scale (endpoints kept)."""
+    out = [pts[:1]]
+    for a, b in zip(pts[:-1], pts[1:]):
+        n = int(max(1, math.ceil(float(np.max(np.abs(b - a) / scale)) - 1e-9)))
+        t = np.linspace(0.0, 1.0, n + 1)[1:, None]
+        out.append(a + t * (b - a))
+    return np.concatenate(out)
+
+
+def _pick_by_gripper(grip: np.ndarray, step: float, rot: float) -> list:
+    """Indices of dense samples so the gripper moves at most ``step`` / ``rot`` between picks."""
+    keep = [0]
+    acc_d = acc_r = 0.0
+    for i in range(1, len(grip)):
+        acc_d += float(np.hypot(*(grip[i, :2] - grip[i - 1, :2])))
+        acc_r += abs(math.remainder(grip[i, 2] - grip[i - 1, 2], 2 * math.pi))
+        nxt_d = acc_d + (float(np.hypot(*(grip[i + 1, :2] - grip[i, :2]))) if i + 1 < len(grip) else 0.0)
+        nxt_r = acc_r + (abs(math.remainder(grip[i + 1, 2] - grip[i, 2], 2 * math.pi)) if i + 1 < len(grip) else 0)
+        if i == len(grip) - 1 or nxt_d > step or nxt_r > rot:
+            keep.append(i)
+            acc_d = acc_r = 0.0
+    return keep

@@ -1,0 +1,182 @@
+"""Cameras: the OpenCV reader on a recorded video file; the mock camera's timing, dropouts and frozen
+frames on simulated time (with a fake renderer, and the real one when it exists)."""
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from drivers.camera import Camera, Frame
+from drivers.clock import SimClock
+from drivers.mock_camera import MockCamera, world_scene
+from drivers.opencv_camera import CameraError, OpenCVCamera
+
+N_FRAMES, FPS, W, H = 40, 50.0, 64, 48
+
+
+@pytest.fixture(scope="module")
+def video(tmp_path_factory):
+    path = tmp_path_factory.mktemp("cam") / "rec.avi"
+    wr = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), FPS, (W, H))
+    assert wr.isOpened()
+    for i in range(N_FRAMES):
+        wr.write(np.full((H, W, 3), 5 * i, np.uint8))   # the frame number, readable through JPEG
+    wr.release()
+    return str(path)
+
+
+def frame_number(f: Frame) -> int:
+    return int(round(float(f.image.mean()) / 5))
+
+
+def test_reader_delivers_the_file_in_order_at_its_rate(video):
+    cam = OpenCVCamera(video)
+    assert isinstance(cam, Camera)
+    t0 = time.monotonic()
+    with cam:
+        seen = []
+        last = -1
+        while True:
+            f = cam.wait_frame(last, timeout=2.0)
+            if f is None:
+                break
+            seen.append(f)
+            last = f.index
+    elapsed = time.monotonic() - t0
+    assert cam.eof
+    idx = [f.index for f in seen]
+    assert idx == sorted(set(idx)) and idx[-1] == N_FRAMES - 1
+    assert [frame_number(f) for f in seen] == idx              # the image is the frame it says it is
+    assert all(b.t > a.t for a, b in zip(seen, seen[1:]))
+    assert all(b.source_t > a.source_t for a, b in zip(seen, seen[1:]))
+    assert elapsed > 0.7 * N_FRAMES / FPS                      # paced like a camera, not dumped
+    assert len(seen) + cam.dropped == N_FRAMES                 # every frame is either seen or dropped
+    assert seen[0].image.shape == (H, W, 3) and seen[0].image.dtype == np.uint8
+
+
+def test_a_slow_consumer_gets_the_latest_frame_and_the_rest_count_as_dropped(video):
+    with OpenCVCamera(video) as cam:
+        taken = []
+        while not cam.eof:
+            time.sleep(0.1)                                    # 10 Hz consumer on a 50 Hz source
+            f = cam.latest()
+            if f is not None and (not taken or f.index != taken[-1].index):
+                taken.append(f)
+        f = cam.latest()
+        if f.index != taken[-1].index:
+            taken.append(f)
+    assert cam.dropped >= N_FRAMES // 2
+    assert len(taken) + cam.dropped == N_FRAMES
+    assert taken[-1].dropped == cam.dropped
+    assert all(b.index - a.index >= 2 for a, b in zip(taken[1:], taken[2:]))
+
+
+def test_unpaced_looping_file_keeps_delivering(video):
+    with OpenCVCamera(video, pace=False, loop=True) as cam:
+        time.sleep(0.3)
+        assert cam.frames_read > N_FRAMES                      # wrapped around
+        assert not cam.eof and cam.running
+
+
+def test_a_missing_source_fails_clearly(tmp_path):
+    with pytest.raises(CameraError, match="cannot open"):
+        OpenCVCamera(str(tmp_path / "nope.avi")).start()
+
+
+# -- mock camera ---------------------------------------------------------------------------------
+class FakeWorld:
+    def __init__(self):
+        self.x = 0.0
+
+    def shape(self):
+        s = np.linspace(0, 0.1, 11)
+        return np.stack([s + self.x, np.zeros_like(s), np.zeros_like(s)], axis=1)
+
+
+def fake_render(calls):
+    def render(camera_model, strip_xy, dlo, extras, rng):
+        calls.append((strip_xy.copy(), extras["t"]))
+        img = np.zeros((8, 8, 3), np.uint8)
+        img[:] = int(strip_xy[0, 0] * 1000) % 256
+        return img
+    return render
+
+
+def mock_cam(fps=30.0):
+    clock, world, calls = SimClock(), FakeWorld(), []
+    cam = MockCamera(camera_model=object(), world=world, dlo=None, clock=clock, fps=fps,
+                     render=fake_render(calls))
+    return clock, world, calls, cam
+
+
+def test_mock_frames_are_due_at_the_frame_rate_and_render_the_world():
+    clock, world, calls, cam = mock_cam()
+    assert isinstance(cam, Camera)
+    assert cam.latest() is None
+    cam.start()
+    f0 = cam.latest()
+    assert f0.index == 0 and f0.t == 0.0
+    clock.advance(0.02)
+    assert cam.latest() is f0                                  # the next frame is due at 33 ms
+    world.x = 0.05
+    clock.advance(0.02)
+    f1 = cam.latest()
+    assert f1.index == 1 and f1.t == pytest.approx(1 / 30)
+    assert int(f1.image[0, 0, 0]) == 50                        # it rendered the moved strip
+    assert len(calls) == 2 and calls[1][1] == f1.t
+
+
+def test_mock_counts_frames_nobody_looked_at_as_dropped():
+    clock, world, calls, cam = mock_cam()
+    cam.start()
+    cam.latest()
+    clock.advance(0.5)                                         # 15 frames later
+    f = cam.latest()
+    assert f.index == 15 and f.dropped == 14 and len(calls) == 2
+
+
+def test_mock_dropout_and_frozen_frames():
+    clock, world, calls, cam = mock_cam()
+    cam.start()
+    cam.latest()
+    cam.inject("dropout", duration=0.2)
+    for _ in range(5):
+        clock.advance(1 / 30)
+        assert cam.latest().index == 0                         # nothing new during the dropout
+    clock.advance(0.1)
+    f = cam.latest()
+    assert f.index > 5 and f.dropped >= 5
+    cam.inject("frozen", duration=0.5)
+    world.x = 0.09
+    clock.advance(1 / 30)
+    g = cam.latest()
+    assert g.index == f.index + 1 and g.t > f.t
+    assert np.array_equal(g.image, f.image)                    # new timestamp, same picture
+    with pytest.raises(ValueError):
+        cam.inject("smoke")
+
+
+def test_world_scene_tolerates_no_world():
+    xy, extras = world_scene(None)
+    assert xy.shape == (0, 2) and extras == {}
+
+
+def test_mock_camera_with_the_real_renderer_when_available():
+    render = pytest.importorskip("drivers.sim.render")
+    cm = pytest.importorskip("drivers.camera_model")
+    if not hasattr(render, "render_scene"):
+        pytest.skip("renderer not written yet")
+    from planning.job import load_dlo_profile
+    import inspect
+    cam_model = None
+    for name in ("default_camera", "default", "example"):
+        if hasattr(cm, name):
+            cam_model = getattr(cm, name)()
+            break
+    if cam_model is None:
+        pytest.skip(f"no default camera model in drivers.camera_model ({inspect.getmembers(cm)[:0]})")
+    clock = SimClock()
+    cam = MockCamera(cam_model, FakeWorld(), load_dlo_profile("salmon"), clock, fps=15)
+    cam.start()
+    f = cam.latest()
+    assert f.image.dtype == np.uint8 and f.image.ndim == 3 and f.image.shape[2] == 3

@@ -1,0 +1,149 @@
+"""Fault injection: each fault of the mock robot, streamed by the control loop; the arm comes to rest
+and the reason is reported."""
+import numpy as np
+import pytest
+
+from drivers.clock import SimClock
+from drivers.control_loop import ControlLoop
+from drivers.mock_robot import STEP, ArmParams, MockRobot
+from drivers.robot import Fault, RuntimeState, SafetyBit, SafetyMode
+from planning.motion import JointStreamer
+
+
+def moving_cell(seed=0):
+    """A mock robot moving fast toward a far target under the 500 Hz loop (lock-step)."""
+    clock = SimClock()
+    robot = MockRobot(clock, params=ArmParams(noise_q=0.0), seed=seed)
+    robot.connect()
+    loop = ControlLoop(robot, JointStreamer(dt=STEP, v_max=np.full(6, 1.0), a_max=np.full(6, 4.0)), clock)
+    loop.sync_from_robot()
+    loop.set_target(robot.true_q + np.array([1.2, -0.6, 0.8, 0.5, 0.5, 0.5]))
+    loop.run_for(0.4)
+    assert np.abs(robot.arm.dq).max() > 0.5, "the arm must be moving when the fault hits"
+    assert not loop.fault
+    return clock, robot, loop
+
+
+def comes_to_rest(robot, clock, within=1.0):
+    t_end = clock.now() + within
+    while clock.now() < t_end:
+        clock.advance(STEP)
+        robot._sync()
+        if robot.arm.at_rest():
+            return True
+    return False
+
+
+@pytest.mark.parametrize("fault, mode, bit, words", [
+    (Fault.PROTECTIVE_STOP, SafetyMode.PROTECTIVE_STOP, SafetyBit.PROTECTIVE_STOPPED, "protective stop"),
+    (Fault.EMERGENCY_STOP, SafetyMode.ROBOT_EMERGENCY_STOP, SafetyBit.EMERGENCY_STOPPED, "emergency stop"),
+])
+def test_safety_stops_halt_the_arm_and_say_why(fault, mode, bit, words):
+    clock, robot, loop = moving_cell()
+    robot.inject(fault)
+    loop.run_for(0.05)
+    st = robot.state()
+    assert st.safety_mode == mode and st.safety_status_bits & bit
+    assert st.runtime_state == RuntimeState.STOPPED and not st.can_move
+    assert words in loop.fault and words in st.reason
+    assert comes_to_rest(robot, clock, 0.5)
+    # Commands are ignored while stopped: the arm stays where it came to rest.
+    q = robot.true_q
+    robot.servo_j(q + 0.3, STEP, 0.1, 300)
+    clock.advance(0.2)
+    assert np.allclose(robot.true_q, q)
+    # The operator's reset lets it move again.
+    assert robot.reset()
+    loop.clear_fault()
+    assert robot.state().can_move and not loop.fault
+
+
+def test_link_loss_raises_connection_error_and_the_arm_settles_on_its_last_target():
+    clock, robot, loop = moving_cell()
+    robot.inject(Fault.LINK_LOSS, duration=0.5)
+    with pytest.raises(ConnectionError, match="link lost"):
+        robot.state()
+    loop.run_for(0.02)
+    assert "link lost" in loop.fault
+    assert not robot.connected
+    assert comes_to_rest(robot, clock, 1.5)     # the controller servos to the last target, then holds
+    clock.advance(0.5)
+    assert robot.reconnect()
+    assert robot.state().connected
+
+
+def test_link_loss_with_the_watchdog_halts_the_program():
+    clock, robot, loop = moving_cell()
+    robot.set_watchdog(50.0)                     # kick at least every 20 ms
+    loop.kick = True
+    loop.run_for(0.1)
+    assert robot.state().can_move                # kicked every cycle: no trip
+    robot.inject(Fault.LINK_LOSS)                # nobody can kick any more
+    clock.advance(0.05)
+    robot._sync()
+    assert robot.arm.runtime_state == RuntimeState.STOPPED
+    assert robot.arm.reason == "watchdog timeout"
+    assert comes_to_rest(robot, clock, 0.5)
+
+
+def test_watchdog_without_kicks_stops_the_arm():
+    clock, robot, loop = moving_cell()
+    robot.set_watchdog(100.0)
+    loop.run_for(0.05)                           # the loop does not kick (kick_watchdog=False)
+    assert "watchdog timeout" in loop.fault
+    assert comes_to_rest(robot, clock, 0.5)
+
+
+def test_frozen_state_stream_is_seen_by_the_loop_and_a_stop_brings_the_arm_to_rest():
+    clock, robot, loop = moving_cell()
+    robot.inject(Fault.FROZEN_STATE, duration=1.0)
+    t_frozen = robot.state().t
+    loop.run_for(0.06)
+    st = robot.state()
+    assert st.t == t_frozen                      # the timestamp stopped advancing
+    assert clock.now() - st.t >= 0.05
+    assert loop.stale_cycles == loop.stale_limit == 25   # 50 ms of identical timestamps
+    assert "state stream frozen" in loop.fault   # the loop stops streaming and stops the arm
+    assert comes_to_rest(robot, clock, 1.0)
+
+
+def test_latency_spike_delays_states_and_commands():
+    clock, robot, loop = moving_cell()
+    robot.inject(Fault.LATENCY_SPIKE, delay=0.04, duration=0.3)
+    loop.run_for(0.1)
+    st = robot.state()
+    assert clock.now() - st.t == pytest.approx(0.04, abs=2 * STEP)
+    assert not loop.fault                        # late but alive: the freshness monitor decides
+    robot.servo_stop(20.0)                       # a stop sent during the spike arrives 40 ms late
+    clock.advance(0.03)
+    robot._sync()
+    assert np.abs(robot.arm.dq).max() > 0.3
+    assert comes_to_rest(robot, clock, 1.0)
+    assert loop.stale_cycles == 0
+
+
+def test_ik_failure_stops_the_program_with_the_reason():
+    clock, robot, loop = moving_cell()
+    with pytest.raises(Exception, match="inverse kinematics"):
+        robot.servo_l([3.0, 3.0, 3.0, 0, 0, 0], STEP, 0.1, 300)
+    loop.run_for(0.02)
+    assert "inverse kinematics" in loop.fault
+    assert comes_to_rest(robot, clock, 1.0)
+
+
+def test_a_command_that_raises_stops_streaming_and_stops_the_arm():
+    clock, robot, loop = moving_cell()
+
+    class Tripping:
+        """A gated robot whose gate trips on the next command."""
+        def __getattr__(self, name):
+            return getattr(robot, name)
+
+        def servo_j(self, *a):
+            raise RuntimeError("SafetyTrip: tcp speed 0.31 m/s > 0.25 m/s")
+
+    loop.robot = Tripping()
+    loop.run_for(0.02)
+    assert "tcp speed" in loop.fault
+    assert robot.arm.mode == "stop"
+    assert comes_to_rest(robot, clock, 1.0)

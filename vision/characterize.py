@@ -1,0 +1,190 @@
+"""Characterization: observed centreline (plane metres) -> elastica estimate.
+
+Algorithm 1 lines 2-5 relative to the given base frame (the planned tip, or in
+stage III the planned lift-off point): the arc beyond the base is rotated by
+-phi(0) and drawn as the skeleton image; the ResNet regresses (L_arc/L~, k,
+s0/L~); the inverse is multi-valued, so several candidates are formed (the
+regression, its phase snapped to the inflection the contact forces, its
+mirror, the planned node itself) and a least-squares elastica fit to the
+centreline (vision.refine) picks and polishes the best. The ResNet-only
+estimate (the paper's method) is kept beside the refined one.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vision import refine
+from vision.regressor import Params, Regressor, decode
+from vision.skeleton_image import ImageSpec, skeleton_image
+
+N_FIT = 32        # centreline samples the fit uses
+N_SHAPE = 101     # samples of the estimated shape, s = 0 .. L_f
+
+
+@dataclass(frozen=True)
+class Context:
+    """What the strip and the job tell the characterization."""
+
+    L_f: float                 # free length, tip to the fingers
+    surface_h: float = 0.0     # tray height in the plane
+    direction: str = "right"
+    thickness: float = 0.01    # strip thickness seen in the plane (m)
+
+    @property
+    def phi_flat(self) -> float:
+        return 0.0 if self.direction == "right" else np.pi
+
+    @property
+    def sign(self) -> float:
+        return 1.0 if self.direction == "right" else -1.0
+
+    @property
+    def p_inflection(self) -> float:
+        return 0.25 if self.direction == "right" else 0.75
+
+    @property
+    def contact_tol(self) -> float:
+        """Centreline height above the tray that still counts as lying on it (the plan puts the
+        centreline, the elastica, on the surface)."""
+        return 0.0025
+
+
+@dataclass
+class Result:
+    stage: int
+    x: np.ndarray              # refined 7-vector (k, p, q, bx, by, bphi, l)
+    shape: np.ndarray          # (101, 3) refined estimate, s = 0 .. L_f
+    rms: float                 # m, fit residual
+    resnet_x: np.ndarray | None   # the regression alone (planned base), same layout
+    resnet_shape: np.ndarray | None
+    start: str                 # candidate the winning fit started from
+    candidates: dict = field(default_factory=dict)
+
+    def params(self, L_f: float, x: np.ndarray | None = None) -> dict:
+        """k, s0, Ltilde, l, base (tip pose), lift_off (elastica base) of a 7-vector."""
+        x = self.x if x is None else x
+        l = float(x[refine.IL])
+        Lt = (L_f - l) / max(float(x[refine.IQ]), 1e-9)
+        s0 = (float(x[refine.IP]) % 1.0) * Lt
+        shp = refine.model_points(x[None], np.array([0.0]), L_f)[0, 0]
+        return {"k": float(x[refine.IK]), "s0": s0, "Ltilde": Lt, "l": l, "base": shp.tolist(),
+                "lift_off": x[[refine.IBX, refine.IBY, refine.IBF]].tolist()}
+
+
+def resample_arclength(xy: np.ndarray, n: int) -> tuple[np.ndarray, float]:
+    """Polyline (N, 2) -> n points uniform in arclength, and its length."""
+    xy = np.asarray(xy, float)
+    seg = np.hypot(*np.diff(xy, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    t = np.linspace(0.0, s[-1], n)
+    return np.stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])], axis=1), float(s[-1])
+
+
+def elastica_base(node, ctx: Context) -> np.ndarray:
+    """The planned base frame of the elastica part: the tip, or in stage III the lift-off point."""
+    tip = np.asarray(node.base, float)[:3]
+    if int(node.stage) == 3:
+        l = float(node.l)
+        shp = np.asarray(node.shape, float)
+        # plan nodes give the tip as base; tolerate a planner that already gives the lift-off
+        if shp.ndim == 2 and np.hypot(*(tip[:2] - shp[0, :2])) > 1e-6:
+            return tip.copy()
+        return np.array([tip[0] + ctx.sign * l, tip[1], ctx.phi_flat])
+    return tip.copy()
+
+
+def flat_length(obs: np.ndarray, ctx: Context) -> float:
+    """Arclength from the tip over which the centreline lies on the tray."""
+    pts, L = resample_arclength(obs, 200)
+    on = np.abs(pts[:, 1] - ctx.surface_h) <= ctx.contact_tol
+    if not on[0]:
+        return 0.0
+    n_on = int(np.argmin(on)) if not on.all() else len(on)
+    return L * max(0, n_on - 1) / (len(pts) - 1)
+
+
+def observed_stage(obs: np.ndarray, planned_stage: int, ctx: Context) -> tuple[int, float]:
+    """(stage, flat length) the observation shows: tip off the tray -> I, a flat tail -> III."""
+    tip_h = float(obs[0, 1]) - ctx.surface_h
+    if tip_h > ctx.contact_tol + 0.002:
+        return 1, 0.0
+    lf = flat_length(obs, ctx)
+    if planned_stage == 3 or lf > 0.1 * ctx.L_f:
+        return 3, lf
+    return 2, 0.0
+
+
+def _vec(k, p, q, base, l) -> np.ndarray:
+    x = np.zeros(refine.NP)
+    x[refine.IK], x[refine.IP], x[refine.IQ] = k, p, q
+    x[[refine.IBX, refine.IBY, refine.IBF]] = base
+    x[refine.IL] = l
+    return x
+
+
+def node_vector(node, ctx: Context) -> np.ndarray:
+    """The planned node as a refine 7-vector."""
+    base = elastica_base(node, ctx)
+    l = float(node.l) if int(node.stage) == 3 else 0.0
+    Lt = max(float(node.Ltilde), 1e-6)
+    return _vec(float(node.k), (float(node.s0) / Lt) % 1.0, (ctx.L_f - l) / Lt, base, l)
+
+
+def characterize(obs_xy: np.ndarray, node, ctx: Context, regressor: Regressor | None = None,
+                 spec: ImageSpec | None = None, n_polish: int = 2, max_nfev: int = 30) -> Result:
+    """Estimate the elastica of the observed centreline ``obs_xy`` (tip first, plane metres)."""
+    obs = np.asarray(obs_xy, float)
+    stage, l_obs = observed_stage(obs, int(node.stage), ctx)
+    pts, _ = resample_arclength(obs, N_FIT)
+    s_fit = np.linspace(0.0, ctx.L_f, N_FIT)
+    planned = node_vector(node, ctx)
+    base_plan = planned[[refine.IBX, refine.IBY, refine.IBF]]
+    l_plan = float(planned[refine.IL])
+    cands: dict[str, np.ndarray] = {}
+    resnet_x = None
+    if stage == 3:
+        l0 = l_obs if int(node.stage) != 3 else l_plan
+    else:
+        l0 = 0.0
+    if regressor is not None:
+        # Algorithm 1: the arc beyond the planned base, rotated by phi(0), as a skeleton image
+        sp = spec or ImageSpec(regressor.img_size, regressor.line_px)
+        frac = l0 / ctx.L_f
+        arc_pts, _ = resample_arclength(obs, 200)
+        arc = arc_pts[int(round(frac * 199)):]
+        base_img = base_plan if int(node.stage) == stage else _observed_base(obs, stage, l0, ctx)
+        img = skeleton_image(arc, base_img, ctx.L_f - l0, sp)
+        y = regressor.predict(img[None])[0]
+        if np.all(np.isfinite(y)):
+            pr: Params = decode(y[None])[0]
+            resnet_x = _vec(pr.k, pr.p, pr.q, base_img, l0)
+            cands["resnet"] = resnet_x
+            cands["resnet_inflection"] = _vec(pr.k, ctx.p_inflection, pr.q, base_img, l0)
+            cands["resnet_mirror"] = _vec(pr.k, (pr.p + 0.5) % 1.0, pr.q, base_img, l0)
+    cands["plan"] = planned.copy()
+    if stage != int(node.stage):
+        ob = _observed_base(obs, stage, l0, ctx)
+        cands["plan_observed_base"] = _vec(planned[refine.IK], ctx.p_inflection, planned[refine.IQ], ob, l0)
+        if stage == 1:
+            cands["straight"] = _vec(0.01, ctx.p_inflection, 0.5, ob, 0.0)
+    pb = refine.Problem(obs=pts, s=s_fit, L_f=ctx.L_f, base_prior=base_plan if stage == int(node.stage)
+                        else _observed_base(obs, stage, l0, ctx),
+                        free_l=(stage == 3), l_prior=l0, sigma_l=0.5 * ctx.L_f)
+    best = refine.best_fit(pb, cands, n_polish=n_polish, max_nfev=max_nfev)
+    s_out = np.linspace(0.0, ctx.L_f, N_SHAPE)
+    shape = refine.model_points(best.x[None], s_out, ctx.L_f)[0]
+    rshape = refine.model_points(resnet_x[None], s_out, ctx.L_f)[0] if resnet_x is not None else None
+    return Result(stage=stage, x=best.x, shape=shape, rms=best.rms, resnet_x=resnet_x,
+                  resnet_shape=rshape, start=best.start, candidates=cands)
+
+
+def _observed_base(obs: np.ndarray, stage: int, l: float, ctx: Context) -> np.ndarray:
+    """A base frame read off the centreline: the tip (or the lift-off point) and its tangent."""
+    pts, L = resample_arclength(obs, 200)
+    if stage == 3:
+        i = int(round(l / max(L, 1e-9) * 199))
+        return np.array([pts[i, 0], ctx.surface_h, ctx.phi_flat])
+    d = pts[8] - pts[0]
+    return np.array([pts[0, 0], pts[0, 1], np.arctan2(d[1], d[0])])

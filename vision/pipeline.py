@@ -1,0 +1,306 @@
+"""Algorithm 1, one call per frame: ``Perception(models_dir, camera).process(frame, node, job)``.
+
+crop (the segmenter) -> medial axis -> pixels to plane metres (the camera
+model) -> rotate by phi(0) and draw the skeleton image -> characterize (ResNet
+candidates + least-squares refinement) -> S^ -> shape, elastica and tangent
+errors against the planned S -> weighted accuracy error vs eps -> continue /
+recover. Every step is timed. Bad input (an empty frame, no strip, two strips,
+a mask cut by the image edge, a non-finite network output) gives an Estimate
+with confidence 0 and the reason; the call itself never raises on a frame.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from vision import characterize as ch
+from vision import errors as er
+from vision import medial_axis, regressor as rg, thresholds as th
+
+CONF_OK = 0.5   # the cell ignores frames below this (cell.config min_confidence default)
+
+
+@dataclass
+class SegResult:
+    """Same fields as vision.segment.SegResult (the fallback segmenter returns this)."""
+
+    mask: np.ndarray
+    box: tuple | None
+    confidence: float
+    n_instances: int
+    reason: str = ""
+
+
+@dataclass
+class ColorSegmenter:
+    """Colour-threshold fallback segmenter: pixels near the strip's BGR colour.
+
+    For tests and for frames with a plain background; the cell uses the
+    YOLOv8-seg model (vision.segment.YoloSegmenter) when it is there.
+    """
+
+    color_bgr: tuple
+    tol: float = 40.0          # max per-channel BGR difference from the strip colour
+    min_area_px: int = 30
+    edge_margin: int = 1
+
+    def segment(self, image: np.ndarray) -> SegResult:
+        import cv2
+
+        img = np.asarray(image) if image is not None else None
+        if img is None or img.ndim != 3 or img.shape[2] != 3 or min(img.shape[:2]) < 8:
+            shp = img.shape[:2] if img is not None and img.ndim >= 2 else (0, 0)
+            return SegResult(np.zeros(shp, bool), None, 0.0, 0, "bad frame: expected an HxWx3 BGR image")
+        if int(img.max()) - int(img.min()) < 3:
+            return SegResult(np.zeros(img.shape[:2], bool), None, 0.0, 0, "empty frame: no contrast")
+        c = np.asarray(self.color_bgr, float)
+        m = cv2.inRange(img, np.clip(c - self.tol, 0, 255), np.clip(c + self.tol, 0, 255))
+        m = (m > 0).astype(np.uint8)
+        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+        big = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= self.min_area_px]
+        if not big:
+            return SegResult(np.zeros(img.shape[:2], bool), None, 0.0, 0, "no strip in view")
+        big.sort(key=lambda i: -stats[i, cv2.CC_STAT_AREA])
+        a0 = stats[big[0], cv2.CC_STAT_AREA]
+        # a broken strip gives small extra pieces; a second strip is about as big as the first
+        strips = [i for i in big if stats[i, cv2.CC_STAT_AREA] >= 0.3 * a0]
+        mask = np.isin(lab, [i for i in big if stats[i, cv2.CC_STAT_AREA] >= 0.05 * a0])
+        if len(strips) > 1:
+            mask = lab == big[0]
+        ys, xs = np.nonzero(mask)
+        box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
+        reasons = []
+        if len(strips) > 1:
+            reasons.append(f"{len(strips)} strips in view")
+        e = self.edge_margin
+        if mask[:e].any() or mask[-e:].any() or mask[:, :e].any() or mask[:, -e:].any():
+            reasons.append("mask touches the image edge")
+        return SegResult(mask, box, 1.0, len(strips), "; ".join(reasons))
+
+
+def _observed_state(stage: int, k: float, Ltilde: float, l: float, base, gripper):
+    """planning.plan.ObservedState when the planner offers it, else a dict with the same fields."""
+    fields = {"stage": int(stage), "k": float(k), "Ltilde": float(Ltilde), "l": float(l),
+              "phi0": float(base[2]), "base": [float(v) for v in base], "gripper": [float(v) for v in gripper]}
+    try:
+        from planning.plan import ObservedState
+    except ImportError:
+        return fields
+    import inspect
+
+    try:
+        names = set(inspect.signature(ObservedState).parameters)
+        return ObservedState(**{k: v for k, v in fields.items() if k in names})
+    except (TypeError, ValueError):
+        return fields
+
+
+@dataclass
+class Estimate:
+    stage: int
+    k: float
+    s0: float
+    Ltilde: float
+    l: float
+    base: list                 # tip pose [x, y, phi(0)] in the plane
+    shape: np.ndarray          # (101, 3) S^ from s = 0 to L_f
+    observed: object           # planning.plan.ObservedState (or its fields as a dict)
+    confidence: float
+    reason: str
+    errors: dict               # shape, elastica, tangent, accuracy (nan when not computed)
+    timings: dict              # seconds per step and "total"
+    gripper: list = field(default_factory=lambda: [math.nan] * 3)
+    exceeds: bool | None = None   # accuracy > eps on this frame (None without thresholds)
+    resnet: dict = field(default_factory=dict)   # the ResNet-only estimate (the paper's method)
+    frame_t: float = math.nan
+    frame_index: int = -1
+    rms: float = math.nan      # m, refinement residual
+
+    @property
+    def ok(self) -> bool:
+        return self.confidence >= CONF_OK and not self.reason
+
+    def to_json(self) -> dict:
+        obs = self.observed if isinstance(self.observed, dict) else getattr(self.observed, "__dict__", {})
+        return {"stage": self.stage, "k": self.k, "s0": self.s0, "Ltilde": self.Ltilde, "l": self.l,
+                "base": list(self.base), "gripper": list(self.gripper),
+                "shape": np.asarray(self.shape, float).round(6).tolist(), "observed": _jsonable(obs),
+                "confidence": self.confidence, "reason": self.reason, "errors": self.errors,
+                "timings": self.timings, "exceeds": self.exceeds, "rms": self.rms,
+                "frame_t": self.frame_t, "frame_index": self.frame_index,
+                "resnet": {k: v for k, v in self.resnet.items() if k != "shape"}}
+
+
+def _jsonable(v):
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return [_jsonable(x) for x in np.asarray(v, dtype=object).tolist()] if not isinstance(v, list) \
+            else [_jsonable(x) for x in v]
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    return v
+
+
+NAN_ERRORS = {"shape": math.nan, "elastica": math.nan, "tangent": math.nan, "accuracy": math.nan}
+
+
+def failed(reason: str, node, timings: dict, frame_t=math.nan, frame_index=-1) -> Estimate:
+    """A zero-confidence estimate that repeats the plan (so nothing downstream reads garbage)."""
+    shp = np.asarray(node.shape, float) if node is not None else np.full((101, 3), np.nan)
+    base = list(node.base) if node is not None else [math.nan] * 3
+    obs = _observed_state(int(getattr(node, "stage", 0)), getattr(node, "k", math.nan),
+                          getattr(node, "Ltilde", math.nan), getattr(node, "l", math.nan), base,
+                          list(getattr(node, "gripper", [math.nan] * 3)))
+    return Estimate(stage=int(getattr(node, "stage", 0)), k=math.nan, s0=math.nan, Ltilde=math.nan, l=math.nan,
+                    base=base, shape=shp, observed=obs, confidence=0.0, reason=reason,
+                    errors=dict(NAN_ERRORS), timings=timings, frame_t=frame_t, frame_index=frame_index)
+
+
+class Perception:
+    """The per-frame perception call of the cell.
+
+    ``models_dir`` holds regressor.pt (and segmenter.pt, thresholds.yaml);
+    ``camera`` is a drivers.camera_model.PinholeCamera of the placement plane.
+    ``segmenter``: any object with ``segment(image) -> SegResult``; default:
+    the YOLO model in models_dir, else the colour fallback for the job's strip.
+    ``use_refine=False`` gives the paper's ResNet-only estimate as the main one.
+    """
+
+    def __init__(self, models_dir, camera, segmenter=None, *, regressor=None, thresholds=None,
+                 use_refine: bool = True, threads: int | None = None, crop_pad: int = 12):
+        self.models_dir = Path(models_dir) if models_dir is not None else None
+        self.camera = camera
+        if threads:
+            import torch
+
+            torch.set_num_threads(int(threads))
+        if regressor is None and self.models_dir is not None:
+            regressor = rg.load(self.models_dir / "regressor.pt")
+        self.regressor = regressor
+        if isinstance(thresholds, (str, Path)):
+            thresholds = th.load(thresholds)
+        elif thresholds is None and self.models_dir is not None and (self.models_dir / "thresholds.yaml").is_file():
+            thresholds = th.load(self.models_dir / "thresholds.yaml")
+        if thresholds is not None and self.regressor is not None:
+            thresholds.check_model(self.regressor.sha256)
+        self.thresholds = thresholds
+        self._segmenter = segmenter
+        self._color_cache: dict = {}
+        self.use_refine = use_refine
+        self.crop_pad = int(crop_pad)
+
+    def segmenter_for(self, job):
+        if self._segmenter is not None:
+            return self._segmenter
+        if self.models_dir is not None and (self.models_dir / "segmenter.pt").is_file():
+            from vision.segment import YoloSegmenter
+
+            self._segmenter = YoloSegmenter(self.models_dir / "segmenter.pt")
+            return self._segmenter
+        key = tuple(job.dlo.color_bgr)
+        if key not in self._color_cache:
+            self._color_cache[key] = ColorSegmenter(key)
+        return self._color_cache[key]
+
+    def process(self, frame, planned_node, job) -> Estimate:
+        image = getattr(frame, "image", frame)
+        ft = float(getattr(frame, "t", math.nan))
+        fi = int(getattr(frame, "index", -1))
+        tm: dict = {}
+        t_all = time.perf_counter()
+        try:
+            est = self._process(image, planned_node, job, tm, ft, fi)
+        except (medial_axis.MedialAxisError, FloatingPointError, ValueError, np.linalg.LinAlgError) as e:
+            est = failed(f"characterization failed: {e}", planned_node, tm, ft, fi)
+        tm["total"] = time.perf_counter() - t_all
+        est.timings = tm
+        return est
+
+    def _process(self, image, node, job, tm, ft, fi) -> Estimate:
+        t = time.perf_counter()
+        if image is None or not hasattr(image, "shape") or np.asarray(image).size == 0:
+            tm["segment"] = time.perf_counter() - t
+            return failed("empty frame", node, tm, ft, fi)
+        seg = self.segmenter_for(job).segment(np.asarray(image))
+        tm["segment"] = time.perf_counter() - t
+        if seg.n_instances == 0 or seg.box is None or not np.any(seg.mask):
+            return failed(seg.reason or "no strip in view", node, tm, ft, fi)
+        if seg.n_instances > 1:
+            return failed(seg.reason or f"{seg.n_instances} strips in view", node, tm, ft, fi)
+        if seg.reason:
+            return failed(seg.reason, node, tm, ft, fi)
+
+        t = time.perf_counter()
+        H, W = seg.mask.shape[:2]
+        x0, y0, x1, y1 = seg.box
+        p = self.crop_pad
+        x0, y0, x1, y1 = max(0, x0 - p), max(0, y0 - p), min(W, x1 + p), min(H, y1 + p)
+        crop = seg.mask[y0:y1, x0:x1]
+        g_px = self.camera.project(np.asarray(node.gripper, float)[None, :2])[0] - (x0, y0)
+        cl = medial_axis.centreline(crop, gripper_px=g_px)
+        tm["medial_axis"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        px = cl.points + (x0, y0)
+        xy = self.camera.pixel_to_plane(px)[::-1]      # tip first
+        tm["to_plane"] = time.perf_counter() - t
+        if not np.all(np.isfinite(xy)):
+            return failed("centreline does not meet the placement plane (camera model)", node, tm, ft, fi)
+        L_f = job.dlo.free_length
+        mpp = self.camera.metres_per_pixel(xy[len(xy) // 2])
+        ctx = ch.Context(L_f=L_f, surface_h=job.surface.height, direction=job.direction,
+                         thickness=max(job.dlo.thickness, cl.thickness_px * mpp))
+        L_obs = float(np.hypot(*np.diff(xy, axis=0).T).sum())
+
+        t = time.perf_counter()
+        res = ch.characterize(xy, node, ctx, self.regressor)
+        tm["characterize"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        main_x = res.x if self.use_refine or res.resnet_x is None else res.resnet_x
+        main_shape = res.shape if self.use_refine or res.resnet_shape is None else res.resnet_shape
+        prm = res.params(L_f, main_x)
+        label = {"k": node.k, "s0": node.s0, "Ltilde": node.Ltilde}
+        w = self.thresholds.weights if self.thresholds is not None else None
+        arc = L_f - (float(node.l) if int(node.stage) == 3 else 0.0)
+        e = er.all_errors(main_shape, node.shape, prm, label, L_f, w, arc).as_dict()
+        resnet = {}
+        if res.resnet_x is not None:
+            rp = res.params(L_f, res.resnet_x)
+            re_ = er.all_errors(res.resnet_shape, node.shape, rp, label, L_f, w, arc).as_dict()
+            resnet = {"k": rp["k"], "s0": rp["s0"], "Ltilde": rp["Ltilde"], "l": rp["l"], "errors": re_,
+                      "shape": res.resnet_shape}
+        tm["errors"] = time.perf_counter() - t
+
+        reasons = []
+        if not np.all(np.isfinite(main_shape)):
+            return failed("non-finite shape estimate", node, tm, ft, fi)
+        if self.regressor is not None and res.resnet_x is None:
+            reasons.append("regressor output not finite (refined from the plan)")
+        # confidence: the fit must explain the centreline to a fraction of the strip thickness,
+        # and the measured length must match the strip's free length
+        rms_ok = max(0.002, 0.3 * ctx.thickness)
+        c_fit = math.exp(-((res.rms / rms_ok) ** 2))
+        len_err = abs(L_obs - L_f) / L_f
+        c_len = math.exp(-((len_err / 0.15) ** 2))
+        conf = float(seg.confidence) * c_fit * c_len
+        if len_err > 0.3:
+            reasons.append(f"centreline {L_obs:.3f} m long, the strip's free length is {L_f:.3f} m")
+        if res.rms > 3 * rms_ok:
+            reasons.append(f"elastica fit residual {res.rms * 1000:.1f} mm")
+        if reasons:
+            conf = min(conf, 0.2)
+        exceeds = None
+        if self.thresholds is not None and math.isfinite(e["accuracy"]):
+            exceeds = bool(e["accuracy"] > self.thresholds.eps)
+        obs = _observed_state(res.stage, prm["k"], prm["Ltilde"], prm["l"], prm["base"], main_shape[-1])
+        return Estimate(stage=res.stage, k=prm["k"], s0=prm["s0"], Ltilde=prm["Ltilde"], l=prm["l"],
+                        base=prm["base"], shape=main_shape, observed=obs, confidence=conf,
+                        reason="; ".join(reasons), errors=e, timings=tm, gripper=main_shape[-1].tolist(),
+                        exceeds=exceeds, resnet=resnet, frame_t=ft, frame_index=fi, rms=res.rms)

@@ -1,0 +1,152 @@
+"""Geometric refinement: least-squares elastica fit to an observed centreline.
+
+The model of the free strip (s in [0, L_f], s = 0 the tip) is a straight flat
+segment of length l ending at the base pose b = (bx, by, b_phi), then the
+elastica from b with (k, s0 = p L~, L~ = (L_f - l) / q). Stages I and II have
+l = 0 (b is the tip); stage III has the lift-off point as b. Observed points
+correspond to the model by normalised arclength (robust to a centreline whose
+measured length is a little off). The base is free with a weak prior, so a
+slipped tip or a mis-registered frame shows up in the estimate instead of
+bending the parameters. The Jacobian is finite differences evaluated in one
+broadcast call of the closed form.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from planning import elastica
+
+# parameter vector: k, p, q, bx, by, bphi, l
+NP = 7
+IK, IP, IQ, IBX, IBY, IBF, IL = range(NP)
+
+
+@dataclass(frozen=True)
+class Fit:
+    x: np.ndarray          # the 7 parameters
+    rms: float             # m, RMS point distance of the fit
+    cost: float            # objective including priors
+    nfev: int
+    start: str             # which candidate it started from
+
+    @property
+    def k(self) -> float:
+        return float(self.x[IK])
+
+    @property
+    def l(self) -> float:
+        return float(self.x[IL])
+
+    def Ltilde(self, L_f: float) -> float:
+        return (L_f - self.l) / max(float(self.x[IQ]), 1e-9)
+
+    def s0(self, L_f: float) -> float:
+        return (float(self.x[IP]) % 1.0) * self.Ltilde(L_f)
+
+    def base(self) -> np.ndarray:
+        return self.x[[IBX, IBY, IBF]].copy()
+
+
+def model_points(X: np.ndarray, s: np.ndarray, L_f: float) -> np.ndarray:
+    """Parameter rows X (N, 7) at arclengths s (M,) -> (N, M, 3) of (x, y, phi)."""
+    X = np.atleast_2d(np.asarray(X, float))
+    s = np.asarray(s, float)[None, :]
+    k = X[:, IK:IK + 1]
+    l = np.clip(X[:, IL:IL + 1], 0.0, L_f * 0.999)
+    q = np.maximum(X[:, IQ:IQ + 1], 1e-4)
+    Lt = (L_f - l) / q
+    s0 = X[:, IP:IP + 1] * Lt
+    bx, by, bf = X[:, IBX:IBX + 1], X[:, IBY:IBY + 1], X[:, IBF:IBF + 1]
+    sa = np.maximum(s - l, 0.0)
+    sh = elastica.shape(k, s0, Lt, sa, bx, by, bf)
+    flat = s < l
+    back = np.where(flat, s - l, 0.0)   # <= 0: behind the base along its tangent
+    x = np.where(flat, bx + back * np.cos(bf), sh.x)
+    y = np.where(flat, by + back * np.sin(bf), sh.y)
+    phi = np.where(flat, bf, sh.phi)
+    return np.stack(np.broadcast_arrays(x, y, phi), axis=-1)
+
+
+@dataclass(frozen=True)
+class Problem:
+    """What the fit needs besides the starting point."""
+
+    obs: np.ndarray        # (M, 2) observed points, tip first, metres
+    s: np.ndarray          # (M,) their arclengths in [0, L_f]
+    L_f: float
+    base_prior: np.ndarray  # (3,) planned base
+    sigma_xy: float = 0.02  # m, weak prior on the base position
+    sigma_phi: float = 0.5  # rad
+    sigma_pt: float = 0.001  # m, point scale of the residuals
+    free_l: bool = False    # stage III: the flat length is a parameter
+    l_prior: float = 0.0
+    sigma_l: float = 0.05
+
+
+def _free_index(pb: Problem) -> np.ndarray:
+    idx = [IK, IP, IQ, IBX, IBY, IBF]
+    if pb.free_l:
+        idx.append(IL)
+    return np.array(idx)
+
+
+def _residuals_batch(pb: Problem, X: np.ndarray) -> np.ndarray:
+    pts = model_points(X, pb.s, pb.L_f)[..., :2]
+    r_pts = ((pts - pb.obs[None]) / pb.sigma_pt).reshape(len(X), -1) / np.sqrt(len(pb.s))
+    d = X[:, [IBX, IBY, IBF]] - pb.base_prior[None]
+    d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    r_pr = d / np.array([pb.sigma_xy, pb.sigma_xy, pb.sigma_phi])
+    r_l = ((X[:, IL] - pb.l_prior) / pb.sigma_l)[:, None]
+    return np.concatenate([r_pts, r_pr, r_l], axis=1)
+
+
+def fit(pb: Problem, x0: np.ndarray, start: str = "", max_nfev: int = 40) -> Fit:
+    """Polish one candidate; returns the fit with its RMS point distance."""
+    idx = _free_index(pb)
+    full = np.asarray(x0, float).copy()
+    lo = np.full(NP, -np.inf)
+    hi = np.full(NP, np.inf)
+    lo[IK], hi[IK] = 0.0, 0.98
+    lo[IP], hi[IP] = -1.0, 2.0
+    lo[IQ], hi[IQ] = 0.01, 1.2
+    lo[IL], hi[IL] = 0.0, 0.95 * pb.L_f
+    full = np.clip(full, lo + 1e-9, hi - 1e-9)
+    steps = np.array([1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 1e-4, 1e-5])[idx]
+
+    def fun(z):
+        X = full.copy()
+        X[idx] = z
+        return _residuals_batch(pb, X[None])[0]
+
+    def jac(z):
+        X = np.repeat(full[None], len(idx) + 1, axis=0)
+        X[:, idx] = z
+        X[np.arange(1, len(idx) + 1), idx] += steps
+        R = _residuals_batch(pb, X)
+        return ((R[1:] - R[0]) / steps[:, None]).T
+
+    res = least_squares(fun, full[idx], jac=jac, bounds=(lo[idx], hi[idx]), method="trf",
+                        x_scale="jac", max_nfev=max_nfev, xtol=1e-8, ftol=1e-8)
+    X = full.copy()
+    X[idx] = res.x
+    pts = model_points(X[None], pb.s, pb.L_f)[0, :, :2]
+    rms = float(np.sqrt(np.mean(np.sum((pts - pb.obs) ** 2, axis=1))))
+    return Fit(x=X, rms=rms, cost=float(res.cost), nfev=int(res.nfev), start=start)
+
+
+def initial_rms(pb: Problem, X: np.ndarray) -> np.ndarray:
+    """RMS point distance of candidate rows X (N, 7) before refinement."""
+    pts = model_points(X, pb.s, pb.L_f)[..., :2]
+    return np.sqrt(np.mean(np.sum((pts - pb.obs[None]) ** 2, axis=-1), axis=-1))
+
+
+def best_fit(pb: Problem, candidates: dict[str, np.ndarray], n_polish: int = 3, max_nfev: int = 40) -> Fit:
+    """Rank candidates by their unrefined RMS, polish the best few, return the lowest cost."""
+    names = list(candidates)
+    X = np.array([candidates[n] for n in names], float)
+    order = np.argsort(initial_rms(pb, X))
+    fits = [fit(pb, X[i], names[i], max_nfev) for i in order[:n_polish]]
+    return min(fits, key=lambda f: f.cost)

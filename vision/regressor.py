@@ -1,0 +1,130 @@
+"""The elastica regressor: a ResNet from the skeleton image to (L_arc/L~, k, phase).
+
+Targets (all bounded, so one loss fits them): q = L_arc / L~ (the fraction of a
+period the visible arc covers; 0 is straight), k, and the phase p = s0 / L~
+as (sin 2 pi p, cos 2 pi p) so that s0 = s0 + L~ is the same target.
+torchvision's resnet18 / resnet50 (weights=None: nothing is downloaded) with a
+1-channel stem and a 4-value head. The file is a torch checkpoint with an fp16
+state dict and its metadata; a missing or corrupt file raises ModelFileError
+naming the command that rebuilds it.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torchvision
+
+from planning.validate import ConfigError
+
+ARCHS = ("resnet18", "resnet50")
+N_OUT = 4
+REBUILD = ("dlo-cell dataset shapes data/shapes && "
+           "dlo-cell train regressor data/shapes --out models/regressor.pt")
+
+
+class ModelFileError(ConfigError):
+    """The model file is missing or unreadable; the message names the rebuild command."""
+
+
+@dataclass(frozen=True)
+class Params:
+    """Elastica parameters of an arc, relative to its base frame."""
+
+    q: float      # L_arc / L~
+    k: float
+    p: float      # s0 / L~ in [0, 1)
+
+    def Ltilde(self, arc_length: float) -> float:
+        return arc_length / max(self.q, 1e-6)
+
+    def s0(self, arc_length: float) -> float:
+        return self.p * self.Ltilde(arc_length)
+
+
+def encode(q, k, p) -> np.ndarray:
+    """Targets (..., 4) from parameters."""
+    q, k, p = (np.asarray(v, dtype=np.float64) for v in (q, k, p))
+    return np.stack(np.broadcast_arrays(q, k, np.sin(2 * np.pi * p), np.cos(2 * np.pi * p)), -1)
+
+
+def decode(y) -> list[Params]:
+    """Network outputs (N, 4) -> parameters, clipped to the valid ranges."""
+    y = np.asarray(y, dtype=np.float64).reshape(-1, N_OUT)
+    out = []
+    for q, k, sn, cs in y:
+        p = (np.arctan2(sn, cs) / (2 * np.pi)) % 1.0
+        out.append(Params(q=float(np.clip(q, 0.01, 1.2)), k=float(np.clip(k, 0.0, 0.98)), p=float(p)))
+    return out
+
+
+def build(arch: str = "resnet18") -> torch.nn.Module:
+    if arch not in ARCHS:
+        raise ConfigError(f"arch: unknown {arch!r} (fix: one of {', '.join(ARCHS)})")
+    net = getattr(torchvision.models, arch)(weights=None, num_classes=N_OUT)
+    net.conv1 = torch.nn.Conv2d(1, 64, kernel_size=7, stride=2, padding=3, bias=False)
+    return net
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@dataclass
+class Regressor:
+    net: torch.nn.Module
+    arch: str
+    img_size: int
+    line_px: float = 1.5
+    meta: dict = field(default_factory=dict)
+    sha256: str = ""
+
+    def predict(self, images: np.ndarray) -> np.ndarray:
+        """(N, S, S) or (S, S) float images in [0, 1] -> raw outputs (N, 4)."""
+        x = torch.from_numpy(np.asarray(images, np.float32).reshape(-1, 1, self.img_size, self.img_size))
+        with torch.inference_mode():
+            return self.net(x).double().numpy()
+
+    def save(self, path: str | Path, extra_meta: dict | None = None) -> str:
+        state = {k: (v.half() if v.is_floating_point() else v) for k, v in self.net.state_dict().items()}
+        meta = dict(self.meta, **(extra_meta or {}))
+        ckpt = {"format": "dlo-cell-regressor/1", "arch": self.arch, "img_size": self.img_size,
+                "line_px": self.line_px, "meta": meta, "state_dict": state}
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        torch.save(ckpt, tmp)
+        tmp.replace(path)
+        self.sha256 = file_sha256(path)
+        return self.sha256
+
+
+def load(path: str | Path, threads: int | None = None) -> Regressor:
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFileError(f"{path}: regressor model missing (fix: rebuild it with `{REBUILD}`)")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        if not isinstance(ckpt, dict) or ckpt.get("format") != "dlo-cell-regressor/1":
+            raise ValueError("not a dlo-cell regressor checkpoint")
+        net = build(ckpt["arch"])
+        net.load_state_dict({k: v.float() if v.is_floating_point() else v
+                             for k, v in ckpt["state_dict"].items()})
+    except ModelFileError:
+        raise
+    except Exception as e:  # torch raises many types for a damaged file
+        raise ModelFileError(f"{path}: regressor model unreadable ({type(e).__name__}: {str(e)[:80]}) "
+                             f"(fix: rebuild it with `{REBUILD}`)") from None
+    if threads:
+        torch.set_num_threads(int(threads))
+    net.eval()
+    return Regressor(net=net, arch=ckpt["arch"], img_size=int(ckpt["img_size"]),
+                     line_px=float(ckpt.get("line_px", 1.5)), meta=dict(ckpt.get("meta", {})),
+                     sha256=file_sha256(path))

@@ -1,0 +1,135 @@
+"""Strip segmentation with YOLOv8n-seg (ultralytics), fully offline.
+
+``YoloSegmenter(weights).segment(bgr) -> SegResult``: the best strip
+instance's full-resolution mask, its box and confidence, how many strips were
+found, and a reason whenever the result must not be trusted as it is (no
+strip, several strips, a mask cut by the image edge, a bad frame). It never
+raises on a bad frame; a missing or corrupt weights file raises
+:class:`ModelFileError` naming the command that rebuilds it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from vision.yolo_offline import ultralytics_offline
+
+REBUILD = "dlo-cell train segmenter"   # the command that rebuilds models/segmenter.pt
+EDGE_MARGIN_PX = 1
+
+
+class ModelFileError(RuntimeError):
+    """The weights file is missing or unreadable."""
+
+
+@dataclass
+class SegResult:
+    mask: np.ndarray                 # (H, W) bool, the chosen instance (all False when none)
+    box: tuple[int, int, int, int] | None   # x0, y0, x1, y1 pixels (exclusive end), None when none
+    confidence: float                # detection confidence of the chosen instance, 0 when none
+    n_instances: int                 # strips detected above the confidence threshold
+    reason: str = ""                 # empty when the mask can be used as it is
+    all_confidences: list[float] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return self.n_instances == 1 and not self.reason
+
+    def crop(self, image: np.ndarray, pad: int = 8) -> tuple[np.ndarray, tuple[int, int]]:
+        """The box padded by ``pad`` px, clipped to the image, and its top-left offset."""
+        if self.box is None:
+            return image[:0, :0], (0, 0)
+        h, w = image.shape[:2]
+        x0, y0, x1, y1 = self.box
+        x0, y0 = max(0, x0 - pad), max(0, y0 - pad)
+        x1, y1 = min(w, x1 + pad), min(h, y1 + pad)
+        return image[y0:y1, x0:x1], (x0, y0)
+
+
+def empty_result(shape: tuple[int, int], reason: str) -> SegResult:
+    return SegResult(np.zeros(shape[:2], bool), None, 0.0, 0, reason)
+
+
+def mask_box(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    ys, xs = np.nonzero(mask)
+    if xs.size == 0:
+        return None
+    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+
+
+def touches_edge(mask: np.ndarray, margin: int = EDGE_MARGIN_PX) -> bool:
+    m = margin
+    return bool(mask[:m].any() or mask[-m:].any() or mask[:, :m].any() or mask[:, -m:].any())
+
+
+def load_yolo(weights_path: str | Path):
+    """Load trained YOLO weights offline, with a clear error when the file is missing or corrupt."""
+    p = Path(weights_path)
+    if not p.is_file():
+        raise ModelFileError(f"{p}: segmenter weights missing (fix: run '{REBUILD}')")
+    if p.stat().st_size < 1000:
+        raise ModelFileError(f"{p}: segmenter weights truncated ({p.stat().st_size} bytes) (fix: run '{REBUILD}')")
+    ul = ultralytics_offline()
+    try:
+        model = ul.YOLO(str(p), task="segment")
+    except Exception as e:  # torch.load/pickle/zip errors: all mean a corrupt file
+        raise ModelFileError(f"{p}: segmenter weights unreadable ({type(e).__name__}) (fix: run '{REBUILD}')") from None
+    if getattr(model, "task", None) != "segment":
+        raise ModelFileError(f"{p}: not a segmentation model (task {model.task!r}) (fix: run '{REBUILD}')")
+    return model
+
+
+class YoloSegmenter:
+    """One strip class; ``segment`` takes a BGR uint8 frame of any size."""
+
+    def __init__(self, weights_path: str | Path, imgsz: int = 320, conf: float = 0.35, iou: float = 0.5,
+                 device: str = "cpu", min_area_px: int = 20):
+        self.weights_path = Path(weights_path)
+        self.imgsz = int(imgsz)
+        self.conf = float(conf)
+        self.iou = float(iou)
+        self.device = device
+        self.min_area_px = int(min_area_px)
+        self.model = load_yolo(self.weights_path)
+
+    def _predict(self, bgr: np.ndarray):
+        return self.model.predict(bgr, imgsz=self.imgsz, conf=self.conf, iou=self.iou, device=self.device,
+                                  retina_masks=True, verbose=False, max_det=10)[0]
+
+    def segment(self, bgr: np.ndarray) -> SegResult:
+        img = np.asarray(bgr) if bgr is not None else None
+        if img is None or img.ndim != 3 or img.shape[2] != 3 or img.shape[0] < 8 or img.shape[1] < 8:
+            shape = img.shape[:2] if img is not None and img.ndim >= 2 else (0, 0)
+            return empty_result(shape, "bad frame: expected an HxWx3 BGR image")
+        if img.dtype != np.uint8:
+            if not np.all(np.isfinite(img)):
+                return empty_result(img.shape, "bad frame: non-finite pixels")
+            img = np.clip(img, 0, 255).astype(np.uint8)
+        h, w = img.shape[:2]
+        if int(img.max()) - int(img.min()) < 3:
+            return empty_result(img.shape, "empty frame: no contrast")
+        res = self._predict(np.ascontiguousarray(img))
+        if res.masks is None or len(res.boxes) == 0:
+            return empty_result(img.shape, "no strip in view")
+        masks = res.masks.data.cpu().numpy() > 0.5
+        confs = res.boxes.conf.cpu().numpy().astype(float)
+        if masks.shape[1:] != (h, w):  # retina masks come at the frame size; guard other versions
+            import cv2
+
+            masks = np.stack([cv2.resize(m.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
+                              for m in masks])
+        keep = [i for i in range(len(confs)) if masks[i].sum() >= self.min_area_px]
+        if not keep:
+            return empty_result(img.shape, "no strip in view (detections without a mask)")
+        order = sorted(keep, key=lambda i: -confs[i])
+        best = order[0]
+        mask = masks[best]
+        reasons = []
+        if len(order) > 1:
+            reasons.append(f"{len(order)} strips in view")
+        if touches_edge(mask):
+            reasons.append("mask touches the image edge")
+        return SegResult(mask=mask, box=mask_box(mask), confidence=float(confs[best]), n_instances=len(order),
+                         reason="; ".join(reasons), all_confidences=[float(confs[i]) for i in order])

@@ -1,0 +1,220 @@
+"""`dlo-cell train segmenter`: YOLOv8n-seg from scratch on the camera-like frames, offline, resumable.
+
+Builds the network from ``yolov8n-seg.yaml`` (no pretrained weights), trains on
+the CPU (or the GPU when asked and present) with fixed seeds, deterministic
+ops, AMP off and plots off, under ``runs/segmenter/<name>``; ``--resume``
+continues from that run's ``last.pt``. Then it copies the best weights (fp16,
+optimizer stripped) to ``models/segmenter.pt``, validates them (mask mAP50 and
+mAP50-95 on the val split) and writes the model card ``models/segmenter.md``.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shlex
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+from planning.validate import ConfigError
+from vision.yolo_offline import OFFLINE_TRAIN_ARGS, REPO, ultralytics_offline
+
+MAX_MODEL_BYTES = 8 * 1024 * 1024
+DEFAULT_DATA = REPO / "runs" / "datasets" / "frames"
+DEFAULT_OUT = REPO / "models" / "segmenter.pt"
+DEFAULT_RUNS = REPO / "runs" / "segmenter"
+
+
+def configure_parser(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", default=str(DEFAULT_DATA),
+                        help="frame dataset folder with data.yaml (from 'dlo-cell dataset frames')")
+    parser.add_argument("--epochs", type=int, default=20)
+    parser.add_argument("--imgsz", type=int, default=320)
+    parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=1, help="dataloader workers (keep small on 2 cores)")
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument("--device", default="cpu", help="cpu, or a CUDA index such as 0")
+    parser.add_argument("--mask-ratio", type=int, default=4, help="training mask downsampling (thin strips: 2)")
+    parser.add_argument("--cache", choices=("ram", "disk", "none"), default="ram")
+    parser.add_argument("--name", default="train", help="run name under --runs")
+    parser.add_argument("--runs", default=str(DEFAULT_RUNS), help="ultralytics project folder (git-ignored)")
+    parser.add_argument("--resume", action="store_true", help="continue the run's last.pt")
+    parser.add_argument("--out", default=str(DEFAULT_OUT), help="where to export the weights (fp16)")
+    parser.add_argument("--export-only", action="store_true",
+                        help="skip training: export and validate the run's best.pt")
+
+
+def sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _check_args(args) -> Path:
+    data_yaml = Path(args.data) / "data.yaml" if Path(args.data).is_dir() else Path(args.data)
+    if not data_yaml.is_file():
+        raise ConfigError(f"--data: {data_yaml} not found (fix: run 'dlo-cell dataset frames --out {args.data}')")
+    for key, lo in (("epochs", 1), ("imgsz", 32), ("batch", 1), ("workers", 0), ("threads", 1), ("mask_ratio", 1)):
+        if getattr(args, key) < lo:
+            raise ConfigError(f"--{key.replace('_', '-')}: must be >= {lo}, got {getattr(args, key)}")
+    if args.imgsz % 32:
+        raise ConfigError(f"--imgsz: must be a multiple of 32, got {args.imgsz}")
+    return data_yaml
+
+
+def train(args, data_yaml: Path) -> Path:
+    """Run (or resume) the ultralytics training; returns the run folder."""
+    import torch
+
+    ul = ultralytics_offline()
+    torch.set_num_threads(args.threads)
+    run_dir = Path(args.runs).resolve() / args.name
+    last = run_dir / "weights" / "last.pt"
+    if args.resume:
+        if not last.is_file():
+            raise ConfigError(f"--resume: {last} not found (fix: start without --resume)")
+        ul.YOLO(str(last)).train(resume=True, workers=args.workers, device=args.device)
+        return run_dir
+    if last.is_file():
+        raise ConfigError(f"{run_dir}: a run exists (fix: --resume to continue it, or another --name)")
+    model = ul.YOLO("yolov8n-seg.yaml", task="segment")
+    model.train(
+        data=str(data_yaml.resolve()), epochs=args.epochs, imgsz=args.imgsz, batch=args.batch,
+        seed=args.seed, deterministic=True, workers=args.workers, project=str(Path(args.runs).resolve()),
+        name=args.name, exist_ok=True, cache=False if args.cache == "none" else args.cache,
+        mask_ratio=args.mask_ratio, close_mosaic=max(1, args.epochs // 4), patience=max(10, args.epochs),
+        verbose=True, **{**OFFLINE_TRAIN_ARGS, "device": args.device},
+    )
+    return run_dir
+
+
+def validate(weights: Path, data_yaml: Path, imgsz: int, batch: int, device: str) -> dict:
+    ul = ultralytics_offline()
+    m = ul.YOLO(str(weights), task="segment")
+    r = m.val(data=str(data_yaml.resolve()), imgsz=imgsz, batch=batch, device=device, plots=False,
+              verbose=False, split="val", workers=0)
+    return {"mask_mAP50": float(r.seg.map50), "mask_mAP50_95": float(r.seg.map),
+            "box_mAP50": float(r.box.map50), "box_mAP50_95": float(r.box.map)}
+
+
+def _dataset_summary(data_yaml: Path) -> dict:
+    root = data_yaml.parent
+    out = {"data": str(root)}
+    meta = root / "meta.json"
+    if meta.is_file():
+        out.update(json.loads(meta.read_text()))
+    for split in ("train", "val"):
+        d = root / "images" / split
+        out[f"n_{split}"] = sum(1 for _ in d.iterdir()) if d.is_dir() else 0
+    return out
+
+
+def _epoch_table(run_dir: Path) -> list[str]:
+    csv = run_dir / "results.csv"
+    if not csv.is_file():
+        return []
+    lines = csv.read_text().strip().splitlines()
+    head = [h.strip() for h in lines[0].split(",")]
+    want = ["epoch", "metrics/mAP50(M)", "metrics/mAP50-95(M)", "time"]
+    idx = [head.index(w) for w in want if w in head]
+    rows = ["| " + " | ".join(head[i] for i in idx) + " |", "|" + "---|" * len(idx)]
+    for ln in lines[1:]:
+        v = [c.strip() for c in ln.split(",")]
+        rows.append("| " + " | ".join(v[i] for i in idx) + " |")
+    return rows
+
+
+def write_card(path: Path, weights: Path, metrics: dict, data: dict, args, command: str, wall_s: float,
+               run_dir: Path) -> None:
+    digest = sha256(weights)
+    lines = [
+        "# segmenter.pt — YOLOv8n-seg strip segmenter",
+        "",
+        "One class (`strip`): the food strip held by the gripper, seen from the side of the placement plane.",
+        "Trained from scratch (no pretrained weights) with ultralytics, fully offline; weights stored in fp16.",
+        "",
+        f"- SHA-256: `{digest}`",
+        f"- size: {weights.stat().st_size} bytes",
+        f"- command: `{command}`",
+        f"- seed: {args.seed} (deterministic=True), epochs: {args.epochs}, imgsz: {args.imgsz}, "
+        f"batch: {args.batch}, mask_ratio: {args.mask_ratio}, device: {args.device}, amp: False",
+        f"- training wall time: {wall_s / 60:.1f} min" if wall_s > 0 else "- training wall time: (export only)",
+        "",
+        "## Data",
+        "",
+        "```",
+        yaml.safe_dump(data, sort_keys=False).strip(),
+        "```",
+        "",
+        "## Metrics (val split)",
+        "",
+        f"- mask mAP50: {metrics['mask_mAP50']:.4f}",
+        f"- mask mAP50-95: {metrics['mask_mAP50_95']:.4f}",
+        f"- box mAP50: {metrics['box_mAP50']:.4f}, box mAP50-95: {metrics['box_mAP50_95']:.4f}",
+        "",
+        "## Per epoch",
+        "",
+        *_epoch_table(run_dir),
+        "",
+        "Rebuild: `dlo-cell dataset frames` then `dlo-cell train segmenter` (see the command above).",
+    ]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def export(run_dir: Path, out: Path) -> Path:
+    best = run_dir / "weights" / "best.pt"
+    if not best.is_file():
+        best = run_dir / "weights" / "last.pt"
+    if not best.is_file():
+        raise ConfigError(f"{run_dir}: no best.pt or last.pt (fix: train first)")
+    from ultralytics.utils.torch_utils import strip_optimizer
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".tmp.pt")
+    shutil.copyfile(best, tmp)
+    strip_optimizer(tmp)       # EMA weights in fp16, no optimizer state (idempotent on a stripped file)
+    size = tmp.stat().st_size
+    if size > MAX_MODEL_BYTES:
+        tmp.unlink()
+        raise ConfigError(f"{best}: exported weights are {size} bytes > {MAX_MODEL_BYTES} (fix: a smaller model)")
+    tmp.replace(out)
+    return out
+
+
+def run(args) -> int:
+    data_yaml = _check_args(args)
+    command = "dlo-cell train segmenter " + " ".join(shlex.quote(a) for a in sys.argv[3:]) \
+        if len(sys.argv) > 2 and sys.argv[1:3] == ["train", "segmenter"] else \
+        f"dlo-cell train segmenter --data {args.data} --epochs {args.epochs} --seed {args.seed}"
+    run_dir = Path(args.runs).resolve() / args.name
+    t0 = time.time()
+    if not args.export_only:
+        run_dir = train(args, data_yaml)
+    wall = time.time() - t0 if not args.export_only else 0.0
+    out = export(run_dir, Path(args.out))
+    metrics = validate(out, data_yaml, args.imgsz, args.batch, args.device)
+    write_card(out.with_suffix(".md"), out, metrics, _dataset_summary(data_yaml), args, command, wall, run_dir)
+    print(f"segmenter: {out} ({out.stat().st_size / 1e6:.2f} MB) mask mAP50 {metrics['mask_mAP50']:.3f} "
+          f"mAP50-95 {metrics['mask_mAP50_95']:.3f}; card {out.with_suffix('.md')}")
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="train_segmenter")
+    configure_parser(p)
+    try:
+        return run(p.parse_args(argv))
+    except ConfigError as e:
+        print(f"train segmenter: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
