@@ -106,10 +106,10 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
 
     src = f"{Path(cfg.source).name}: " if cfg.source else ""
     clock = WallClock() if realtime else SimClock()
-    mock = cfg.robot.get("type") == "mock"
     checks: dict = {}
     world = None
-    if cfg.is_mock:
+    simulated = cfg.camera.get("type") == "mock" and cfg.gripper.get("type") == "mock"
+    if simulated:
         geometry = cfg.geometry
         camera_model = mock_camera_model(job, cfg)
         checks["calibration present"] = "ok"   # the mock cell's transforms are the true ones
@@ -121,7 +121,7 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
     limits = limits_from_config(cfg.limits, geometry, kin, src)
     gated = GatedRobot(robot, SafetyGate(limits, kin))
     monitors = MonitorSet.from_limits(limits, camera=False)
-    if cfg.is_mock or (mock and cfg.gripper.get("type") == "mock"):
+    if simulated:
         from drivers.sim.model_error import ModelError
         from drivers.sim.strip import SimStrip
         from cell.world import SimWorld

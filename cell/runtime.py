@@ -131,6 +131,26 @@ def _finite(x) -> bool:
         return False
 
 
+def observed_state(est, node):
+    """The re-planner's ObservedState from an estimate (stage 1: the gripper pose of the nearest node)."""
+    from planning.plan import ObservedState
+    obs = getattr(est, "observed", None)
+    if isinstance(obs, ObservedState):
+        return obs
+    d = obs if isinstance(obs, dict) else {}
+    stage = int(d.get("stage", getattr(est, "stage", 0)) or 0)
+    if stage in (2, 3):
+        try:
+            base = d.get("base", getattr(est, "base", None))
+            return ObservedState(stage=stage, k=float(d.get("k", est.k)), Ltilde=float(d.get("Ltilde", est.Ltilde)),
+                                 phi0=float(d.get("phi0", base[2])), l=float(d.get("l", est.l) or 0.0),
+                                 base=tuple(float(v) for v in base))
+        except (TypeError, ValueError, IndexError):
+            pass
+    # stage I (the hanging strip is straight: its state is the gripper pose) or an unusable estimate
+    return ObservedState.from_node(node)
+
+
 class CellRun:
     """One job on one cell; ``run()`` returns a RunResult and always leaves the arm at rest."""
 
@@ -663,16 +683,18 @@ class CellRun:
             self.sup.fire(Event.PLAN_FAILED, "recovery: no usable observation of the strip to re-plan from")
             return
         from planning.planner import PlanningError
+        st = self.loop.last_state
+        observed = observed_state(est, self._planned_node(None if st is None else st.q))
         t0 = time.perf_counter()
         try:
-            plan = self.planner.replan(est.observed)
+            plan = self.planner.replan(observed)
         except PlanningError as e:
             self.sup.fire(Event.PLAN_FAILED, f"re-plan from the observed state failed: {e}")
             return
-        self._event("replanned", recovery=self.recoveries, observed=est.observed,
+        self._event("replanned", recovery=self.recoveries, observed=dataclasses.asdict(observed),
                     seconds=time.perf_counter() - t0, nodes=len(plan.nodes))
         self._start_plan(plan, f"recovery {self.recoveries}: re-planned {len(plan.nodes)} nodes from stage "
-                               f"{int(getattr(est.observed, 'stage', plan.nodes[0].stage))} in "
+                               f"{observed.stage} in "
                                f"{time.perf_counter() - t0:.2f} s")
 
     def _release(self) -> None:

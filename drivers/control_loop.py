@@ -203,7 +203,7 @@ class ControlLoop:
             robot.servo_j(cmd[0], self.period, self.lookahead, self.gain)
             if self.kick:
                 robot.kick_watchdog()
-        except Exception as e:       # a gate trip, a lost link, a refused command: stop streaming
+        except Exception as e:  # noqa: BLE001 -- a gate trip, a lost link, a refused command: stop streaming
             self._halt(f"{type(e).__name__}: {e}")
             self._stop_arm()
             return False
@@ -212,13 +212,13 @@ class ControlLoop:
     def _stop_arm(self) -> None:
         try:
             self.robot.servo_stop(self.stop_decel)
-        except Exception:   # best effort: the link may be the thing that failed
+        except Exception:  # noqa: BLE001, S110 -- best effort: the link may be what failed
             pass
 
     # -- lock-step -----------------------------------------------------------------
     def run_for(self, seconds: float, until_done: bool = False) -> int:
         """Tick and advance the clock one period at a time (a SimClock advances; a WallClock waits)."""
-        n = int(round(seconds / self.period))
+        n = round(seconds / self.period)
         t = self.clock.now()
         for i in range(n):
             self._next_deadline = t + i * self.period
@@ -232,7 +232,7 @@ class ControlLoop:
 
     # -- real time -------------------------------------------------------------------
     def run_realtime(self, stop_event: threading.Event, priority: int | None = 80, spin: float = 0.001,
-                     cpu: int | None = None, lock_memory: bool = True) -> LoopSummary:
+                     cpu: int | None = None, lock_memory: bool = False) -> LoopSummary:
         """Run on the wall clock until ``stop_event`` is set; call from the loop's own thread/process."""
         if getattr(self.clock, "is_simulated", False):
             raise ValueError("run_realtime needs the wall clock (a SimClock only moves in lock-step)")
@@ -256,7 +256,7 @@ class ControlLoop:
             rt.exit_realtime(st)
             try:
                 self.robot.servo_stop(self.stop_decel)
-            except Exception:
+            except Exception:  # noqa: BLE001, S110 -- best effort on the way out
                 pass
         return self.stats.summary()
 

@@ -86,7 +86,8 @@ def make_gripper(cfg, clock: Clock | None = None, listener=None, object_width=No
 
 
 def make_camera(cfg, clock: Clock | None = None, camera_model=None, world=None, dlo=None, render=None,
-                source: str = ""):
+                tray=None, source: str = ""):
+    """``tray`` = (surface_height, (x_min, x_max)) in the plane, for the mock camera's renderer."""
     f = _fields(cfg, "camera", source)
     kind = f.string("type", choices=tuple(CAMERA_KEYS))
     f.unknown(CAMERA_KEYS[kind])
@@ -113,4 +114,4 @@ def make_camera(cfg, clock: Clock | None = None, camera_model=None, world=None, 
             raise f.error(key, f"{v} differs from the camera model's {model_v} (fix: remove it or match "
                                f"camera.yaml)")
     return MockCamera(camera_model, world, dlo, clock, fps=f.num("fps", 30.0, gt=0.0, le=240.0),
-                      seed=f.integer("seed", 0, ge=0), render=render)
+                      seed=f.integer("seed", 0, ge=0), render=render, tray=tray)

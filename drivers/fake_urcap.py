@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import socket
 import threading
+from typing import Self
 
 from drivers.clock import Clock, WallClock
 from drivers.mock_gripper import GripperModel
@@ -53,7 +54,7 @@ class FakeURCap:
         for th in self._threads:
             th.join(timeout=2.0)
 
-    def __enter__(self) -> FakeURCap:
+    def __enter__(self) -> Self:
         return self.start()
 
     def __exit__(self, *exc) -> None:

@@ -9,6 +9,7 @@ object. Status (STA): 0 reset, 1 activating, 3 active. FLT: fault code, 0 none.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -48,7 +49,7 @@ def width_from_pos(pos: float) -> float:
 
 def pos_from_width(width: float) -> int:
     w = min(max(float(width), 0.0), STROKE)
-    return int(round(POS_CLOSED * (1.0 - w / STROKE)))
+    return round(POS_CLOSED * (1.0 - w / STROKE))
 
 
 @dataclass
@@ -101,9 +102,9 @@ class Gripper(Protocol):
 
 
 def check_byte(name: str, v) -> int:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
         raise ValueError(f"gripper {name}: must be an integer 0-255, got {v!r}")
-    iv = int(round(v))
+    iv = round(v)
     if not 0 <= iv <= 255:
         raise ValueError(f"gripper {name}: must be in 0-255, got {v!r}")
     return iv

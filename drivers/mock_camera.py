@@ -4,8 +4,9 @@ Frames are due at ``t0 + n / fps``; ``latest()`` renders the newest frame due at
 ``clock.now()`` (lazily, so in a lock-step dry run it costs one render per frame
 actually looked at) and counts the frames in between as dropped, as a real
 camera whose reader keeps only the latest frame would. The image comes from
-``drivers.sim.render.render_scene(camera_model, strip_xy, dlo, extras, rng)``;
-``render`` can be replaced (tests, or a cheaper renderer).
+``drivers.sim.render.SceneRenderer`` (``SceneRender`` below; ``tray`` and ``style`` go to
+it); ``render(camera_model, strip_xyphi, dlo, extras, rng) -> BGR`` can replace it (tests,
+or a cheaper renderer).
 
 Faults (``inject``): ``dropout`` (no new frames for ``duration``: latest() keeps
 returning the last one, the gap counts as dropped), ``frozen`` (new indices and
@@ -21,28 +22,40 @@ from drivers.camera import Frame
 from drivers.clock import Clock
 
 
-def default_render(camera_model, strip_xy, dlo, extras, rng):
-    from drivers.sim.render import render_scene  # the simulation engineer's renderer
-    return render_scene(camera_model, strip_xy, dlo, extras, rng)
+class SceneRender:
+    """The default renderer: ``drivers.sim.render.SceneRenderer``, its static layer (background,
+    clutter, tray) drawn once on the first frame, then the strip and the gripper per frame."""
+
+    def __init__(self, tray=None, style=None, geometry=None):
+        self.tray, self.style, self.geometry = tray, style, geometry
+        self._r = None
+
+    def __call__(self, camera_model, strip, dlo, extras, rng):
+        if self._r is None:
+            from drivers.sim.render import SceneRenderer   # the simulation engineer's renderer
+            self._r = SceneRenderer(camera_model, dlo, tray=self.tray, style=self.style, rng=rng,
+                                    geometry=self.geometry)
+        return self._r.render(strip, extras.get("gripper"), rng)[0]
 
 
 def world_scene(world) -> tuple[np.ndarray, dict]:
-    """What the renderer needs from the simulated world: the strip's (N, 2) plane points and extras."""
+    """What the renderer needs from the simulated world: the strip (N, 3) [x, y, phi] and extras."""
     if world is None:
-        return np.zeros((0, 2)), {}
-    shape = np.asarray(world.shape(), dtype=float)
-    xy = shape[:, :2] if shape.size else np.zeros((0, 2))
+        return np.zeros((0, 3)), {}
+    strip = np.asarray(world.shape(), dtype=float)
+    if strip.size == 0:
+        strip = np.zeros((0, 3))
     extras = {}
-    for name in ("gripper_pose", "gripper", "events"):
+    for name in ("gripper", "held", "events"):
         v = getattr(world, name, None)
         if v is not None and not callable(v):
             extras[name] = v
-    return xy, extras
+    return strip, extras
 
 
 class MockCamera:
     def __init__(self, camera_model, world, dlo, clock: Clock, fps: float = 30.0, seed: int = 0,
-                 render=None):
+                 render=None, tray=None, style=None):
         if not fps > 0:
             raise ValueError(f"MockCamera: fps must be > 0, got {fps}")
         self.camera_model = camera_model
@@ -51,7 +64,7 @@ class MockCamera:
         self.clock = clock
         self.fps = float(fps)
         self.rng = np.random.default_rng(seed)
-        self.render = render or default_render
+        self.render = render or SceneRender(tray=tray, style=style)
         self.dropped = 0
         self.renders = 0
         self._t0: float | None = None
@@ -80,7 +93,7 @@ class MockCamera:
         if self._t0 is None:
             return None
         now = self.clock.now()
-        n = int(math.floor((now - self._t0) * self.fps + 1e-9))
+        n = math.floor((now - self._t0) * self.fps + 1e-9)
         if n <= self._last_due:
             return self._last
         t = self._t0 + n / self.fps
@@ -94,9 +107,9 @@ class MockCamera:
         if t < self._frozen_until and self._last is not None:
             image = self._last.image
         else:
-            xy, extras = world_scene(self.world)
+            strip, extras = world_scene(self.world)
             extras["t"] = t
-            image = self.render(self.camera_model, xy, self.dlo, extras, self.rng)
+            image = self.render(self.camera_model, strip, self.dlo, extras, self.rng)
             self.renders += 1
         self._last = Frame(image=image, t=t, index=n, dropped=self.dropped)
         return self._last

@@ -28,6 +28,14 @@ MIN_SPEED_RATIO = 20.0 / 150.0
 Listener = Callable[[str, float, float], None]
 
 
+def strip_listener(strip) -> Listener:
+    """A listener that lets go of the simulated strip (``SimStrip.release(t)``) when the fingers open."""
+    def on_event(event: str, t: float, width: float) -> None:
+        if event == "release" and getattr(strip, "held", True):
+            strip.release(t)
+    return on_event
+
+
 class GripperModel:
     """URCap variables and finger motion; ``step(dt)`` advances it (one owner, no clock)."""
 
@@ -64,7 +72,7 @@ class GripperModel:
         if self.estopped:
             return "?"
         v = {"ACT": self.act, "GTO": self.gto, "ATR": self.atr, "ADR": self.adr, "FOR": self.force,
-             "SPE": self.speed, "POS": int(round(self.pos)), "STA": self.sta, "PRE": self.pre,
+             "SPE": self.speed, "POS": round(self.pos), "STA": self.sta, "PRE": self.pre,
              "OBJ": int(self.obj), "FLT": self.flt}
         if var not in v:
             raise KeyError(var)
@@ -126,14 +134,13 @@ class GripperModel:
         contact = None if w is None else float(pos_from_width(w))
         d = target - self.pos
         step = self.rate() * dt
-        if d > 0 and contact is not None and self.pos <= contact < target:
-            # Closing onto the object: stop at its width.
-            if self.pos + step >= contact:
-                self.pos = contact
-                self.obj = ObjectStatus.OBJECT_CLOSING
-                self.holding = True
-                self._notify("grasp")
-                return
+        # Closing onto the object: stop at its width.
+        if d > 0 and contact is not None and self.pos <= contact < target and self.pos + step >= contact:
+            self.pos = contact
+            self.obj = ObjectStatus.OBJECT_CLOSING
+            self.holding = True
+            self._notify("grasp")
+            return
         if abs(d) <= step:
             self.pos = target
             self.obj = ObjectStatus.AT_POSITION
@@ -207,7 +214,7 @@ class MockGripper:
         self._require("state")
         self._sync()
         m = self.model
-        return GripperState(t=self.clock.now(), pos=int(round(m.pos)), requested=m.pre, activated=m.sta == 3,
+        return GripperState(t=self.clock.now(), pos=round(m.pos), requested=m.pre, activated=m.sta == 3,
                             object_status=int(m.obj), fault=m.flt, estopped=m.estopped)
 
     def wait(self, timeout: float = 3.0) -> GripperState:

@@ -14,11 +14,14 @@ first-order filter whose time constant is the lookahead time (the controller's
 smoothing lag), then a proportional tracker with bandwidth ``gain * gain_scale``
 (1/s) plus the filter's velocity as feed-forward; the result is limited per
 joint to the arm's speed and acceleration. So a larger lookahead lags more and
-a larger gain tracks stiffer, as on the real controller.
+a larger gain tracks stiffer, as on the real controller. servoJ's ``time`` argument
+(the command's intended duration) is accepted but the model tracks continuously.
 """
 from __future__ import annotations
 
 import collections
+import functools
+import threading
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,6 +41,15 @@ from drivers.robot import (
 )
 
 STEP = 0.002   # s, the controller's cycle on e-Series
+
+
+def _locked(fn):
+    """One caller at a time drives the arm (the loop thread and a monitor may both read state)."""
+    @functools.wraps(fn)
+    def wrapper(self, *a, **kw):
+        with self._lock:
+            return fn(self, *a, **kw)
+    return wrapper
 
 
 @dataclass
@@ -148,6 +160,7 @@ class SimArm:
         self.bits = (SafetyBit.EMERGENCY_STOPPED | SafetyBit.ROBOT_EMERGENCY_STOPPED
                      | SafetyBit.STOPPED_DUE_TO_SAFETY)
         self._halt(reason)
+        self.robot_mode = RobotMode.POWER_OFF    # category 1: brake to rest, then arm power is cut
 
     def program_fault(self, reason: str) -> None:
         """A runtime error in the control script (IK failure, watchdog): the program stops."""
@@ -274,6 +287,7 @@ class MockRobot:
         self._pending: collections.deque = collections.deque()   # (apply_t, fn, args)
         self._hist: collections.deque = collections.deque(maxlen=max(2, int(history / step) + 1))
         self.faults_log: list[tuple[float, str]] = []
+        self._lock = threading.RLock()
 
     # -- plumbing ----------------------------------------------------------------
     def _sync(self) -> None:
@@ -312,21 +326,25 @@ class MockRobot:
             fn(*args)
 
     # -- protocol ----------------------------------------------------------------
+    @_locked
     def connect(self) -> None:
         self._sync()
         if not self._link_up():
             raise ConnectionError("connect: controller unreachable (link lost)")
         self.connected, self._lost = True, False
 
+    @_locked
     def disconnect(self) -> None:
         self.connected = False
 
+    @_locked
     def reconnect(self) -> bool:
         if self._link_up():
             self.connected, self._lost = True, False
             return True
         return False
 
+    @_locked
     def state(self) -> RobotState:
         self._require_link("state")
         self._sync()
@@ -347,12 +365,14 @@ class MockRobot:
         self._frozen = st
         return st
 
+    @_locked
     def servo_j(self, q, dt: float = STEP, lookahead: float = 0.1, gain: float = 300.0) -> None:
         check_servo_args(dt, lookahead, gain)
         q = as_joint_vector(q)
         self._require_link("servo_j")
         self._send(self.arm.command_servo_j, q, dt, lookahead, gain)
 
+    @_locked
     def servo_l(self, pose, dt: float = STEP, lookahead: float = 0.1, gain: float = 300.0) -> None:
         """As the controller does it: inverse kinematics near the current target, then servoJ."""
         check_servo_args(dt, lookahead, gain)
@@ -366,10 +386,12 @@ class MockRobot:
             raise RobotError(f"servo_l: no inverse kinematics solution for pose {np.round(pose, 4).tolist()}")
         self._send(self.arm.command_servo_j, q, dt, lookahead, gain)
 
+    @_locked
     def servo_stop(self, a: float = 10.0) -> None:
         self._require_link("servo_stop")
         self._send(self.arm.command_stop, a)
 
+    @_locked
     def stop_l(self, a: float = 10.0) -> None:
         # The mock decelerates every joint alike; a tool-space stop differs only in the path shape.
         self._require_link("stop_l")
@@ -378,37 +400,43 @@ class MockRobot:
     def move_j(self, q, v: float = 1.05, a: float = 1.4, timeout: float = 60.0) -> None:
         """Blocking joint move (on a SimClock the wait advances simulated time)."""
         q = as_joint_vector(q)
-        self._require_link("move_j")
-        self._sync()
-        if not self.arm.command_move_j(q, v, a):
-            raise RobotError(f"move_j: refused ({self.arm.reason or 'arm cannot move'})")
+        with self._lock:
+            self._require_link("move_j")
+            self._sync()
+            if not self.arm.command_move_j(q, v, a):
+                raise RobotError(f"move_j: refused ({self.arm.reason or 'arm cannot move'})")
         t_end = self.clock.now() + timeout
         while True:
             self.clock.sleep_until(self.clock.now() + self.step_dt)
-            self._sync()
-            if self.arm.move_done():
-                self.arm.mode = "idle"
-                return
-            if not self.arm.can_move():
-                raise RobotError(f"move_j: interrupted ({self.arm.reason})")
+            with self._lock:
+                self._sync()
+                if self.arm.move_done():
+                    self.arm.mode = "idle"
+                    return
+                if not self.arm.can_move():
+                    raise RobotError(f"move_j: interrupted ({self.arm.reason})")
             if self.clock.now() > t_end:
                 raise RobotError(f"move_j: not at the target after {timeout} s")
 
+    @_locked
     def trigger_protective_stop(self) -> None:
         self._require_link("trigger_protective_stop")
         self._sync()
         self.arm.protective_stop("protective stop (requested)")
 
+    @_locked
     def set_watchdog(self, min_frequency: float) -> None:
         self._require_link("set_watchdog")
         self._sync()
         self.arm.set_watchdog(min_frequency)
 
+    @_locked
     def kick_watchdog(self) -> None:
         self._require_link("kick_watchdog")
         self._send(self.arm.kick_watchdog)
 
     # -- faults and recovery -----------------------------------------------------
+    @_locked
     def inject(self, fault, duration: float | None = None, delay: float = 0.05, reason: str | None = None) -> None:
         f = Fault(fault)
         self._sync()
@@ -435,6 +463,7 @@ class MockRobot:
                 self._frozen = self.arm.sense()
             self._frozen_until = until
 
+    @_locked
     def clear(self, fault=None) -> None:
         """End transport faults (all, or the one named); arm faults need ``reset()``."""
         f = None if fault is None else Fault(fault)
@@ -445,6 +474,7 @@ class MockRobot:
         if f in (None, Fault.FROZEN_STATE):
             self._frozen_until = -np.inf
 
+    @_locked
     def reset(self) -> bool:
         """Operator recovery: unlock the protective stop, release the e-stop, restart the script."""
         self._sync()
@@ -455,5 +485,6 @@ class MockRobot:
     @property
     def true_q(self) -> np.ndarray:
         """The arm's joint angles without sensor noise (for tests and the simulated world)."""
-        self._sync()
-        return self.arm.q.copy()
+        with self._lock:
+            self._sync()
+            return self.arm.q.copy()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import threading
 import time
+from typing import Self
 
 import cv2
 
@@ -84,7 +85,7 @@ class OpenCVCamera:
             self._cap.release()
             self._cap = None
 
-    def __enter__(self) -> OpenCVCamera:
+    def __enter__(self) -> Self:
         self.start()
         return self
 

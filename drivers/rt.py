@@ -13,6 +13,7 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import sys
 import time
 from dataclasses import dataclass
 
@@ -30,6 +31,7 @@ class RtStatus:
     old_policy: int | None = None
     old_priority: int = 0
     affinity: tuple[int, ...] | None = None
+    old_switch_interval: float | None = None
 
     def describe(self) -> str:
         fifo = f"SCHED_FIFO {self.fifo_priority}" if self.fifo else f"no SCHED_FIFO ({self.fifo_reason})"
@@ -45,9 +47,19 @@ def _mlockall() -> bool:
         return False
 
 
-def enter_realtime(priority: int | None = 80, lock_memory: bool = True, cpu: int | None = None) -> RtStatus:
-    """Call at the start of the loop thread, after setup. ``priority=None`` skips SCHED_FIFO."""
+def enter_realtime(priority: int | None = 80, lock_memory: bool = False, cpu: int | None = None,
+                   switch_interval: float | None = 0.0005) -> RtStatus:
+    """Call at the start of the loop thread, after setup. ``priority=None`` skips SCHED_FIFO.
+
+    ``lock_memory`` (mlockall current+future) suits a dedicated control process only: in a
+    process that also runs torch it would pin every later allocation. ``switch_interval``
+    shortens how long another Python thread may keep the GIL once the loop thread wants it
+    (CPython's default is 5 ms, longer than the period); restored on exit.
+    """
     st = RtStatus(gc_was_enabled=gc.isenabled())
+    if switch_interval is not None:
+        st.old_switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(float(switch_interval))
     gc.collect()
     gc.freeze()           # everything allocated so far is never scanned again
     gc.disable()
@@ -78,13 +90,24 @@ def enter_realtime(priority: int | None = 80, lock_memory: bool = True, cpu: int
     return st
 
 
+def _munlockall() -> None:
+    try:
+        ctypes.CDLL(ctypes.util.find_library("c") or None).munlockall()
+    except (OSError, AttributeError):
+        pass
+
+
 def exit_realtime(st: RtStatus) -> None:
-    """Undo ``enter_realtime`` for this thread (the scheduler policy, the collector)."""
+    """Undo ``enter_realtime`` (the thread's scheduler policy, the collector, the memory lock)."""
+    if st.memory_locked:
+        _munlockall()
     if st.fifo and st.old_policy is not None:
         try:
             os.sched_setscheduler(0, st.old_policy, os.sched_param(st.old_priority))
         except OSError:
             pass
+    if st.old_switch_interval is not None:
+        sys.setswitchinterval(st.old_switch_interval)
     if st.gc_frozen:
         gc.unfreeze()
     if st.gc_was_enabled:

@@ -119,7 +119,7 @@ class URRTDERobot:
             self._r = r_mod.RTDEReceiveInterface(self.host, self.frequency)
             self._c = c_mod.RTDEControlInterface(self.host, self.frequency, self.flags, self.ur_cap_port,
                                                  self.rt_priority)
-        except RuntimeError as e:
+        except (RuntimeError, OSError) as e:
             self._c = self._r = None
             raise ConnectionError(f"ur_rtde: cannot connect to {self.host} ({e}) (fix: check the network, "
                                   f"that the robot is on and in remote control)") from None

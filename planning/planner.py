@@ -61,7 +61,7 @@ class PlannerSettings:
     eta: float = 0.5              # cost of tip rotation / rolled length vs gripper motion
     r_rot: float = 0.05           # m per rad of gripper rotation in the cost
     goal_tol: float = 0.01        # x L above job.clearance where stage III may stop
-    max_expansions: int = 60000
+    max_expansions: int = 20000
     repair_rounds: int = 5        # lazy IK: re-searches after blocking unreachable nodes
     out_step: float = 0.005       # m: gripper travel between output nodes
     out_rot: float = math.radians(3.0)
@@ -235,32 +235,14 @@ class _Stage23(_Search):
         self.n_l = int(math.floor((st.L_f - 1e-9) / self.dl))
         km, lm = s.k_moves, s.Lt_moves
         off = np.array(list(itertools.product((0, 1), range(-km, km + 1), range(-lm, lm + 1))))
-        self.off = off[np.any(off != 0, axis=1)]
+        self.off = {2: off[np.any(off != 0, axis=1)]}
+        # Stage III: the suspended arc shortens by dl per l step, so L~ must be able to follow
+        # (about dl / (c_PC dLt) cells per step) in one move.
+        lm3 = max(lm, int(math.ceil(s.dl / (0.9 * s.dLt))) + 1)
+        off3 = np.array(list(itertools.product((0, 1), range(-km, km + 1), range(-lm3, lm + 1))))
+        self.off[3] = off3[np.any(off3 != 0, axis=1)]
         self.c_goal = planner.job.clearance + s.goal_tol * L
         self.eta = s.eta
-        self.il_goal = self._goal_l_cell()
-
-    def _goal_l_cell(self) -> int:
-        """The longest rolled length l (cell) at which some valid stage III node has the fingers
-        within the goal band above the tray: "flat up to the fingers"."""
-        st, s = self.p.setup, self.p.settings
-        gam = math.atan(self.p.job.surface.mu)
-        k_lo, k_hi = math.sin(math.pi / 4 - gam / 2), math.sin(math.pi / 4 + gam / 2)
-        ks = np.arange(max(1, math.ceil(k_lo / s.dk)), min(self.n_k, math.floor(k_hi / s.dk)) + 1)
-        for il in range(self.n_l, -1, -1):
-            susp = st.L_f - il * self.dl
-            iL = np.arange(max(1, math.floor(susp / (0.96 * self.dLt))), 
-                           min(self.n_L, math.ceil(6.0 * susp / self.dLt)) + 1)
-            if len(ks) == 0 or len(iL) == 0:
-                continue
-            K, I = np.meshgrid(ks, iL, indexing="ij")
-            keys = [(3, il, int(a), int(b)) for a, b in zip(K.ravel(), I.ravel())]
-            self.evaluate(keys)
-            if any(self.info[k][0] == C.OK and self.info[k][4] <= self.c_goal for k in keys):
-                return il
-        raise PlanningError("finger clearance: no stage III configuration brings the fingers within "
-                            f"{self.c_goal:.3f} m of the tray with the strip in the friction cone",
-                            "stage III, every l")
 
     def phi0(self, i):
         return math.pi / 2 - self.p.setup.sign * np.asarray(i, dtype=float) * self.dphi
@@ -291,7 +273,7 @@ class _Stage23(_Search):
 
     def neighbours(self, key) -> list:
         st, i, ik, iL = key
-        a = np.array([i, ik, iL]) + self.off
+        a = np.array([i, ik, iL]) + self.off[st]
         lim = self.n_phi if st == 2 else self.n_l
         m = (a[:, 0] <= lim) & (a[:, 1] >= 1) & (a[:, 1] <= self.n_k) & (a[:, 2] >= 1) & (a[:, 2] <= self.n_L)
         out = [(st, *t) for t in a[m].tolist()]
@@ -314,11 +296,17 @@ class _Stage23(_Search):
         fh = np.array([x[4] for x in ib])
         down = np.maximum(fh - self.c_goal, 0.0)
         rot = np.where(kb[:, 0] == 2, (self.n_phi - kb[:, 1]) * self.dphi * self.p.setup.L_f * self.eta, 0.0)
-        roll = self.eta * self.dl * np.where(kb[:, 0] == 2, self.il_goal, np.maximum(self.il_goal - kb[:, 1], 0))
+        roll = self.eta * self.dl * np.where(kb[:, 0] == 2, self.n_l, self.n_l - kb[:, 1])
         return rot + roll + down
 
     def is_goal(self, key, i) -> bool:
-        return key[0] == 3 and key[1] >= self.il_goal and i[4] <= self.c_goal
+        """Stage III with the fingers in the goal band above the tray and no valid node further
+        rolled: the strip lies flat up to where the fingers allow, release takes over."""
+        if key[0] != 3 or i[4] > self.c_goal:
+            return False
+        nb = [n for n in self.neighbours(key) if n[1] > key[1]]
+        self.evaluate(nb)
+        return not any(self.info[n][0] == C.OK for n in nb)
 
     def nearest_key(self, stage: int, a: float, k: float, Lt: float) -> tuple:
         if stage == 2:

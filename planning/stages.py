@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -235,7 +236,7 @@ def tcp_positions_axes(setup: Setup, batch: Batch) -> tuple[np.ndarray, np.ndarr
     g = batch.gripper
     t = np.stack([np.cos(g[:, 2]), np.sin(g[:, 2])], axis=-1)
     pts = g[:, :2] + setup.geometry.gripper.tcp_depth * t
-    bT = frames.pose_to_matrix(setup.geometry.base_T_tray)
+    bT = _base_T_tray(tuple(setup.geometry.base_T_tray))
     yaw = batch.frame[:, 3]
     ex = np.stack([np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)], axis=-1)
     ey = np.array([0.0, 0.0, 1.0])
@@ -245,6 +246,11 @@ def tcp_positions_axes(setup: Setup, batch: Batch) -> tuple[np.ndarray, np.ndarr
     p_base = p_tray @ bT[:3, :3].T + bT[:3, 3]
     z_base = z_tray @ bT[:3, :3].T
     return p_base, z_base
+
+
+@lru_cache(maxsize=16)
+def _base_T_tray(pose: tuple) -> np.ndarray:
+    return frames.pose_to_matrix(pose)
 
 
 @dataclass

@@ -83,8 +83,14 @@ def dh_fk_batch(Q) -> np.ndarray:
     return T
 
 
-def _rot_to_rotvec(R: np.ndarray) -> np.ndarray:
-    return np.asarray(pin.log3(np.asarray(R, dtype=float)))
+def _rigid_inv(T: np.ndarray) -> np.ndarray:
+    """Inverse of (..., 4, 4) rigid transforms."""
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    out = np.zeros_like(T)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -(Rt @ T[..., :3, 3:4])[..., 0]
+    out[..., 3, 3] = 1.0
+    return out
 
 
 @dataclass
@@ -269,59 +275,48 @@ class UR5e:
         where the position is out of reach or the wrist is singular (sin q5 = 0).
         """
         T06 = np.asarray(T, dtype=float) @ self.tcp_T_flange
-        d1, a2, a3, d4, d5, d6 = D[0], A[1], A[2], D[3], D[4], D[5]
-        sols = np.zeros((8, 6))
-        valid = np.ones(8, dtype=bool)
+        a2, a3, d4, d6 = A[1], A[2], D[3], D[5]
         p = T06[:3, 3]
         R = T06[:3, :3]
         p05 = p - d6 * R[:, 2]
         r05 = np.hypot(p05[0], p05[1])
         if r05 < abs(d4):
-            return sols, np.zeros(8, dtype=bool)
-        psi = np.arctan2(p05[1], p05[0])
+            return np.zeros((8, 6)), np.zeros(8, dtype=bool)
+        # Shoulder: two q1 (the wrist centre seen from either side of the base axis).
         phi = np.arccos(np.clip(d4 / r05, -1.0, 1.0))
-        k = 0
-        for s1 in (1.0, -1.0):
-            q1 = psi + s1 * phi + np.pi / 2
-            c1, sn1 = np.cos(q1), np.sin(q1)
-            c5 = (p[0] * sn1 - p[1] * c1 - d4) / d6
-            if abs(c5) > 1.0 + 1e-9:
-                valid[k:k + 4] = False
-                k += 4
-                continue
-            a5 = np.arccos(np.clip(c5, -1.0, 1.0))
-            for s5 in (1.0, -1.0):
-                q5 = s5 * a5
-                sn5 = np.sin(q5)
-                if abs(sn5) < 1e-9:
-                    q6 = 0.0                     # wrist singular: q6 is free, pick 0
-                    wrist_ok = False
-                else:
-                    # x and y axes of the base expressed in frame 6 (rows of R06).
-                    q6 = np.arctan2((-R[0, 1] * sn1 + R[1, 1] * c1) / sn5,
-                                    (R[0, 0] * sn1 - R[1, 0] * c1) / sn5)
-                    wrist_ok = True
-                T01 = dh_link(q1, D[0], A[0], ALPHA[0])
-                T45 = dh_link(q5, D[4], A[4], ALPHA[4])
-                T56 = dh_link(q6, D[5], A[5], ALPHA[5])
-                T14 = np.linalg.inv(T01) @ T06 @ np.linalg.inv(T45 @ T56)
-                # Joints 2-4 are parallel: a planar 2-link arm in the x-y plane of frame 1.
-                px, py = T14[0, 3], T14[1, 3]
-                c3 = (px * px + py * py - a2 * a2 - a3 * a3) / (2 * a2 * a3)
-                for s3 in (1.0, -1.0):
-                    if abs(c3) > 1.0 + 1e-9:
-                        valid[k] = False
-                        k += 1
-                        continue
-                    q3 = s3 * np.arccos(np.clip(c3, -1.0, 1.0))
-                    q2 = np.arctan2(py, px) - np.arctan2(a3 * np.sin(q3), a2 + a3 * np.cos(q3))
-                    T12 = dh_link(q2, D[1], A[1], ALPHA[1])
-                    T23 = dh_link(q3, D[2], A[2], ALPHA[2])
-                    T34 = np.linalg.inv(T12 @ T23) @ T14
-                    q4 = np.arctan2(T34[1, 0], T34[0, 0])
-                    sols[k] = (q1, q2, q3, q4, q5, q6)
-                    valid[k] = wrist_ok
-                    k += 1
+        q1 = np.arctan2(p05[1], p05[0]) + np.array([phi, -phi]) + np.pi / 2
+        c1, s1 = np.cos(q1), np.sin(q1)
+        c5 = (p[0] * s1 - p[1] * c1 - d4) / d6
+        ok1 = np.abs(c5) <= 1.0 + 1e-9
+        a5 = np.arccos(np.clip(c5, -1.0, 1.0))
+        # Wrist: +/- q5 for each q1 -> 4 combinations (order: q1 branch, then q5 sign).
+        q1w = np.repeat(q1, 2)
+        q5 = np.stack([a5, -a5], axis=1).reshape(-1)
+        s1w, c1w = np.sin(q1w), np.cos(q1w)
+        s5 = np.sin(q5)
+        wrist_ok = np.repeat(ok1, 2) & (np.abs(s5) > 1e-9)
+        s5s = np.where(wrist_ok, s5, 1.0)
+        # x and y axes of the base expressed in frame 6 (rows of R06) fix q6.
+        q6 = np.where(wrist_ok, np.arctan2((-R[0, 1] * s1w + R[1, 1] * c1w) / s5s,
+                                           (R[0, 0] * s1w - R[1, 0] * c1w) / s5s), 0.0)
+        T01 = dh_link(q1w, D[0], A[0], ALPHA[0])
+        T45 = dh_link(q5, D[4], A[4], ALPHA[4])
+        T56 = dh_link(q6, D[5], A[5], ALPHA[5])
+        T14 = _rigid_inv(T01) @ T06 @ _rigid_inv(T56) @ _rigid_inv(T45)
+        # Joints 2-4 are parallel: a planar 2-link arm in the x-y plane of frame 1.
+        px, py = T14[:, 0, 3], T14[:, 1, 3]
+        c3 = (px * px + py * py - a2 * a2 - a3 * a3) / (2 * a2 * a3)
+        ok3 = np.abs(c3) <= 1.0 + 1e-9
+        a3c = np.arccos(np.clip(c3, -1.0, 1.0))
+        q3 = np.stack([a3c, -a3c], axis=1).reshape(-1)       # elbow +/- -> 8 branches
+        pxe, pye = np.repeat(px, 2), np.repeat(py, 2)
+        q2 = np.arctan2(pye, pxe) - np.arctan2(a3 * np.sin(q3), a2 + a3 * np.cos(q3))
+        # R14 = Rz(q2 + q3 + q4) Rx(pi/2): its first column gives the sum.
+        q234 = np.repeat(np.arctan2(T14[:, 1, 0], T14[:, 0, 0]), 2)
+        q4 = q234 - q2 - q3
+        sols = np.stack([np.repeat(q1w, 2), q2, q3, q4, np.repeat(q5, 2), np.repeat(q6, 2)], axis=1)
+        valid = np.repeat(wrist_ok, 2) & np.repeat(ok3, 2)
+        sols = np.where(valid[:, None], sols, 0.0)
         sols = np.arctan2(np.sin(sols), np.cos(sols))    # wrap to (-pi, pi]
         # Guard against round-off at the reach boundary: keep only branches that close the loop.
         if valid.any():

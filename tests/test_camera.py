@@ -1,5 +1,6 @@
 """Cameras: the OpenCV reader on a recorded video file; the mock camera's timing, dropouts and frozen
 frames on simulated time (with a fake renderer, and the real one when it exists)."""
+import itertools
 import time
 
 import cv2
@@ -26,7 +27,7 @@ def video(tmp_path_factory):
 
 
 def frame_number(f: Frame) -> int:
-    return int(round(float(f.image.mean()) / 5))
+    return round(float(f.image.mean()) / 5)
 
 
 def test_reader_delivers_the_file_in_order_at_its_rate(video):
@@ -47,8 +48,8 @@ def test_reader_delivers_the_file_in_order_at_its_rate(video):
     idx = [f.index for f in seen]
     assert idx == sorted(set(idx)) and idx[-1] == N_FRAMES - 1
     assert [frame_number(f) for f in seen] == idx              # the image is the frame it says it is
-    assert all(b.t > a.t for a, b in zip(seen, seen[1:]))
-    assert all(b.source_t > a.source_t for a, b in zip(seen, seen[1:]))
+    assert all(b.t > a.t for a, b in itertools.pairwise(seen))
+    assert all(b.source_t > a.source_t for a, b in itertools.pairwise(seen))
     assert elapsed > 0.7 * N_FRAMES / FPS                      # paced like a camera, not dumped
     assert len(seen) + cam.dropped == N_FRAMES                 # every frame is either seen or dropped
     assert seen[0].image.shape == (H, W, 3) and seen[0].image.dtype == np.uint8
@@ -68,7 +69,7 @@ def test_a_slow_consumer_gets_the_latest_frame_and_the_rest_count_as_dropped(vid
     assert cam.dropped >= N_FRAMES // 2
     assert len(taken) + cam.dropped == N_FRAMES
     assert taken[-1].dropped == cam.dropped
-    assert all(b.index - a.index >= 2 for a, b in zip(taken[1:], taken[2:]))
+    assert all(b.index - a.index >= 2 for a, b in itertools.pairwise(taken[1:]))
 
 
 def test_unpaced_looping_file_keeps_delivering(video):
@@ -127,7 +128,7 @@ def test_mock_frames_are_due_at_the_frame_rate_and_render_the_world():
 
 
 def test_mock_counts_frames_nobody_looked_at_as_dropped():
-    clock, world, calls, cam = mock_cam()
+    clock, _world, calls, cam = mock_cam()
     cam.start()
     cam.latest()
     clock.advance(0.5)                                         # 15 frames later
@@ -136,7 +137,7 @@ def test_mock_counts_frames_nobody_looked_at_as_dropped():
 
 
 def test_mock_dropout_and_frozen_frames():
-    clock, world, calls, cam = mock_cam()
+    clock, world, _calls, cam = mock_cam()
     cam.start()
     cam.latest()
     cam.inject("dropout", duration=0.2)
@@ -157,26 +158,43 @@ def test_mock_dropout_and_frozen_frames():
 
 
 def test_world_scene_tolerates_no_world():
-    xy, extras = world_scene(None)
-    assert xy.shape == (0, 2) and extras == {}
+    strip, extras = world_scene(None)
+    assert strip.shape == (0, 3) and extras == {}
 
 
-def test_mock_camera_with_the_real_renderer_when_available():
-    render = pytest.importorskip("drivers.sim.render")
-    cm = pytest.importorskip("drivers.camera_model")
-    if not hasattr(render, "render_scene"):
-        pytest.skip("renderer not written yet")
+def test_mock_camera_renders_the_simulated_strip_with_the_real_renderer():
+    pytest.importorskip("drivers.sim.render")
+    from drivers.camera_model import looking_at_plane
     from planning.job import load_dlo_profile
-    import inspect
-    cam_model = None
-    for name in ("default_camera", "default", "example"):
-        if hasattr(cm, name):
-            cam_model = getattr(cm, name)()
-            break
-    if cam_model is None:
-        pytest.skip(f"no default camera model in drivers.camera_model ({inspect.getmembers(cm)[:0]})")
-    clock = SimClock()
-    cam = MockCamera(cam_model, FakeWorld(), load_dlo_profile("salmon"), clock, fps=15)
+
+    class Strip:                              # a hanging strip, 0.1 m, held at the top
+        def __init__(self):
+            self.x = 0.0
+            self.gripper = np.array([0.0, 0.12, np.pi / 2])
+
+        def shape(self):
+            y = np.linspace(0.02, 0.12, 41)
+            return np.stack([np.full_like(y, self.x), y, np.full_like(y, np.pi / 2)], axis=1)
+    cam_model = looking_at_plane((-0.1, 0.1, 0.0, 0.15), width=160, height=120)
+    world, clock = Strip(), SimClock()
+    from drivers.sim.render import RenderStyle
+    cam = MockCamera(cam_model, world, load_dlo_profile("salmon"), clock, fps=15, tray=(0.0, (-0.2, 0.2)),
+                     style=RenderStyle.clean())
     cam.start()
     f = cam.latest()
-    assert f.image.dtype == np.uint8 and f.image.ndim == 3 and f.image.shape[2] == 3
+    assert f.image.dtype == np.uint8 and f.image.shape == (120, 160, 3)
+    world.x = 0.05
+    clock.advance(1 / 15)
+    g = cam.latest()
+    assert g.index == 1
+    # Clean style: only the strip moved, from the column of x = 0 to that of x = 0.05 (rows below the
+    # gripper, which stayed).
+    v = cam_model.project(np.array([[0.0, 0.06], [0.0, 0.03]]))[:, 1]
+    rows = slice(int(min(v)), int(max(v)) + 1)
+    diff = np.abs(g.image[rows].astype(int) - f.image[rows].astype(int)).sum(axis=(0, 2))
+    cols = np.flatnonzero(diff > 0.2 * diff.max())
+    u0 = cam_model.project(np.array([[0.0, 0.07]]))[0][0]
+    u1 = cam_model.project(np.array([[0.05, 0.07]]))[0][0]
+    assert abs(u1 - u0) > 10
+    assert cols.size and np.all((np.abs(cols - u0) < 8) | (np.abs(cols - u1) < 8)), (cols, u0, u1)
+    assert np.any(np.abs(cols - u0) < 8) and np.any(np.abs(cols - u1) < 8)

@@ -25,7 +25,7 @@ def cell(clock=None, noise=0.0):
 
 
 def test_lock_step_streams_to_the_target_and_the_arm_follows():
-    clock, robot, loop = cell()
+    _clock, robot, loop = cell()
     target = robot.true_q + np.array([0.4, -0.3, 0.3, 0.2, -0.2, 0.5])
     loop.set_target(target)
     n = loop.run_for(5.0, until_done=True)
@@ -52,7 +52,7 @@ def test_the_arm_tracks_the_streamed_path_within_the_servo_lag():
 
 
 def test_retarget_and_stop_through_the_mailbox():
-    clock, robot, loop = cell()
+    _clock, robot, loop = cell()
     q0 = robot.true_q
     loop.set_target(q0 + 1.0)
     loop.run_for(0.5)
@@ -68,7 +68,7 @@ def test_retarget_and_stop_through_the_mailbox():
 
 def test_lock_step_runs_are_deterministic():
     def run():
-        clock, robot, loop = cell(noise=1e-4)
+        _clock, robot, loop = cell(noise=1e-4)
         loop.set_target(robot.true_q + 0.3)
         loop.run_for(1.0)
         return robot.state().q
@@ -112,12 +112,14 @@ def test_sleep_until_sleeps_then_spins():
 
 
 def test_enter_and_exit_realtime_restore_the_collector():
-    was = gc.isenabled()
-    st = rt.enter_realtime(priority=None, lock_memory=False)
+    import sys
+    was, interval = gc.isenabled(), sys.getswitchinterval()
+    st = rt.enter_realtime(priority=None, lock_memory=False, switch_interval=0.0002)
     assert not gc.isenabled() and st.gc_frozen and not st.fifo
+    assert sys.getswitchinterval() == pytest.approx(0.0002)
     assert "not requested" in st.describe()
     rt.exit_realtime(st)
-    assert gc.isenabled() == was
+    assert gc.isenabled() == was and sys.getswitchinterval() == interval
 
 
 def test_realtime_thread_on_the_wall_clock():
@@ -126,7 +128,11 @@ def test_realtime_thread_on_the_wall_clock():
     loop.set_target(robot.true_q + 0.05)
     stop = threading.Event()
     th = loop.start_thread(stop, priority=None, lock_memory=False)
-    threading.Event().wait(0.5)
+    t_end = clock.now() + 0.5
+    reads = []
+    while clock.now() < t_end:              # a monitor reading the robot from another thread
+        reads.append(robot.state().t)
+        threading.Event().wait(0.01)
     stop.set()
     th.join(timeout=5.0)
     s = loop.stats.summary()
@@ -135,9 +141,28 @@ def test_realtime_thread_on_the_wall_clock():
     assert 150 <= s.cycles + s.missed <= 260
     assert loop.rt_status is not None and gc.isenabled()
     assert robot.arm.mode == "stop"              # servo_stop on exit
+    assert all(b >= a for a, b in zip(reads, reads[1:])) and len(reads) > 10
 
 
 def test_realtime_refuses_a_simulated_clock():
-    clock, robot, loop = cell()
+    _clock, _robot, loop = cell()
     with pytest.raises(ValueError, match="wall clock"):
         loop.run_realtime(threading.Event())
+
+
+def test_through_the_safety_gate_a_too_fast_stream_trips_and_the_arm_comes_to_rest():
+    gate_mod = pytest.importorskip("safety.gate")
+    limits_mod = pytest.importorskip("safety.limits")
+    clock, robot, _ = cell()
+    gated = gate_mod.GatedRobot(robot, gate_mod.SafetyGate(limits_mod.Limits(), robot.kin))
+    fast = JointStreamer(dt=STEP, v_max=np.full(6, 3.0), a_max=np.full(6, 20.0))
+    loop = ControlLoop(gated, fast, clock)
+    loop.sync_from_robot()
+    loop.set_target(robot.true_q + np.array([1.5, 0, 0, 0, 0, 0]))   # the base joint swings the TCP fast
+    loop.run_for(2.0)
+    assert loop.fault and "SafetyTrip" in loop.fault
+    assert gated.tripped is not None
+    speed = np.linalg.norm(robot.state().tcp_speed[:3])
+    clock.advance(1.0)
+    _ = robot.true_q                                # let the arm catch up with the clock
+    assert robot.arm.at_rest() and speed < 1.0

@@ -51,7 +51,7 @@ def test_full_stroke_at_max_speed_takes_about_0_7_s_and_slow_is_slower():
 
 def test_closing_on_the_strip_stops_at_its_width_and_tells_the_listener():
     events = []
-    clock, g = mock(object_width=0.012, listener=lambda ev, t, w: events.append((ev, t, w)))
+    _clock, g = mock(object_width=0.012, listener=lambda ev, t, w: events.append((ev, t, w)))
     g.activate()
     g.close(force=20, speed=128)
     st = g.wait()
@@ -83,7 +83,7 @@ def test_mock_faults_and_estop_are_reported():
 
 
 def test_bad_arguments_are_rejected():
-    clock, g = mock()
+    _clock, g = mock()
     g.activate()
     for bad in (-1, 256, 3.7e9, float("nan"), True, "10"):
         with pytest.raises(ValueError):
@@ -169,3 +169,23 @@ def test_client_rejects_unexpected_replies(urcap):
         c.get("XYZ")
     with pytest.raises(GripperError, match="refused"):
         c.set(XYZ=1)
+
+
+def test_strip_listener_releases_the_simulated_strip_when_the_fingers_open():
+    from drivers.mock_gripper import strip_listener
+
+    class Strip:
+        held = True
+        released_at = None
+
+        def release(self, t):
+            self.held, self.released_at = False, t
+    strip = Strip()
+    clock, g = mock(object_width=0.01, listener=strip_listener(strip))
+    g.activate()
+    g.close()
+    g.wait()
+    assert strip.held
+    g.open()
+    g.wait()
+    assert not strip.held and strip.released_at is not None and strip.released_at <= clock.now()

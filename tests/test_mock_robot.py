@@ -38,7 +38,7 @@ def robot(seed=0, params=None, q0=None):
 @settings(max_examples=20, deadline=None)
 @given(st.lists(st.floats(-3.0, 3.0), min_size=6, max_size=6))
 def test_tcp_pose_matches_an_independent_dh_product(q):
-    c, r = robot(q0=np.array(q))
+    _c, r = robot(q0=np.array(q))
     s = r.state()
     T = dh_tcp(np.array(q))
     assert np.allclose(s.tcp_pose[:3], T[:3, 3], atol=1e-9)
@@ -110,16 +110,16 @@ def test_noise_is_seeded_and_has_the_configured_size():
     qa = [r.state().q for r in a]
     assert np.array_equal(qa[0], qa[1])
     assert not np.array_equal(qa[0], b.state().q)
-    c, r = robot(seed=1, params=p)
+    _c, r = robot(seed=1, params=p)
     samples = np.array([r.state().q - r.true_q for _ in range(400)])
     assert samples.std() == pytest.approx(1e-4, rel=0.15)
 
 
 def test_floor_contact_pushes_up_on_the_tcp():
-    c, r = robot(params=quiet(floor_z=10.0, floor_stiffness=1000.0))
+    _c, r = robot(params=quiet(floor_z=10.0, floor_stiffness=1000.0))
     s = r.state()
     assert s.tcp_force[2] == pytest.approx(1000.0 * (10.0 - s.tcp_pose[2]))
-    c2, r2 = robot(params=quiet(floor_z=-10.0))
+    _c2, r2 = robot(params=quiet(floor_z=-10.0))
     assert np.all(r2.state().tcp_force == 0.0)
 
 
@@ -148,7 +148,7 @@ def test_joint_limit_triggers_a_protective_stop():
 
 
 def test_servo_argument_ranges_are_those_of_ur_rtde():
-    c, r = robot()
+    _c, r = robot()
     q = r.true_q
     for bad in ((STEP, 0.01, 300), (STEP, 0.3, 300), (STEP, 0.1, 50), (STEP, 0.1, 3000), (0.0, 0.1, 300)):
         with pytest.raises(ValueError):

@@ -110,14 +110,14 @@ PROP = Limits(workspace=np.r_[P_HOME - 0.004, P_HOME + 0.004],
               tcp_speed=0.25, v_max=np.full(6, math.pi), a_max=np.full(6, 16.0),
               max_step=np.full(6, 0.01), q_min=HOME - 0.015, q_max=HOME + 0.015)
 
-step_kind = st.sampled_from(["cruise", "accel", "accel", "kick", "nan", "jump", "hold"])
+step_kind = st.sampled_from(["cruise", "accel", "accel", "kick", "nan", "jump", "hold", "edge"])
 
 
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(st.lists(st.tuples(step_kind, st.integers(0, 5), st.floats(-1, 1), st.booleans(),
-                          st.sampled_from([0.002, 0.002, 0.004, 0.001])), min_size=1, max_size=60),
-       st.integers(0, 2**31 - 1))
-def test_nothing_outside_the_limits_reaches_the_driver(ops, seed):
+                          st.sampled_from([0.002, 0.002, 0.004, 0.008, 0.001])), min_size=1, max_size=60),
+       st.integers(0, 2**31 - 1), st.sampled_from([5, 5, 6, 0, 1, 2, 3, 4]))
+def test_nothing_outside_the_limits_reaches_the_driver(ops, seed, moving):
     """Random command streams (a velocity that drifts, jumps, NaNs, teleports, holds) against a
     recording fake robot: every command that reached it obeys every limit, re-checked here."""
     rng = np.random.default_rng(seed)
@@ -125,15 +125,23 @@ def test_nothing_outside_the_limits_reaches_the_driver(ops, seed):
     gated = GatedRobot(fake, SafetyGate(PROP, KIN))
     gated.state()
     q = HOME.copy()
-    burst = lambda m: rng.uniform(-1, 1, 6) * (4.0 if abs(m) > 0.6 else 0.4)
+    # Which joints move: one (the wrist's last joint turns the TCP in place, so it reaches the
+    # joint limits without a TCP speed trip) or all of them.
+    mask = np.ones(6) if moving == 6 else np.eye(6)[moving]
+    burst = lambda m: rng.uniform(-1, 1, 6) * mask * (4.0 if abs(m) > 0.3 else 0.4)
     v = burst(ops[0][2])                       # rad/s, the stream's current velocity
     for kind, joint, mag, reset_after, dt in ops:
         if kind == "accel":                    # up to 40 rad/s^2 (the limit is 16)
-            v = v + rng.normal(0, 1, 6) / math.sqrt(6) * 40.0 * abs(mag) * dt
+            v = v + mask * rng.normal(0, 1, 6) / math.sqrt(mask.sum()) * 40.0 * abs(mag) * dt
         elif kind == "kick":                   # a velocity jump on one joint
             v[joint] += 3.0 * mag
         elif kind == "hold":
             v = np.zeros(6)
+        elif kind == "edge":                   # the arm was moved (freedrive, move_j) near a joint limit
+            fake.q = q = fake.q.copy()
+            q[joint] = HOME[joint] + math.copysign(PROP.max_step[0] * 1.4, mag) * (1 - abs(mag) * 0.05)
+            fake.log.append(("moved", q.copy()))   # the stream restarts from the measured state
+            gated.reset()
         cmd = q + v * dt
         if kind == "jump":
             cmd[joint] += 0.02 * mag
@@ -151,10 +159,11 @@ def test_nothing_outside_the_limits_reaches_the_driver(ops, seed):
             with pytest.raises(SafetyTrip):
                 gated.servo_j(q, dt, 0.1, 300)
             if reset_after:
-                gated.reset()
-                fake.log.append(("RESET",))
-                q = fake.q.copy()
-                v = burst(mag)                 # a new stream: sometimes fast from its first command
+                gated.stop_l(1.0)              # stops pass a tripped gate
+            gated.reset()
+            fake.log.append(("RESET",))
+            q = fake.q.copy()
+            v = burst(mag)                     # a new stream: sometimes fast from its first command
     # Replay what reached the driver and check it independently.
     # prev: the stream's reference (the measured state for its first command, then the last
     # command); prev2 only once prev is itself a command (acceleration needs two commands).
@@ -166,9 +175,9 @@ def test_nothing_outside_the_limits_reaches_the_driver(ops, seed):
             tripped = True
         elif name == "RESET":
             tripped = False
-        elif name in ("servo_stop", "stop_l", "move_j"):
+        elif name in ("servo_stop", "stop_l", "move_j", "moved"):
             prev2, prev_is_cmd = None, False  # a new stream starts from the measured state
-            if name == "move_j":
+            if name in ("move_j", "moved"):
                 prev = entry[1]
         elif name == "servo_j":
             assert not tripped, "a motion command passed a tripped gate"

@@ -151,28 +151,36 @@ def random_camera(rng, xyphi: np.ndarray, size: tuple[int, int], cut_edge: bool 
     return cam
 
 
-def _render(camera, xyphi, dlo, gripper_xyphi, rng, style=None):
-    from drivers.sim.render import render_with_mask
+def random_style(rng):
+    """The renderer's style with randomised colours, clutter and optics (its own lighting draws come from rng)."""
+    from drivers.sim.render import RenderStyle
 
-    kw = {"gripper_xyphi": gripper_xyphi, "rng": rng}
-    if style is not None:
-        kw["style"] = style
-    img, mask = render_with_mask(camera, xyphi, dlo, **kw)
-    return np.asarray(img, np.uint8), np.asarray(mask).astype(bool)
+    grey = int(rng.integers(150, 245))
+    tray = tuple(int(np.clip(grey + rng.integers(-25, 26), 0, 255)) for _ in range(3))
+    blur_hi = float(rng.uniform(0.2, 1.3))
+    noise_lo = float(rng.uniform(0.5, 2.0))
+    return RenderStyle(
+        background_bgr=tuple(int(v) for v in rng.integers(30, 230, 3)),
+        background_jitter=20,
+        clutter=(int(rng.integers(0, 4)), int(rng.integers(4, 12))),
+        clutter_food_like=float(rng.uniform(0.05, 0.3)),
+        texture=float(rng.uniform(0.0, 0.2)),
+        edge_shade=float(rng.uniform(0.0, 0.35)),
+        gradient=float(rng.uniform(0.0, 0.35)),
+        blur_sigma=(0.0, blur_hi),
+        noise_sigma=(noise_lo, noise_lo + float(rng.uniform(0.5, 5.0))),
+        tray_bgr=tray,
+        tray_thickness=float(rng.uniform(0.008, 0.03)),
+        gripper_bgr=tuple(int(v) for v in rng.integers(20, 90, 3)),
+        finger_bgr=tuple(int(v) for v in rng.integers(90, 200, 3)),
+        draw_tray=bool(rng.random() < 0.92),
+    )
 
 
-def _random_style(rng):
-    """The renderer's random style (lighting, clutter, tray) when it offers one, else its default."""
-    from drivers.sim import render
-
-    style_cls = getattr(render, "RenderStyle", None)
-    if style_cls is None:
-        return None
-    for name in ("random", "sample"):
-        maker = getattr(style_cls, name, None)
-        if callable(maker):
-            return maker(rng)
-    return None
+def random_tray(rng, x_tip: float) -> tuple[float, tuple[float, float]]:
+    """(surface height, (x_min, x_max)) of a tray under the tip: the renderer's tray argument."""
+    lo = x_tip - rng.uniform(0.08, 0.3)
+    return 0.0, (lo, lo + rng.uniform(0.25, 0.5))
 
 
 @dataclass
@@ -184,33 +192,34 @@ class Frame:
 
 def render_frame(rng: np.random.Generator, profiles: list[DLO], size=(320, 240), n_strips: int = 1,
                  stage: int | None = None, cut_edge: bool = False) -> Frame:
-    """One frame with ``n_strips`` strips (0: gripper only, or the strip outside the view)."""
+    """One frame with ``n_strips`` strips (0: the gripper alone over the tray); masks from the renderer."""
+    from drivers.sim.render import SceneRenderer
+
     dlo = jitter_dlo(profiles[int(rng.integers(len(profiles)))], rng)
     shape = sample_strip_shape(rng, dlo.free_length, x_tip=rng.uniform(-0.06, 0.06), stage=stage)
     cam = random_camera(rng, shape.xyphi, size, cut_edge=cut_edge)
-    style = _random_style(rng)
-    seed = int(rng.integers(2 ** 31))
+    scene = SceneRenderer(cam, dlo, tray=random_tray(rng, shape.xyphi[0, 0]), style=random_style(rng),
+                          rng=np.random.default_rng(int(rng.integers(2 ** 31))))
+    photo = int(rng.integers(2 ** 31))     # the same lighting and noise draws for every layer of this frame
     info = {"profile": dlo.name, "stage": shape.stage, "direction": shape.direction,
             "fx": round(float(cam.K[0, 0]), 2), "instances": 0}
     if n_strips == 0:
-        # the gripper alone in view, the strip moved outside the image; the renderer's mask stays the truth
-        span = cam.metres_per_pixel(shape.xyphi[0, :2]) * cam.width
-        away = shape.xyphi + np.array([1.5 * span, 0.0, 0.0])
-        img, mask = _render(cam, away, dlo, shape.gripper, np.random.default_rng(seed), style)
-        masks = [mask] if mask.sum() >= 15 else []
-        info["instances"] = len(masks)
-        return Frame(img, masks, info)
-    img, mask = _render(cam, shape.xyphi, dlo, shape.gripper, np.random.default_rng(seed), style)
+        img, mask = scene.render(None, shape.gripper, rng=np.random.default_rng(photo))
+        return Frame(img, [], info)
+    img, mask = scene.render(shape.xyphi, shape.gripper, rng=np.random.default_rng(photo))
     masks = [mask]
     if n_strips >= 2:
-        # a second strip beside the first, same scene (same seed and style): paste its pixels over
+        # a second strip and gripper beside the first in the same scene: paste what it changes
         dlo2 = jitter_dlo(profiles[int(rng.integers(len(profiles)))], rng)
         shift = rng.choice([-1.0, 1.0]) * rng.uniform(0.05, 0.09)
         shape2 = sample_strip_shape(rng, dlo2.free_length, x_tip=shape.xyphi[0, 0] + shift)
-        img2, mask2 = _render(cam, shape2.xyphi, dlo2, shape2.gripper, np.random.default_rng(seed), style)
+        scene.dlo = dlo2
+        img2, mask2 = scene.render(shape2.xyphi, shape2.gripper, rng=np.random.default_rng(photo))
+        bare, _ = scene.render(None, None, rng=np.random.default_rng(photo))
+        changed = np.any(img2 != bare, axis=2) | mask2
         img = img.copy()
-        img[mask2] = img2[mask2]
-        masks = [mask & ~mask2, mask2]
+        img[changed] = img2[changed]
+        masks = [mask & ~changed, mask2]
         info["profile2"], info["stage2"] = dlo2.name, shape2.stage
     masks = [m for m in masks if m.sum() >= 15]
     info["instances"] = len(masks)
@@ -219,15 +228,24 @@ def render_frame(rng: np.random.Generator, profiles: list[DLO], size=(320, 240),
 
 # ----------------------------------------------------------------------------- labels
 
-def mask_to_polygon(mask: np.ndarray, min_area: float = 4.0, eps_px: float = 0.35) -> np.ndarray | None:
-    """One polygon (N, 2) px tracing the mask; disjoint pieces are bridged into one outline."""
+UPSAMPLE = 4  # contours traced on a 4x nearest-upsampled mask lie within 1/8 px of the pixel edges
+
+
+def mask_to_polygon(mask: np.ndarray, min_area: float = 4.0, eps_px: float = 0.3) -> np.ndarray | None:
+    """One polygon (N, 2) in edge-based pixel coordinates (pixel i spans [i, i+1]) around the mask.
+
+    Tracing boundary pixel centres would shrink a 3-px strip by a third, so the
+    outline follows the pixel edges instead; disjoint pieces are bridged into one outline.
+    """
+    f = UPSAMPLE
     m = np.ascontiguousarray(mask.astype(np.uint8))
-    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    pieces = [c for c in contours if cv2.contourArea(c) >= min_area or len(c) >= 8]
-    if not pieces:
+    if not m.any():
         return None
-    pieces = [cv2.approxPolyDP(c, eps_px, True).reshape(-1, 2).astype(float) for c in pieces]
-    pieces = [p for p in pieces if len(p) >= 3]
+    big = cv2.resize(m, (m.shape[1] * f, m.shape[0] * f), interpolation=cv2.INTER_NEAREST)
+    contours, _ = cv2.findContours(big, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    pieces = [c for c in contours if cv2.contourArea(c) >= min_area * f * f]
+    pieces = [cv2.approxPolyDP(c, eps_px * f, True).reshape(-1, 2).astype(float) for c in pieces]
+    pieces = [(p + 0.5) / f for p in pieces if len(p) >= 3]
     if not pieces:
         return None
     if len(pieces) == 1:
@@ -239,9 +257,7 @@ def mask_to_polygon(mask: np.ndarray, min_area: float = 4.0, eps_px: float = 0.3
 
 
 def polygon_line(poly_px: np.ndarray, width: int, height: int) -> str:
-    # pixel centres -> normalised coordinates with the pixel-edge convention ultralytics rasterises with
-    xy = (poly_px + 0.5) / np.array([width, height], float)
-    xy = np.clip(xy, 0.0, 1.0)
+    xy = np.clip(poly_px / np.array([width, height], float), 0.0, 1.0)
     return "0 " + " ".join(f"{v:.5f}" for v in xy.reshape(-1))
 
 
@@ -278,10 +294,12 @@ def read_label_file(path: Path) -> list[np.ndarray]:
 
 
 def polygons_to_mask(polys: list[np.ndarray], width: int, height: int) -> np.ndarray:
+    """Pixels whose centres lie inside the (edge-based, normalised) polygons."""
     m = np.zeros((height, width), np.uint8)
+    shift = 4
     for p in polys:
-        pts = np.round(p * np.array([width, height]) - 0.5).astype(np.int32)
-        cv2.fillPoly(m, [pts], 1)
+        pts = np.round((p * np.array([width, height]) - 0.5) * (1 << shift)).astype(np.int32)
+        cv2.fillPoly(m, [pts], 1, lineType=cv2.LINE_8, shift=shift)
     return m.astype(bool)
 
 
@@ -433,3 +451,19 @@ def run(args) -> int:
         info = merge_real(out, Path(args.real), repeat=args.real_repeat, seed=args.seed)
         print(f"frames: merged {info['n_real']} real frames ({info['n_real_val']} val, x{args.real_repeat} train)")
     return 0
+
+
+def main(argv=None) -> int:
+    import sys
+
+    p = argparse.ArgumentParser(prog="frame_dataset")
+    configure_parser(p)
+    try:
+        return run(p.parse_args(argv))
+    except ConfigError as e:
+        print(f"dataset frames: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -131,25 +131,32 @@ def _resample(pts: np.ndarray, step: float) -> np.ndarray:
 
 
 def _extend_to_boundary(pts: np.ndarray, mask: np.ndarray, max_px: float, fit_px: float) -> np.ndarray:
-    """Append points from the last point along its tangent until the mask ends."""
-    end = pts[-1]
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts[::-1], axis=0).T))])
-    back = pts[::-1][np.searchsorted(s, min(fit_px, s[-1]))]
-    t = end - back
-    nt = np.hypot(*t)
-    if nt < 1e-9:
+    """Append points beyond the last one, following the curve, until the mask ends.
+
+    The end is extrapolated with a quadratic in arclength fitted over the last
+    ``fit_px``: a straight tangent would miss a curved end by ~kappa d^2 / 2.
+    """
+    rev = pts[::-1]
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(rev, axis=0).T))])
+    n = max(4, int(np.searchsorted(s, min(fit_px, s[-1]))) + 1)
+    if len(rev) < 4:
         return pts
-    t = t / nt
+    sw, w = s[:n], rev[:n]
+    deg = 2 if n >= 8 else 1
+    cu, cv = np.polyfit(sw, w[:, 0], deg), np.polyfit(sw, w[:, 1], deg)
     H, W = mask.shape
-    out, step, d = [], 0.5, 0.5
+    out, d = [], 0.5
     while d <= max_px:
-        p = end + d * t
-        u, v = int(round(p[0])), int(round(p[1]))
-        if not (0 <= v < H and 0 <= u < W) or not mask[v, u]:
+        u, v = np.polyval(cu, -d), np.polyval(cv, -d)
+        iu, iv = int(round(u)), int(round(v))
+        if not (0 <= iv < H and 0 <= iu < W) or not mask[iv, iu]:
             break
-        out.append(p)
-        d += step
-    return np.vstack([pts, out]) if out else pts
+        out.append((u, v))
+        d += 0.5
+    if not out:
+        return pts
+    # start the extension from the fitted end so there is no kink at the seam
+    return np.vstack([pts[:-1], [[np.polyval(cu, 0.0), np.polyval(cv, 0.0)]], out])
 
 
 def centreline(mask: np.ndarray, gripper_px=None, *, close_px: int | None = None,
@@ -159,9 +166,17 @@ def centreline(mask: np.ndarray, gripper_px=None, *, close_px: int | None = None
     ``gripper_px`` (u, v): where the fingers are in the image; the skeleton end
     nearest to it is the gripper end. Without it the upper end (smaller v) is.
     """
-    m0 = np.asarray(mask).astype(bool)
-    if m0.ndim != 2 or not m0.any():
+    full = np.asarray(mask).astype(bool)
+    if full.ndim != 2 or not full.any():
         raise MedialAxisError("empty mask: no strip in view")
+    # work on the bounding box (plus room for the closing): the cost is the crop's, not the frame's
+    rows, cols = np.nonzero(full.any(axis=1))[0], np.nonzero(full.any(axis=0))[0]
+    pad = 6
+    r0, r1 = max(0, rows[0] - pad), min(full.shape[0], rows[-1] + pad + 1)
+    c0, c1 = max(0, cols[0] - pad), min(full.shape[1], cols[-1] + pad + 1)
+    m0 = full[r0:r1, c0:c1]
+    if gripper_px is not None:
+        gripper_px = np.asarray(gripper_px, float) - (c0, r0)
     dt0 = _edt(m0)
     r_est = float(np.percentile(dt0[dt0 > 0], 90))  # a rough inscribed radius
     cp = int(close_px) if close_px is not None else int(np.clip(round(0.5 * r_est), 1, 4))
@@ -185,14 +200,19 @@ def centreline(mask: np.ndarray, gripper_px=None, *, close_px: int | None = None
     elif pts[-1, 1] < pts[0, 1]:
         pts = pts[::-1]
     pts = _resample(pts, step_px)
+    # the skeleton forks into the corners of a square end: drop ~2 radii at each end, the
+    # boundary extension below puts the ends back on the end faces' middles
+    trim = int(round(2.0 * radius / step_px))
+    if len(pts) > 2 * trim + 4:
+        pts = pts[trim:len(pts) - trim]
     if smooth_px > 0 and len(pts) > 5:
         # smoothing in arclength keeps the ends where they are (mode='nearest')
         pts = ndimage.gaussian_filter1d(pts, smooth_px / step_px, axis=0, mode="nearest")
-    fit = max(3.0, 2.0 * radius)
+    fit = max(16.0, 6.0 * radius)
     reach = 3.0 * radius + 3.0
     pts = _extend_to_boundary(pts, m, reach, fit)
     pts = _extend_to_boundary(pts[::-1], m, reach, fit)[::-1]
     pts = _resample(pts, step_px)
     length = float(np.hypot(*np.diff(pts, axis=0).T).sum())
-    return Centreline(points=pts, thickness_px=2.0 * radius, length_px=length,
+    return Centreline(points=pts + (c0, r0), thickness_px=2.0 * radius, length_px=length,
                       n_components=max(1, n_big), bridged=bridged)

@@ -20,10 +20,11 @@ import torchvision
 
 from planning.validate import ConfigError
 
-ARCHS = ("resnet18", "resnet50")
+ARCHS = ("resnet18s", "resnet18", "resnet50")
 N_OUT = 4
-REBUILD = ("dlo-cell dataset shapes data/shapes && "
-           "dlo-cell train regressor data/shapes --out models/regressor.pt")
+REBUILD = ("dlo-cell dataset skeleton runs/datasets/skel_train --n 20000 --seed 1 && "
+           "dlo-cell dataset skeleton runs/datasets/skel_val --n 2000 --seed 2 && "
+           "dlo-cell train regressor runs/datasets/skel_train --val runs/datasets/skel_val")
 
 
 class ModelFileError(ConfigError):
@@ -61,10 +62,17 @@ def decode(y) -> list[Params]:
     return out
 
 
-def build(arch: str = "resnet18") -> torch.nn.Module:
+def build(arch: str = "resnet18s") -> torch.nn.Module:
+    """resnet18 / resnet50 as torchvision builds them; resnet18s: resnet18 without its last stage
+    (512-channel layer4, 75 % of the weights), so the fp16 file is ~5 MB and CPU inference fast."""
     if arch not in ARCHS:
         raise ConfigError(f"arch: unknown {arch!r} (fix: one of {', '.join(ARCHS)})")
-    net = getattr(torchvision.models, arch)(weights=None, num_classes=N_OUT)
+    if arch == "resnet18s":
+        net = torchvision.models.resnet18(weights=None, num_classes=N_OUT)
+        net.layer4 = torch.nn.Identity()
+        net.fc = torch.nn.Linear(256, N_OUT)
+    else:
+        net = getattr(torchvision.models, arch)(weights=None, num_classes=N_OUT)
     net.conv1 = torch.nn.Conv2d(1, 64, kernel_size=7, stride=2, padding=3, bias=False)
     return net
 

@@ -169,25 +169,24 @@ def dataset_camera(nodes, width: int = 640, height: int = 480, margin: float = 0
                             fx=0.9 * width, distance=0.3, elevation=0.05, margin=1.05)
 
 
-def render(camera, job: Job, node, rng) -> tuple[np.ndarray, np.ndarray]:
-    """(BGR image, strip mask) from the mock camera's renderer, or a plain fallback drawing."""
+def render(camera, job: Job, node, rng, image: bool = True) -> tuple[np.ndarray | None, np.ndarray]:
+    """(BGR image, strip mask) from the mock camera's renderer, or a plain fallback drawing.
+
+    ``image=False``: only the mask is needed (the fallback then skips the picture).
+    """
     try:
         from drivers.sim.render import render_with_mask
     except ImportError:
         return _fallback_render(camera, np.asarray(node.shape), job.dlo, np.asarray(node.gripper), rng,
-                                job.surface.height)
+                                job.surface.height, image)
     img, mask = render_with_mask(camera, np.asarray(node.shape), job.dlo,
                                  gripper_xyphi=np.asarray(node.gripper), rng=rng)
     return np.asarray(img, np.uint8), np.asarray(mask).astype(bool)
 
 
-def _fallback_render(camera, xyphi, dlo, gripper, rng, surface_h=0.0):
-    """Strip as a thick polyline of its thickness, the tray below, the fingers over the end."""
+def _fallback_render(camera, xyphi, dlo, gripper, rng, surface_h=0.0, image=True):
+    """Strip as a polygon of its thickness (square ends), the tray below, the fingers over the end."""
     W, H = camera.width, camera.height
-    img = np.full((H, W, 3), (110, 90, 70), np.uint8)
-    tray = camera.project(np.array([[-2.0, surface_h], [2.0, surface_h], [2.0, surface_h - 0.5],
-                                    [-2.0, surface_h - 0.5]]))
-    cv2.fillPoly(img, [np.round(tray).astype(np.int32)], (150, 150, 150))
     xyphi = np.asarray(xyphi, float)
     nrm_s = np.stack([-np.sin(xyphi[:, 2]), np.cos(xyphi[:, 2])], axis=1)
     half = 0.5 * dlo.thickness
@@ -204,11 +203,18 @@ def _fallback_render(camera, xyphi, dlo, gripper, rng, surface_h=0.0):
     fm = np.zeros((H, W), np.uint8)
     cv2.fillPoly(fm, [fpx], 1)
     mask = (mask > 0) & (fm == 0)
+    if not image:
+        return None, mask
+    img = np.full((H, W, 3), (110, 90, 70), np.uint8)
+    tray = camera.project(np.array([[-2.0, surface_h], [2.0, surface_h], [2.0, surface_h - 0.5],
+                                    [-2.0, surface_h - 0.5]]))
+    cv2.fillPoly(img, [np.round(tray).astype(np.int32)], (150, 150, 150))
     col = np.clip(np.asarray(dlo.color_bgr) + rng.normal(0, 4, 3), 0, 255).astype(np.uint8)
     img[mask] = col
     img[fm > 0] = (40, 40, 40)
-    noise = rng.normal(0, 2.0, img.shape)
-    img = np.clip(img.astype(np.float32) + noise, 0, 255).astype(np.uint8)
+    noise = np.zeros(img.shape, np.int16)
+    cv2.randn(noise, 0, 2)
+    img = np.clip(img.astype(np.int16) + noise, 0, 255).astype(np.uint8)
     return img, mask
 
 
@@ -309,7 +315,7 @@ def generate_skeleton(out: str | Path, n: int, seed: int = 0, jobs: list[Job] | 
     labels, skipped = [], 0
     for i, (job, node) in _progress(enumerate(nodes), len(nodes), "skeleton", quiet):
         r = np.random.default_rng(seed * 1_000_003 + i)
-        _, mask = render(cam, job, node, r)
+        _, mask = render(cam, job, node, r, image=False)
         try:
             img = skeleton_from_mask(mask, cam, job, node, spec, r, base_noise)
         except MedialAxisError:

@@ -163,7 +163,7 @@ def train(args) -> dict:
             loss.backward()
             opt.step()
             sched.step()
-            tot += float(loss) * len(idx)
+            tot += loss.item() * len(idx)
             cnt += len(idx)
             if b % 20 == 0:
                 bar.set_postfix(loss=f"{tot / cnt:.4f}")

@@ -41,6 +41,12 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="cpu, or a CUDA index such as 0")
     parser.add_argument("--mask-ratio", type=int, default=4, help="training mask downsampling (thin strips: 2)")
     parser.add_argument("--cache", choices=("ram", "disk", "none"), default="ram")
+    parser.add_argument("--time", type=float, default=0.0,
+                        help="wall-clock budget in hours (overrides --epochs: ultralytics fits the epochs to it)")
+    parser.add_argument("--mosaic", type=float, default=0.5, help="mosaic probability (it halves thin strips)")
+    parser.add_argument("--scale", type=float, default=0.3, help="scale augmentation gain")
+    parser.add_argument("--val-each-epoch", action="store_true",
+                        help="validate every epoch (slower; otherwise only at the end)")
     parser.add_argument("--name", default="train", help="run name under --runs")
     parser.add_argument("--runs", default=str(DEFAULT_RUNS), help="ultralytics project folder (git-ignored)")
     parser.add_argument("--resume", action="store_true", help="continue the run's last.pt")
@@ -61,6 +67,8 @@ def _check_args(args) -> Path:
     data_yaml = Path(args.data) / "data.yaml" if Path(args.data).is_dir() else Path(args.data)
     if not data_yaml.is_file():
         raise ConfigError(f"--data: {data_yaml} not found (fix: run 'dlo-cell dataset frames --out {args.data}')")
+    if args.time < 0:
+        raise ConfigError(f"--time: must be >= 0 hours, got {args.time}")
     for key, lo in (("epochs", 1), ("imgsz", 32), ("batch", 1), ("workers", 0), ("threads", 1), ("mask_ratio", 1)):
         if getattr(args, key) < lo:
             raise ConfigError(f"--{key.replace('_', '-')}: must be >= {lo}, got {getattr(args, key)}")
@@ -90,7 +98,9 @@ def train(args, data_yaml: Path) -> Path:
         seed=args.seed, deterministic=True, workers=args.workers, project=str(Path(args.runs).resolve()),
         name=args.name, exist_ok=True, cache=False if args.cache == "none" else args.cache,
         mask_ratio=args.mask_ratio, close_mosaic=max(1, args.epochs // 4), patience=max(10, args.epochs),
-        verbose=True, **{**OFFLINE_TRAIN_ARGS, "device": args.device},
+        mosaic=args.mosaic, scale=args.scale, warmup_epochs=min(3.0, max(0.5, args.epochs / 10)),
+        val=args.val_each_epoch, verbose=True, **({"time": args.time} if args.time > 0 else {}),
+        **{**OFFLINE_TRAIN_ARGS, "device": args.device},
     )
     return run_dir
 
@@ -144,8 +154,9 @@ def write_card(path: Path, weights: Path, metrics: dict, data: dict, args, comma
         f"- size: {weights.stat().st_size} bytes",
         f"- command: `{command}`",
         f"- seed: {args.seed} (deterministic=True), epochs: {args.epochs}, imgsz: {args.imgsz}, "
-        f"batch: {args.batch}, mask_ratio: {args.mask_ratio}, device: {args.device}, amp: False",
-        f"- training wall time: {wall_s / 60:.1f} min" if wall_s > 0 else "- training wall time: (export only)",
+        f"batch: {args.batch}, mask_ratio: {args.mask_ratio}, mosaic: {args.mosaic}, scale: {args.scale}, "
+        f"time budget: {args.time or '-'} h, device: {args.device}, amp: False",
+        f"- training wall time: {wall_s / 60:.1f} min on this machine's CPU (2 cores, shared)",
         "",
         "## Data",
         "",
@@ -168,10 +179,12 @@ def write_card(path: Path, weights: Path, metrics: dict, data: dict, args, comma
     path.write_text("\n".join(lines) + "\n")
 
 
-def export(run_dir: Path, out: Path) -> Path:
-    best = run_dir / "weights" / "best.pt"
+def export(run_dir: Path, out: Path, prefer_best: bool = True) -> Path:
+    """best.pt when validation ran every epoch (it picks the best), else the final epoch's EMA weights."""
+    names = ("best.pt", "last.pt") if prefer_best else ("last.pt", "best.pt")
+    best = run_dir / "weights" / names[0]
     if not best.is_file():
-        best = run_dir / "weights" / "last.pt"
+        best = run_dir / "weights" / names[1]
     if not best.is_file():
         raise ConfigError(f"{run_dir}: no best.pt or last.pt (fix: train first)")
     from ultralytics.utils.torch_utils import strip_optimizer
@@ -188,17 +201,38 @@ def export(run_dir: Path, out: Path) -> Path:
     return out
 
 
+def training_command(args) -> str:
+    """The command line that reproduces this training (every option that shapes the weights)."""
+    parts = ["dlo-cell train segmenter", f"--data {shlex.quote(str(args.data))}", f"--epochs {args.epochs}"]
+    if args.time > 0:
+        parts.append(f"--time {args.time:g}")
+    parts += [f"--imgsz {args.imgsz}", f"--batch {args.batch}", f"--seed {args.seed}", f"--workers {args.workers}",
+              f"--mosaic {args.mosaic:g}", f"--scale {args.scale:g}", f"--mask-ratio {args.mask_ratio}",
+              f"--device {args.device}"]
+    if args.val_each_epoch:
+        parts.append("--val-each-epoch")
+    return " ".join(parts)
+
+
 def run(args) -> int:
     data_yaml = _check_args(args)
-    command = "dlo-cell train segmenter " + " ".join(shlex.quote(a) for a in sys.argv[3:]) \
-        if len(sys.argv) > 2 and sys.argv[1:3] == ["train", "segmenter"] else \
-        f"dlo-cell train segmenter --data {args.data} --epochs {args.epochs} --seed {args.seed}"
     run_dir = Path(args.runs).resolve() / args.name
+    record = run_dir / "dlo_cell_command.txt"
     t0 = time.time()
     if not args.export_only:
+        if not args.resume:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            if not (run_dir / "weights" / "last.pt").is_file():
+                record.write_text(training_command(args) + "\n")
         run_dir = train(args, data_yaml)
     wall = time.time() - t0 if not args.export_only else 0.0
-    out = export(run_dir, Path(args.out))
+    command = record.read_text().strip() if record.is_file() else training_command(args)
+    if wall == 0.0 and (run_dir / "results.csv").is_file():   # export only: the training's own time
+        rows = (run_dir / "results.csv").read_text().strip().splitlines()
+        head = [h.strip() for h in rows[0].split(",")]
+        if "time" in head and len(rows) > 1:
+            wall = float(rows[-1].split(",")[head.index("time")])
+    out = export(run_dir, Path(args.out), prefer_best=args.val_each_epoch)
     metrics = validate(out, data_yaml, args.imgsz, args.batch, args.device)
     write_card(out.with_suffix(".md"), out, metrics, _dataset_summary(data_yaml), args, command, wall, run_dir)
     print(f"segmenter: {out} ({out.stat().st_size / 1e6:.2f} MB) mask mAP50 {metrics['mask_mAP50']:.3f} "

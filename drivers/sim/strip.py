@@ -106,8 +106,11 @@ class SimStrip:
         self.root = np.array([0.0, self.h + self.Lf])
         self.gripper = np.array([0.0, self.h + self.Lf, math.pi / 2])
         self.anchor = np.full(M + 1, np.nan)
+        self._slide_dir = np.zeros(M + 1)      # +-1 while a node slides within a step
+        self._slide_fn = np.zeros(M + 1)       # its normal force, frozen per pass
         self.slip = np.zeros(M + 1)
         self.slip_total = 0.0
+        self.release_slip = 0.0             # part of slip_total that happened while laying down
         self._slip_reported = 0.0
         self._latched: set[str] = set()
         self._touched = False
@@ -144,6 +147,7 @@ class SimStrip:
             d = np.diff(p, axis=0)
             self.theta[: self.N] = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
         self.anchor[:] = np.nan
+        self._slide_dir[:] = 0.0
         self.slip[:] = 0.0
         self.slip_total = 0.0
         self._slip_reported = 0.0
@@ -234,17 +238,18 @@ class SimStrip:
         x = root[0] + A @ (ds * ct)
         y = root[1] + A @ (ds * st)
         pen = np.minimum(0.0, y - self.h)
-        stuck, anc = self._stick
+        stuck, anc, fslide = self._stick
         dx = np.where(stuck, x - anc, 0.0)
         dth = theta[1:] - theta[:-1]
-        E = 0.5 * np.sum(c * dth * dth) + self._w @ y + 0.5 * self.Kc * pen @ pen + 0.5 * self.Kt * dx @ dx
+        E = (0.5 * np.sum(c * dth * dth) + self._w @ y + 0.5 * self.Kc * pen @ pen + 0.5 * self.Kt * dx @ dx
+             + fslide @ x)
         if drag is not None:
             kd, px, py = drag
             ex, ey = x - px, y - py
             E += 0.5 * np.sum(kd * (ex * ex + ey * ey))
         if order == 0:
             return E
-        fx = self.Kt * dx
+        fx = self.Kt * dx + fslide
         fy = self._w + self.Kc * pen
         kx = self.Kt * stuck
         ky = self.Kc * (pen < 0.0)
@@ -277,12 +282,16 @@ class SimStrip:
 
     @property
     def _stick(self):
-        """(stuck mask, anchors with 0 where free), cached until the anchors change."""
-        key = self.anchor.tobytes()
+        """(stuck mask, anchors with 0 where free, friction force of sliding nodes along x),
+        cached until the contact states change."""
+        key = self.anchor.tobytes() + self._slide_dir.tobytes() + self._slide_fn.tobytes()
         if self._stick_key != key:
             self._stick_key = key
-            st = ~np.isnan(self.anchor)
-            self._stick_val = (st, np.where(st, self.anchor, 0.0))
+            known = ~np.isnan(self.anchor)
+            sliding = known & (self._slide_dir != 0.0)
+            st = known & ~sliding
+            fs = np.where(sliding, self.mu * self._slide_fn * self._slide_dir, 0.0)
+            self._stick_val = (st, np.where(st, self.anchor, 0.0), fs)
         return self._stick_val
 
     def _pack(self):
@@ -316,56 +325,58 @@ class SimStrip:
 
         return np.concatenate([self.root, self.theta]), unpack, fun
 
-    def _minimise(self, drag=None, max_iter: int = 60) -> _Solve:
+    def _minimise(self, drag=None, max_iter: int = 80) -> _Solve:
+        """Modified Newton to a local minimum; a saddle (e.g. a perfectly straight column
+        under compression) is left along its negative-curvature direction, as any
+        imperfection of real food would, so the rod buckles instead of sinking into the tray."""
         z, unpack, fun = self._pack()
         info = _Solve()
         escapes = 0
         E, g, H = fun(z, drag)
-        for it in range(max_iter):
-            info.iterations = it + 1
-            gn = float(np.max(np.abs(g)))
-            definite = True
-            if gn <= self._gtol:
-                # converged: a saddle (e.g. a perfectly straight column) is left along its
-                # negative-curvature direction, as any imperfection of real food would
-                try:
-                    cho_factor(H, check_finite=False)
-                    break
-                except LinAlgError:
-                    definite = False
-                if escapes >= 3 or definite:
-                    break
-                escapes += 1
-                w, V = eigh(H)
-                v = V[:, 0]
-                step = 1e-3 * v / max(np.max(np.abs(v)), 1e-12)
-                trials = [(fun(z + sgn * step, drag, 0), -sgn) for sgn in (1.0, -1.0)]
-                trials.sort()
-                z = z - trials[0][1] * step
+        it = 0
+        budget = max_iter
+        while it < budget:
+            it += 1
+            converged = float(np.max(np.abs(g))) <= self._gtol
+            if not converged:
+                lam = 0.0
+                diag_scale = max(float(np.max(np.abs(np.diag(H)))), 1e-12)
+                while True:
+                    try:
+                        cf = cho_factor(H + lam * np.eye(len(z)), check_finite=False)
+                        break
+                    except LinAlgError:
+                        lam = max(1e-6 * diag_scale, 30.0 * lam)
+                p = -cho_solve(cf, g, check_finite=False)
+                slope = g @ p
+                alpha = 1.0
+                for _ in range(40):
+                    zn = z + alpha * p
+                    En = fun(zn, drag, 0)
+                    if En <= E + 1e-4 * alpha * slope or abs(En - E) <= 1e-14 * max(abs(E), 1e-30):
+                        break
+                    alpha *= 0.5
+                converged = float(np.max(np.abs(zn - z))) < 1e-13
+                z = zn
                 E, g, H = fun(z, drag)
-                continue
-            lam = 0.0
-            diag_scale = max(float(np.max(np.abs(np.diag(H)))), 1e-12)
-            while True:
-                try:
-                    cf = cho_factor(H + lam * np.eye(len(z)), check_finite=False)
-                    break
-                except LinAlgError:
-                    lam = max(1e-6 * diag_scale, 30.0 * lam)
-            p = -cho_solve(cf, g, check_finite=False)
-            slope = g @ p
-            alpha = 1.0
-            for _ in range(40):
-                zn = z + alpha * p
-                En = fun(zn, drag, 0)
-                if En <= E + 1e-4 * alpha * slope or abs(En - E) <= 1e-14 * max(abs(E), 1e-30):
-                    break
-                alpha *= 0.5
-            small = float(np.max(np.abs(zn - z))) < 1e-13
-            z = zn
-            E, g, H = fun(z, drag)
-            if small:
+                if not converged:
+                    continue
+            try:
+                cho_factor(H, check_finite=False)
+                break                                   # a local minimum
+            except LinAlgError:
+                pass
+            if escapes >= 3:
                 break
+            escapes += 1
+            budget = it + max_iter
+            _, V = eigh(H)
+            v = V[:, 0] * (1e-2 / max(float(np.max(np.abs(V[:, 0]))), 1e-12))
+            # the lower side of the saddle; ties (a symmetric column) go to the +v side
+            e_plus, e_minus = fun(z + v, drag, 0), fun(z - v, drag, 0)
+            z = z + v if e_plus <= e_minus else z - v
+            E, g, H = fun(z, drag)
+        info.iterations = it
         th, r = unpack(z)
         self.theta, self.root = th, r
         info.energy = float(E)
@@ -373,48 +384,80 @@ class SimStrip:
         return info
 
     # -- friction -------------------------------------------------------------------
-    def _equilibrate(self, drag=None, before=None, max_outer: int = 25) -> None:
-        """Minimise, then update stick anchors (touchdown, lift-off, slip) until consistent.
+    def _equilibrate(self, drag=None, before=None, max_outer: int = 30) -> None:
+        """Minimise, then update the contact states until they are consistent.
 
-        ``before`` (node positions at the start of the step) places a touchdown anchor
-        where the node crossed the surface, not where the frictionless trial slid it.
+        A contact node is free, stuck (a stiff spring to its anchor) or sliding (a friction
+        force mu N against its sliding direction, N frozen per pass). A stuck node whose
+        spring force leaves the cone slides; a sliding node that would move backwards sticks.
+        At the end each slide is booked as slip and the node sticks where it stopped, with
+        the anchor set so the spring carries the same friction force. ``before`` (node
+        positions at the start of the step) places a touchdown anchor where the node
+        crossed the surface, not where the frictionless trial slid it.
         """
         n_contact = self.N + 1 if self.held else self.M + 1
+        h, mu = self.h, self.mu
+        tiny = 1e-9 * self.EI / self.Lf ** 2
+        x, y = self._xy(self.theta, self.root)
+        touching = (y <= h + _STICK_TOL) & np.isnan(self.anchor)
+        touching[n_contact:] = False
+        self.anchor[touching] = x[touching]            # already down: stick before the first pass
         for _ in range(max_outer):
             self.last_solve = self._minimise(drag)
             x, y = self._xy(self.theta, self.root)
             changed = False
-            stuck = ~np.isnan(self.anchor)
-            touching = y <= self.h + _STICK_TOL
+            known = ~np.isnan(self.anchor)
+            touching = y <= h + _STICK_TOL
             touching[n_contact:] = False
-            new = touching & ~stuck
+            new = touching & ~known
             if np.any(new):
                 ax = x[new]
                 if before is not None:
                     bx, by = before[new, 0], before[new, 1]
-                    above = by > self.h
-                    f = np.clip((by - self.h) / np.maximum(by - y[new], 1e-300), 0.0, 1.0)
-                    ax = np.where(above, bx + f * (ax - bx), ax)
+                    f = np.clip((by - h) / np.maximum(by - y[new], 1e-300), 0.0, 1.0)
+                    ax = np.where(by > h, bx + f * (ax - bx), ax)
                 self.anchor[new] = ax
                 changed = True
-            lift = stuck & (y > self.h + CONTACT_TOL)
+            lift = known & (y > h + CONTACT_TOL)
             if np.any(lift):
+                hop = lift & (self._slide_dir != 0.0)       # slid, then left the tray: book the slide
+                if np.any(hop):
+                    self.slip[hop] += np.abs(x[hop] - self.anchor[hop])
+                    self.slip_total = float(np.max(self.slip))
                 self.anchor[lift] = np.nan
+                self._slide_dir[lift] = 0.0
                 changed = True
-            stuck = ~np.isnan(self.anchor)
-            ft = self.Kt * np.where(stuck, x - np.where(stuck, self.anchor, 0.0), 0.0)
-            fn = self.Kc * np.maximum(0.0, self.h - y)
-            over = stuck & (np.abs(ft) > self.mu * fn * (1.0 + 1e-9) + 1e-12 * self.EI / self.Lf ** 2)
+            known = ~np.isnan(self.anchor)
+            a = np.where(known, self.anchor, 0.0)
+            fn = self.Kc * np.maximum(0.0, h - y)
+            spring = known & (self._slide_dir == 0.0)
+            ft = self.Kt * (x - a)
+            over = spring & (np.abs(ft) > mu * fn * (1.0 + 1e-6) + tiny)
             if np.any(over):
-                target = x[over] - np.sign(ft[over]) * self.mu * fn[over] / self.Kt
-                moved = np.abs(target - self.anchor[over])
-                self.anchor[over] = target
-                self.slip[over] += moved
-                self.slip_total += float(moved.sum())
-                # slip of ~1e-12 m is solver noise, not a physical event: only real moves re-solve
-                changed = changed or bool(np.max(moved) > 1e-9)
+                self._slide_dir[over] = np.sign(ft[over])
+                self._slide_fn[over] = fn[over]
+                changed = True
+            sliding = known & (self._slide_dir != 0.0)
+            back = sliding & ((x - a) * self._slide_dir < -1e-12)
+            if np.any(back):
+                self._slide_dir[back] = 0.0
+                changed = True
+            sliding &= ~back
+            drift = sliding & (np.abs(fn - self._slide_fn) > 1e-6 * np.max(fn) + tiny)
+            if np.any(drift):
+                self._slide_fn[drift] = fn[drift]
+                changed = True
             if not changed:
-                return
+                break
+        sliding = ~np.isnan(self.anchor) & (self._slide_dir != 0.0)
+        if np.any(sliding):
+            x, y = self._xy(self.theta, self.root)
+            target = x[sliding] - self._slide_dir[sliding] * mu * self._slide_fn[sliding] / self.Kt
+            moved = np.abs(target - self.anchor[sliding])
+            self.anchor[sliding] = target
+            self.slip[sliding] += moved
+            self.slip_total = float(np.max(self.slip))
+            self._slide_dir[:] = 0.0
 
     # -- stepping -------------------------------------------------------------------
     def _predict(self, dg) -> None:
@@ -480,6 +523,9 @@ class SimStrip:
             return self.shape()
         start = self.gripper.copy()
         d = g - start
+        if not np.any(d):
+            self._check_events(self.t)
+            return self.shape()
         n_sub = int(min(200, max(1, math.ceil(max(np.hypot(d[0], d[1]) / (0.5 * self.ds[0]),
                                                      abs(d[2]) / math.radians(2.0))))))
         for i in range(1, n_sub + 1):
@@ -504,6 +550,7 @@ class SimStrip:
         if not self.held:
             return self.full_shape()
         self.held = False
+        slip_held = self.slip_total
         self.theta[self.N:] = self.gripper[2]
         self._event("release", float(self.Lf), 0.0, "gripper opened")
         # viscous drag per node: a free node moves ~``step`` per flow step under its load
@@ -511,10 +558,22 @@ class SimStrip:
         kd = load / step
         for _ in range(max_steps):
             before = self.nodes()
-            self._equilibrate(drag=(kd, before[:, 0], before[:, 1]), before=before)
-            if float(np.max(np.linalg.norm(self.nodes() - before, axis=1))) < 1e-7:
+            saved = (self.theta.copy(), self.root.copy(), self.anchor.copy(), self.slip.copy(), self.slip_total)
+            for _ in range(12):
+                self._equilibrate(drag=(kd, before[:, 0], before[:, 1]), before=before)
+                moved = float(np.max(np.linalg.norm(self.nodes() - before, axis=1)))
+                if moved <= 2.0 * step:
+                    break
+                # the stored bending energy drove it further than one flow step: stiffer drag
+                self.theta, self.root, self.anchor, self.slip, self.slip_total = (
+                    saved[0].copy(), saved[1].copy(), saved[2].copy(), saved[3].copy(), saved[4])
+                kd = kd * 4.0
+            if moved < 1e-7:
                 break
+            if moved < 0.25 * step:
+                kd = np.maximum(kd * 0.5, load / step)
         self._equilibrate()
+        self.release_slip = self.slip_total - slip_held
         self._check_events(self.t)
         return self.full_shape()
 

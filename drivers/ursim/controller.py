@@ -450,5 +450,6 @@ class Controller:
                 "robot_mode": ROBOT_MODE_NAMES.get(arm.robot_mode, str(arm.robot_mode)),
                 "program": self.program_name if self.program is not None else None,
                 "reason": arm.reason, "arm_mode": arm.sim.mode,
+                "out_int": self.out_int[:3], "in_int": self.inputs.ints[:3],
                 "events": [f"{e.t:.3f} {e.text}" for e in list(self.events)[-30:]],
             }

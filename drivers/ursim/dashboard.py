@@ -47,7 +47,7 @@ def handle_line(ctl, line: str) -> tuple[str, bool]:
         return f"Safetystatus: {SAFETY_NAMES.get(arm.safety_mode, arm.safety_mode)}", False
     if low == "programstate":
         state = "PLAYING" if arm.playing else "STOPPED"
-        name = ctl.program_name if arm.playing else (ctl.loaded_program or "<unnamed>")
+        name = ctl.program_name if arm.playing else (ctl.loaded_program or ctl.program_name)
         return f"{state} {name or '<unnamed>'}", False
     if low == "running":
         return f"Program running: {'true' if arm.playing else 'false'}", False

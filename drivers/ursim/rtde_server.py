@@ -147,7 +147,9 @@ class RTDEConnection:
         self.cid = next(self._ids)
         self.outputs: list[Recipe] = []
         self.inputs: dict[int, Recipe] = {}
-        self.next_rid = 1
+        # Output and input recipes are numbered separately from 1 (ur_rtde hard-codes input ids 1..23).
+        self.next_out_id = 1
+        self.next_in_id = 1
         self.started = False
         self.closed = threading.Event()
         self.send_lock = threading.Lock()
@@ -208,9 +210,9 @@ class RTDEConnection:
             freq = struct.unpack(">d", payload[:8])[0] if len(payload) >= 8 else ctl.cfg.frequency
             names = parse_names(payload[8:])
             types = [OUTPUT_TYPES.get(n, "NOT_FOUND") for n in names]
-            rid = self.next_rid if "NOT_FOUND" not in types else 0
+            rid = self.next_out_id if "NOT_FOUND" not in types else 0
             if rid:
-                self.next_rid += 1
+                self.next_out_id += 1
                 divisor = max(1, round(ctl.cfg.frequency / min(max(freq, 1.0), ctl.cfg.frequency)))
                 self.outputs.append(Recipe(rid, names, types, divisor))
             self._send(pack(O, bytes([rid]) + ",".join(types).encode()))
@@ -220,9 +222,9 @@ class RTDEConnection:
             held = ctl.claim_inputs(self.cid, [n for n, t in zip(names, types) if t != "NOT_FOUND"])
             types = ["IN_USE" if n in held else t for n, t in zip(names, types)]
             ok = all(t not in ("NOT_FOUND", "IN_USE") for t in types)
-            rid = self.next_rid if ok else 0
+            rid = self.next_in_id if ok else 0
             if ok:
-                self.next_rid += 1
+                self.next_in_id += 1
                 self.inputs[rid] = Recipe(rid, names, types)
             self._send(pack(I, bytes([rid]) + ",".join(types).encode()))
         elif mtype == S:

@@ -519,6 +519,8 @@ class ControlScript(Program):
             ctl.log_event("Received stop script!")
         else:
             ctl.log_event(f"unknown command {cmd}")
+        if not arm.playing:
+            return False           # halted (protective stop, runtime error): "done" is never signalled
         if cmd != STOP_SCRIPT:
             self.signal_done()
         return cmd != STOP_SCRIPT

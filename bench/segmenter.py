@@ -1,0 +1,89 @@
+"""Segmenter figures on freshly rendered frames (not the training set): mask IoU per food and stage,
+instance counting on two-strip and empty frames, and latency per frame.
+
+    .venv/bin/python bench/segmenter.py [--n 120] [--weights models/segmenter.pt] [--threads 2]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from vision import frame_dataset as fd  # noqa: E402
+from vision.segment import YoloSegmenter  # noqa: E402
+
+
+def iou(a, b) -> float:
+    return float((a & b).sum() / max(1, (a | b).sum()))
+
+
+def pct(v, q):
+    return float(np.percentile(v, q)) if len(v) else float("nan")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--n", type=int, default=120, help="single-strip frames")
+    p.add_argument("--n-two", type=int, default=20)
+    p.add_argument("--n-empty", type=int, default=20)
+    p.add_argument("--weights", default="models/segmenter.pt")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--seed", type=int, default=12345, help="differs from the training seeds")
+    p.add_argument("--size", type=int, nargs=2, default=(320, 240))
+    a = p.parse_args()
+    import torch
+
+    torch.set_num_threads(a.threads)
+    seg = YoloSegmenter(a.weights)
+    profiles = fd.food_profiles()
+    rng = np.random.default_rng(a.seed)
+    seg.segment(np.full((a.size[1], a.size[0], 3), 100, np.uint8))   # warm-up
+
+    by_food, by_stage, lat, missed = defaultdict(list), defaultdict(list), [], 0
+    for i in range(a.n):
+        fr = fd.render_frame(np.random.default_rng([a.seed, i]), profiles, size=tuple(a.size), n_strips=1)
+        if not fr.masks:
+            continue
+        t0 = time.perf_counter()
+        r = seg.segment(fr.image)
+        lat.append(time.perf_counter() - t0)
+        v = iou(r.mask, fr.masks[0]) if r.n_instances else 0.0
+        missed += r.n_instances == 0
+        by_food[fr.info["profile"]].append(v)
+        by_stage[fr.info["stage"]].append(v)
+    allv = [v for vs in by_food.values() for v in vs]
+    print(f"segmenter {a.weights} on {len(allv)} rendered single-strip frames {a.size[0]}x{a.size[1]} "
+          f"(seed {a.seed}), torch threads {a.threads}")
+    print(f"  mask IoU vs render: mean {np.mean(allv):.3f}  median {np.median(allv):.3f}  p10 {pct(allv, 10):.3f}"
+          f"  frames IoU>0.8: {np.mean(np.array(allv) > 0.8) * 100:.0f}%  missed: {missed}")
+    for k in sorted(by_food):
+        print(f"    {k:<14} IoU mean {np.mean(by_food[k]):.3f} (n={len(by_food[k])})")
+    for k in sorted(by_stage):
+        print(f"    stage {k:<8} IoU mean {np.mean(by_stage[k]):.3f} (n={len(by_stage[k])})")
+
+    counts = []
+    for i in range(a.n_two):
+        fr = fd.render_frame(np.random.default_rng([a.seed, 10_000 + i]), profiles, size=tuple(a.size), n_strips=2)
+        if len(fr.masks) == 2:
+            counts.append(seg.segment(fr.image).n_instances)
+    print(f"  two-strip frames: n_instances == 2 in {sum(c == 2 for c in counts)}/{len(counts)} "
+          f"(counts {dict(zip(*np.unique(counts, return_counts=True)))})")
+    false_pos = 0
+    for i in range(a.n_empty):
+        fr = fd.render_frame(np.random.default_rng([a.seed, 20_000 + i]), profiles, size=tuple(a.size), n_strips=0)
+        false_pos += seg.segment(fr.image).n_instances > 0
+    print(f"  empty frames (gripper, no strip): detections in {false_pos}/{a.n_empty}")
+    ms = np.array(lat) * 1e3
+    print(f"  latency per frame: mean {ms.mean():.1f} ms  p50 {pct(ms, 50):.1f}  p95 {pct(ms, 95):.1f}  "
+          f"({1e3 / ms.mean():.1f} fps)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,138 @@
+"""`dlo-cell run JOB.yaml [--dry-run] [--config CFG] [--log SESSION.mcap] [--realtime] [--yes] [--wire]`.
+
+Runs one placement job: connect checks, a confirmation before the first motion
+(real cell, unless --yes), the supervisor's states with a live status line,
+and an end summary. Ctrl-C brings the arm to rest with ruckig, closes the
+session file and exits 130; a second Ctrl-C during that stop is ignored
+until the arm is at rest. Exit status: 0 success, 1 the job failed (FAULT,
+ABORT, or a placement outside tolerance), 2 bad input.
+"""
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from pathlib import Path
+
+from planning.validate import ConfigError
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def configure(parser) -> None:
+    parser.add_argument("job", help="job YAML (config/jobs/*.yaml)")
+    parser.add_argument("--dry-run", action="store_true", help="run on the mock cell (config/mock.yaml by default)")
+    parser.add_argument("--config", help="cell config YAML (default config/cell.yaml, or config/mock.yaml with "
+                                         "--dry-run)")
+    parser.add_argument("--log", help="session MCAP path (default runs/JOB-YYYYmmdd-HHMMSS.mcap)")
+    parser.add_argument("--realtime", action="store_true", help="run on the wall clock: control, vision and "
+                                                                "supervisor in their own threads")
+    parser.add_argument("--yes", action="store_true", help="do not ask before the first motion")
+    parser.add_argument("--wire", action="store_true", help="with --dry-run: start the loopback UR simulator and "
+                                                            "drive it with the real ur_rtde driver")
+    parser.add_argument("--seed", type=int, help="seed of the simulated strip's model error (dry run)")
+    parser.add_argument("--quiet", action="store_true", help="no live status line")
+
+
+def _recover_unfinished(folder: Path, skip: Path) -> None:
+    """An unfinished session (a crashed or killed run) is recovered the next time the tool sees it."""
+    from cell.session import has_footer, recover_session
+    if not folder.is_dir():
+        return
+    for p in sorted(folder.glob("*.mcap")):
+        if p.resolve() == skip.resolve() or has_footer(p):
+            continue
+        try:
+            rec = recover_session(p)
+        except Exception as e:
+            print(f"dlo-cell run: warning: {p}: unfinished session could not be recovered ({e})", file=sys.stderr)
+            continue
+        if rec is not None:
+            print(f"dlo-cell run: recovered unfinished session {p} ({rec.messages} messages; original kept as "
+                  f"{rec.backup.name})", file=sys.stderr)
+
+
+def _confirm_tty(question: str) -> bool:
+    if not sys.stdin.isatty():
+        raise ConfigError(f"confirmation needed ({question}) but stdin is not a terminal (fix: pass --yes)")
+    ans = input(f"\n{question} -- continue? [y/N] ").strip().lower()
+    return ans in ("y", "yes")
+
+
+def provenance(job, cfg, args, parts) -> dict:
+    from cell.session import git_commit, package_versions
+    from planning.job import job_to_dict
+    job_text = Path(args.job).read_text() if Path(args.job).is_file() else ""
+    return {
+        "job": job_to_dict(job), "job_yaml": job_text, "job_path": str(args.job),
+        "config": cfg.raw, "config_path": cfg.source,
+        "git_commit": git_commit(), "packages": package_versions(),
+        "command": ["dlo-cell", "run", *sys.argv[2:]] if sys.argv[1:2] == ["run"] else sys.argv,
+        "dry_run": bool(args.dry_run), "realtime": bool(args.realtime or args.wire), "wire": bool(args.wire),
+        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        **parts.provenance,
+    }
+
+
+def run(args) -> int:
+    from cell.build import build_parts
+    from cell.config import load_config
+    from cell.runtime import CellRun
+    from cell.session import SessionWriter
+    from cell.status import StatusPrinter, summary
+    from planning.job import load_job
+
+    if args.wire and not args.dry_run:
+        raise ConfigError("--wire: only with --dry-run (fix: add --dry-run; the real cell already uses ur_rtde)")
+    job = load_job(args.job)
+    cfg = load_config(args.config, dry_run=args.dry_run)
+    if args.seed is not None and cfg.sim is not None:
+        import dataclasses
+        cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, seed=int(args.seed)))
+    sim = None
+    realtime = bool(args.realtime or args.wire)
+    if args.wire:
+        # the real ur_rtde driver against the loopback controller simulator (wall clock only)
+        from drivers.ursim.process import start_simulator
+        import dataclasses
+        sim = start_simulator(None)
+        cfg = dataclasses.replace(cfg, robot={"type": "ur_rtde", "host": sim.host})
+        print(f"dlo-cell run: UR simulator on {sim.host} (log {sim.log_path})", file=sys.stderr)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    log = Path(args.log) if args.log else ROOT / "runs" / f"{job.name}-{stamp}.mcap"
+    if log.suffix != ".mcap":
+        raise ConfigError(f"--log: {log} must end in .mcap (fix: --log runs/NAME.mcap)")
+    _recover_unfinished(log.parent, log)
+    parts = None
+    session = None
+    try:
+        parts = build_parts(job, cfg, realtime=realtime)
+        session = SessionWriter(log, provenance(job, cfg, args, parts), flush_s=cfg.session.flush_s,
+                                image_format=cfg.session.image_format)
+        printer = None if args.quiet else StatusPrinter()
+        confirm = None if (args.yes or args.dry_run) else _confirm_tty
+        cell = CellRun(job, cfg, parts, session, realtime=realtime, confirm=confirm, on_status=printer)
+        stops = {"n": 0}
+
+        def on_sigint(signum, frame):
+            stops["n"] += 1
+            cell.request_stop("operator stop (Ctrl-C)")   # the run loop brings the arm to rest
+
+        old = signal.signal(signal.SIGINT, on_sigint)
+        try:
+            res = cell.run()
+        finally:
+            signal.signal(signal.SIGINT, old)
+            if printer is not None:
+                printer.finish()
+    finally:
+        if session is not None:
+            session.close()
+        if parts is not None:
+            parts.close()
+        if sim is not None:
+            sim.stop()
+    print(summary(res, str(log)))
+    if stops["n"]:
+        return 130
+    return 0 if res.success else 1

@@ -1,0 +1,144 @@
+"""The shipped segmenter (models/segmenter.pt) on rendered frames, bad frames, and offline operation."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vision.segment import ModelFileError, SegResult, YoloSegmenter, mask_box, touches_edge
+
+REPO = Path(__file__).resolve().parent.parent
+WEIGHTS = REPO / "models" / "segmenter.pt"
+needs_model = pytest.mark.skipif(not WEIGHTS.is_file(), reason=f"{WEIGHTS} absent: run 'dlo-cell train segmenter'")
+
+
+def iou(a, b) -> float:
+    return float((a & b).sum() / max(1, (a | b).sum()))
+
+
+@pytest.fixture(scope="module")
+def seg():
+    if not WEIGHTS.is_file():
+        pytest.skip(f"{WEIGHTS} absent: run 'dlo-cell train segmenter'")
+    return YoloSegmenter(WEIGHTS)
+
+
+def _frames(n_strips, seeds, stage=None):
+    pytest.importorskip("drivers.sim.render", reason="drivers.sim.render not built yet")
+    from vision import frame_dataset as fd
+
+    profiles = fd.food_profiles()
+    return [fd.render_frame(np.random.default_rng(1000 + s), profiles, n_strips=n_strips, stage=stage) for s in seeds]
+
+
+@needs_model
+def test_rendered_strip_mask_matches_the_render(seg):
+    ious = []
+    for fr in _frames(1, range(6)):
+        res = seg.segment(fr.image)
+        assert res.n_instances >= 1, res.reason
+        ious.append(iou(res.mask, fr.masks[0]))
+        assert res.box is not None and res.confidence > 0.35
+    # the mean over stages and foods; every single frame must still be a clear match
+    assert np.mean(ious) > 0.8, ious
+    assert min(ious) > 0.6, ious
+
+
+@needs_model
+def test_two_strips_are_counted(seg):
+    found = [seg.segment(fr.image) for fr in _frames(2, range(3)) if len(fr.masks) == 2]
+    assert found
+    assert all(r.n_instances == 2 and "2 strips" in r.reason and not r.ok for r in found), \
+        [(r.n_instances, r.all_confidences) for r in found]
+
+
+@needs_model
+def test_empty_frames_give_no_detection(seg):
+    blank = np.full((240, 320, 3), 127, np.uint8)
+    r = seg.segment(blank)
+    assert r.n_instances == 0 and r.confidence == 0.0 and not r.mask.any() and r.reason
+    for fr in _frames(0, range(3)):
+        if not fr.masks:   # the gripper alone over the tray
+            r = seg.segment(fr.image)
+            assert r.n_instances == 0, r.all_confidences
+            assert "no strip" in r.reason
+
+
+@needs_model
+def test_bad_frames_never_raise(seg):
+    for bad in (None, np.zeros((0, 0, 3), np.uint8), np.zeros((240, 320), np.uint8),
+                np.full((240, 320, 3), np.nan), np.zeros((4, 4, 3), np.uint8)):
+        r = seg.segment(bad)
+        assert isinstance(r, SegResult) and r.n_instances == 0 and r.reason
+
+
+def test_missing_or_corrupt_weights_name_the_rebuild_command(tmp_path):
+    with pytest.raises(ModelFileError, match="dlo-cell train segmenter"):
+        YoloSegmenter(tmp_path / "nope.pt")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"\x00garbage" * 500)
+    with pytest.raises(ModelFileError, match="unreadable.*dlo-cell train segmenter"):
+        YoloSegmenter(bad)
+
+
+def test_mask_helpers():
+    m = np.zeros((20, 30), bool)
+    m[5:9, 10:20] = True
+    assert mask_box(m) == (10, 5, 20, 9)
+    assert not touches_edge(m)
+    m[0, 12] = True
+    assert touches_edge(m)
+    assert mask_box(np.zeros((4, 4), bool)) is None
+
+
+def test_ultralytics_makes_no_network_call(tmp_path):
+    """Build from yolov8n-seg.yaml, check a dataset (the Arial.ttf path), train 1 epoch and predict, in a
+    subprocess that records every socket/urllib audit event; a bare ultralytics import records some."""
+    script = textwrap.dedent(r"""
+        import json, sys
+        events = []
+        sys.addaudithook(lambda ev, args: events.append(ev) if ev.split(".")[0] in ("socket", "urllib") else None)
+        import numpy as np, cv2
+        from pathlib import Path
+        root = Path(sys.argv[1])
+        for split in ("train", "val"):
+            for d in ("images", "labels"):
+                (root / d / split).mkdir(parents=True, exist_ok=True)
+            for i in range(2):
+                img = np.full((64, 64, 3), 200, np.uint8)
+                cv2.rectangle(img, (10 + i, 10), (20 + i, 50), (40, 40, 160), -1)
+                cv2.imwrite(str(root / "images" / split / f"{i}.png"), img)
+                (root / "labels" / split / f"{i}.txt").write_text("0 0.16 0.16 0.33 0.16 0.33 0.8 0.16 0.8\n")
+        (root / "data.yaml").write_text("train: images/train\nval: images/val\nnc: 1\nnames: {0: strip}\n")
+        if sys.argv[2] == "offline":
+            from vision.yolo_offline import ultralytics_offline, OFFLINE_TRAIN_ARGS
+            ul = ultralytics_offline(root / "cfg")
+        else:   # negative control: the plain dataset check alone goes looking for the network
+            from ultralytics.data.utils import check_det_dataset
+            check_det_dataset(str(root / "data.yaml"))
+            print("EVENTS " + json.dumps(sorted(set(events))))
+            sys.exit(0)
+        m = ul.YOLO("yolov8n-seg.yaml")
+        m.train(data=str(root / "data.yaml"), epochs=1, imgsz=64, batch=2, workers=0, project=str(root / "runs"),
+                name="t", exist_ok=True, verbose=False, **OFFLINE_TRAIN_ARGS)
+        m.predict(np.zeros((64, 64, 3), np.uint8), imgsz=64, verbose=False)
+        print("EVENTS " + json.dumps(sorted(set(events))))
+    """)
+    (tmp_path / "s.py").write_text(script)
+
+    def events(mode, sub):
+        env = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path), "YOLO_CONFIG_DIR": str(tmp_path / sub / "cfg"),
+               "PYTHONPATH": str(REPO)}
+        out = subprocess.run([sys.executable, str(tmp_path / "s.py"), str(tmp_path / sub), mode], cwd=REPO,
+                             env=env, capture_output=True, text=True, timeout=240)
+        line = [ln for ln in out.stdout.splitlines() if ln.startswith("EVENTS ")]
+        assert line, out.stderr[-2000:]
+        return json.loads(line[-1][7:])
+
+    assert events("offline", "a") == []
+    assert "socket.getaddrinfo" in events("plain", "b")   # the check can fail: plain ultralytics looks online

@@ -1,0 +1,260 @@
+"""The simulated strip against independent oracles: the closed-form elastica (planning.elastica),
+the small-deflection cantilever, Coulomb stick/slip, folding, stage III stability, release."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from drivers.sim.model_error import ModelError, ModelErrorBounds
+from drivers.sim.strip import SimStrip
+from planning import elastica as el
+from planning.job import Surface, load_dlo_profile
+from planning.validate import ConfigError
+
+STEAK = load_dlo_profile("steak")
+# c_PC(k) reference values (DESIGN.md §4), independent of the planner's implementation
+C_PC = {0.5: 0.9524, 0.7: 0.9416}
+
+
+def _surface(mu):
+    return Surface(0.0, mu_dlo_tray=mu, mu_tray_table=mu)
+
+
+def _stage2_gripper(Lf, phi0, k, Lt, direction):
+    s0 = el.inflection_phase(Lt, direction)
+    sh = el.shape(k, s0, Lt, np.array([0.0, Lf]), 0.0, 0.0, phi0)
+    return np.array([sh.x[-1], sh.y[-1], sh.phi[-1]])
+
+
+def _roll_tip(sim, k=0.5, ratio=0.7, phi_end=0.3, direction="right", steps=50):
+    """Drive the gripper along closed-form stage II shapes (tip pinned at the origin) from the
+    straight hanging strip: L_f/L~ grows from ~0 while phi(0) turns from pi/2 to phi_end."""
+    Lf = sim.Lf
+    path = []
+    for t in np.linspace(0.0, 1.0, steps):
+        phi0 = math.pi / 2 * (1 - t) + phi_end * t
+        Lt = Lf / (0.002 + (ratio - 0.002) * t)
+        path.append((phi0, k, Lt))
+        sim.update(_stage2_gripper(Lf, phi0, k, Lt, direction), t)
+    return path[-1]
+
+
+def _hanging(mu=3.0, err=None, n=40, dlo=STEAK):
+    sim = SimStrip(dlo, _surface(mu), ModelError.none() if err is None else err, n)
+    sim.reset([0.0, sim.Lf, math.pi / 2])        # tip just touching the tray at x = 0
+    return sim
+
+
+def test_hanging_strip_is_straight_and_inextensible():
+    sim = SimStrip(STEAK, _surface(0.5), ModelError(), 40)
+    sim.reset([0.01, 0.30, math.pi / 2])
+    p = sim.shape()
+    np.testing.assert_allclose(p[:, 0], 0.01, atol=1e-12)
+    np.testing.assert_allclose(p[:, 1], 0.30 - sim.Lf + sim.s, atol=1e-12)
+    np.testing.assert_allclose(p[:, 2], math.pi / 2, atol=1e-12)
+    # transport it around: still straight, segment lengths exact
+    for t in np.linspace(0, 1, 10):
+        sim.update([0.01 + 0.05 * t, 0.30 - 0.02 * t, math.pi / 2], t)
+    seg = np.linalg.norm(np.diff(sim.full_shape()[:, :2], axis=0), axis=1)
+    np.testing.assert_allclose(seg, sim.ds, rtol=1e-12)
+    assert np.ptp(sim.shape()[:, 0]) < 1e-9
+    assert not sim.events
+
+
+@pytest.mark.parametrize("direction, k, phi_end", [("right", 0.5, 0.3), ("left", 0.5, math.pi - 0.3),
+                                                   ("right", 0.7, 0.5)])
+def test_pinned_clamped_rod_matches_the_closed_form_elastica(direction, k, phi_end):
+    sim = _hanging(mu=5.0)
+    phi0, k, Lt = _roll_tip(sim, k=k, ratio=0.7, phi_end=phi_end, direction=direction)
+    sh = el.shape(k, el.inflection_phase(Lt, direction), Lt, sim.s, 0.0, 0.0, phi0)
+    err = np.max(np.hypot(sim.shape()[:, 0] - sh.x, sim.shape()[:, 1] - sh.y))
+    assert err < 1e-3 * sim.Lf, f"max deviation {err / sim.Lf:.2e} L"
+    assert abs(sim.shape()[0, 2] - phi0) < 0.02          # tip tangent
+    assert sim.slip_total < 1e-4
+    assert [e.kind for e in sim.events] == ["touchdown"]
+
+
+def test_discretisation_error_converges_at_second_order():
+    errs = []
+    for n in (20, 40):
+        sim = _hanging(mu=5.0, n=n)
+        phi0, k, Lt = _roll_tip(sim, steps=40)
+        sh = el.shape(k, Lt / 4, Lt, sim.s, 0.0, 0.0, phi0)
+        errs.append(np.max(np.hypot(sim.shape()[:, 0] - sh.x, sim.shape()[:, 1] - sh.y)))
+    assert errs[1] < errs[0] / 3.0
+
+
+@pytest.mark.parametrize("scale", [0.05, 0.2])
+def test_cantilever_sag_matches_small_deflection_beam(scale):
+    sim = SimStrip(STEAK, _surface(0.5), ModelError(gravity_scale=scale), 40)
+    sim.reset([0.0, 0.1, 0.0])                   # horizontal: tangent +x, the tip at -L_f
+    sag = 0.1 - sim.tip_position()[1]
+    beam = sim.q * sim.Lf ** 4 / (8.0 * sim.EI)
+    assert sag == pytest.approx(beam, rel=5e-3)
+    # the stiffness error scales the sag
+    stiff = SimStrip(STEAK, _surface(0.5), ModelError(gravity_scale=scale, stiffness_scale=2.0), 40)
+    stiff.reset([0.0, 0.1, 0.0])
+    assert (0.1 - stiff.tip_position()[1]) == pytest.approx(sag / 2.0, rel=1e-2)
+
+
+def test_large_friction_sticks_small_friction_slips():
+    # k = 0.5 puts the tip force 60 deg off the normal: mu >= tan 60 = 1.73 holds it
+    held = _hanging(mu=3.0)
+    _roll_tip(held, steps=30)
+    assert held.slip_total < 1e-4
+    assert not [e for e in held.events if e.kind == "slip"]
+    slid = _hanging(mu=0.1)
+    _roll_tip(slid, steps=30)
+    assert slid.slip_total > 2e-3
+    slips = [e for e in slid.events if e.kind == "slip"]
+    assert slips and slips[-1].value == pytest.approx(slid.slip_total, rel=0.5)
+    assert abs(slid.tip_position()[0]) > 1e-3            # the tip really moved
+
+
+def test_friction_cone_boundary_is_where_slip_starts():
+    # phi(0) = pi/2 with k = 0.5 keeps the tip force 60 deg off the normal while it grows:
+    # mu = 1.9 > tan 60 = 1.73 holds the tip, mu = 1.5 does not
+    def run(mu):
+        sim = SimStrip(STEAK, _surface(mu), ModelError.none(), 40)
+
+        def state(ratio):
+            Lt = sim.Lf / ratio
+            sh = el.shape(0.5, Lt / 4, Lt, sim.s, 0.0, 0.0, math.pi / 2)
+            return np.column_stack([sh.x, sh.y]), np.array([sh.x[-1], sh.y[-1], sh.phi[-1]])
+
+        sim.reset(state(0.3)[1], state(0.3)[0])
+        for r in np.linspace(0.3, 0.7, 15):
+            sim.update(state(r)[1])
+        return sim
+
+    ok, bad = run(1.9), run(1.5)
+    assert ok.slip_total < 1e-5 and abs(ok.tip_position()[0]) < 1e-4
+    assert bad.slip_total > 1e-3 and abs(bad.tip_position()[0]) > 1e-3
+    assert any(e.kind == "slip" for e in bad.events)
+
+
+def test_pushing_down_too_far_folds_the_strip():
+    sim = SimStrip(STEAK, _surface(0.6), ModelError(), 40)
+    sim.reset([0.0, sim.Lf, math.pi / 2])
+    folded_at = None
+    for t in np.linspace(0.0, 1.0, 60):
+        sim.update([0.0, sim.Lf * (1.0 - 0.95 * t), math.pi / 2], t)
+        if folded_at is None and sim.folded():
+            folded_at = t
+    assert folded_at is not None and folded_at > 0.5      # not while the push is still mild
+    assert any(e.kind == "fold" for e in sim.events)
+    assert not sim.is_flat()
+
+
+def test_gentle_buckling_is_not_a_fold():
+    sim = SimStrip(STEAK, _surface(0.6), ModelError(), 40)
+    sim.reset([0.0, sim.Lf, math.pi / 2])
+    for t in np.linspace(0.0, 1.0, 20):
+        sim.update([0.0, sim.Lf * (1.0 - 0.3 * t), math.pi / 2], t)
+    assert not sim.folded()
+    assert sim.contact_mask[0]
+
+
+def _stage3(sim, k, l, Lt):
+    """Closed-form stage III: flat [0, l] on the tray from the tip, then the arc from the lift-off
+    inflection (phi = 0, rolling right). Returns the free-part polyline and the gripper pose."""
+    s = sim.s
+    sh = el.shape(k, Lt / 4, Lt, np.maximum(s - l, 0.0), l, 0.0, 0.0)
+    x = np.where(s <= l, s, sh.x)
+    y = np.where(s <= l, 0.0, sh.y)
+    return np.column_stack([x, y]), np.array([sh.x[-1], sh.y[-1], sh.phi[-1]])
+
+
+def _perturbed_deviation(k, ratio, n=60):
+    sim = SimStrip(STEAK, _surface(5.0), ModelError.none(), n)
+    l = 0.3 * sim.Lf
+    Lt = (sim.Lf - l) / (ratio * C_PC[k])
+    xy, g = _stage3(sim, k, l, Lt)
+    sim.reset(g, xy)
+    sim.theta[: sim.N] += 3e-3 * np.random.default_rng(0).standard_normal(sim.N)
+    sim.update(g + [0.0, 0.0, 1e-9])           # re-equilibrate from the perturbed shape
+    return float(np.max(np.abs(sim.shape()[:, :2] - xy))) / sim.Lf
+
+
+@pytest.mark.parametrize("k", [0.5, 0.7])
+def test_stage3_liftoff_stability_follows_the_pinned_clamped_test(k):
+    # DESIGN §4's claim, checked with the tray as a unilateral constraint: the shape is kept when
+    # the suspended arc is below c_PC(k) L~ and lost above it
+    assert _perturbed_deviation(k, 0.85) < 2e-3
+    assert _perturbed_deviation(k, 1.2) > 5e-2
+
+
+def test_release_lays_the_strip_flat_where_it_was_rolled():
+    sim = SimStrip(STEAK, Surface(0.0, mu_dlo_tray=0.6, mu_tray_table=0.5), ModelError(), 40)
+    l = 0.8 * sim.Lf
+    xy, g = _stage3(sim, 0.6, l, (sim.Lf - l) / 0.3)
+    sim.reset(g, xy)
+    tip0 = sim.tip_position()
+    full = sim.release(t=3.0)
+    assert not sim.held and full.shape == (sim.M + 1, 3)
+    assert sim.is_flat(1e-3)
+    assert abs(sim.tip_position()[0] - tip0[0]) < 2e-3
+    assert sim.final_placement_error(tip0[0]) < 2e-3
+    # the whole strip lies along +x on the tray, about its own length
+    assert full[-1, 0] - full[0, 0] == pytest.approx(sim.L, rel=0.02)
+    assert any(e.kind == "release" and e.t == 3.0 for e in sim.events)
+    sim.update([0.5, 0.5, 0.0])                            # no longer held: nothing moves
+    assert np.allclose(sim.tip_position(), full[0, :2])
+
+
+def test_analytic_gradient_and_hessian_match_finite_differences():
+    sim = SimStrip(STEAK, _surface(0.5), ModelError(gravity_scale=1.0), 12)
+    sim.reset([0.0, sim.Lf * 0.9, 1.3])
+    sim.update([0.01, sim.Lf * 0.85, 1.2])
+    for held in (True, False):
+        sim.held = held
+        z, _, fun = sim._pack()
+        z = z + 1e-2 * np.random.default_rng(1).standard_normal(len(z))
+        E, g, H = fun(z, None)
+        e = 1e-6
+        I = np.eye(len(z))
+        gfd = np.array([(fun(z + e * I[i], None, 0) - fun(z - e * I[i], None, 0)) / (2 * e)
+                        for i in range(len(z))])
+        Hfd = np.column_stack([(fun(z + e * I[i], None)[1] - fun(z - e * I[i], None)[1]) / (2 * e)
+                               for i in range(len(z))])
+        assert np.max(np.abs(g - gfd)) < 1e-5 * max(1.0, np.max(np.abs(g)))
+        assert np.max(np.abs(H - Hfd)) < 1e-4 * np.max(np.abs(H))
+
+
+def test_model_error_changes_the_true_strip():
+    err = ModelError(stiffness_scale=1.5, length_scale=1.05, grasp_offset=0.004, friction_scale=0.5)
+    sim = SimStrip(STEAK, Surface(0.0, mu_dlo_tray=0.6, mu_tray_table=0.8), err, 40)
+    assert sim.EI == pytest.approx(STEAK.EI * 1.5)
+    assert sim.L == pytest.approx(STEAK.length * 1.05)
+    assert sim.Lf == pytest.approx(STEAK.length * 1.05 - STEAK.grasp_length - 0.004)
+    assert sim.mu == pytest.approx(0.3)
+    assert ModelError.none().gravity == 0.0 and ModelError().gravity == pytest.approx(9.81)
+
+
+def test_model_error_bounds_sample_deterministically_and_validate():
+    doc = {"seed": 4, "stiffness_scale": [0.8, 1.25], "length_scale": 1.02, "gravity_scale": [0.0, 1.0],
+           "grasp_offset": [-0.003, 0.003], "friction_scale": [0.7, 1.3]}
+    a, b = ModelError.from_config(doc), ModelError.from_config(doc)
+    assert a == b and 0.8 <= a.stiffness_scale <= 1.25 and a.length_scale == 1.02
+    c = ModelError.from_config({**doc, "seed": 5})
+    assert c != a
+    draws = [ModelErrorBounds.from_config(doc).sample(np.random.default_rng(i)) for i in range(50)]
+    assert all(-0.003 <= d.grasp_offset <= 0.003 for d in draws)
+    assert ModelError.from_config(None) == ModelError()
+    for bad, field in [({"stiffness_scale": [1.3, 1.2]}, "stiffness_scale"),
+                       ({"stifness_scale": 1.0}, "stifness_scale"),
+                       ({"gravity_scale": -1.0}, "gravity_scale"),
+                       ({"friction_scale": "high"}, "friction_scale"),
+                       ({"seed": -1}, "seed")]:
+        with pytest.raises(ConfigError, match=f"model_error.{field}"):
+            ModelError.from_config(bad, "mock.yaml")
+    with pytest.raises(ConfigError, match="grasp_offset"):
+        SimStrip(STEAK, _surface(0.5), ModelError(grasp_offset=-0.03))
+
+
+def test_bad_gripper_pose_is_refused():
+    sim = _hanging()
+    with pytest.raises(ValueError):
+        sim.update([0.0, float("nan"), 1.0])
