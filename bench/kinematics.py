@@ -18,10 +18,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from planning.motion import JointStreamer  # noqa: E402
-from planning.ur5e import UR5e  # noqa: E402
-from safety.gate import SafetyGate  # noqa: E402
-from safety.limits import Limits  # noqa: E402
+from planning.motion import JointStreamer
+from planning.ur5e import UR5e
+from safety.gate import SafetyGate
+from safety.limits import Limits
 
 
 def timed(fn, n: int) -> tuple[float, float]:

@@ -325,6 +325,10 @@ class CellRun:
             else:
                 self.clock.sleep_until(self.clock.now() + self.loop.period)
                 self.loop.tick()
+                try:
+                    self._vision_step(act=False)   # frames keep arriving (and are logged) while stopping
+                except CellFault:
+                    pass
             if self.loop.fault:
                 return False
             if not self.streamer.pending and self.streamer.js.done and self._at_rest():
@@ -421,6 +425,8 @@ class CellRun:
             "weighted": None if dec is None else dec.error, "eps": self.closed.params.eps,
             "verdict": None if dec is None else dec.verdict.value, "run": None if dec is None else dec.run,
             "decision_reason": "" if dec is None else dec.reason, "state": self.sup.state.value,
+            "decided_at": self.clock.now() if dec is not None else None,
+            "plan_generation": self.streamer.generation,
             "stage": None if node is None else int(node.stage)})
         self.session.shapes(t, None if node is None else np.asarray(node.shape),
                             None if shape is None or not _finite(shape) else np.asarray(shape))
@@ -689,8 +695,22 @@ class CellRun:
         try:
             plan = self.planner.replan(observed)
         except PlanningError as e:
-            self.sup.fire(Event.PLAN_FAILED, f"re-plan from the observed state failed: {e}")
-            return
+            # the observed configuration itself may violate a constraint (a strip stiffer than its
+            # model sits outside the friction cone): re-plan from the nearest planned configuration
+            # with the observed tip position, and say so
+            from planning.plan import ObservedState
+            near = ObservedState.from_node(self._planned_node(None if st is None else st.q))
+            if near.stage in (2, 3) and observed.base is not None:
+                near = dataclasses.replace(near, base=(float(observed.base[0]),) + tuple(near.base[1:]))
+            self._event("replan_fallback", reason=str(e), observed=dataclasses.asdict(observed),
+                        fallback=dataclasses.asdict(near))
+            try:
+                plan = self.planner.replan(near)
+                observed = near
+            except PlanningError as e2:
+                self.sup.fire(Event.PLAN_FAILED, f"re-plan failed from the observed state ({e}) and from the "
+                                                 f"nearest planned state ({e2})")
+                return
         self._event("replanned", recovery=self.recoveries, observed=dataclasses.asdict(observed),
                     seconds=time.perf_counter() - t0, nodes=len(plan.nodes))
         self._start_plan(plan, f"recovery {self.recoveries}: re-planned {len(plan.nodes)} nodes from stage "

@@ -32,7 +32,7 @@ class SceneRender:
 
     def __call__(self, camera_model, strip, dlo, extras, rng):
         if self._r is None:
-            from drivers.sim.render import SceneRenderer   # the simulation engineer's renderer
+            from drivers.sim.render import SceneRenderer  # the simulation engineer's renderer
             self._r = SceneRenderer(camera_model, dlo, tray=self.tray, style=self.style, rng=rng,
                                     geometry=self.geometry)
         return self._r.render(strip, extras.get("gripper"), rng)[0]

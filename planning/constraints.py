@@ -23,6 +23,7 @@ CODES = ("ok", "stability", "self-intersection", "penetration", "friction", "fin
 STABILITY, SELF_INTERSECTION, PENETRATION, FRICTION, FINGERS, WORKSPACE, REACH, FOOTPRINT = range(1, 9)
 
 PEN_TOL = 1e-5        # m: table interpolation error is ~2e-6 L~
+SEARCH_MARGIN = 1e-5  # m: the batched checks are this much stricter than the per-node ones
 
 
 @dataclass(frozen=True)
@@ -245,7 +246,7 @@ def batch_codes(setup: Setup, batch: Batch, tol: Tolerances = Tolerances(),
         mark(~(batch.suspended < cpc * batch.Lt), STABILITY)
         si = tab.si_ratio[np.minimum(rows + off.astype(int), len(tab.ks) - 1)]
         mark(~(batch.suspended < si * batch.Lt), SELF_INTERSECTION)
-        mark(batch.shape[:, :, 1].min(axis=1) < setup.h - PEN_TOL, PENETRATION)
+        mark(batch.shape[:, :, 1].min(axis=1) < setup.h - 0.5 * PEN_TOL, PENETRATION)
     else:
         tip_y = batch.shape[:, 0, 1]
         if target_tray_xy is None:
@@ -253,7 +254,7 @@ def batch_codes(setup: Setup, batch: Batch, tol: Tolerances = Tolerances(),
         dist = np.hypot(batch.grip_tray[:, 0] - target_tray_xy[0], batch.grip_tray[:, 1] - target_tray_xy[1])
         mark(tip_y < setup.h + np.minimum(tol.stage1_approach, dist) - 1e-9, PENETRATION)
     low = _outline(batch.gripper, geom.gripper, job.dlo.thickness)[..., 1].min(axis=(1, 2)) - setup.h
-    mark(low < job.clearance - 1e-9, FINGERS)
+    mark(low < job.clearance + SEARCH_MARGIN, FINGERS)
     if batch.stage != 1:
         mark(_strip_in_gripper(batch.shape, geom.gripper, job.dlo.thickness), FINGERS)
     p, z = tcp_positions_axes(setup, batch)

@@ -207,7 +207,7 @@ def pass_through_velocities(Q: np.ndarray, times: np.ndarray, v_max) -> np.ndarr
 
 @dataclass
 class TrackProgress:
-    index: int         # waypoint currently targeted (0 .. n-1)
+    index: int         # the caller's waypoint currently targeted (0 .. n-1)
     fraction: float    # 0..1 along the whole path (by planned time)
     done: bool
 
@@ -225,7 +225,8 @@ class WaypointTrack:
         Q = np.atleast_2d(np.asarray(waypoints_q, dtype=float))
         if Q.shape[1] != streamer.dof or len(Q) < 1 or not np.all(np.isfinite(Q)):
             raise ValueError(f"waypoints: expected finite (N, {streamer.dof}), got {Q.shape}")
-        if start_from_current and np.max(np.abs(Q[0] - streamer.q)) > 1e-9:
+        self.prepended = bool(start_from_current and np.max(np.abs(Q[0] - streamer.q)) > 1e-9)
+        if self.prepended:
             Q = np.vstack([streamer.q, Q])   # the first segment starts where the arm is
         self.s = streamer
         self.Q = Q
@@ -235,7 +236,7 @@ class WaypointTrack:
             self.times = segment_times(Q, streamer.v_max, streamer.a_max, kin, tcp_speed, scale)
         else:
             t = np.asarray(times, dtype=float)
-            if start_from_current and len(t) == len(Q) - 2:
+            if self.prepended and len(t) == len(Q) - 2:
                 t = np.concatenate([segment_times(Q[:2], streamer.v_max, streamer.a_max, kin,
                                                   tcp_speed, scale), t])
             if t.shape != (len(Q) - 1,) or np.any(t <= 0):
@@ -301,12 +302,13 @@ class WaypointTrack:
     @property
     def progress(self) -> TrackProgress:
         total = self._t_cum[-1]
+        off = int(self.prepended)
         if self.finished or total <= 0:
-            return TrackProgress(len(self.Q) - 1, 1.0, self.finished)
+            return TrackProgress(len(self.Q) - 1 - off, 1.0, self.finished)
         i = self.index
         seg = self.times[i - 1]
         t = self._t_cum[i - 1] + min(self._seg_elapsed, seg)
-        return TrackProgress(i, float(t / total), False)
+        return TrackProgress(i - off, float(t / total), False)
 
     @property
     def planned_duration(self) -> float:

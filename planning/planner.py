@@ -35,6 +35,10 @@ from planning.plan import ObservedState, Plan
 from planning.stability import K_MAX, K_STEP
 
 
+class _EdgeBlocked(Exception):
+    """An edge of the found path failed its dense check; it is now blocked."""
+
+
 class PlanningError(RuntimeError):
     """No plan: ``reason`` names the blocking constraint, ``where`` the stage and coordinates."""
 
@@ -89,7 +93,16 @@ class _Search:
         self.p = planner
         self.info: dict = {}         # key -> (code, gripper x, y, phi, finger height)
         self.blocked: set = set()
+        self.blocked_edges: set = set()
         self.evaluated = 0
+        self.expansions = 0
+
+    def block(self, keys) -> None:
+        """Mark keys unusable (lazy IK failures); already-evaluated ones are updated."""
+        for k in keys:
+            self.blocked.add(k)
+            if k in self.info:
+                self.info[k] = (C.REACH,) + self.info[k][1:]
 
     # space interface
     def neighbours(self, key) -> list: ...
@@ -147,7 +160,7 @@ class _Search:
             expansions += 1
             if expansions > self.p.settings.max_expansions:
                 break
-            nb = [n for n in self.neighbours(key) if n not in closed]
+            nb = [n for n in self.neighbours(key) if n not in closed and (key, n) not in self.blocked_edges]
             self.evaluate(nb)
             nb = [n for n in nb if self.info[n][0] == C.OK]
             if not nb:
@@ -355,44 +368,51 @@ class Planner:
     # ------------------------------------------------------------------ internals
     def _plan(self, obs: ObservedState, replan: bool) -> Plan:
         t0 = time.perf_counter()
+        self.observed_code = None
         if obs.base is not None and obs.stage in (2, 3):
             self.setup = S.Setup(self.job, self.geometry, tip_x=float(obs.base[0]))
         else:
             self.setup = S.Setup(self.job, self.geometry)
         self._check_footprint()
         stats = {"expansions": {}, "evaluated": {}, "repairs": 0}
-        blocked1: set = set()
-        blocked23: set = set()
         q_start = np.asarray(self.kin.HOME_Q, dtype=float)
+        s1 = _Stage1(self, np.asarray(obs.gripper, dtype=float), self.setup.touch_gripper_tray()) \
+            if obs.stage == 1 else None
+        s23 = _Stage23(self)
         for round_ in range(self.settings.repair_rounds + 1):
             stats["repairs"] = round_
-            nodes1, cfgs1 = [], []
-            if obs.stage == 1:
-                raw1, s1 = self._search1(np.asarray(obs.gripper, dtype=float), blocked1)
-                stats["expansions"]["I"], stats["evaluated"]["I"] = s1.expansions, s1.evaluated
-                cfgs1 = self._smooth1(raw1)
-            raw23, s23, first = self._search23(obs, blocked23)
-            stats["expansions"]["II+III"], stats["evaluated"]["II+III"] = s23.expansions, s23.evaluated
-            cfgs23 = self._smooth23(raw23, first)
+            try:
+                nodes1, cfgs1 = [], []
+                if s1 is not None:
+                    raw1 = self._search1(s1)
+                    cfgs1 = self._smooth1(s1, raw1)
+                raw23, first = self._search23(s23, obs)
+                cfgs23 = self._smooth23(s23, raw23, first)
+            except _EdgeBlocked as e:
+                last = (str(e), "a grid edge of the found path")
+                continue                      # an edge failed between grid nodes: search again
             Lt_link = next((c[3] for c in cfgs23 if c[0] == 2), cfgs23[0][3])
             if cfgs1:
                 nodes1 = S.nodes_from_batch(self.setup, S.stage1(self.setup, np.array(cfgs1)), Lt_link)
-            nodes23 = self._nodes23(cfgs23)
-            nodes = nodes1 + nodes23
+            nodes = nodes1 + self._nodes23(cfgs23)
             bad = self._solve_ik(nodes, q_start)
             if bad is None:
                 break
             i, reason = bad
+            last = (reason, _describe(nodes[i].stage, self._node_cfg(nodes[i])))
             if nodes[i].stage == 1:
-                cell = np.rint((np.asarray(cfgs1[i]) - np.asarray(obs.gripper)) / s1.step).astype(int)
-                blocked1.update(tuple(cell + d) for d in itertools.product((-1, 0, 1), repeat=4))
+                cell = np.rint((np.asarray(cfgs1[i]) - s1.start) / s1.step).astype(int)
+                s1.block(tuple(cell + d) for d in itertools.product((-1, 0, 1), repeat=4))
             else:
                 c = cfgs23[i - len(nodes1)]
                 key = s23.nearest_key(c[0], c[1], c[2], c[3])
-                blocked23.update((key[0], key[1] + a, key[2] + b, key[3] + e)
-                                 for a, b, e in itertools.product((-1, 0, 1), repeat=3))
+                s23.block((key[0], key[1] + a, key[2] + b, key[3] + e)
+                          for a, b, e in itertools.product((-1, 0, 1), repeat=3))
         else:
-            raise PlanningError(reason, _describe(nodes[i].stage, self._node_cfg(nodes[i])))
+            raise PlanningError(*last)
+        for name, srch in (("I", s1), ("II+III", s23)):
+            if srch is not None:
+                stats["expansions"][name], stats["evaluated"][name] = srch.expansions, srch.evaluated
         self._assign_times(nodes)
         elapsed = time.perf_counter() - t0
         meta = {
@@ -402,7 +422,7 @@ class Planner:
             "grid": {"dxyz": self.settings.dxyz * self.job.dlo.length, "dyaw": self.settings.dyaw,
                      "dphi": self.settings.dphi, "dLt": self.settings.dLt * self.job.dlo.length,
                      "dk": self.settings.dk, "dl": self.settings.dl * self.job.dlo.length},
-            "weight": self.settings.weight,
+            "weight": self.settings.weight, "observed": getattr(self, "observed_code", None),
         }
         return Plan(job=self.job, nodes=nodes, direction=self.job.direction, meta=meta)
 
@@ -421,41 +441,42 @@ class Planner:
         return (n.base[2] if n.stage == 2 else n.l, n.k, n.Ltilde)
 
     # --- stage I
-    def _search1(self, start: np.ndarray, blocked: set):
-        goal = self.setup.touch_gripper_tray()
-        srch = _Stage1(self, start, goal)
-        srch.blocked = blocked
+    def _search1(self, srch: "_Stage1") -> list:
         start_key = (0, 0, 0, 0)
-        srch.evaluate([start_key])
-        c0 = srch.info[start_key][0]
-        if c0 != C.OK:
-            b = S.stage1(self.setup, start[None])
-            raise PlanningError(self._reason(b, c0, 0), _describe(1, start))
-        srch.evaluate([srch.goal_key])
-        cg = srch.info[srch.goal_key][0]
-        if cg != C.OK:
-            b = S.stage1(self.setup, goal[None])
-            raise PlanningError(self._reason(b, cg, 0), "the touch pose, " + _describe(1, goal))
+        srch.evaluate([start_key, srch.goal_key])
+        for key, what in ((start_key, ""), (srch.goal_key, "the touch pose, ")):
+            code = srch.info[key][0]
+            if code != C.OK:
+                pose = srch.pose(key)
+                raise PlanningError(self._reason(S.stage1(self.setup, pose[None]), code, 0),
+                                    what + _describe(1, pose))
         path = srch.run([start_key], [0.0])
         if not path:
-            self._fail(srch, 1, lambda k: srch.pose(k))
-        return np.array([srch.pose(k) for k in path]), srch
+            self._fail(srch, 1, srch.pose)
+        return path
 
-    def _smooth1(self, raw: np.ndarray) -> list:
+    def _smooth1(self, srch: "_Stage1", keys: list) -> list:
         scale = np.array([self.settings.dxyz * self.job.dlo.length] * 3 + [self.settings.dyaw])
 
         def valid(seg):
             return np.all(C.batch_codes(self.setup, S.stage1(self.setup, seg), self.settings.tol,
                                         self.tcp_offset) == C.OK)
+        raw = np.array([srch.pose(k) for k in keys])
+        self._check_edges(srch, keys, raw, scale, valid)
         pts = _shortcut(raw, scale, valid)
         out_scale = np.array([self.settings.out_step] * 3 + [self.settings.out_rot])
         return [tuple(p) for p in _resample(pts, out_scale)]
 
+    def _check_edges(self, srch: "_Search", keys: list, raw: np.ndarray, scale, valid) -> None:
+        """Lazy edge validation: densify each grid edge of the path, block the first bad one."""
+        for i in range(len(raw) - 1):
+            if not valid(_resample(raw[i:i + 2], 0.5 * scale)):
+                srch.blocked_edges.add((keys[i], keys[i + 1]))
+                raise _EdgeBlocked(f"every path found crosses an invalid configuration between grid "
+                                   f"nodes (last: {keys[i]} -> {keys[i + 1]})")
+
     # --- stages II and III
-    def _search23(self, obs: ObservedState, blocked: set):
-        srch = _Stage23(self)
-        srch.blocked = blocked
-        dk = self.settings.dk
+    def _search23(self, srch: "_Stage23", obs: ObservedState):
         first = None
         if obs.stage == 1:
             lo = int(math.ceil(self.setup.L_f / (0.957 * srch.dLt)))
@@ -463,17 +484,20 @@ class Planner:
             g0 = [0.0] * len(starts)
         else:
             a = obs.phi0 if obs.stage == 2 else obs.l
-            first = (obs.stage, a, obs.k, obs.Ltilde)
             fb = self._exact(obs.stage, [a], [obs.k], [obs.Ltilde])
             f_grip = fb.gripper[0]
+            code = int(C.batch_codes(self.setup, fb, self.settings.tol, self.tcp_offset)[0])
+            # An observed state off the constraints (a slip, a model error) is where the strip is,
+            # but not a node this planner vouches for: the plan starts at the nearest valid grid node.
+            first = (obs.stage, a, obs.k, obs.Ltilde) if code == C.OK else None
+            self.observed_code = C.CODES[code]
             starts = self._snap(srch, obs.stage, a, obs.k, obs.Ltilde)
             srch.evaluate(starts)
             g0 = [float(np.hypot(*(np.array(srch.info[k][1:3]) - f_grip[:2]))) for k in starts]
         path = srch.run(starts, g0)
         if not path:
             self._fail(srch, 2, srch.cfg)
-        cfgs = [srch.cfg(k) for k in path]
-        return cfgs, srch, first
+        return path, first
 
     def _snap(self, srch: _Stage23, stage: int, a: float, k: float, Lt: float) -> list:
         key = srch.nearest_key(stage, a, k, Lt)
@@ -500,16 +524,19 @@ class Planner:
             return S.stage2(self.setup, a, k, Lt, fast=False)
         return S.stage3(self.setup, a, k, Lt, fast=False)
 
-    def _smooth23(self, raw: list, first) -> list:
+    def _smooth23(self, srch: "_Stage23", keys: list, first) -> list:
         """Shortcut and resample each stage's polyline; every sample passes on the closed form."""
         s, L = self.settings, self.job.dlo.length
+        raw = [srch.cfg(k) for k in keys]
         if first is not None:
             raw = [first] + raw
+            keys = [("obs",)] + keys
         out = []
         for stage in (2, 3):
-            seg = np.array([c[1:] for c in raw if c[0] == stage])
-            if len(seg) == 0:
+            idx = [i for i, c in enumerate(raw) if c[0] == stage]
+            if not idx:
                 continue
+            seg = np.array([raw[i][1:] for i in idx])
             a_scale = s.dphi if stage == 2 else s.dl * L
             scale = np.array([a_scale, s.dk, s.dLt * L])
 
@@ -517,6 +544,7 @@ class Planner:
                 b = self._exact(stage, pts[:, 0], pts[:, 1], pts[:, 2])
                 return np.all(C.batch_codes(self.setup, b, s.tol, self.tcp_offset) == C.OK)
 
+            self._check_edges(srch, [keys[i] for i in idx], seg, scale, valid)
             pts = _shortcut(seg, scale, valid)
             dense = _resample(pts, 0.5 * scale)
             b = self._exact(stage, dense[:, 0], dense[:, 1], dense[:, 2])

@@ -166,6 +166,15 @@ class UR5e:
         M = self._frame(q, self.tcp_frame)
         return np.concatenate([M.translation, pin.log3(M.rotation)])
 
+    def link_points(self, q) -> np.ndarray:
+        """(6, 3) base-frame points for collision checks: elbow, wrist 1, wrist 2, wrist 3
+        (DH frames 2-5), flange and TCP."""
+        pin.framesForwardKinematics(self.model, self.data, np.asarray(q, dtype=float))
+        d = self.data
+        return np.array([d.oMi[3].translation, d.oMi[4].translation, d.oMi[5].translation,
+                         d.oMi[6].translation, d.oMf[self.flange_frame].translation,
+                         d.oMf[self.tcp_frame].translation])
+
     def fk_batch(self, Q) -> np.ndarray:
         """TCP poses (N, 4, 4) for (N, 6) joint vectors (vectorised numpy DH)."""
         return dh_fk_batch(Q) @ self.flange_T_tcp
@@ -318,11 +327,13 @@ class UR5e:
         valid = np.repeat(wrist_ok, 2) & np.repeat(ok3, 2)
         sols = np.where(valid[:, None], sols, 0.0)
         sols = np.arctan2(np.sin(sols), np.cos(sols))    # wrap to (-pi, pi]
-        # Guard against round-off at the reach boundary: keep only branches that close the loop.
-        if valid.any():
-            Tf = dh_fk_batch(sols[valid])
-            ok = (np.max(np.abs(Tf[:, :3, 3] - T06[:3, 3]), axis=1) < 1e-6) & \
-                 (np.max(np.abs(Tf[:, :3, :3] - T06[:3, :3]), axis=(1, 2)) < 1e-6)
-            idx = np.flatnonzero(valid)
-            valid[idx[~ok]] = False
+        # Guard against round-off at the reach boundary: keep only branches that close the loop
+        # (pinocchio FK of the flange: ~1 us per branch).
+        model, data, fid = self.model, self.data, self.flange_frame
+        for i in np.flatnonzero(valid):
+            pin.framesForwardKinematics(model, data, sols[i])
+            M = data.oMf[fid]
+            if (np.max(np.abs(M.translation - T06[:3, 3])) > 1e-6
+                    or np.max(np.abs(M.rotation - T06[:3, :3])) > 1e-6):
+                valid[i] = False
         return sols, valid

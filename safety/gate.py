@@ -75,10 +75,22 @@ class SafetyGate:
         why = lim.joint_position_violation(q)
         if why:
             raise SafetyTrip(why, "joint_limit")
-        p = self._tcp_point(q)
+        links = None
+        if lim.check_links and lim.keep_out and hasattr(self.kin, "link_points"):
+            links = np.asarray(self.kin.link_points(q), dtype=float)
+            p = links[-1]
+        else:
+            p = self._tcp_point(q)
         why = lim.tcp_position_violation(p)
         if why:
             raise SafetyTrip(why, "workspace")
+        if links is not None:
+            names = ("elbow", "wrist 1", "wrist 2", "wrist 3", "flange")
+            for name, pt in zip(names, links[:-1]):
+                for i, k in enumerate(lim.keep_out):
+                    d = k.distance(pt)
+                    if d < 0:
+                        raise SafetyTrip(f"{name} {-d * 1000:.1f} mm inside keep-out plane {i}", "workspace")
         return p
 
     def check_servo_j(self, q_cmd, state=None, dt: float = 0.002) -> np.ndarray:
@@ -182,7 +194,7 @@ class GatedRobot:
         self.robot.disconnect()
 
     def reconnect(self) -> bool:
-        self.gate.reset()
+        self._new_stream()
         return self.robot.reconnect()
 
     def state(self):
@@ -195,7 +207,7 @@ class GatedRobot:
         self.tripped = e
         try:
             self.robot.servo_stop(self.stop_decel)    # bring the arm to rest first, then report
-        except Exception:
+        except Exception:  # noqa: BLE001, S110 - a dead link must not hide the trip being reported
             pass
         if self.on_trip is not None:
             self.on_trip(e)
@@ -204,10 +216,23 @@ class GatedRobot:
         if self.tripped is not None:
             raise SafetyTrip(f"{what} refused: gate tripped ({self.tripped.reason}); reset() first", "latched")
 
+    def halt(self, trip) -> SafetyTrip:
+        """Latch a trip found elsewhere (a monitor's ``Trip``, or a reason string) and stop the arm."""
+        e = trip if isinstance(trip, SafetyTrip) else SafetyTrip(
+            getattr(trip, "reason", str(trip)), getattr(trip, "kind", "monitor"))
+        if self.tripped is None:
+            self._trip(e)
+        else:
+            try:
+                self.robot.servo_stop(self.stop_decel)
+            except Exception:  # noqa: BLE001, S110 - already tripped; stopping is best effort
+                pass
+        return self.tripped
+
     def reset(self) -> None:
         """Operator reset: clear the latch and the command history."""
         self.tripped = None
-        self.gate.reset()
+        self._new_stream()
 
     def _state_for_check(self):
         return self.last_state if self.last_state is not None else self.state()
@@ -248,19 +273,25 @@ class GatedRobot:
         except SafetyTrip as e:
             self._trip(e)
             raise
+        self.last_state = None           # the arm moved: the next stream starts from a fresh state
         self.robot.move_j(q_ok, v_ok, a_ok, **kw)
 
     # -- stops and housekeeping (always allowed) ------------------------------------
-    def servo_stop(self, a: float = 10.0) -> None:
+    def _new_stream(self) -> None:
+        """After a stop the arm decelerates on its own: the next command is checked against a fresh state."""
         self.gate.reset()
+        self.last_state = None
+
+    def servo_stop(self, a: float = 10.0) -> None:
+        self._new_stream()
         self.robot.servo_stop(a)
 
     def stop_l(self, a: float = 10.0) -> None:
-        self.gate.reset()
+        self._new_stream()
         self.robot.stop_l(a)
 
     def trigger_protective_stop(self) -> None:
-        self.gate.reset()
+        self._new_stream()
         self.robot.trigger_protective_stop()
 
     def set_watchdog(self, min_frequency: float) -> None:

@@ -17,6 +17,7 @@ Everything is in the robot base frame and SI units. Keys of ``limits`` (all opti
     camera_timeout: 0.5        s, no new camera frame -> camera lost
     max_missed: 10             control deadlines missed within miss_window -> trip
     miss_window: 1.0           s
+    check_links: true          elbow, wrist and flange points also kept out of the keep-out planes
 """
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ from planning.validate import ConfigError, Fields
 
 KEYS = {"tcp_speed", "tcp_force", "force_samples", "joint_speed_scale", "joint_acc", "joint_min",
         "joint_max", "max_joint_step", "workspace", "keep_out", "tray_margin", "state_timeout",
-        "camera_timeout", "max_missed", "miss_window"}
+        "camera_timeout", "max_missed", "miss_window", "check_links"}
 
 
 @dataclass(frozen=True)
@@ -74,6 +75,7 @@ class Limits:
     camera_timeout: float = 0.5
     max_missed: int = 10
     miss_window: float = 1.0
+    check_links: bool = True      # elbow, wrists and flange must respect the keep-out planes too
 
     def __post_init__(self):
         ws = np.asarray(self.workspace, dtype=float)
@@ -96,7 +98,7 @@ class Limits:
             raise ValueError("tcp_speed and tcp_force must be > 0")
 
     @staticmethod
-    def from_config(data: dict | None, geometry=None, kin=None, source: str = "") -> "Limits":
+    def from_config(data: dict | None, geometry=None, kin=None, source: str = "") -> Limits:
         return limits_from_config(data, geometry, kin, source)
 
     # -- pure checks (None: allowed, else the reason) ------------------------
@@ -185,6 +187,7 @@ def limits_from_config(data: dict | None, geometry=None, kin=None, source: str =
             camera_timeout=f.num("camera_timeout", 0.5, gt=0.0),
             max_missed=f.integer("max_missed", 10, ge=0),
             miss_window=f.num("miss_window", 1.0, gt=0.0),
+            check_links=f.boolean("check_links", True),
         )
     except ValueError as e:
         raise ConfigError(f"{source}limits: {e}") from None

@@ -197,7 +197,7 @@ class MonitorSet:
         self.tripped: Trip | None = None
 
     @classmethod
-    def from_limits(cls, limits, camera: bool = True, require_program: bool = True) -> "MonitorSet":
+    def from_limits(cls, limits, camera: bool = True, require_program: bool = True) -> MonitorSet:
         mons = [SafetyModeMonitor(require_program), StateFreshnessMonitor(limits.state_timeout),
                 ForceMonitor(limits.tcp_force, limits.force_samples),
                 DeadlineMonitor(limits.max_missed, limits.miss_window)]

@@ -6,6 +6,8 @@ import time
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drivers.camera import Camera, Frame
 from drivers.clock import SimClock
@@ -198,3 +200,67 @@ def test_mock_camera_renders_the_simulated_strip_with_the_real_renderer():
     assert abs(u1 - u0) > 10
     assert cols.size and np.all((np.abs(cols - u0) < 8) | (np.abs(cols - u1) < 8)), (cols, u0, u1)
     assert np.any(np.abs(cols - u0) < 8) and np.any(np.abs(cols - u1) < 8)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(0.0, 0.2), min_size=1, max_size=40), st.floats(5.0, 60.0))
+def test_mock_frames_are_either_seen_or_dropped(gaps, fps):
+    clock, _world, calls, cam = mock_cam(fps)
+    cam.start()
+    seen = set()
+    for g in gaps:
+        clock.advance(g)
+        f = cam.latest()
+        seen.add(f.index)
+        assert f.t <= clock.now() + 1e-9 < f.t + 1 / fps + 2e-9   # the newest frame due, never a future one
+    last = cam.latest()
+    assert len(seen) + last.dropped == last.index + 1
+    assert len(calls) == len(seen)                          # one render per frame looked at
+
+
+class FakeCapture:
+    """A VideoCapture stand-in: records settings, delivers ``good`` frames, then fails every read."""
+
+    def __init__(self, source, *a, good=3):
+        self.source, self.props, self.good, self.reads = source, {}, good, 0
+
+    def isOpened(self):
+        return True
+
+    def set(self, prop, value):
+        self.props[prop] = value
+        return True
+
+    def get(self, prop):
+        return self.props.get(prop, 0.0)
+
+    def grab(self):
+        self.reads += 1
+        return self.reads <= self.good
+
+    def retrieve(self):
+        return True, np.zeros((4, 4, 3), np.uint8)
+
+    def release(self):
+        pass
+
+
+def test_device_settings_are_applied_and_a_dead_device_is_reported(monkeypatch):
+    caps = []
+
+    def make(source, *a):
+        caps.append(FakeCapture(source))
+        return caps[-1]
+    monkeypatch.setattr(cv2, "VideoCapture", make)
+    cam = OpenCVCamera(2, width=640, height=480, fps=30, exposure=-6, max_read_failures=5)
+    cam.start()
+    th = cam._thread
+    th.join(timeout=2.0)
+    props = caps[0].props
+    assert caps[0].source == 2
+    assert props[cv2.CAP_PROP_FRAME_WIDTH] == 640 and props[cv2.CAP_PROP_FRAME_HEIGHT] == 480
+    assert props[cv2.CAP_PROP_FPS] == 30 and props[cv2.CAP_PROP_EXPOSURE] == -6
+    assert not cam.running and "5 reads failed" in cam.error
+    f = cam.latest()
+    assert f.index == 2 and cam.frames_read == 3          # the last good frame stays, and ages
+    cam.stop()

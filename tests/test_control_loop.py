@@ -1,5 +1,6 @@
 """The 500 Hz loop: lock-step streaming through ruckig to the mock robot, stats, real-time mode, rt helpers."""
 import gc
+import itertools
 import threading
 
 import numpy as np
@@ -141,7 +142,7 @@ def test_realtime_thread_on_the_wall_clock():
     assert 150 <= s.cycles + s.missed <= 260
     assert loop.rt_status is not None and gc.isenabled()
     assert robot.arm.mode == "stop"              # servo_stop on exit
-    assert all(b >= a for a, b in zip(reads, reads[1:])) and len(reads) > 10
+    assert all(b >= a for a, b in itertools.pairwise(reads)) and len(reads) > 10
 
 
 def test_realtime_refuses_a_simulated_clock():

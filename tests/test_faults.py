@@ -6,7 +6,7 @@ import pytest
 from drivers.clock import SimClock
 from drivers.control_loop import ControlLoop
 from drivers.mock_robot import STEP, ArmParams, MockRobot
-from drivers.robot import Fault, RuntimeState, SafetyBit, SafetyMode
+from drivers.robot import Fault, RobotMode, RuntimeState, SafetyBit, SafetyMode
 from planning.motion import JointStreamer
 
 
@@ -46,6 +46,8 @@ def test_safety_stops_halt_the_arm_and_say_why(fault, mode, bit, words):
     assert st.safety_mode == mode and st.safety_status_bits & bit
     assert st.runtime_state == RuntimeState.STOPPED and not st.can_move
     assert words in loop.fault and words in st.reason
+    if fault is Fault.EMERGENCY_STOP:
+        assert st.robot_mode == RobotMode.POWER_OFF
     assert comes_to_rest(robot, clock, 0.5)
     # Commands are ignored while stopped: the arm stays where it came to rest.
     q = robot.true_q

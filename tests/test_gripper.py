@@ -4,6 +4,8 @@ import socket
 import time
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drivers.clock import SimClock
 from drivers.fake_urcap import FakeURCap
@@ -189,3 +191,25 @@ def test_strip_listener_releases_the_simulated_strip_when_the_fingers_open():
     g.open()
     g.wait()
     assert not strip.held and strip.released_at is not None and strip.released_at <= clock.now()
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 255), st.integers(0, 255), st.floats(0.0, 0.5)), min_size=1, max_size=8),
+       st.one_of(st.none(), st.floats(0.0, 0.085)))
+def test_model_positions_stay_in_range_and_never_pass_the_object(cmds, width):
+    m = GripperModel(object_width=width, activation_time=0.0)
+    m.set({"ACT": 1})
+    m.step(0.01)
+    contact = None if width is None else pos_from_width(width)
+    for pos, spe, wait in cmds:
+        start = m.pos
+        m.set({"POS": pos, "SPE": spe, "FOR": 50, "GTO": 1})
+        t = 0.0
+        while t < wait:
+            m.step(0.005)
+            t += 0.005
+            assert 0 <= m.pos <= 255
+            if contact is not None and start <= contact:
+                assert m.pos <= contact + 1e-9          # closing never goes through the strip
+        # it moves no faster than its speed setting allows
+        assert abs(m.pos - start) <= m.rate() * (wait + 0.005) + 1e-9

@@ -1,12 +1,18 @@
 """ruckig streaming: limits, reaching, stopping, re-targeting, waypoint tracks."""
-import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from planning.motion import (JointStreamer, WaypointTrack, joint_path_from_plan, joint_path_from_poses,
-                             pass_through_velocities, segment_times)
+from planning.motion import (
+    JointStreamer,
+    WaypointTrack,
+    joint_path_from_plan,
+    joint_path_from_poses,
+    pass_through_velocities,
+    segment_times,
+)
 from planning.ur5e import UR5e
 
 EPS = 1e-6
@@ -87,7 +93,7 @@ def test_reset_with_velocity_and_target_velocity():
     s = JointStreamer()
     s.reset(np.zeros(6), dq=np.full(6, 0.5))
     s.set_target(np.full(6, 0.3), dq=np.full(6, 0.2))
-    Q, V, A = run(s)
+    _, V, _ = run(s)
     np.testing.assert_allclose(V[-1], 0.2, atol=1e-8)
     np.testing.assert_allclose(V[0], 0.5)
     with pytest.raises(ValueError):
@@ -165,7 +171,7 @@ def test_track_stop_mid_path():
     predicted = tr.request_stop()
     n = 0
     while True:
-        q, dq, _, done = tr.step()
+        _, dq, _, done = tr.step()
         n += 1
         if done:
             break
@@ -203,7 +209,7 @@ def test_joint_path_from_plan_forms():
             self.q = q
 
     class Plan:
-        nodes = [Node([0.0] * 6), Node([0.0] * 6), Node([0.1] * 6)]
+        nodes = (Node([0.0] * 6), Node([0.0] * 6), Node([0.1] * 6))
 
     np.testing.assert_allclose(joint_path_from_plan(Plan()), [[0.0] * 6, [0.1] * 6])
     np.testing.assert_allclose(joint_path_from_plan([{"q": [0.0] * 6}, {"q": [0.2] * 6}])[1], 0.2)
@@ -224,3 +230,21 @@ def test_joint_path_from_poses_warm_started():
     T_far = np.eye(4); T_far[:3, 3] = (2.0, 0, 0)
     with pytest.raises(ValueError, match="unreachable"):
         joint_path_from_poses(kin, Ts[:3] + [T_far], kin.HOME_Q)
+
+
+def test_track_from_elsewhere_prepends_the_current_state():
+    Q = _track_path(4, 3)
+    s = JointStreamer()
+    s.reset(Q[0] - 0.2)
+    tr = WaypointTrack(s, Q, times=[0.5, 0.5, 0.5])
+    assert tr.prepended and len(tr.times) == 4 and tr.progress.index == 0
+    seen = set()
+    while True:
+        _, _, _, done = tr.step()
+        seen.add(tr.progress.index)
+        if done:
+            break
+    assert seen == {0, 1, 2, 3} and tr.progress.index == 3
+    np.testing.assert_allclose(s.q, Q[-1], atol=1e-8)
+    with pytest.raises(ValueError):
+        WaypointTrack(s, Q, times=[0.5, -1.0, 0.5])

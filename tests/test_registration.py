@@ -190,3 +190,15 @@ def test_cli_register_tray_and_camera(tmp_path, capsys):
     (tmp_path / "typo.yaml").write_text("fiducials:\n  - {name: A, tray: [0, 0], tcp: [0, 0, 0]}\n")
     assert cli(["register", "tray", "--points", str(tmp_path / "typo.yaml"), "--out", str(tmp_path / "t3.yaml")]) == 2
     assert "fiducials[0].tray" in capsys.readouterr().err
+
+
+def test_refusal_names_the_mis_touched_fiducial_when_the_layout_can_tell():
+    """With 3x3 marks over the tray a single bad touch is identifiable by leave-one-out."""
+    gx, gy = np.meshgrid([-0.15, 0.0, 0.15], [-0.1, 0.0, 0.1])
+    fid = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(9)])
+    names = [f"F{i}" for i in range(9)]
+    for bad in (0, 4, 7):
+        touched = fid @ BASE_T_TRAY[:3, :3].T + BASE_T_TRAY[:3, 3]
+        touched[bad] += (0.004, -0.006, 0.005)
+        with pytest.raises(RegistrationError, match=f"worst F{bad},"):
+            register_tray(touched, fid, names)

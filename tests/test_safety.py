@@ -4,14 +4,26 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from planning.frames import CellGeometry
 from planning.ur5e import UR5e
 from planning.validate import ConfigError
-from safety import (CameraStalenessMonitor, DeadlineMonitor, ForceMonitor, GatedRobot, KeepOut, Limits,
-                    MonitorSet, SafetyGate, SafetyModeMonitor, SafetyTrip, StateFreshnessMonitor,
-                    limits_from_config)
+from safety import (
+    CameraStalenessMonitor,
+    DeadlineMonitor,
+    ForceMonitor,
+    GatedRobot,
+    KeepOut,
+    Limits,
+    MonitorSet,
+    SafetyGate,
+    SafetyModeMonitor,
+    SafetyTrip,
+    StateFreshnessMonitor,
+    limits_from_config,
+)
 
 # Independent TCP oracle: plain DH product (not the module under test) + Robotiq offset.
 _D = [0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996]
@@ -96,9 +108,8 @@ def independent_violation(lim, q, prev, prev2, dt, dt_prev):
     v = (q - prev) / dt
     if np.any(np.abs(v) > lim.v_max):
         return "velocity"
-    if prev2 is not None:
-        if np.any(np.abs(v - (prev - prev2) / dt_prev) / dt > lim.a_max):
-            return "acceleration"
+    if prev2 is not None and np.any(np.abs(v - (prev - prev2) / dt_prev) / dt > lim.a_max):
+        return "acceleration"
     if np.linalg.norm(p - tcp_point(prev)) / dt > lim.tcp_speed:
         return "tcp_speed"
     return None
@@ -221,7 +232,7 @@ def test_invalid_commands():
 
 
 def test_joint_limit_workspace_and_keep_out():
-    gate, state = _gate()
+    gate, _ = _gate()
     # Joint limit: a state already at the limit, commanded a hair beyond.
     q = HOME.copy(); q[0] = LIMITS.q_max[0] + 1e-4
     with pytest.raises(SafetyTrip) as e:
@@ -304,7 +315,7 @@ def test_move_j_path_and_speed():
     st_ = SimpleNamespace(q=HOME.copy())
     # Shoulder move of 0.5 rad: the TCP speed cap lowers v well below 1.05 rad/s.
     target = HOME + np.r_[0.5, 0, 0, 0, 0, 0]
-    q, v, a = gate.check_move_j(target, st_, 1.05, 1.4)
+    _, v, _ = gate.check_move_j(target, st_, 1.05, 1.4)
     J = [np.linalg.norm((KIN.jacobian(HOME + s * (target - HOME)) @ np.r_[1.0, 0, 0, 0, 0, 0])[:3])
          for s in np.linspace(0, 1, 20)]
     assert v * max(J) <= 0.25 + 1e-9 and v < 1.05
@@ -337,8 +348,8 @@ def test_limits_from_config():
 
 
 def _state(**kw):
-    base = dict(t=0.0, q=np.zeros(6), tcp_force=np.zeros(6), safety_mode=1, safety_status_bits=1,
-                runtime_state=2, connected=True)
+    base = {"t": 0.0, "q": np.zeros(6), "tcp_force": np.zeros(6), "safety_mode": 1,
+            "safety_status_bits": 1, "runtime_state": 2, "connected": True}
     base.update(kw)
     return SimpleNamespace(**base)
 
@@ -441,10 +452,69 @@ def test_gate_with_mock_robot_and_control_loop():
     assert loop.fault == "" and loop.done
     loop.run_for(0.6)            # the controller's lookahead lag: let the arm settle on the goal
     assert loop.fault == ""
-    np.testing.assert_allclose(robot.true_q() if callable(getattr(robot, "true_q", None)) else robot.state().q,
+    np.testing.assert_allclose(robot.true_q,
                                goal, atol=2e-3)
     # A command teleporting the arm is refused; the arm is stopped and the reason reported.
     gated.state()
     with pytest.raises(SafetyTrip):
         gated.servo_j(goal + 0.3, 0.002, 0.1, 300)
     assert gated.tripped is not None and "steps" in gated.tripped.reason
+
+
+@pytest.mark.parametrize("fault,kind", [("protective_stop", "protective_stop"),
+                                        ("emergency_stop", "emergency_stop"),
+                                        ("frozen_state", "state_stale")])
+def test_monitors_catch_mock_faults_and_the_arm_comes_to_rest(fault, kind):
+    """Fault injection on the mock UR5e while streaming: the monitors trip with the right kind,
+    the gate latches and stops the arm, and it comes to rest."""
+    pytest.importorskip("drivers.mock_robot")
+    from drivers.clock import SimClock
+    from drivers.mock_robot import MockRobot
+    from planning.motion import JointStreamer
+
+    clock = SimClock()
+    robot = MockRobot(clock, KIN, q0=HOME)
+    robot.connect()
+    lim = Limits(workspace=[-0.8, -0.8, 0.0, 0.8, 0.8, 0.9])
+    gated = GatedRobot(robot, SafetyGate(lim, KIN))
+    mons = MonitorSet.from_limits(lim, camera=False)
+    s = JointStreamer(v_max=KIN.v_max * 0.3, a_max=KIN.a_max * 0.5)
+    st_ = gated.state()
+    s.reset(st_.q)
+    s.set_target(HOME + np.r_[0.0, 0, 0, 0, 0, 1.0])       # wrist 3 turns: TCP stays put
+    trip = None
+    for i in range(1500):
+        st_ = gated.state()
+        if i == 300:
+            robot.inject(fault, duration=None if fault != "frozen_state" else 1.0)
+        trip = mons.check(clock.now(), st_, None, None)
+        if trip is not None:
+            gated.halt(trip)
+            break
+        q, _, _, _ = s.step()
+        gated.servo_j(q, 0.002, 0.1, 300)
+        clock.advance(0.002)
+    assert trip is not None and trip.kind == kind, trip
+    assert 0.6 <= trip.t <= 0.6 + lim.state_timeout + 0.01
+    assert gated.tripped is not None and gated.tripped.kind == kind
+    with pytest.raises(SafetyTrip):
+        gated.servo_j(s.q, 0.002, 0.1, 300)
+    clock.advance(1.5)
+    q_a = robot.true_q
+    clock.advance(0.1)
+    assert np.max(np.abs(robot.true_q - q_a)) < 1e-6   # at rest
+
+
+def test_links_respect_keep_out_planes():
+    # Tool pointing up: the TCP clears a plane that the flange and the wrist are below.
+    T = np.eye(4); T[:3, 3] = (0.45, -0.10, 0.30)
+    q = KIN.ik(T, HOME)
+    assert q is not None
+    plane = KeepOut(np.array([0, 0, 0.2]), np.array([0, 0, 1.0]), 0.0)
+    lim = Limits(workspace=[-2, -2, -2, 2, 2, 2], keep_out=(plane,))
+    with pytest.raises(SafetyTrip, match="inside keep-out") as e:
+        SafetyGate(lim, KIN).check_servo_j(q, SimpleNamespace(q=q), 0.002)
+    assert not e.value.reason.startswith("TCP")
+    # Without the link check only the TCP counts, and it is above the plane.
+    lim2 = Limits(workspace=[-2, -2, -2, 2, 2, 2], keep_out=(plane,), check_links=False)
+    SafetyGate(lim2, KIN).check_servo_j(q, SimpleNamespace(q=q), 0.002)

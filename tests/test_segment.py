@@ -142,3 +142,25 @@ def test_ultralytics_makes_no_network_call(tmp_path):
 
     assert events("offline", "a") == []
     assert "socket.getaddrinfo" in events("plain", "b")   # the check can fail: plain ultralytics looks online
+
+
+def test_colour_refinement_sharpens_a_coarse_mask():
+    """A mask as coarse as YOLO's 1/4-resolution prototypes, refined with the strip's colour."""
+    import cv2
+
+    from vision.segment import refine_mask
+
+    rng = np.random.default_rng(0)
+    img = np.full((240, 320, 3), (90, 160, 60), np.uint8) + rng.integers(0, 6, (240, 320, 3)).astype(np.uint8)
+    truth = np.zeros((240, 320), np.uint8)
+    cv2.polylines(truth, [np.array([[60, 40], [150, 120], [260, 150]], np.int32)], False, 1, 5)
+    truth = truth.astype(bool)
+    img[truth] = (60, 80, 200)
+    small = cv2.resize(truth.astype(np.float32), (80, 60), interpolation=cv2.INTER_AREA)
+    coarse = cv2.resize(small, (320, 240), interpolation=cv2.INTER_LINEAR) > 0.3
+    refined, used = refine_mask(img, coarse)
+    assert used and iou(refined, truth) > 0.95 > iou(coarse, truth)
+    # a background of the strip's own colour: refinement must refuse, not grow the mask over it
+    same = np.full_like(img, (60, 80, 200))
+    out, used = refine_mask(same, coarse)
+    assert not used and (out == coarse).all()

@@ -3,7 +3,8 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from planning.frames import GripperGeometry
@@ -179,7 +180,7 @@ def test_ik_unreachable(kin):
     T = np.eye(4)
     T[:3, 3] = (1.5, 0.0, 0.3)
     assert kin.ik(T, kin.HOME_Q) is None
-    sols, valid = kin.ik_analytic(T)
+    _, valid = kin.ik_analytic(T)
     assert not valid.any()
     assert kin.ik(np.full((4, 4), np.nan), kin.HOME_Q) is None
 
@@ -199,3 +200,11 @@ def test_limits_arrays(kin):
     np.testing.assert_allclose(kin.q_max, 2 * math.pi)
     np.testing.assert_allclose(kin.q_min, -2 * math.pi)
     assert np.all(kin.a_max > 0) and kin.a_max.shape == (6,)
+
+
+def test_link_points_match_partial_dh(kin):
+    q = np.array([0.4, -1.1, 1.3, -1.7, -1.4, 0.6])
+    pts = kin.link_points(q)
+    for row, n in enumerate((2, 3, 4, 5, 6)):
+        np.testing.assert_allclose(pts[row], naive_fk(q, n)[:3, 3], atol=1e-12)
+    np.testing.assert_allclose(pts[5], kin.fk(q)[:3, 3], atol=1e-12)

@@ -465,18 +465,25 @@ def test_dropped_connection_is_detected_and_reconnect_works(fresh):
 
 
 @pytest.mark.timeout(60)
-def test_frozen_stream_times_out_the_receiver(fresh):
-    h, cl = fresh
-    r = cl.r
-    h.inject("freeze", seconds=3.2)
-    t_freeze = time.monotonic()
-    ts = r.getTimestamp()
-    time.sleep(0.3)
-    assert r.getTimestamp() == ts                                 # no new state while frozen
-    assert wait_until(lambda: not r.isConnected(), 4.0)
-    assert time.monotonic() - t_freeze > 2.0                      # ur_rtde's 2.5 s receive timeout
-    time.sleep(max(0.0, 3.4 - (time.monotonic() - t_freeze)))
-    assert r.reconnect() and r.getTimestamp() > ts
+def test_frozen_stream_times_out_the_receiver():
+    # Receive interface only: a control interface would auto-reconnect in its own thread,
+    # and tearing it down mid-reconnect crashes ur_rtde 1.6.5.
+    h = start_simulator(None, **SIM_KW)
+    r = rtde_receive.RTDEReceiveInterface(h.host)
+    try:
+        h.inject("freeze", seconds=3.2)
+        t_freeze = time.monotonic()
+        time.sleep(0.05)                                          # packages already in flight land
+        ts = r.getTimestamp()
+        time.sleep(0.3)
+        assert r.getTimestamp() == ts                             # no new state while frozen
+        assert wait_until(lambda: not r.isConnected(), 4.0)
+        assert time.monotonic() - t_freeze > 2.0                  # ur_rtde's 2.5 s receive timeout
+        time.sleep(max(0.0, 3.4 - (time.monotonic() - t_freeze)))
+        assert r.reconnect() and r.getTimestamp() > ts
+    finally:
+        r.disconnect()
+        h.stop()
 
 
 @pytest.mark.timeout(60)
@@ -525,3 +532,35 @@ def test_second_control_interface_is_refused_and_remote_control_is_checked(sim, 
             rtde_control.RTDEControlInterface(h.host)
     finally:
         h.stop()
+
+
+def test_cli_rejects_a_non_loopback_host(capsys):
+    from cell.cli import main
+    assert main(["ursim", "--host", "10.0.0.5"]) == 2
+    err = capsys.readouterr().err
+    assert "loopback" in err and err.count("\n") == 1
+    assert main(["ursim", "--duration", "-1"]) == 2
+
+
+@pytest.mark.timeout(60)
+def test_cli_runs_a_simulator_the_client_connects_to():
+    import subprocess
+    import sys
+
+    from drivers.ursim.process import ROOT, candidate_hosts
+    host = candidate_hosts()[-1]
+    proc = subprocess.Popen([sys.executable, "-m", "cell.cli", "ursim", "--host", host, "--duration", "3"],
+                            cwd=str(ROOT), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("ursim:") and host in line, proc.stderr.read()
+        r = rtde_receive.RTDEReceiveInterface(host)
+        t0 = r.getTimestamp()
+        time.sleep(0.2)
+        assert r.getTimestamp() > t0
+        r.disconnect()
+        assert proc.wait(timeout=10) == 0
+        assert "stopped" in proc.stdout.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()

@@ -83,19 +83,29 @@ class ColorSegmenter:
         return SegResult(mask, box, 1.0, len(strips), "; ".join(reasons))
 
 
-def _observed_state(stage: int, k: float, Ltilde: float, l: float, base, gripper):
-    """planning.plan.ObservedState when the planner offers it, else a dict with the same fields."""
+def _observed_state(stage: int, k: float, Ltilde: float, l: float, base, gripper, frame=None):
+    """planning.plan.ObservedState (the re-planner's input) when it can be formed, else its fields.
+
+    Stage 1 reports the gripper in the tray frame through the strip's plane ``frame``
+    (x, y, z, yaw), as ObservedState.from_node does for a planned node.
+    """
     fields = {"stage": int(stage), "k": float(k), "Ltilde": float(Ltilde), "l": float(l),
-              "phi0": float(base[2]), "base": [float(v) for v in base], "gripper": [float(v) for v in gripper]}
+              "phi0": float(base[2]), "base": tuple(float(v) for v in base),
+              "gripper": tuple(float(v) for v in gripper)}
     try:
         from planning.plan import ObservedState
     except ImportError:
         return fields
-    import inspect
-
     try:
-        names = set(inspect.signature(ObservedState).parameters)
-        return ObservedState(**{k: v for k, v in fields.items() if k in names})
+        if stage == 1:
+            if frame is None:
+                return fields
+            g = [float(v) for v in frame]
+            gx, gy = float(gripper[0]), float(gripper[1])
+            return ObservedState(stage=1, gripper=(g[0] + gx * math.cos(g[3]), g[1] + gx * math.sin(g[3]),
+                                                   g[2] + gy, g[3]), base=fields["base"])
+        return ObservedState(stage=int(stage), k=float(np.clip(k, 1e-4, 0.999)), Ltilde=float(Ltilde),
+                             phi0=float(base[2]), l=float(max(l, 0.0)), base=fields["base"])
     except (TypeError, ValueError):
         return fields
 
@@ -156,7 +166,7 @@ def failed(reason: str, node, timings: dict, frame_t=math.nan, frame_index=-1) -
     base = list(node.base) if node is not None else [math.nan] * 3
     obs = _observed_state(int(getattr(node, "stage", 0)), getattr(node, "k", math.nan),
                           getattr(node, "Ltilde", math.nan), getattr(node, "l", math.nan), base,
-                          list(getattr(node, "gripper", [math.nan] * 3)))
+                          list(getattr(node, "gripper", [math.nan] * 3)), getattr(node, "frame", None))
     return Estimate(stage=int(getattr(node, "stage", 0)), k=math.nan, s0=math.nan, Ltilde=math.nan, l=math.nan,
                     base=base, shape=shp, observed=obs, confidence=0.0, reason=reason,
                     errors=dict(NAN_ERRORS), timings=timings, frame_t=frame_t, frame_index=frame_index)
@@ -299,7 +309,8 @@ class Perception:
         exceeds = None
         if self.thresholds is not None and math.isfinite(e["accuracy"]):
             exceeds = bool(e["accuracy"] > self.thresholds.eps)
-        obs = _observed_state(res.stage, prm["k"], prm["Ltilde"], prm["l"], prm["base"], main_shape[-1])
+        obs = _observed_state(res.stage, prm["k"], prm["Ltilde"], prm["l"], prm["base"], main_shape[-1],
+                              getattr(node, "frame", None))
         return Estimate(stage=res.stage, k=prm["k"], s0=prm["s0"], Ltilde=prm["Ltilde"], l=prm["l"],
                         base=prm["base"], shape=main_shape, observed=obs, confidence=conf,
                         reason="; ".join(reasons), errors=e, timings=tm, gripper=main_shape[-1].tolist(),

@@ -64,6 +64,61 @@ def touches_edge(mask: np.ndarray, margin: int = EDGE_MARGIN_PX) -> bool:
     return bool(mask[:m].any() or mask[-m:].any() or mask[:, :m].any() or mask[:, -m:].any())
 
 
+def refine_mask(bgr: np.ndarray, mask: np.ndarray, band: int = 3, ring: int = 3) -> tuple[np.ndarray, bool]:
+    """Sharpen a coarse instance mask with the strip's own colour; returns (mask, refined?).
+
+    YOLO's masks come from a prototype grid at 1/4 of the input size, so a
+    strip a few pixels thick loses or gains a pixel on each side. Within
+    ``band`` px of the mask, each pixel goes to the closer of two Gaussian
+    colour models (CIELAB): the mask's eroded core and a ring just outside.
+    The result is kept only when it stays consistent with the network's mask.
+    """
+    import cv2
+
+    box = mask_box(mask)
+    if box is None:
+        return mask, False
+    h, w = mask.shape
+    pad = band + ring + 2
+    x0, y0 = max(0, box[0] - pad), max(0, box[1] - pad)
+    x1, y1 = min(w, box[2] + pad), min(h, box[3] + pad)
+    m = np.ascontiguousarray(mask[y0:y1, x0:x1]).astype(np.uint8)
+    k3 = np.ones((3, 3), np.uint8)
+    outer = cv2.dilate(m, k3, iterations=band).astype(bool)
+    bg = cv2.dilate(m, k3, iterations=band + ring).astype(bool) & ~outer
+    core = cv2.erode(m, k3, iterations=1).astype(bool)
+    if core.sum() < 12:
+        core = m.astype(bool)
+    if core.sum() < 12 or bg.sum() < 12:
+        return mask, False
+    lab = cv2.cvtColor(np.ascontiguousarray(bgr[y0:y1, x0:x1]), cv2.COLOR_BGR2LAB).astype(np.float32)
+
+    def model(sel):
+        x = lab[sel]
+        C = np.cov(x.T) + np.eye(3) * 4.0      # regularised: flat renders have near-zero variance
+        return x.mean(0), np.linalg.inv(C), float(np.log(np.linalg.det(C)))
+
+    (mf, inv_f, ld_f), (mb, inv_b, ld_b) = model(core), model(bg)
+    ys, xs = np.nonzero(outer)
+    x = lab[ys, xs]
+    df = np.einsum("ni,ij,nj->n", x - mf, inv_f, x - mf) + ld_f
+    db = np.einsum("ni,ij,nj->n", x - mb, inv_b, x - mb) + ld_b
+    new = np.zeros_like(outer)
+    new[ys[df < db], xs[df < db]] = True
+    # keep the pieces that overlap the network's mask (a look-alike patch nearby is not the strip)
+    n, lab_cc = cv2.connectedComponents(new.astype(np.uint8))
+    if n > 2:
+        keep = np.unique(lab_cc[new & m.astype(bool)])
+        new = np.isin(lab_cc, keep[keep > 0])
+    a_old, a_new = int(m.sum()), int(new.sum())
+    inter = int((new & m.astype(bool)).sum())
+    if a_new < 0.5 * a_old or a_new > 2.0 * a_old or inter < 0.5 * a_old:
+        return mask, False
+    out = np.zeros_like(mask, dtype=bool)
+    out[y0:y1, x0:x1] = new
+    return out, True
+
+
 def load_yolo(weights_path: str | Path):
     """Load trained YOLO weights offline, with a clear error when the file is missing or corrupt."""
     p = Path(weights_path)
@@ -85,13 +140,14 @@ class YoloSegmenter:
     """One strip class; ``segment`` takes a BGR uint8 frame of any size."""
 
     def __init__(self, weights_path: str | Path, imgsz: int = 320, conf: float = 0.35, iou: float = 0.5,
-                 device: str = "cpu", min_area_px: int = 20):
+                 device: str = "cpu", min_area_px: int = 20, refine: bool = True):
         self.weights_path = Path(weights_path)
         self.imgsz = int(imgsz)
         self.conf = float(conf)
         self.iou = float(iou)
         self.device = device
         self.min_area_px = int(min_area_px)
+        self.refine = bool(refine)
         self.model = load_yolo(self.weights_path)
 
     def _predict(self, bgr: np.ndarray):
@@ -126,6 +182,8 @@ class YoloSegmenter:
         order = sorted(keep, key=lambda i: -confs[i])
         best = order[0]
         mask = masks[best]
+        if self.refine:
+            mask, _ = refine_mask(img, mask)
         reasons = []
         if len(order) > 1:
             reasons.append(f"{len(order)} strips in view")

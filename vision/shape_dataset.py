@@ -111,6 +111,38 @@ def sample_nodes(jobs: list[Job], n: int, rng: np.random.Generator, geometry: Ce
     return [out[i] for i in order]
 
 
+def sample_paths(jobs: list[Job], n_paths: int, n_shapes: int, rng: np.random.Generator,
+                 geometry: CellGeometry | None = None, target_range: float = 0.03, log=print):
+    """The paper's protocol: ``n_paths`` planned placement paths (planning.planner), ``n_shapes``
+    nodes spread evenly along them. Returns [(job, node, path index)] and a note on the source."""
+    from planning.planner import Planner, PlanningError
+
+    geometry = geometry or CellGeometry()
+    paths, fails = [], 0
+    while len(paths) < n_paths:
+        base = jobs[int(rng.integers(len(jobs)))]
+        tx = base.target.x + float(rng.uniform(-target_range, target_range))
+        job = dataclasses.replace(base, target=Target(tx, base.direction), name=f"{base.name}-p{len(paths)}")
+        try:
+            plan = Planner(job, geometry).plan()
+        except (PlanningError, ConfigError, ValueError) as e:
+            fails += 1
+            if fails > 4 * n_paths:
+                raise ConfigError(f"dataset: the planner failed {fails} times (last: {e}) "
+                                  f"(fix: check the jobs in {JOBS_DIR})") from None
+            continue
+        paths.append((job, plan.nodes))
+        if log:
+            log(f"path {len(paths)}/{n_paths}: {job.name} ({len(plan.nodes)} nodes)")
+    total = sum(len(p) for _, p in paths)
+    out = []
+    for i, (job, nodes) in enumerate(paths):
+        m = max(2, int(round(n_shapes * len(nodes) / total)))
+        idx = np.unique(np.round(np.linspace(0, len(nodes) - 1, m)).astype(int))
+        out.extend((job, nodes[j], i) for j in idx)
+    return out[:n_shapes] if len(out) >= n_shapes else out
+
+
 def _take(batch: stages.Batch, idx) -> stages.Batch:
     f = {}
     for fld in dataclasses.fields(batch):
@@ -169,7 +201,7 @@ def dataset_camera(nodes, width: int = 640, height: int = 480, margin: float = 0
                             fx=0.9 * width, distance=0.3, elevation=0.05, margin=1.05)
 
 
-def render(camera, job: Job, node, rng, image: bool = True) -> tuple[np.ndarray | None, np.ndarray]:
+def render(camera, job: Job, node, rng, image: bool = True, style=None) -> tuple[np.ndarray | None, np.ndarray]:
     """(BGR image, strip mask) from the mock camera's renderer, or a plain fallback drawing.
 
     ``image=False``: only the mask is needed (the fallback then skips the picture).
@@ -179,7 +211,8 @@ def render(camera, job: Job, node, rng, image: bool = True) -> tuple[np.ndarray 
     except ImportError:
         return _fallback_render(camera, np.asarray(node.shape), job.dlo, np.asarray(node.gripper), rng,
                                 job.surface.height, image)
-    img, mask = render_with_mask(camera, np.asarray(node.shape), job.dlo,
+    tray = (job.surface.height, (-1.0, 1.0))
+    img, mask = render_with_mask(camera, np.asarray(node.shape), job.dlo, tray=tray, style=style,
                                  gripper_xyphi=np.asarray(node.gripper), rng=rng)
     return np.asarray(img, np.uint8), np.asarray(mask).astype(bool)
 
@@ -253,24 +286,41 @@ def _progress(it, total, desc, quiet):
 
 
 def generate_shapes(out: str | Path, n: int, seed: int = 0, jobs: list[Job] | None = None,
-                    width: int = 640, height: int = 480, quiet: bool = False) -> dict:
-    """Dataset 1: rendered frames of valid planner nodes."""
+                    width: int = 640, height: int = 480, quiet: bool = False, paths: int = 0,
+                    clean: bool = False) -> dict:
+    """Dataset 1: rendered frames of valid planner nodes (``paths`` > 0: along planned paths)."""
     out = Path(out)
     rng = np.random.default_rng(seed)
     jobs = jobs or default_jobs()
     t0 = time.perf_counter()
-    nodes = sample_nodes(jobs, n, rng)
+    if paths > 0:
+        triples = sample_paths(jobs, paths, n, rng, log=None if quiet else print)
+        nodes = [(j, nd) for j, nd, _ in triples]
+        path_of = [p for _, _, p in triples]
+    else:
+        nodes = sample_nodes(jobs, n, rng)
+        path_of = [None] * len(nodes)
     cam = dataset_camera(nodes, width, height)
     (out / "images").mkdir(parents=True, exist_ok=True)
     cam.to_yaml(out / "camera.yaml")
+    style = None
+    if clean:
+        from drivers.sim.render import RenderStyle
+
+        style = RenderStyle.clean()
     labels = []
     for i, (job, node) in _progress(enumerate(nodes), len(nodes), "shapes", quiet):
-        img, _ = render(cam, job, node, np.random.default_rng(seed * 1_000_003 + i))
+        img, _ = render(cam, job, node, np.random.default_rng(seed * 1_000_003 + i), style=style)
         name = f"images/{i:06d}.png"
         cv2.imwrite(str(out / name), img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-        labels.append(label_of(job, node, name))
+        d = label_of(job, node, name)
+        if path_of[i] is not None:
+            d["path"] = int(path_of[i])
+        labels.append(d)
     _write_labels(out / "labels.jsonl", labels)
-    meta = {"kind": "shapes", "n": len(labels), "seed": seed, "seconds": round(time.perf_counter() - t0, 1)}
+    meta = {"kind": "shapes", "n": len(labels), "seed": seed, "paths": int(paths), "clean": bool(clean),
+            "source": "planning.planner paths" if paths > 0 else "valid grid nodes",
+            "seconds": round(time.perf_counter() - t0, 1)}
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
     return meta
 
@@ -296,10 +346,39 @@ def skeleton_from_mask(mask: np.ndarray, camera, job: Job, node, spec, rng=None,
     return skeleton_image(arc, base, ctx.L_f - l, spec)
 
 
+def analytic_skeleton(job: Job, node, spec, rng, base_noise=(0.0005, 0.01), line_noise: float = 0.0003,
+                      end_noise: float = 0.001) -> np.ndarray:
+    """The skeleton image drawn from the node's own shape with measurement-like noise: a smooth
+    random offset of the centreline, its ends a little long or short, a jittered base."""
+    from scipy.ndimage import gaussian_filter1d
+
+    from vision import characterize as ch
+    from vision.skeleton_image import skeleton_image
+
+    ctx = ch.Context(L_f=job.dlo.free_length, surface_h=job.surface.height, direction=job.direction,
+                     thickness=job.dlo.thickness)
+    xy = np.asarray(node.shape, float)[:, :2].copy()
+    wob = gaussian_filter1d(rng.normal(0.0, 1.0, xy.shape), 6.0, axis=0, mode="nearest")
+    xy += wob / max(np.std(wob), 1e-12) * line_noise
+    pts, L = ch.resample_arclength(xy, 200)
+    a, b = rng.uniform(-end_noise, end_noise, 2)
+    t0, t1 = pts[1] - pts[0], pts[-1] - pts[-2]
+    pts = np.vstack([pts[0] - t0 / np.hypot(*t0) * a, pts, pts[-1] + t1 / np.hypot(*t1) * b])
+    base = ch.elastica_base(node, ctx) + np.array([*rng.normal(0, base_noise[0], 2), rng.normal(0, base_noise[1])])
+    l = float(node.l) if int(node.stage) == 3 else 0.0
+    pts, _ = ch.resample_arclength(pts, 200)
+    arc = pts[int(round(l / ctx.L_f * 199)):]
+    return skeleton_image(arc, base, ctx.L_f - l, spec)
+
+
 def generate_skeleton(out: str | Path, n: int, seed: int = 0, jobs: list[Job] | None = None,
                       size: int = 64, line_px: float = 1.5, width: int = 640, height: int = 480,
-                      base_noise=(0.0005, 0.01), quiet: bool = False) -> dict:
-    """Dataset 2: the noise-reduced skeleton images of rendered valid nodes (frames not kept)."""
+                      base_noise=(0.0005, 0.01), quiet: bool = False, source: str = "render") -> dict:
+    """Dataset 2: the noise-reduced skeleton images of valid nodes (frames not kept).
+
+    ``source="render"``: each node is rendered and goes through the medial axis (what the
+    pipeline sees); ``"analytic"``: drawn from the node's shape with measurement-like noise
+    (50x faster; for big sets on a small CPU)."""
     from vision.medial_axis import MedialAxisError
     from vision.skeleton_image import ImageSpec
 
@@ -312,20 +391,27 @@ def generate_skeleton(out: str | Path, n: int, seed: int = 0, jobs: list[Job] | 
     cam = dataset_camera(nodes, width, height)
     (out / "images").mkdir(parents=True, exist_ok=True)
     cam.to_yaml(out / "camera.yaml")
+    (out / "meta.json").write_text(json.dumps({"kind": "skeleton", "n": None, "seed": seed, "size": size,
+                                               "line_px": line_px, "partial": True}))
     labels, skipped = [], 0
-    for i, (job, node) in _progress(enumerate(nodes), len(nodes), "skeleton", quiet):
-        r = np.random.default_rng(seed * 1_000_003 + i)
-        _, mask = render(cam, job, node, r, image=False)
-        try:
-            img = skeleton_from_mask(mask, cam, job, node, spec, r, base_noise)
-        except MedialAxisError:
-            skipped += 1
-            continue
-        name = f"images/{len(labels):06d}.png"
-        cv2.imwrite(str(out / name), np.round(img * 255).astype(np.uint8))
-        labels.append(label_of(job, node, name))
-    _write_labels(out / "labels.jsonl", labels)
-    meta = {"kind": "skeleton", "n": len(labels), "skipped": skipped, "seed": seed, "size": size,
+    with open(out / "labels.jsonl", "w") as f:     # line by line: an interrupted run keeps its part
+        for i, (job, node) in _progress(enumerate(nodes), len(nodes), "skeleton", quiet):
+            r = np.random.default_rng(seed * 1_000_003 + i)
+            if source == "analytic":
+                img = analytic_skeleton(job, node, spec, r, base_noise)
+            else:
+                _, mask = render(cam, job, node, r, image=False)
+                try:
+                    img = skeleton_from_mask(mask, cam, job, node, spec, r, base_noise)
+                except MedialAxisError:
+                    skipped += 1
+                    continue
+            name = f"images/{len(labels):06d}.png"
+            cv2.imwrite(str(out / name), np.round(img * 255).astype(np.uint8))
+            labels.append(label_of(job, node, name))
+            f.write(json.dumps(labels[-1]) + "\n")
+            f.flush()
+    meta = {"kind": "skeleton", "source": source, "n": len(labels), "skipped": skipped, "seed": seed, "size": size,
             "line_px": line_px, "base_noise": list(base_noise), "seconds": round(time.perf_counter() - t0, 1)}
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
     return meta

@@ -402,6 +402,8 @@ class SimStrip:
         touching = (y <= h + _STICK_TOL) & np.isnan(self.anchor)
         touching[n_contact:] = False
         self.anchor[touching] = x[touching]            # already down: stick before the first pass
+        left_from = np.full(self.M + 1, np.nan)
+        last_x = np.full(self.M + 1, np.nan)
         for _ in range(max_outer):
             self.last_solve = self._minimise(drag)
             x, y = self._xy(self.theta, self.root)
@@ -417,17 +419,27 @@ class SimStrip:
                     f = np.clip((by - h) / np.maximum(by - y[new], 1e-300), 0.0, 1.0)
                     ax = np.where(by > h, bx + f * (ax - bx), ax)
                 self.anchor[new] = ax
+                hop = new & ~np.isnan(left_from)
+                if np.any(hop):
+                    self.slip[hop] += np.abs(self.anchor[hop] - left_from[hop])
+                    self.slip_total = float(np.max(self.slip))
+                    left_from[hop] = np.nan
                 changed = True
             lift = known & (y > h + CONTACT_TOL)
             if np.any(lift):
-                hop = lift & (self._slide_dir != 0.0)       # slid, then left the tray: book the slide
-                if np.any(hop):
-                    self.slip[hop] += np.abs(x[hop] - self.anchor[hop])
+                gone = lift & (self._slide_dir != 0.0) & ~np.isnan(last_x)   # slid, then left the tray
+                if np.any(gone):
+                    self.slip[gone] += np.abs(last_x[gone] - self.anchor[gone])
                     self.slip_total = float(np.max(self.slip))
+                    self._slide_dir[gone] = 0.0
+                # remember where a node left the tray within this step: if it comes down again
+                # before the step ends it hopped along the tray, which counts as slip
+                left_from[lift] = self.anchor[lift]
                 self.anchor[lift] = np.nan
                 self._slide_dir[lift] = 0.0
                 changed = True
             known = ~np.isnan(self.anchor)
+            last_x = np.where(known, x, np.nan)          # where each contact node was last on the tray
             a = np.where(known, self.anchor, 0.0)
             fn = self.Kc * np.maximum(0.0, h - y)
             spring = known & (self._slide_dir == 0.0)
@@ -520,6 +532,7 @@ class SimStrip:
             self.reset(g)
             return self.shape()
         if not self.held:
+            self.gripper = g.copy()        # the empty gripper moves on (the renderer draws it)
             return self.shape()
         start = self.gripper.copy()
         d = g - start

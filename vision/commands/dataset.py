@@ -26,6 +26,12 @@ def configure(parser) -> None:
         p.add_argument("--height", type=int, default=480)
         if name == "skeleton":
             p.add_argument("--size", type=int, default=64, help="skeleton image side (px)")
+            p.add_argument("--source", default="render", choices=("render", "analytic"),
+                           help="render: renderer + medial axis; analytic: from the node shapes with noise")
+        else:
+            p.add_argument("--paths", type=int, default=0,
+                           help="the paper's protocol: N planned paths (planning.planner), --n shapes along them")
+            p.add_argument("--clean", action="store_true", help="render without clutter, lighting or noise")
         p.add_argument("--overwrite", action="store_true", help="replace an existing dataset folder")
         p.add_argument("--quiet", action="store_true")
     try:
@@ -66,12 +72,14 @@ def run(args) -> int:
             jobs.append(dataclasses.replace(j, target=Target(j.target.x, "left" if j.direction == "right"
                                                              else "right")))
     if args.kind == "shapes":
+        if args.paths < 0:
+            raise ConfigError(f"--paths: must be >= 0, got {args.paths}")
         meta = sd.generate_shapes(out, args.n, seed=args.seed, jobs=jobs, width=args.width, height=args.height,
-                                  quiet=args.quiet)
+                                  quiet=args.quiet, paths=args.paths, clean=args.clean)
     else:
         if not 16 <= args.size <= 256:
             raise ConfigError(f"--size: must be in [16, 256] px, got {args.size}")
         meta = sd.generate_skeleton(out, args.n, seed=args.seed, jobs=jobs, size=args.size, width=args.width,
-                                    height=args.height, quiet=args.quiet)
+                                    height=args.height, quiet=args.quiet, source=args.source)
     print(f"dataset {args.kind}: {meta['n']} images in {meta['seconds']} s -> {out}")
     return 0

@@ -1,0 +1,90 @@
+"""`dlo-cell replay SESSION.mcap [--report OUT] [--realtime] [--config CFG]`.
+
+Re-runs perception and the controller's decisions on the logged frames and
+reports where they differ from the logged ones. Exit 0: the replay reproduces
+the session; 1: it differs (or the file was incomplete); 2: unreadable.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from planning.validate import ConfigError
+
+
+def configure(parser) -> None:
+    parser.add_argument("session", help="session MCAP written by 'dlo-cell run'")
+    parser.add_argument("--report", metavar="OUT", help="folder for summary.md/json, errors.png, boxplots.png")
+    parser.add_argument("--realtime", action="store_true", help="play the frames back at their logged timing")
+    parser.add_argument("--config", help="cell config whose perception models to use (default: the session's)")
+
+
+def _perception(data, args):
+    from cell.build import file_sha256
+    from cell.config import load_config
+    from cell.replay import session_camera
+    from vision.pipeline import Perception
+    cfg_doc = data.provenance.get("config") or {}
+    if args.config:
+        models = load_config(args.config).perception.models_dir
+    else:
+        from cell.config import ROOT, _path
+        models = _path((cfg_doc.get("perception") or {}).get("models_dir", "models"), ROOT)
+    perception = Perception(models, session_camera(data), threads=1)
+    logged = ((data.provenance.get("hashes") or {}).get("regressor"))
+    now = getattr(getattr(perception, "regressor", None), "sha256", None) or file_sha256(Path(models) / "regressor.pt")
+    note = "" if logged in (None, now) else (f"the session was recorded with regressor {str(logged)[:12]}..., "
+                                              f"replaying with {str(now)[:12]}...: differences are expected")
+    return perception, note
+
+
+def run(args) -> int:
+    from cell.replay import replay, write_report
+    from cell.session import SessionUnreadable, read_session
+
+    p = Path(args.session)
+    try:
+        data = read_session(p)
+    except SessionUnreadable as e:
+        print(f"dlo-cell replay: error: {e} (fix: give a session .mcap written by 'dlo-cell run')", file=sys.stderr)
+        return 2
+    if not data.complete:
+        print(f"dlo-cell replay: warning: {p} is incomplete ({data.problem}); replaying the "
+              f"{data.message_count} messages that can be read", file=sys.stderr)
+    if "job" not in data.provenance or "loop_params" not in data.provenance:
+        print(f"dlo-cell replay: error: {p}: no provenance (job, loop parameters) in the readable part "
+              f"(fix: the file's start is damaged; nothing to replay)", file=sys.stderr)
+        return 2
+    try:
+        perception, note = _perception(data, args)
+    except (KeyError, ValueError) as e:
+        raise ConfigError(f"{p}: provenance unusable ({e})") from None
+    if note:
+        print(f"dlo-cell replay: note: {note}", file=sys.stderr)
+
+    def live(fr):
+        if args.realtime:
+            print(f"\r t {fr.t:7.2f} s  frame {fr.frame:5d}  logged {fr.logged_error:8.3f}  replay "
+                  f"{fr.replay_error:8.3f}  {fr.replay_verdict or '-':8s}", end="", file=sys.stderr)
+
+    res = replay(data, perception, realtime=args.realtime, on_frame=live)
+    if args.realtime:
+        print(file=sys.stderr)
+    res.model_note = note
+    diffs = res.differences
+    acted = sum(1 for f in res.frames if f.logged_verdict is not None)
+    print(f"replayed {len(res.frames)} frames ({acted} decisions) of {p}")
+    print(f"recoveries: logged {len(res.recoveries('logged'))}, replayed {len(res.recoveries('replay'))}")
+    if diffs:
+        print(f"{len(diffs)} frame(s) differ; first ones:")
+        for f in diffs[:10]:
+            print(f"  t {f.t:8.3f} s frame {f.frame}: logged {f.logged_verdict} {f.logged_error:.4g}  "
+                  f"replayed {f.replay_verdict} {f.replay_error:.4g}")
+    else:
+        print("the replay reproduces every logged decision")
+    if res.missing_images:
+        print(f"{res.missing_images} estimate(s) had no logged image (skipped)")
+    if args.report:
+        s = write_report(res, args.report, p.name)
+        print(f"report: {Path(args.report) / 'summary.md'} ({s['frames']} frames, plots errors.png, boxplots.png)")
+    return 0 if not diffs and data.complete else 1
