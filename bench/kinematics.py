@@ -87,6 +87,9 @@ def main() -> int:
     a = np.array(times)
     line("ik from a random seed", float(np.median(a)), float(np.percentile(a, 99)), f"failures {fails}/300")
     line("ik_analytic (8 branches)", *timed(lambda: kin.ik_analytic(T), n))
+    T_out = np.eye(4)
+    T_out[:3, 3] = (1.5, 0.0, 0.3)
+    line("ik of an unreachable pose (-> None)", *timed(lambda: kin.ik(T_out, q), max(20, n // 20)))
 
     s = JointStreamer(v_max=kin.v_max * 0.5, a_max=kin.a_max * 0.5)
     s.reset(q)

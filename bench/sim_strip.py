@@ -17,7 +17,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from drivers.camera_model import looking_at_plane  # noqa: E402
-from drivers.sim.model_error import ModelError, ModelErrorBounds  # noqa: E402
+from drivers.sim.model_error import ModelError  # noqa: E402
 from drivers.sim.render import SceneRenderer  # noqa: E402
 from drivers.sim.strip import SimStrip  # noqa: E402
 from planning import elastica as el  # noqa: E402
@@ -36,61 +36,75 @@ def c_pc(k: float) -> float:
     return float(_c_pc(k))
 
 
-def placement_path(Lf: float, k_end: float = math.sin(math.pi / 4), ratio2: float = 0.6,
-                   clearance: float = 0.01, n1: int = 30, n2: int = 60, n3: int = 90):
-    """Gripper poses of a whole placement on closed-form shapes, rightward, target tip x = 0:
-    I straight hanging transport; II tip rolling with the tip force kept normal to the tray
-    (2 asin k = pi/2 - phi(0)); III rolling placement at fixed (k, L~) until the fingers are
-    ``clearance`` above the tray."""
-    out = []
-    for t in np.linspace(0.0, 1.0, n1):                       # I: transport to above the target
-        out.append(("I", np.array([-0.06 * (1 - t), Lf + 0.04 * (1 - t), math.pi / 2])))
-    for t in np.linspace(0.0, 1.0, n2)[1:]:                   # II
-        phi0 = math.pi / 2 * (1 - t)
-        k = math.sin(0.5 * (math.pi / 2 - phi0)) if t < 1 else k_end
-        Lt = Lf / (0.002 + (ratio2 - 0.002) * t)
-        sh = el.shape(max(k, 1e-4), Lt / 4, Lt, np.array([0.0, Lf]), 0.0, 0.0, phi0)
-        out.append(("II", np.array([sh.x[-1], sh.y[-1], sh.phi[-1]])))
-    Lt = Lf / ratio2
-    for l in np.linspace(0.0, 0.95 * Lf, n3)[1:]:           # III
-        sh = el.shape(k_end, Lt / 4, Lt, np.array([Lf - l]), l, 0.0, 0.0)
-        g = np.array([sh.x[-1], sh.y[-1], sh.phi[-1]])
-        if g[1] < clearance:
-            break
-        out.append(("III", g))
-    return out
+def planned_path(job_path: str, fps: float = 30.0):
+    """(t, gripper pose, node or None) at camera rate along the planner's plan for a job, and
+    the plan; None when the planner is not available."""
+    try:
+        from planning.frames import CellGeometry
+        from planning.job import load_job
+        from planning.planner import Planner
+        from planning.ur5e import UR5e
+    except ImportError:
+        return None, None
+    job = load_job(job_path)
+    plan = Planner(job, CellGeometry(), UR5e()).plan()
+    nodes = plan.nodes
+    ts = np.array([n.t for n in nodes])
+    grip = np.array([n.gripper for n in nodes], dtype=float)
+    frames = []
+    for t in np.arange(ts[0], ts[-1] + 1e-9, 1.0 / fps):
+        i = int(np.clip(np.searchsorted(ts, t, side="right") - 1, 0, len(ts) - 2))
+        a = (t - ts[i]) / max(ts[i + 1] - ts[i], 1e-9)
+        frames.append((float(t), grip[i] + a * (grip[i + 1] - grip[i]), None))
+    frames += [(float(n.t), grip[j], n) for j, n in enumerate(nodes)]
+    frames.sort(key=lambda f: (f[0], f[2] is None))
+    return frames, plan
 
 
-def bench_speed(quick: bool) -> None:
-    print("== update() at camera rate along a whole placement (gravity on, model error sampled) ==")
-    bounds = ModelErrorBounds(stiffness_scale=(0.8, 1.25), length_scale=(0.98, 1.02), gravity_scale=(1.0, 1.0),
-                              grasp_offset=(-0.002, 0.002), friction_scale=(0.8, 1.2))
-    rng = np.random.default_rng(1)
-    for name in ("steak", "salmon", "bass_fillet", "yellow_cheese")[: 2 if quick else 4]:
-        dlo = load_dlo_profile(name)
-        err = bounds.sample(rng)
-        sim = SimStrip(dlo, Surface(0.0, mu_dlo_tray=0.6, mu_tray_table=0.5), err, 40)
-        path = placement_path(dlo.free_length)
-        sim.reset(path[0][1])
-        times, iters = {"I": [], "II": [], "III": []}, []
-        for i, (stage, g) in enumerate(path):
-            t0 = time.perf_counter()
-            sim.update(g, i / 30.0)
-            times[stage].append(time.perf_counter() - t0)
-            iters.append(sim.last_solve.iterations)
+def bench_plans(quick: bool) -> None:
+    print("== the planner's plans through the simulated strip (N=40, 30 fps) ==")
+    jobs = sorted(Path(__file__).resolve().parent.parent.glob("config/jobs/*.yaml"))
+    for jp in jobs[:1] if quick else jobs:
         t0 = time.perf_counter()
-        sim.release(len(path) / 30.0)
-        t_rel = time.perf_counter() - t0
-        allt = np.concatenate([np.array(v) for v in times.values()]) * 1e3
-        per = "  ".join(f"{k} p50 {np.median(v) * 1e3:.2f}" for k, v in times.items() if v)
-        print(f"{name:14s} {len(path)} frames: update p50 {np.median(allt):.2f} ms  p95 "
-              f"{np.percentile(allt, 95):.2f}  max {allt.max():.2f}   ({per})  Newton it/frame "
-              f"{np.mean(iters):.1f}   release {t_rel * 1e3:.0f} ms")
-        print(f"{'':14s} model error EI x{err.stiffness_scale:.2f} L x{err.length_scale:.3f} grasp "
-              f"{err.grasp_offset * 1e3:+.1f} mm mu x{err.friction_scale:.2f}:  tip error "
-              f"{sim.final_placement_error(0.0) * 1e3:.2f} mm, slip {sim.slip_total * 1e3:.2f} mm "
-              f"(release {sim.release_slip * 1e3:.2f}), flat {sim.is_flat(1e-3)}, events "
-              f"{sorted({e.kind for e in sim.events})}")
+        frames, plan = planned_path(str(jp))
+        if frames is None:
+            print("planner not available: skipped")
+            return
+        t_plan = time.perf_counter() - t0
+        job = plan.job
+        variants = [("planner's model (no gravity)", ModelError.none()), ("gravity", ModelError())]
+        if jp.stem == "default" or quick:
+            variants += [("gravity, EI x0.85, mu x0.9", ModelError(stiffness_scale=0.85, friction_scale=0.9)),
+                         ("gravity, grasp +2 mm (short)", ModelError(grasp_offset=0.002)),
+                         ("gravity, grasp -2 mm (long)", ModelError(grasp_offset=-0.002))]
+        for label, err in variants:
+            sim = SimStrip(job.dlo, job.surface, err, 40)
+            sim.reset(frames[0][1])
+            dts, dev = [], []
+            for t, g, node in frames:
+                t0 = time.perf_counter()
+                sim.update(g, t)
+                dts.append(time.perf_counter() - t0)
+                if node is not None and node.stage >= 2 and err == ModelError.none():
+                    ref = np.asarray(node.shape, dtype=float)
+                    s_ref = np.linspace(0.0, job.dlo.free_length, len(ref))
+                    p = sim.shape()
+                    xi = np.interp(s_ref, sim.s, p[:, 0])
+                    yi = np.interp(s_ref, sim.s, p[:, 1])
+                    dev.append(float(np.max(np.hypot(xi - ref[:, 0], yi - ref[:, 1]))))
+            slip_held = sim.slip_total
+            sim.release(frames[-1][0] + 0.1)
+            dts = np.array(dts) * 1e3
+            tip_target = float(plan.nodes[-1].base[0])
+            kinds = sorted({e.kind for e in sim.events})
+            print(f"{jp.stem:14s} {label:30s} {len(frames)} frames  update p50 {np.median(dts):.2f} ms  p95 "
+                  f"{np.percentile(dts, 95):.2f}  max {dts.max():.1f}")
+            extra = (f"  max |sim - planned shape| over stage II/III nodes {max(dev) * 1e3:.2f} mm"
+                     if dev else "")
+            print(f"{'':14s} slip held {slip_held * 1e3:.2f} mm, on release {sim.release_slip * 1e3:.2f} mm; "
+                  f"tip error {sim.final_placement_error(tip_target) * 1e3:.2f} mm; flat {sim.is_flat(2e-3)}; "
+                  f"events {kinds}{extra}")
+        print(f"{'':14s} (planning took {t_plan:.1f} s)")
 
 
 def bench_render(quick: bool) -> None:
@@ -133,11 +147,11 @@ def bench_accuracy() -> None:
               f"{beam * 1e3:.4f} mm ({(sag / beam - 1) * 100:+.2f} %)")
 
 
-def _stage3_kept(k: float, l_frac: float, ratio: float, n: int) -> float:
-    """Deviation (in L_f) after perturbing a closed-form stage III shape and re-minimising,
-    tray unilateral, contact nodes stuck. ``ratio`` = (L_f - l) / (c_PC(k) L~)."""
+def _stage3_kept(k: float, l_frac: float, ratio: float, n: int, gravity: float = 0.0) -> float:
+    """Deviation (in L_f) after perturbing the arc of a closed-form stage III shape and
+    re-minimising, tray unilateral, contact nodes stuck. ``ratio`` = (L_f - l) / (c_PC(k) L~)."""
     dlo = load_dlo_profile("steak")
-    sim = SimStrip(dlo, Surface(0.0, mu_dlo_tray=5.0, mu_tray_table=5.0), ModelError.none(), n)
+    sim = SimStrip(dlo, Surface(0.0, mu_dlo_tray=5.0, mu_tray_table=5.0), ModelError(gravity_scale=gravity), n)
     Lf = sim.Lf
     l = l_frac * Lf
     Lt = (Lf - l) / (ratio * c_pc(k))
@@ -146,25 +160,34 @@ def _stage3_kept(k: float, l_frac: float, ratio: float, n: int) -> float:
     xy = np.column_stack([np.where(s <= l, s, sh.x), np.where(s <= l, 0.0, sh.y)])
     g = np.array([sh.x[-1], sh.y[-1], sh.phi[-1]])
     sim.reset(g, xy)
-    sim.theta[: sim.N] += 2e-3 * np.random.default_rng(0).standard_normal(sim.N)
-    sim.update(g + [0.0, 0.0, 1e-9])
-    return float(np.max(np.abs(sim.shape()[:, :2] - xy))) / Lf
+    sim.update(g + [0.0, 0.0, 1e-9])                    # the discrete equilibrium next to it
+    ref = sim.shape()[:, :2].copy()
+    arc = np.flatnonzero(s[:-1] >= l)                   # perturb the suspended arc only
+    sim.theta[arc] += 2e-3 * np.random.default_rng(0).standard_normal(arc.size)
+    sim.update(g)
+    return float(np.max(np.abs(sim.shape()[:, :2] - ref))) / Lf
 
 
 def bench_stage3(quick: bool) -> None:
     print("\n== stage III lift-off stability: energy minimisation with the tray unilateral vs the\n"
           "   pinned-clamped test on the suspended arc (L_f - l < c_PC(k) L~) ==")
-    n = 60 if quick else 100
+    n = 60 if quick else 80
     ks = (0.5, 0.7) if quick else (0.3, 0.5, 0.7, 0.85)
     ls = (0.3,) if quick else (0.2, 0.5)
     print(f"N = {n} segments; 'kept' = deviation < 1e-2 L_f after a 2e-3 rad perturbation")
     for k in ks:
         for lf in ls:
-            lo, hi = 0.8, 1.25
+            lo, hi = 0.8, 1.3
+            Lt = (1 - lf) / (lo * c_pc(k))
+            arc = el.shape(k, Lt / 4, Lt, np.linspace(0, lo * c_pc(k) * Lt, 200), 0.0, 0.0, 0.0)
+            if arc.y[1:].min() < 0:
+                print(f"k={k:.2f} l={lf:.1f} L_f: the closed-form arc dips below the tray (k > 1/sqrt 2"
+                      " or past its next inflection): not a stage III shape")
+                continue
             if _stage3_kept(k, lf, lo, n) > 1e-2 or _stage3_kept(k, lf, hi, n) < 1e-2:
                 print(f"k={k:.2f} l={lf:.1f} L_f: no transition in [{lo}, {hi}] c_PC")
                 continue
-            for _ in range(6 if quick else 9):
+            for _ in range(6 if quick else 8):
                 mid = 0.5 * (lo + hi)
                 if _stage3_kept(k, lf, mid, n) < 1e-2:
                     lo = mid
@@ -179,7 +202,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     a = ap.parse_args()
-    bench_speed(a.quick)
+    bench_plans(a.quick)
     bench_render(a.quick)
     bench_accuracy()
     bench_stage3(a.quick)

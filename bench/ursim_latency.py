@@ -22,10 +22,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import rtde_control  # noqa: E402
-import rtde_receive  # noqa: E402
+import rtde_control
+import rtde_receive
 
-from drivers.ursim.process import start_simulator  # noqa: E402
+from drivers.ursim.process import start_simulator
 
 
 def pct(x, ps=(50, 95, 99, 99.9)):

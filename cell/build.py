@@ -85,6 +85,9 @@ def loop_params(cfg: CellConfig, perception) -> tuple[LoopParams, dict]:
         reg = getattr(perception, "regressor", None)
         if reg is not None:
             t.check_model(reg.sha256, str(path))
+        elif cfg.perception.models_dir is not None:
+            raise ConfigError(f"perception.models_dir: no regressor loaded from {cfg.perception.models_dir} "
+                              f"(fix: run 'dlo-cell train regressor' or set models_dir: null)")
         src = str(path)
     p = cfg.perception
     params = LoopParams(weights=dict(t.weights), eps=p.eps or float(t.eps), n_frames=p.n_frames or int(t.n_frames),
@@ -143,7 +146,7 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
     if loop is None:
         loop, thr_info = loop_params(cfg, perception)
     reg = getattr(perception, "regressor", None)
-    models = cfg.perception.models_dir
+    models = cfg.perception.models_dir or Path("/nonexistent")
     provenance = {
         "model_error": dataclasses.asdict(world.strip.model_error) if world is not None else None,
         "hashes": {

@@ -34,11 +34,12 @@ class ControlConfig:
     home_speed: float = 0.5       # rad/s, moveJ to home
     rest_speed: float = 1e-3      # rad/s: below this on every joint the arm is at rest
     plan_speed: float = 0.05      # m/s, gripper speed along the plan when nodes carry no time
+    watchdog_hz: float = 10.0     # the controller stops the arm when the loop is silent for 1/this s
 
 
 @dataclass(frozen=True)
 class PerceptionConfig:
-    models_dir: Path
+    models_dir: Path | None
     thresholds: Path
     eps: float | None = None      # override of thresholds.yaml (documented in the session provenance)
     n_frames: int | None = None
@@ -199,11 +200,15 @@ def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
         home_speed=c.num("home_speed", dc.home_speed, gt=0.0, le=3.0),
         rest_speed=c.num("rest_speed", dc.rest_speed, gt=0.0),
         plan_speed=c.num("plan_speed", dc.plan_speed, gt=0.0, le=0.25),
+        watchdog_hz=c.num("watchdog_hz", dc.watchdog_hz, ge=1.0, le=500.0),
     )
     p = f.sub("perception", {})
     p.unknown({"models_dir", "thresholds", "eps", "n_frames", "max_age", "min_confidence"})
+    # models_dir: null runs perception without learned models (the colour segmenter and the
+    # plan-seeded refinement); thresholds then are not tied to a model hash
+    no_models = "models_dir" in p.data and p.data["models_dir"] is None
     perception = PerceptionConfig(
-        models_dir=_path(p.string("models_dir", "models"), ROOT),
+        models_dir=None if no_models else _path(p.string("models_dir", "models"), ROOT),
         thresholds=_path(p.string("thresholds", "models/thresholds.yaml"), ROOT),
         eps=p.num("eps", gt=0.0) if p.has("eps") else None,
         n_frames=p.integer("n_frames", ge=1) if p.has("n_frames") else None,

@@ -29,7 +29,7 @@ import numpy as np
 
 from cell.closed_loop import ClosedLoop, Decision, LoopParams, Verdict
 from cell.supervisor import PLACING, STAGE_EVENT, STAGE_STATE, Event, State, Supervisor, Transition
-from cell.tracking import PlanStreamer, path_from_nodes
+from cell.tracking import PlanStreamer, paths_from_nodes
 
 RETREAT_HEIGHT = 0.05   # m, straight up after the release
 
@@ -175,8 +175,10 @@ class CellRun:
         js = JointStreamer(dof=6, dt=1.0 / c.rate_hz, v_max=np.asarray(kin.v_max) * scale,
                            a_max=np.asarray(kin.a_max) * scale)
         self.streamer = PlanStreamer(js, kin=kin, tcp_speed=float(cfg.limits.get("tcp_speed", 0.25)) * 0.7)
+        # the loop kicks the controller's watchdog every cycle: if the link or the loop dies, the
+        # controller stops the arm by itself
         self.loop = ControlLoop(parts.gated, self.streamer, self.clock, period=1.0 / c.rate_hz,
-                                lookahead=c.lookahead, gain=c.gain)
+                                lookahead=c.lookahead, gain=c.gain, kick_watchdog=True)
         self.closed = ClosedLoop(parts.loop_params)
         self.status = Status(eps=parts.loop_params.eps)
         self.shared = LatestEstimate()
@@ -185,11 +187,12 @@ class CellRun:
         self.recoveries = 0
         self.frames = 0
         self.stop_requested = ""
-        self.faults = sorted(faults or [], key=lambda f: f[0])   # (t, callable) injected at sim times
+        self.faults = list(faults or [])   # (when, fn, name): injected faults (tests, bench)
         self._last_frame_index = -1
         self._last_frame_t = -math.inf
         self._frame_digest = None
         self._frozen_count = 0
+        self._frozen_since = -math.inf
         self._last_good_estimate_t = -math.inf
         self._last_estimate = None
         self._last_decision: Decision | None = None
@@ -257,11 +260,16 @@ class CellRun:
             raise OperatorStop(self.stop_requested)
 
     def _inject_due(self) -> None:
+        """Test and bench hooks: (when, fn, name) with when a sim time or a predicate on this run."""
+        if not self.faults:
+            return
         now = self.clock.now()
-        while self.faults and self.faults[0][0] <= now:
-            t, fn, name = self.faults.pop(0)
-            self._event("fault_injected", name=name, at=t)
-            fn()
+        for item in list(self.faults):
+            when, fn, name = item
+            if (when(self) if callable(when) else now >= when):
+                self.faults.remove(item)
+                self._event("fault_injected", name=name, at=now)
+                fn()
 
     def _check_safety(self) -> None:
         """Loop faults and monitor trips -> SAFETY_TRIP / LINK_LOST (raised as CellFault)."""
@@ -287,19 +295,21 @@ class CellRun:
     def _tick(self) -> None:
         """One control period (dry run) or a short wait (real time), then the safety checks."""
         self._check_stop()
+        self._inject_due()
         if self.realtime:
             time.sleep(0.005)
         else:
-            self._inject_due()
             self.clock.sleep_until(self.clock.now() + self.loop.period)
             self.loop.tick()
         self._check_safety()
         self._log_state()
 
     def _at_rest(self) -> bool:
+        """Measured joint speeds below rest_speed and the arm on the streamer's (stopped) command."""
         st = self.loop.last_state
-        return st is not None and float(np.max(np.abs(st.dq))) < self.cfg.control.rest_speed * 10 and \
-            self.streamer.js.done
+        return (st is not None and self.streamer.js.done
+                and float(np.max(np.abs(st.dq))) < self.cfg.control.rest_speed
+                and float(np.max(np.abs(np.asarray(st.q) - self.streamer.js.q))) < 5e-4)
 
     def _wait(self, cond: Callable[[], bool], timeout: float, what: str, vision: bool = False) -> None:
         t_end = self.clock.now() + timeout
@@ -316,7 +326,10 @@ class CellRun:
         self._wait(self._at_rest, self.cfg.recovery.rest_timeout, f"{what}: settle")
 
     def _to_rest(self, timeout: float | None = None) -> bool:
-        """Decelerate to rest with ruckig; True once the arm is at rest (False on a fault or timeout)."""
+        """Decelerate to rest with ruckig; True once the measured arm is at rest.
+
+        After a trip the loop streams nothing: the controller's own stop brings the arm to rest,
+        and this only watches the state (False when the link is gone or the timeout passes)."""
         self.streamer.stop()
         t_end = self.clock.now() + (timeout or self.cfg.recovery.rest_timeout)
         while self.clock.now() < t_end:
@@ -330,7 +343,13 @@ class CellRun:
                 except CellFault:
                     pass
             if self.loop.fault:
-                return False
+                try:
+                    st = self.p.robot.state()
+                except (ConnectionError, OSError):
+                    return False
+                if float(np.max(np.abs(st.dq))) < self.cfg.control.rest_speed:
+                    return True
+                continue
             if not self.streamer.pending and self.streamer.js.done and self._at_rest():
                 return True
         return False
@@ -370,13 +389,22 @@ class CellRun:
         if frame.t <= self._last_frame_t:
             return None  # a repeated timestamp is not a new observation
         img = np.ascontiguousarray(frame.image)
-        digest = hash(img[::7, ::7].tobytes())
-        self._frozen_count = self._frozen_count + 1 if digest == self._frame_digest else 0
+        digest = hash(img[::3, ::3].tobytes())
+        if digest == self._frame_digest:
+            self._frozen_count += 1
+        else:
+            self._frozen_count, self._frozen_since = 0, frame.t
         self._frame_digest = digest
         self._last_frame_t = frame.t
-        if self._frozen_count >= 5:
-            raise CellFault(Event.LINK_LOST, f"camera frozen: {self._frozen_count + 1} identical frames")
         return frame
+
+    def _check_frozen(self) -> None:
+        """While the arm moves, identical frames (new timestamps, same pixels) mean a stuck camera:
+        a real sensor's noise never repeats an image."""
+        limit = float(self.cfg.limits.get("camera_timeout", 0.5))
+        if self._frozen_count >= 2 and self._last_frame_t - self._frozen_since > limit:
+            raise CellFault(Event.LINK_LOST, f"camera frozen: {self._frozen_count + 1} identical frames over "
+                                             f"{self._last_frame_t - self._frozen_since:.2f} s")
 
     def _perceive(self, frame, node):
         data, img = self._encode(frame.image)
@@ -395,6 +423,11 @@ class CellRun:
             if len(self._fps_window) > 1 else 0.0
         if self.session is not None and data is not None:
             self.session.image(frame.t, data, self.cfg.session.image_format, int(frame.index))
+            w = self.p.world
+            if w is not None and getattr(w, "grasped", False):
+                self.session.write("/sim/truth", frame.t, {"frame": int(frame.index), "shape": w.strip.shape(),
+                                                           "gripper": w.gripper_pose,
+                                                           "slip": float(w.strip.slip_total)})
         return est, dt
 
     def _est_fields(self, est) -> tuple[dict, float, str]:
@@ -523,6 +556,10 @@ class CellRun:
         if bad:
             raise CellFault(Event.CONNECT_FAILED, "; ".join(f"{k}: {v}" for k, v in bad.items()))
         self.loop.sync_from_robot()
+        try:
+            self.p.gated.set_watchdog(self.cfg.control.watchdog_hz)
+        except ConnectionError as e:
+            raise CellFault(Event.CONNECT_FAILED, f"robot watchdog: {e}")
         if self.realtime:
             self._control_thread = self.loop.start_thread(self._stop_event, priority=None, lock_memory=False)
             self._vision_thread = threading.Thread(target=self._vision_worker, name="vision", daemon=True)
@@ -627,7 +664,7 @@ class CellRun:
         if self.session is not None:
             self.session.write("/cell/plan", self.clock.now(), {"generation": self.streamer.generation + 1,
                                                                 "plan": plan.to_json()})
-        self.streamer.load(path_from_nodes(plan.nodes))
+        self.streamer.load(paths_from_nodes(plan.nodes))
         self.closed.reset()
         stage = int(plan.nodes[0].stage)
         self.sup.fire(STAGE_EVENT[stage], cause)
@@ -641,13 +678,14 @@ class CellRun:
                 gen = self.streamer.generation
                 continue
             dec = self._vision_step(act=True)
+            self._check_frozen()
             now = self.clock.now()
             if now - max(self._last_good_estimate_t, self._placing_since) > self.cfg.recovery.stale_limit:
                 raise CellFault(Event.LINK_LOST, f"no usable estimate for {self.cfg.recovery.stale_limit:.1f} s"
                                 + (f" (last: {self._last_decision.reason})" if self._last_decision else ""))
             node_i = self.streamer.node_index()
             stage = int(self.plan.nodes[node_i].stage)
-            self.status.stage, self.status.progress = stage, self.streamer.fraction()
+            self.status.stage, self.status.progress = stage, node_i / max(1, len(self.plan.nodes) - 1)
             self._push_status()
             if dec is not None and dec.verdict is Verdict.RECOVER:
                 self.sup.fire(Event.DIVERGED, dec.reason)
@@ -753,9 +791,10 @@ class CellRun:
                 try:
                     handlers[state]()
                 except CellFault as f:
-                    self._to_rest(1.0)
-                    if not self.sup.try_fire(f.event, f.reason):
-                        self.sup.fire(Event.SAFETY_TRIP, f.reason)
+                    rested = self._to_rest()
+                    cause = f"{f.reason}; arm {'at rest' if rested else 'rest not confirmed'}"
+                    if not self.sup.try_fire(f.event, cause):
+                        self.sup.fire(Event.SAFETY_TRIP, cause)
                 except KeyboardInterrupt:
                     self.request_stop("operator stop (Ctrl-C)")
                     raise OperatorStop(self.stop_requested)

@@ -49,6 +49,7 @@ TOPICS: dict[str, str] = {
     "/cell/events": "dlo_cell.Event",
     "/cell/status": "dlo_cell.Status",
     "/cell/plan": "dlo_cell.Plan",
+    "/sim/truth": "dlo_cell.SimTruth",     # dry run: the simulated strip the camera rendered
 }
 PROJECT_SCHEMA = {"type": "object", "additionalProperties": True}
 PACKAGES = ("numpy", "scipy", "torch", "torchvision", "ultralytics", "ur-rtde", "ruckig", "pin", "mcap",

@@ -27,6 +27,20 @@ class JointPath:
     times: np.ndarray | None  # (M-1,) segment durations or None (derived from the limits)
 
 
+def paths_from_nodes(nodes, min_dt: float = 1e-3, max_jump: float = np.pi / 2) -> list[JointPath]:
+    """The plan as joint paths, split where stage I ends: the arm comes to rest with the tip on the
+    target before it starts rolling (streaming through that node would carry the descent on, press
+    the straight strip onto the tray and buckle it)."""
+    stages = [int(n.stage) for n in nodes]
+    cuts = [i + 1 for i in range(len(nodes) - 1) if stages[i] == 1 and stages[i + 1] != 1]
+    out, lo = [], 0
+    for hi in cuts + [len(nodes)]:
+        p = path_from_nodes(nodes[lo:hi], min_dt, max_jump)
+        out.append(JointPath(p.Q, p.node_index + lo, p.times))
+        lo = hi
+    return out
+
+
 def path_from_nodes(nodes, min_dt: float = 1e-3, max_jump: float = np.pi / 2) -> JointPath:
     """Joint waypoints of plan nodes (consecutive duplicates dropped), with the planned timing."""
     Q = np.array([np.asarray(n.q, dtype=float) for n in nodes])
@@ -65,8 +79,11 @@ class PlanStreamer:
         self.stopping = False
 
     # -- mailbox (any thread) ----------------------------------------------------
-    def load(self, path: JointPath) -> None:
-        self._box.append(("path", path))
+    def load(self, path) -> None:
+        """A JointPath, or a list of them streamed one after the other (each ends at rest)."""
+        paths = list(path) if isinstance(path, (list, tuple)) else [path]
+        self._box.append(("path", paths[0]))
+        self._box.extend(("then", p) for p in paths[1:])
 
     def goto(self, q, q_from, pieces: int = 24) -> None:
         """A joint-space move cut in short pieces, so the TCP speed cap holds along the curved path."""
@@ -99,9 +116,18 @@ class PlanStreamer:
 
     def _apply(self) -> None:
         while self._box:
-            kind, arg = self._box.popleft()
+            kind, arg = self._box[0]
+            if kind == "then":
+                # the next segment starts once the current one has come to rest
+                if self.stopping:
+                    self._box.popleft()
+                    continue
+                if not (self.track is not None and self.track.finished and self.js.done):
+                    return
+            self._box.popleft()
             if kind == "stop":
                 self.request_stop()
+                self._box = collections.deque(x for x in self._box if x[0] != "then")
             else:
                 self.stopping = False
                 self.path = arg
@@ -112,6 +138,8 @@ class PlanStreamer:
     def step(self):
         if self._box:
             self._apply()
+        if self.stopping and self._box and self._box[0][0] == "then":
+            self._box.clear()
         if self.track is not None:
             return self.track.step()
         return self.js.step()
@@ -119,7 +147,12 @@ class PlanStreamer:
     # -- progress (read from any thread) --------------------------------------------
     @property
     def pending(self) -> bool:
-        return bool(self._box)
+        """A command not yet applied (later segments of a loaded plan do not count)."""
+        return any(k != "then" for k, _ in self._box)
+
+    @property
+    def segments_left(self) -> int:
+        return sum(1 for k, _ in self._box if k == "then")
 
     def node_index(self) -> int:
         """The plan node the track is heading to (0 before any path)."""

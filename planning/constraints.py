@@ -32,8 +32,10 @@ class Tolerances:
 
     reach_margin: float = 0.02     # m inside the UR5e's position envelope (exact IK decides at the end)
     joint_jump: float = 0.35       # rad: the largest joint change between consecutive nodes
-    wrist_margin: float = 0.05     # |sin q5| above this keeps away from the wrist singularity
+    wrist_margin: float = 0.1      # |sin q5| above this (the search keeps twice that) avoids the wrist singularity
     stage1_approach: float = 0.01  # m: the hanging tip keeps this above the tray unless over the target
+    back_tilt: float = math.radians(20.0)  # the strip at the gripper may lean this far back past vertical
+    max_turn: float = math.radians(170.0)  # largest tangent spread along the free part (no curls)
 
 
 # ---------------------------------------------------------------- single-node checks
@@ -67,12 +69,27 @@ def _segments_cross(p: np.ndarray) -> tuple[int, int] | None:
 
 def self_intersection(shape) -> str | None:
     """The sampled free part must not cross itself."""
-    p = np.asarray(shape, dtype=float)[:, :2]
+    sh = np.asarray(shape, dtype=float)
+    # Tangents inside an open half-plane make the curve monotone along its bisector: no crossing.
+    if float(sh[:, 2].max() - sh[:, 2].min()) < math.pi - 1e-9:
+        return None
+    p = sh[:, :2]
     hit = _segments_cross(p)
     if hit is None:
         return None
     n = len(p) - 1
     return f"self-intersection: the arc crosses itself between samples {hit[0]}/{n} and {hit[1]}/{n}"
+
+
+def curl(shape, max_turn: float) -> str | None:
+    """The tangent's spread along the free part stays below ``max_turn`` (< pi): the strip is
+    monotone along some direction, so it can neither loop nor cross itself."""
+    phi = np.asarray(shape, dtype=float)[:, 2]
+    spread = float(phi.max() - phi.min())
+    if spread > max_turn + 1e-9:
+        return (f"self-intersection: the strip curls (its tangent turns {math.degrees(spread):.0f} deg, "
+                f"more than {math.degrees(max_turn):.0f} deg)")
+    return None
 
 
 def penetration(shape, height: float, tol: float = PEN_TOL) -> str | None:
@@ -167,6 +184,19 @@ def finger_height(gripper, geom: GripperGeometry, thickness: float, height: floa
     return _outline(g, geom, thickness)[..., 1].min(axis=(1, 2)) - height
 
 
+def gripper_tilt(gripper_phi: float, direction: str, back_tilt: float) -> str | None:
+    """The strip leaves the fingers upward, leaning at most ``back_tilt`` back past vertical.
+
+    Leaning further back means the strip curls over itself towards the gripper and the wrist
+    turns over the laid strip: shapes the constraints above allow but no one would execute.
+    """
+    lean = (gripper_phi - math.pi / 2) * (1.0 if direction == "right" else -1.0)
+    if lean > back_tilt + 1e-9 or math.sin(gripper_phi) <= 0.0:
+        return (f"workspace: the strip leaves the fingers at {math.degrees(gripper_phi):.0f} deg, "
+                f"outside the allowed tool tilt")
+    return None
+
+
 def workspace(tcp_xyz, box) -> str | None:
     """TCP inside the safety workspace box [xmin, ymin, zmin, xmax, ymax, zmax] (base frame)."""
     p = np.asarray(tcp_xyz, dtype=float)[:3]
@@ -187,19 +217,34 @@ def tray_footprint(points_tray_xy, tray_size) -> str | None:
     return None
 
 
-def reach_envelope(p_tcp: np.ndarray, z_tcp: np.ndarray, tcp_offset: float, margin: float) -> np.ndarray:
-    """(N,) True where the UR5e's wrist centre for this TCP position/axis is inside its reach.
+def reach_envelope(p_tcp: np.ndarray, z_tcp: np.ndarray, tcp_offset: float, margin: float,
+                   wrist_margin: float = 0.0, q1_ref: float | None = None) -> np.ndarray:
+    """(N,) True where the UR5e can plausibly reach this TCP position/approach axis.
 
     A necessary condition (the exact IK on the final path decides): the wrist
-    centre within the shoulder-elbow reach sqrt((a2 + a3)^2 + d4^2) and outside
-    the d4 cylinder about the base axis.
+    centre within the reach sqrt((a2 + a3 + d5)^2 + d4^2) of the shoulder, outside the d4
+    cylinder about the base axis, and (given the shoulder branch nearest ``q1_ref``)
+    |sin q5| above ``wrist_margin`` -- q5 follows from q1 and the flange position
+    alone (Hawkins' closed form), so the wrist singularity is cheap to avoid.
     """
     from planning.ur5e import A, D
-    p05 = p_tcp - (tcp_offset + D[5]) * z_tcp
+    p06 = p_tcp - tcp_offset * z_tcp
+    p05 = p06 - D[5] * z_tcp
     rel = p05 - np.array([0.0, 0.0, D[0]])
-    reach = math.hypot(abs(A[1]) + abs(A[2]), D[3]) - margin
+    reach = math.hypot(abs(A[1]) + abs(A[2]) + D[4], D[3]) - margin   # p05 = p04 + d5 z4
     radial = np.hypot(p05[:, 0], p05[:, 1])
-    return (np.linalg.norm(rel, axis=1) <= reach) & (radial >= D[3] + margin)
+    ok = (np.linalg.norm(rel, axis=1) <= reach) & (radial >= D[3] + margin)
+    if wrist_margin > 0.0 and q1_ref is not None:
+        psi = np.arctan2(p05[:, 1], p05[:, 0])
+        phi = np.arccos(np.clip(D[3] / np.maximum(radial, 1e-9), -1.0, 1.0))
+        q1a, q1b = psi + phi + np.pi / 2, psi - phi + np.pi / 2
+        da = np.abs(np.remainder(q1a - q1_ref + np.pi, 2 * np.pi) - np.pi)
+        db = np.abs(np.remainder(q1b - q1_ref + np.pi, 2 * np.pi) - np.pi)
+        q1 = np.where(da <= db, q1a, q1b)
+        c5 = (p06[:, 0] * np.sin(q1) - p06[:, 1] * np.cos(q1) - D[3]) / D[5]
+        ok &= np.sqrt(np.maximum(1.0 - np.minimum(c5 * c5, 1.0), 0.0)) >= wrist_margin
+        ok &= np.abs(c5) <= 1.0
+    return ok
 
 
 def reachability(kin, T, q_seed, q_prev=None, tol: Tolerances = Tolerances()):
@@ -226,7 +271,7 @@ def reachability(kin, T, q_seed, q_prev=None, tol: Tolerances = Tolerances()):
 # ---------------------------------------------------------------- batched codes for the search
 
 def batch_codes(setup: Setup, batch: Batch, tol: Tolerances = Tolerances(),
-                tcp_offset: float = 0.174, target_tray_xy=None) -> np.ndarray:
+                tcp_offset: float = 0.174, target_tray_xy=None, q1_ref: float | None = -1.7832) -> np.ndarray:
     """Code per configuration: OK or the first failing constraint (cheapest checks first)."""
     n = len(batch)
     code = np.zeros(n, dtype=np.int8)
@@ -246,6 +291,8 @@ def batch_codes(setup: Setup, batch: Batch, tol: Tolerances = Tolerances(),
         mark(~(batch.suspended < cpc * batch.Lt), STABILITY)
         si = tab.si_ratio[np.minimum(rows + off.astype(int), len(tab.ks) - 1)]
         mark(~(batch.suspended < si * batch.Lt), SELF_INTERSECTION)
+        ph = batch.shape[:, :, 2]
+        mark(ph.max(axis=1) - ph.min(axis=1) > tol.max_turn + 1e-9, SELF_INTERSECTION)
         mark(batch.shape[:, :, 1].min(axis=1) < setup.h - 0.5 * PEN_TOL, PENETRATION)
     else:
         tip_y = batch.shape[:, 0, 1]
@@ -257,8 +304,11 @@ def batch_codes(setup: Setup, batch: Batch, tol: Tolerances = Tolerances(),
     mark(low < job.clearance + SEARCH_MARGIN, FINGERS)
     if batch.stage != 1:
         mark(_strip_in_gripper(batch.shape, geom.gripper, job.dlo.thickness), FINGERS)
+    gphi = batch.gripper[:, 2]
+    lean = (gphi - math.pi / 2) * setup.sign
+    mark((lean > tol.back_tilt + 1e-9) | (np.sin(gphi) <= 0.0), WORKSPACE)
     p, z = tcp_positions_axes(setup, batch)
     box = np.asarray(geom.workspace, dtype=float)
     mark(np.any(p < box[:3], axis=1) | np.any(p > box[3:], axis=1), WORKSPACE)
-    mark(~reach_envelope(p, z, tcp_offset, tol.reach_margin), REACH)
+    mark(~reach_envelope(p, z, tcp_offset, tol.reach_margin, 2.0 * tol.wrist_margin, q1_ref), REACH)
     return code

@@ -174,9 +174,13 @@ def joint_path_from_poses(kin, poses_T, q_seed, max_jump: float = np.pi / 2) -> 
 
 def segment_times(Q: np.ndarray, v_max, a_max, kin=None, tcp_speed: float | None = None,
                   scale: float = 1.0) -> np.ndarray:
-    """Duration of each segment of a joint path: the slowest joint at a fraction of v_max
-    (with an acceleration-limited floor for short hops), and, given kin and tcp_speed, the
-    straight TCP distance at tcp_speed. scale in (0, 1] slows everything down."""
+    """Duration of each segment of a joint path: the slowest joint at v_max (with an
+    acceleration-limited floor for short hops), and, given kin and tcp_speed, the TCP path
+    length at tcp_speed. scale in (0, 1] slows everything down.
+
+    The TCP cap bounds each segment's mean speed; the jerk-limited profile peaks above it
+    (up to ~1.9x on an isolated rest-to-rest segment, ~1x inside a dense path), so keep the
+    cap well under the safety gate's TCP limit."""
     if not 0 < scale <= 1:
         raise ValueError(f"scale: must be in (0, 1], got {scale}")
     dQ = np.abs(np.diff(Q, axis=0))
@@ -184,8 +188,14 @@ def segment_times(Q: np.ndarray, v_max, a_max, kin=None, tcp_speed: float | None
     a = np.asarray(a_max) * scale
     t = np.max(np.maximum(dQ / v, 2.0 * np.sqrt(dQ / a)), axis=1)
     if kin is not None and tcp_speed is not None:
-        P = kin.fk_batch(Q)[:, :3, 3]
-        dist = np.linalg.norm(np.diff(P, axis=0), axis=1)
+        # TCP path length of each joint-linear segment, from sub-samples (a swinging joint
+        # moves the TCP along an arc longer than the chord).
+        sub = 4
+        f = np.linspace(0.0, 1.0, sub + 1)[:-1]
+        Qs = (Q[:-1, None, :] + f[None, :, None] * np.diff(Q, axis=0)[:, None, :]).reshape(-1, Q.shape[1])
+        Qs = np.vstack([Qs, Q[-1]])
+        P = kin.fk_batch(Qs)[:, :3, 3]
+        dist = np.linalg.norm(np.diff(P, axis=0), axis=1).reshape(-1, sub).sum(axis=1)
         t = np.maximum(t, dist / (tcp_speed * scale))
     return np.maximum(t, 1e-3)
 
@@ -283,15 +293,14 @@ class WaypointTrack:
 
     # Streamer interface, so a ControlLoop can run a track in place of a bare streamer.
     def reset(self, q, dq=None, ddq=None) -> None:
-        """Restart from a measured state toward the waypoint the track is on (nothing skipped)."""
+        """Restart from a measured state toward the waypoint the track is on (nothing skipped);
+        a finished track holds the measured state."""
         self.s.reset(q, dq, ddq)
         self.stopped = False
         if not self.finished:
             i = self.index
             self._seg_elapsed = 0.0
             self.s.set_target(self.Q[i], self.V[i], min_duration=self.times[i - 1])
-        else:
-            self.s.set_target(self.Q[-1])
 
     def set_target(self, q, dq=None, min_duration: float | None = None) -> None:
         """Leave the track and go to q (the track counts as finished)."""
@@ -313,3 +322,86 @@ class WaypointTrack:
     @property
     def planned_duration(self) -> float:
         return float(self._t_cum[-1])
+
+
+def _slerp_rotvec(R0: np.ndarray, R1: np.ndarray, f: float) -> np.ndarray:
+    """Rotation f of the way from R0 to R1 (about the fixed axis of R0^T R1)."""
+    from scipy.spatial.transform import Rotation
+    rv = Rotation.from_matrix(R0.T @ R1).as_rotvec()
+    return R0 @ Rotation.from_rotvec(f * rv).as_matrix()
+
+
+class CartesianLine:
+    """A straight TCP line (position linear, orientation about one axis) at an exact TCP speed.
+
+    A one-dimensional ruckig profile runs along the path parameter s in [0, 1] with the
+    speed, acceleration and jerk limits given in metres (and radians for the rotation,
+    whichever is slower); every step solves IK warm-started from the previous joint
+    vector, so the joint samples follow the line. For release lifts, retreats and
+    approaches, where a joint-space move would bow the TCP off the line. Same step/stop
+    interface as JointStreamer.
+    """
+
+    def __init__(self, kin, T_start, T_goal, q_start, tcp_speed: float = 0.05, tcp_acc: float = 0.5,
+                 tcp_jerk: float = 5.0, rot_speed: float = 0.5, dt: float = 0.002):
+        self.kin = kin
+        self.dt = float(dt)
+        self.T0 = np.asarray(T_start, dtype=float)
+        self.T1 = np.asarray(T_goal, dtype=float)
+        for name, v in (("tcp_speed", tcp_speed), ("tcp_acc", tcp_acc), ("tcp_jerk", tcp_jerk),
+                        ("rot_speed", rot_speed)):
+            if not v > 0:
+                raise ValueError(f"CartesianLine: {name} must be > 0, got {v}")
+        self._limits = (float(tcp_speed), float(tcp_acc), float(tcp_jerk), float(rot_speed))
+        self._plan(self.T0)
+        self.q = np.asarray(q_start, dtype=float).copy()
+        self.dq = np.zeros_like(self.q)
+        self.ddq = np.zeros_like(self.q)
+        self.done = False
+
+    def _plan(self, T_start: np.ndarray) -> None:
+        """A rest-to-rest profile of s from T_start to the goal."""
+        from scipy.spatial.transform import Rotation
+        v_lin, a_lin, j_lin, v_rot = self._limits
+        self.T0 = np.asarray(T_start, dtype=float)
+        dp = float(np.linalg.norm(self.T1[:3, 3] - self.T0[:3, 3]))
+        dr = float(np.linalg.norm(Rotation.from_matrix(self.T0[:3, :3].T @ self.T1[:3, :3]).as_rotvec()))
+        # s in [0, 1]: its limits are the TCP limits over the line's length (the rotation, when
+        # it is the slower part, takes the speed limit's share by the same ratio).
+        span = max(dp, dr * v_lin / v_rot, 1e-9)
+        self.length = dp
+        self._s = JointStreamer(1, self.dt, [v_lin / span], [a_lin / span], [j_lin / span])
+        self._s.reset([0.0])
+        self._s.set_target([1.0])
+
+    def reset(self, q, dq=None, ddq=None) -> None:
+        """Restart the line from a measured joint state (at rest) to the same goal."""
+        self.q = np.asarray(q, dtype=float).copy()
+        self.dq = np.zeros_like(self.q)
+        self.ddq = np.zeros_like(self.q)
+        self.done = False
+        self._plan(self.kin.fk(self.q))
+
+    def pose_at(self, f: float) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, 3] = self.T0[:3, 3] + f * (self.T1[:3, 3] - self.T0[:3, 3])
+        T[:3, :3] = _slerp_rotvec(self.T0[:3, :3], self.T1[:3, :3], f)
+        return T
+
+    def predicted_duration(self) -> float:
+        return self._s.predicted_duration()
+
+    def request_stop(self) -> float:
+        return self._s.request_stop()
+
+    def step(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+        f, _, _, done = self._s.step()
+        q = self.kin.ik(self.pose_at(float(f[0])), self.q)
+        if q is None:
+            raise RuntimeError(f"CartesianLine: the line leaves the reach at s = {float(f[0]):.3f}")
+        dq = (q - self.q) / self.dt
+        self.ddq = (dq - self.dq) / self.dt
+        self.q, self.dq, self.done = q, dq, done
+        if done:
+            self.dq = np.zeros_like(q) if self._s.stopping or float(f[0]) >= 1.0 else self.dq
+        return self.q, self.dq, self.ddq, done

@@ -61,12 +61,13 @@ class PlannerSettings:
     Lt_max: float = 8.0           # x L: longest period searched
     k_moves: int = 3              # neighbour reach in k cells per step
     Lt_moves: int = 2             # ... and in L~ cells
-    weight: float = 2.0           # weighted A*: f = g + weight h (suboptimality bound)
+    weight: float = 8.0           # weighted A*: f = g + weight h (a greedy bias; see the README)
     eta: float = 0.5              # cost of tip rotation / rolled length vs gripper motion
     r_rot: float = 0.05           # m per rad of gripper rotation in the cost
     goal_tol: float = 0.01        # x L above job.clearance where stage III may stop
     max_expansions: int = 20000
     repair_rounds: int = 5        # lazy IK: re-searches after blocking unreachable nodes
+    edge_rounds: int = 40         # lazy edges: re-searches after blocking an edge that fails between nodes
     out_step: float = 0.005       # m: gripper travel between output nodes
     out_rot: float = math.radians(3.0)
     v_transport: float = 0.08     # m/s planned gripper speed in stage I
@@ -105,6 +106,9 @@ class _Search:
                 self.info[k] = (C.REACH,) + self.info[k][1:]
 
     # space interface
+    def edge_filter(self, key, nbrs: list) -> list:
+        return nbrs
+
     def neighbours(self, key) -> list: ...
     def configs(self, keys) -> S.Batch: ...
     def step_cost(self, a, ia, keys, ib) -> np.ndarray: ...
@@ -163,6 +167,8 @@ class _Search:
             nb = [n for n in self.neighbours(key) if n not in closed and (key, n) not in self.blocked_edges]
             self.evaluate(nb)
             nb = [n for n in nb if self.info[n][0] == C.OK]
+            if nb:
+                nb = self.edge_filter(key, nb)
             if not nb:
                 continue
             ib = [self.info[n] for n in nb]
@@ -207,7 +213,12 @@ class _Stage1(_Search):
         return self.start + np.asarray(key, dtype=float) * self.step
 
     def configs(self, keys) -> S.Batch:
-        return S.stage1(self.p.setup, np.array([self.pose(k) for k in keys]))
+        return S.stage1(self.p.setup, self.poses(keys))
+
+    def poses(self, keys) -> np.ndarray:
+        if self.goal_key not in keys:
+            return self.start + np.asarray(keys, dtype=float) * self.step
+        return np.array([self.pose(k) for k in keys])
 
     def neighbours(self, key) -> list:
         if key == self.goal_key:
@@ -222,11 +233,10 @@ class _Stage1(_Search):
         return np.sqrt((d[..., :3] ** 2).sum(-1) + (self.r_yaw * d[..., 3]) ** 2)
 
     def step_cost(self, a, ia, keys, ib) -> np.ndarray:
-        pa = self.pose(a)
-        return self._metric(np.array([self.pose(k) for k in keys]) - pa) + 1e-5
+        return self._metric(self.poses(keys) - self.pose(a)) + 1e-5
 
     def heuristic(self, keys, ib) -> np.ndarray:
-        return self._metric(np.array([self.pose(k) for k in keys]) - self.goal)
+        return self._metric(self.poses(keys) - self.goal)
 
     def is_goal(self, key, i) -> bool:
         return key == self.goal_key
@@ -293,6 +303,20 @@ class _Stage23(_Search):
         if st == 2 and i == self.n_phi:
             out.append((3, 0, ik, iL))
         return out
+
+    def edge_filter(self, key, nbrs: list) -> list:
+        """Drop multi-cell moves whose midpoint configuration is invalid (the lazy edge check
+        on the final path catches the rest)."""
+        kb = np.asarray([n for n in nbrs if n[0] == key[0]])
+        if len(kb) == 0:
+            return nbrs
+        far = np.max(np.abs(kb[:, 1:] - np.asarray(key[1:])), axis=1) >= 2
+        if not far.any():
+            return nbrs
+        mid = 0.5 * (kb[far].astype(float) + np.asarray(key, dtype=float))
+        codes = C.batch_codes(self.p.setup, self._batch(mid), self.p.settings.tol, self.p.tcp_offset)
+        bad = {tuple(k) for k in kb[far][codes != C.OK].tolist()}
+        return [n for n in nbrs if n not in bad]
 
     def step_cost(self, a, ia, keys, ib) -> np.ndarray:
         s = self.p.settings
@@ -379,17 +403,23 @@ class Planner:
         s1 = _Stage1(self, np.asarray(obs.gripper, dtype=float), self.setup.touch_gripper_tray()) \
             if obs.stage == 1 else None
         s23 = _Stage23(self)
-        for round_ in range(self.settings.repair_rounds + 1):
-            stats["repairs"] = round_
+        s1_cache = None
+        edge_rounds = 0
+        round_ = 0
+        while round_ <= self.settings.repair_rounds and edge_rounds <= self.settings.edge_rounds:
+            stats["repairs"] = round_ + edge_rounds
             try:
                 nodes1, cfgs1 = [], []
                 if s1 is not None:
-                    raw1 = self._search1(s1)
-                    cfgs1 = self._smooth1(s1, raw1)
+                    if s1_cache is None:
+                        s1_cache = self._smooth1(s1, self._search1(s1))
+                    cfgs1 = s1_cache
                 raw23, first = self._search23(s23, obs)
                 cfgs23 = self._smooth23(s23, raw23, first)
             except _EdgeBlocked as e:
                 last = (str(e), "a grid edge of the found path")
+                stats.setdefault("repair_reasons", []).append("edge")
+                edge_rounds += 1
                 continue                      # an edge failed between grid nodes: search again
             Lt_link = next((c[3] for c in cfgs23 if c[0] == 2), cfgs23[0][3])
             if cfgs1:
@@ -398,11 +428,14 @@ class Planner:
             bad = self._solve_ik(nodes, q_start)
             if bad is None:
                 break
+            round_ += 1
             i, reason = bad
             last = (reason, _describe(nodes[i].stage, self._node_cfg(nodes[i])))
+            stats.setdefault("repair_reasons", []).append(reason)
             if nodes[i].stage == 1:
                 cell = np.rint((np.asarray(cfgs1[i]) - s1.start) / s1.step).astype(int)
                 s1.block(tuple(cell + d) for d in itertools.product((-1, 0, 1), repeat=4))
+                s1_cache = None
             else:
                 c = cfgs23[i - len(nodes1)]
                 key = s23.nearest_key(c[0], c[1], c[2], c[3])
@@ -461,19 +494,57 @@ class Planner:
         def valid(seg):
             return np.all(C.batch_codes(self.setup, S.stage1(self.setup, seg), self.settings.tol,
                                         self.tcp_offset) == C.OK)
-        raw = np.array([srch.pose(k) for k in keys])
-        self._check_edges(srch, keys, raw, scale, valid)
+        raw = self._check_edges(srch, keys, np.array([srch.pose(k) for k in keys]), scale, valid)
         pts = _shortcut(raw, scale, valid)
         out_scale = np.array([self.settings.out_step] * 3 + [self.settings.out_rot])
         return [tuple(p) for p in _resample(pts, out_scale)]
 
-    def _check_edges(self, srch: "_Search", keys: list, raw: np.ndarray, scale, valid) -> None:
-        """Lazy edge validation: densify each grid edge of the path, block the first bad one."""
+    def _check_edges(self, srch: "_Search", keys: list, raw: np.ndarray, scale, valid, cfg=None):
+        """Lazy edge validation: densify each grid edge of the path. A bad multi-cell edge is first
+        replaced by unit steps through valid nodes (a tiny local search); if none exists it is
+        blocked and the caller searches again. Returns the (possibly refined) points."""
+        pts = [raw[0]]
         for i in range(len(raw) - 1):
-            if not valid(_resample(raw[i:i + 2], 0.5 * scale)):
+            if valid(_resample(raw[i:i + 2], 0.5 * scale)):
+                pts.append(raw[i + 1])
+                continue
+            detour = self._local_detour(srch, keys[i], keys[i + 1], scale, valid, cfg) if cfg else None
+            if detour is None:
                 srch.blocked_edges.add((keys[i], keys[i + 1]))
                 raise _EdgeBlocked(f"every path found crosses an invalid configuration between grid "
                                    f"nodes (last: {keys[i]} -> {keys[i + 1]})")
+            pts.extend(detour[1:])
+        return np.array(pts)
+
+    def _local_detour(self, srch, a, b, scale, valid, cfg):
+        """Unit-step path a -> b inside their bounding box through valid nodes and valid edges."""
+        if a[0] != b[0] or len(a) != 4:
+            return None
+        lo = [min(x, y) - 1 for x, y in zip(a[1:], b[1:])]
+        hi = [max(x, y) + 1 for x, y in zip(a[1:], b[1:])]
+        steps = [d for d in itertools.product((-1, 0, 1), repeat=3) if any(d)]
+        prev = {a: None}
+        frontier = [a]
+        while frontier and b not in prev:
+            nxt = []
+            for key in frontier:
+                cand = [(key[0], key[1] + d[0], key[2] + d[1], key[3] + d[2]) for d in steps]
+                cand = [c for c in cand if c not in prev
+                        and all(lo[j] <= c[j + 1] <= hi[j] for j in range(3)) and c[2] >= 1 and c[3] >= 1]
+                srch.evaluate(cand)
+                for c in cand:
+                    if srch.info[c][0] != C.OK or c in prev:
+                        continue
+                    if valid(_resample(np.array([cfg(key), cfg(c)]), 0.5 * scale)):
+                        prev[c] = key
+                        nxt.append(c)
+            frontier = nxt
+        if b not in prev:
+            return None
+        path = [b]
+        while prev[path[-1]] is not None:
+            path.append(prev[path[-1]])
+        return [cfg(k) for k in path[::-1]]
 
     # --- stages II and III
     def _search23(self, srch: "_Stage23", obs: ObservedState):
@@ -519,6 +590,11 @@ class Planner:
                         out.append(c)
         return out
 
+    def _fast(self, stage: int, a, k, Lt) -> S.Batch:
+        if stage == 2:
+            return S.stage2(self.setup, a, k, Lt, fast=True)
+        return S.stage3(self.setup, a, k, Lt, fast=True)
+
     def _exact(self, stage: int, a, k, Lt) -> S.Batch:
         if stage == 2:
             return S.stage2(self.setup, a, k, Lt, fast=False)
@@ -541,13 +617,14 @@ class Planner:
             scale = np.array([a_scale, s.dk, s.dLt * L])
 
             def valid(pts, stage=stage):
-                b = self._exact(stage, pts[:, 0], pts[:, 1], pts[:, 2])
+                b = self._fast(stage, pts[:, 0], pts[:, 1], pts[:, 2])
                 return np.all(C.batch_codes(self.setup, b, s.tol, self.tcp_offset) == C.OK)
 
-            self._check_edges(srch, [keys[i] for i in idx], seg, scale, valid)
+            seg = self._check_edges(srch, [keys[i] for i in idx], seg, scale, valid,
+                                    cfg=lambda k: np.array(srch.cfg(k)[1:]))
             pts = _shortcut(seg, scale, valid)
             dense = _resample(pts, 0.5 * scale)
-            b = self._exact(stage, dense[:, 0], dense[:, 1], dense[:, 2])
+            b = self._fast(stage, dense[:, 0], dense[:, 1], dense[:, 2])
             keep = _pick_by_gripper(b.gripper, s.out_step, s.out_rot)
             out += [(stage, *dense[i]) for i in keep]
         return out
@@ -562,25 +639,49 @@ class Planner:
 
     # --- final checks
     def _solve_ik(self, nodes: list, q_start: np.ndarray):
-        """IK along the path, warm-started; also re-checks every node exactly. None or (index, reason)."""
-        q_prev = None
-        seed = q_start
+        """Exact checks and IK along the path, warm-started node to node. None or (index, reason).
+
+        The arm's branch is chosen at the first node: the seed q_start first, then the
+        closed-form branches of the first pose nearest it; the first branch that carries
+        the whole path without a jump, a limit or the wrist singularity wins.
+        """
         for i, n in enumerate(nodes):
             r = self.check_node(n)
             if r:
                 return i, r
-            q, r = C.reachability(self.kin, _pose_matrix(n.tcp), seed, q_prev, self.settings.tol)
+        T = [_pose_matrix(n.tcp) for n in nodes]
+        seeds = [np.asarray(q_start, dtype=float)]
+        if hasattr(self.kin, "ik_analytic"):
+            sols, ok = self.kin.ik_analytic(T[0])
+            seeds += sorted((q for q in sols[ok]), key=lambda q: float(np.linalg.norm(
+                np.remainder(q - q_start + np.pi, 2 * np.pi) - np.pi)))
+        first_fail = None
+        for seed0 in seeds:
+            qs, bad = self._ik_path(T, seed0)
+            if bad is None:
+                for n, q in zip(nodes, qs):
+                    n.q = q.tolist()
+                return None
+            if first_fail is None or bad[0] > first_fail[0]:
+                first_fail = bad      # report the branch that got furthest
+        return first_fail
+
+    def _ik_path(self, T: list, seed: np.ndarray):
+        qs, q_prev = [], None
+        for i, Ti in enumerate(T):
+            q, r = C.reachability(self.kin, Ti, seed, q_prev, self.settings.tol)
             if r:
-                return i, r
-            n.q = q.tolist()
+                return None, (i, r)
+            qs.append(q)
             q_prev = seed = q
-        return None
+        return qs, None
 
     def check_node(self, n: S.PlanNode) -> str | None:
         """Every constraint but reachability on one node (the exact, per-node functions)."""
         job, st = self.job, self.setup
         r = C.stability_check(n.stage, n.k, n.Ltilde, st.L_f - n.l if n.stage == 3 else st.L_f)
         r = r or C.self_intersection(n.shape)
+        r = r or C.curl(n.shape, self.settings.tol.max_turn)
         if n.stage == 1:
             g = self.setup.touch_gripper_tray()
             f = n.frame
@@ -592,6 +693,7 @@ class Planner:
         r = r or C.friction(n.stage, n.psi, job.surface.mu, job.surface.normal_angle)
         r = r or C.finger_clearance(n.gripper, n.shape, self.geometry.gripper, job.dlo.thickness, st.h,
                                     job.clearance)
+        r = r or C.gripper_tilt(n.gripper[2], job.direction, self.settings.tol.back_tilt)
         r = r or C.workspace(n.tcp, self.geometry.workspace)
         return r
 

@@ -135,15 +135,23 @@ def _s_grid(L_f: float) -> np.ndarray:
 def _local(setup: Setup, k, w, fast: bool):
     """Tip-local unit-period (x, y, phi) of the inflection-tip elastica at w = s / L~ (N, M)."""
     if fast:
+        # Bilinear in (k row, w); exact rows on the grid, O(dk^2) between them.
         tab = setup.table()
-        rows = tab.row(k)
+        kf = np.clip(np.asarray(k, dtype=float) / fasteval.K_STEP - 1.0, 0.0, len(tab.ks) - 1.0)
+        r0 = np.minimum(kf.astype(int), len(tab.ks) - 2)
+        tk = (kf - r0)[:, None]
+        tk = np.where(tk < 1e-9, 0.0, tk)
         f = np.clip(w / tab.dw, 0.0, fasteval.N_W - 1 - 1e-9)
         j = f.astype(int)
         t = f - j
-        r = rows[:, None]
+        r = r0[:, None]
 
         def lerp(a):
-            return a[r, j] * (1.0 - t) + a[r, j + 1] * t
+            lo = a[r, j] * (1.0 - t) + a[r, j + 1] * t
+            if not np.any(tk):
+                return lo
+            hi = a[r + 1, j] * (1.0 - t) + a[r + 1, j + 1] * t
+            return lo * (1.0 - tk) + hi * tk
 
         return lerp(tab.x), lerp(tab.y), lerp(tab.phi)
     sh = elastica.shape(np.asarray(k)[:, None], setup.s0_frac, 1.0, w)

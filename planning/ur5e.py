@@ -203,12 +203,17 @@ class UR5e:
         model, data, fid = self.model, self.data, self.tcp_frame
         err_n = np.inf
         eye = np.eye(6)
+        best_n, best_it = np.inf, 0
         for it in range(1, max_iter + 1):
             pin.framesForwardKinematics(model, data, q)
             err = pin.log6(data.oMf[fid].actInv(target)).vector
             err_n = float(np.linalg.norm(err))
             if err_n < tol:
                 return q, it, err_n
+            if err_n < 0.9 * best_n:
+                best_n, best_it = err_n, it
+            elif it - best_it >= 5:
+                return None, it, err_n          # stalled (unreachable or stuck at a singularity)
             J = pin.computeFrameJacobian(model, data, q, fid, pin.ReferenceFrame.LOCAL)
             # Right Jacobian of log keeps the step exact for large rotation errors.
             J = pin.Jlog6(data.oMf[fid].actInv(target)) @ J

@@ -15,6 +15,7 @@ here is not forwarded, so nothing reaches the driver unchecked by accident.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -185,6 +186,10 @@ class GatedRobot:
         self.on_trip = on_trip          # callback(SafetyTrip) e.g. the supervisor's event queue
         self.tripped: SafetyTrip | None = None
         self.last_state = None
+        # Check-then-send and trip-then-stop are atomic with respect to each other, so a halt
+        # from another thread (the supervisor) can never be followed by a late servo command.
+        self._lock = threading.RLock()
+        self._in_move = False
 
     # -- pass-through reads and connection management -------------------------
     def connect(self) -> None:
@@ -203,12 +208,18 @@ class GatedRobot:
         return st
 
     # -- the latch ---------------------------------------------------------------
+    def _stop_arm(self) -> None:
+        stops = [self.robot.servo_stop] + ([self.robot.stop_l] if self._in_move else [])
+        for stop in stops:
+            try:
+                stop(self.stop_decel)
+            except Exception:  # noqa: BLE001, S110 - a dead link must not hide the trip being reported
+                pass
+
     def _trip(self, e: SafetyTrip) -> None:
-        self.tripped = e
-        try:
-            self.robot.servo_stop(self.stop_decel)    # bring the arm to rest first, then report
-        except Exception:  # noqa: BLE001, S110 - a dead link must not hide the trip being reported
-            pass
+        with self._lock:
+            self.tripped = e
+            self._stop_arm()                  # bring the arm to rest first, then report
         if self.on_trip is not None:
             self.on_trip(e)
 
@@ -220,35 +231,41 @@ class GatedRobot:
         """Latch a trip found elsewhere (a monitor's ``Trip``, or a reason string) and stop the arm."""
         e = trip if isinstance(trip, SafetyTrip) else SafetyTrip(
             getattr(trip, "reason", str(trip)), getattr(trip, "kind", "monitor"))
-        if self.tripped is None:
-            self._trip(e)
-        else:
-            try:
-                self.robot.servo_stop(self.stop_decel)
-            except Exception:  # noqa: BLE001, S110 - already tripped; stopping is best effort
-                pass
+        with self._lock:
+            first = self.tripped is None
+            if first:
+                self.tripped = e
+            self._stop_arm()
+        if first and self.on_trip is not None:
+            self.on_trip(e)
         return self.tripped
 
     def reset(self) -> None:
         """Operator reset: clear the latch and the command history."""
-        self.tripped = None
-        self._new_stream()
+        with self._lock:
+            self.tripped = None
+            self._new_stream()
 
     def _state_for_check(self):
         return self.last_state if self.last_state is not None else self.state()
 
     # -- motion commands (gated) ----------------------------------------------------
     def servo_j(self, q, dt: float = 0.002, lookahead: float = 0.1, gain: float = 300.0) -> None:
-        self._require_clear("servo_j")
-        try:
-            q_ok = self.gate.check_servo_j(q, self._state_for_check(), dt)
-        except SafetyTrip as e:
-            self._trip(e)
-            raise
-        self.robot.servo_j(q_ok, dt, lookahead, gain)
+        with self._lock:
+            self._require_clear("servo_j")
+            try:
+                q_ok = self.gate.check_servo_j(q, self._state_for_check(), dt)
+            except SafetyTrip as e:
+                self._trip(e)
+                raise
+            self.robot.servo_j(q_ok, dt, lookahead, gain)
 
     def servo_l(self, pose, dt: float = 0.002, lookahead: float = 0.1, gain: float = 300.0) -> None:
         """servoL runs as IK + servoj on the controller: gate the IK solution near the last command."""
+        with self._lock:
+            self._servo_l(pose, dt, lookahead, gain)
+
+    def _servo_l(self, pose, dt, lookahead, gain) -> None:
         self._require_clear("servo_l")
         try:
             p = np.asarray(pose, dtype=float).reshape(-1)
@@ -267,14 +284,20 @@ class GatedRobot:
         self.robot.servo_l(p, dt, lookahead, gain)
 
     def move_j(self, q, v: float = 1.05, a: float = 1.4, **kw) -> None:
-        self._require_clear("move_j")
+        """Blocking joint move; the lock is not held while it runs, so halt() can stop it."""
+        with self._lock:
+            self._require_clear("move_j")
+            try:
+                q_ok, v_ok, a_ok = self.gate.check_move_j(q, self.state(), v, a)
+            except SafetyTrip as e:
+                self._trip(e)
+                raise
+            self.last_state = None       # the arm moved: the next stream starts from a fresh state
+            self._in_move = True
         try:
-            q_ok, v_ok, a_ok = self.gate.check_move_j(q, self.state(), v, a)
-        except SafetyTrip as e:
-            self._trip(e)
-            raise
-        self.last_state = None           # the arm moved: the next stream starts from a fresh state
-        self.robot.move_j(q_ok, v_ok, a_ok, **kw)
+            self.robot.move_j(q_ok, v_ok, a_ok, **kw)
+        finally:
+            self._in_move = False
 
     # -- stops and housekeeping (always allowed) ------------------------------------
     def _new_stream(self) -> None:

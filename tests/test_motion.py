@@ -184,8 +184,12 @@ def test_tcp_speed_cap_slows_segments():
     Q = np.array([kin.HOME_Q, kin.HOME_Q + [0.3, 0.0, 0.0, 0.0, 0.0, 0.0]])
     fast = segment_times(Q, kin.v_max, kin.a_max)
     slow = segment_times(Q, kin.v_max, kin.a_max, kin, tcp_speed=0.05)
-    dist = np.linalg.norm(kin.fk(Q[1])[:3, 3] - kin.fk(Q[0])[:3, 3])
-    assert slow[0] == pytest.approx(max(fast[0], dist / 0.05))
+    # The TCP path of the shoulder swing: an arc, longer than its chord.
+    P = np.array([kin.fk(Q[0] + f * (Q[1] - Q[0]))[:3, 3] for f in np.linspace(0, 1, 201)])
+    arc = np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1))
+    chord = np.linalg.norm(P[-1] - P[0])
+    assert arc > chord * 1.001
+    assert slow[0] == pytest.approx(max(fast[0], arc / 0.05), rel=2e-3)
     # Streaming it: the TCP chord speed between nodes stays near the cap.
     s = JointStreamer(v_max=kin.v_max, a_max=kin.a_max)
     s.reset(Q[0])
@@ -248,3 +252,61 @@ def test_track_from_elsewhere_prepends_the_current_state():
     np.testing.assert_allclose(s.q, Q[-1], atol=1e-8)
     with pytest.raises(ValueError):
         WaypointTrack(s, Q, times=[0.5, -1.0, 0.5])
+
+
+@settings(max_examples=10, deadline=None)
+@given(vec6(-0.08, 0.08).map(lambda v: v[:3]), st.floats(0.02, 0.2), st.floats(-0.5, 0.5))
+def test_cartesian_line_is_straight_and_capped(dp, speed, yaw):
+    from scipy.spatial.transform import Rotation
+
+    from planning.motion import CartesianLine
+    kin = UR5e()
+    T0 = kin.fk(kin.HOME_Q)
+    T1 = T0.copy()
+    T1[:3, 3] += dp
+    T1[:3, :3] = Rotation.from_rotvec([0, 0, yaw]).as_matrix() @ T0[:3, :3]
+    line = CartesianLine(kin, T0, T1, kin.HOME_Q, tcp_speed=speed, rot_speed=0.5)
+    predicted = line.predicted_duration()
+    P, n = [kin.fk(kin.HOME_Q)[:3, 3]], 0
+    while True:
+        q, _, _, done = line.step()
+        P.append(kin.fk(q)[:3, 3])
+        n += 1
+        if done:
+            break
+    P = np.array(P)
+    v = np.linalg.norm(np.diff(P, axis=0), axis=1) / line.dt
+    assert v.max() <= speed * (1 + 1e-3) + 1e-4
+    np.testing.assert_allclose(kin.fk(q), T1, atol=1e-4)
+    u = dp / max(np.linalg.norm(dp), 1e-12)
+    d = P - T0[:3, 3]
+    assert np.max(np.linalg.norm(d - np.outer(d @ u, u), axis=1)) < 1e-4
+    assert n * line.dt <= predicted + 2 * line.dt
+
+
+def test_cartesian_line_stop_and_reach():
+    from planning.motion import CartesianLine
+    kin = UR5e()
+    T0 = kin.fk(kin.HOME_Q)
+    T1 = T0.copy(); T1[2, 3] += 0.1
+    line = CartesianLine(kin, T0, T1, kin.HOME_Q, tcp_speed=0.1)
+    for _ in range(300):
+        line.step()
+    z_mid = kin.fk(line.q)[2, 3]
+    predicted = line.request_stop()
+    n = 0
+    while not line.step()[3]:
+        n += 1
+    assert n * line.dt <= predicted + 2 * line.dt
+    assert z_mid < kin.fk(line.q)[2, 3] < T1[2, 3]
+    # Restart from where it stopped: it finishes the line.
+    line.reset(line.q)
+    while not line.step()[3]:
+        pass
+    np.testing.assert_allclose(kin.fk(line.q), T1, atol=1e-4)
+    far = T0.copy(); far[0, 3] += 2.0
+    with pytest.raises(RuntimeError, match="reach"):
+        bad = CartesianLine(kin, T0, far, kin.HOME_Q, tcp_speed=0.2)
+        for _ in range(20000):
+            if bad.step()[3]:
+                break

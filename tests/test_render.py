@@ -117,3 +117,10 @@ def test_food_colour_comes_from_the_profile(cam):
     img, mask = render_with_mask(cam, xyphi, CHEESE, style=RenderStyle.clean())
     mean = img[mask].astype(float).mean(axis=0)
     np.testing.assert_allclose(mean, CHEESE.color_bgr, atol=3.0)
+
+
+def test_interfaces_positional_extras_form(cam):
+    xyphi = _arc()
+    a = render_scene(cam, xyphi, STEAK, {"gripper": xyphi[-1], "tray": TRAY}, np.random.default_rng(2))
+    b = render_scene(cam, xyphi, STEAK, gripper_xyphi=xyphi[-1], tray=TRAY, rng=np.random.default_rng(2))
+    np.testing.assert_array_equal(a, b)

@@ -121,16 +121,33 @@ PROP = Limits(workspace=np.r_[P_HOME - 0.004, P_HOME + 0.004],
               tcp_speed=0.25, v_max=np.full(6, math.pi), a_max=np.full(6, 16.0),
               max_step=np.full(6, 0.01), q_min=HOME - 0.015, q_max=HOME + 0.015)
 
-step_kind = st.sampled_from(["cruise", "accel", "accel", "kick", "nan", "jump", "hold", "edge"])
+KINDS = ["cruise", "accel", "accel", "kick", "nan", "jump", "hold", "edge", "seek"]
+DTS = [0.002, 0.002, 0.004, 0.008, 0.001]
+step_kind = st.sampled_from(KINDS)
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=120, deadline=None)
 @given(st.lists(st.tuples(step_kind, st.integers(0, 5), st.floats(-1, 1), st.booleans(),
-                          st.sampled_from([0.002, 0.002, 0.004, 0.008, 0.001])), min_size=1, max_size=60),
+                          st.sampled_from(DTS)), min_size=1, max_size=60),
        st.integers(0, 2**31 - 1), st.sampled_from([5, 5, 6, 0, 1, 2, 3, 4]))
 def test_nothing_outside_the_limits_reaches_the_driver(ops, seed, moving):
-    """Random command streams (a velocity that drifts, jumps, NaNs, teleports, holds) against a
-    recording fake robot: every command that reached it obeys every limit, re-checked here."""
+    """Random command streams (a velocity that drifts, jumps, NaNs, teleports, holds, seeks a
+    workspace face) against a recording fake robot: every command that reached it obeys every
+    limit, re-checked here without the gate's code."""
+    drive_and_check(ops, seed, moving)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_long_uniform_random_streams_never_leak(seed):
+    """The same with long streams drawn uniformly (hypothesis favours simple values; this does not)."""
+    rng = np.random.default_rng(seed)
+    ops = [(KINDS[rng.integers(len(KINDS))], int(rng.integers(6)), float(rng.uniform(-1, 1)),
+            bool(rng.random() < 0.5), DTS[rng.integers(len(DTS))]) for _ in range(300)]
+    drive_and_check(ops, seed + 1, int(rng.integers(7)))
+
+
+def drive_and_check(ops, seed, moving):
     rng = np.random.default_rng(seed)
     fake = FakeRobot(HOME)
     gated = GatedRobot(fake, SafetyGate(PROP, KIN))
@@ -148,9 +165,14 @@ def test_nothing_outside_the_limits_reaches_the_driver(ops, seed, moving):
             v[joint] += 3.0 * mag
         elif kind == "hold":
             v = np.zeros(6)
+        elif kind == "seek":                   # head for a face of the box (or the plane) at <= 0.2 m/s
+            face = np.zeros(6)
+            face[joint // 2] = 0.2 * abs(mag) * (1 if joint % 2 else -1)
+            v = np.linalg.pinv(KIN.jacobian(q)) @ face
         elif kind == "edge":                   # the arm was moved (freedrive, move_j) near a joint limit
             fake.q = q = fake.q.copy()
-            q[joint] = HOME[joint] + math.copysign(PROP.max_step[0] * 1.4, mag) * (1 - abs(mag) * 0.05)
+            side = PROP.q_max[joint] if mag > 0 else PROP.q_min[joint]
+            q[joint] = HOME[joint] + (side - HOME[joint]) * (0.9 + 0.09 * abs(mag))
             fake.log.append(("moved", q.copy()))   # the stream restarts from the measured state
             gated.reset()
         cmd = q + v * dt
@@ -518,3 +540,38 @@ def test_links_respect_keep_out_planes():
     # Without the link check only the TCP counts, and it is above the plane.
     lim2 = Limits(workspace=[-2, -2, -2, 2, 2, 2], keep_out=(plane,), check_links=False)
     SafetyGate(lim2, KIN).check_servo_j(q, SimpleNamespace(q=q), 0.002)
+
+
+def test_halt_from_another_thread_stops_a_running_move_j():
+    import threading
+
+    from safety.monitors import Trip
+
+    class Blocking(FakeRobot):
+        def __init__(self, q0):
+            super().__init__(q0)
+            self.started, self.release = threading.Event(), threading.Event()
+
+        def move_j(self, q, v, a, **kw):
+            self.log.append(("move_j", np.array(q), v, a))
+            self.started.set()
+            assert self.release.wait(5.0)
+
+        def stop_l(self, a=10.0):
+            super().stop_l(a)
+            self.release.set()            # the controller aborts the move
+
+    fake = Blocking(HOME)
+    trips = []
+    gated = GatedRobot(fake, SafetyGate(Limits(workspace=[-2, -2, -2, 2, 2, 2]), KIN), on_trip=trips.append)
+    th = threading.Thread(target=gated.move_j, args=(HOME + 0.05, 0.5, 1.0))
+    th.start()
+    assert fake.started.wait(5.0)
+    gated.halt(Trip("collision", "TCP force 55 N over 40 N", 1.0))
+    th.join(5.0)
+    assert not th.is_alive()
+    names = [e[0] for e in fake.log]
+    assert names[-2:] == ["servo_stop", "stop_l"]
+    assert gated.tripped.kind == "collision" and len(trips) == 1
+    gated.halt("again")                  # a second halt stops again but reports once
+    assert len(trips) == 1 and fake.log[-1][0] == "servo_stop"

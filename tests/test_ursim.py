@@ -184,6 +184,23 @@ def test_control_script_servoj_streams_and_servo_stop_rests():
     assert ctl.out_int[0] == 2 and ctl.arm.at_rest()
 
 
+def test_wire_arm_is_the_mock_arm_cycle_for_cycle():
+    """The emulated script drives the drivers' SimArm exactly as the in-process mock's commands do."""
+    from drivers.mock_robot import SimArm
+    ctl = _controller()
+    twin = SimArm(UR5e(), None, ctl.arm.q.copy())
+    twin.p.noise_q = twin.p.noise_force = twin.p.noise_torque = 0.0
+    q0 = ctl.arm.q.copy()
+    for k in range(400):
+        q = q0 + np.r_[0.2, -0.1, 0.15, 0, 0.1, -0.2] * math.sin(k * 0.002 * 2.0)
+        _send(ctl, 11, list(q) + [0.5, 0.5, 0.002, 0.07, 500])
+        ctl.step()
+        twin.command_servo_j(q, 0.002, 0.07, 500)
+        twin.step(0.002)
+        assert np.array_equal(ctl.arm.q, twin.q)
+    assert np.abs(ctl.arm.q - q0).max() > 0.05                  # it did move
+
+
 def test_control_script_ik_result_and_stop_script():
     ctl = _controller()
     kin = UR5e()
@@ -220,6 +237,12 @@ def test_dashboard_replies_use_polyscope_wording():
     assert handle_line(ctl, "stop")[0] == "Stopped"
     assert handle_line(ctl, "play")[0] == "Failed to execute: play"
     assert handle_line(ctl, "load /programs/a.urp")[0] == "Loading program: /programs/a.urp"
+    assert handle_line(ctl, "play")[0] == "Starting program"
+    for _ in range(int(SimConfig().script_start_delay_s / 0.002) + 20):
+        time.sleep(0.002)
+        ctl.step()
+    assert handle_line(ctl, "programState")[0] == "PLAYING a" and ctl.arm.playing
+    assert handle_line(ctl, "stop")[0] == "Stopped" and not ctl.arm.playing
     ctl.protective_stop("test")
     assert handle_line(ctl, "safetystatus")[0] == "Safetystatus: PROTECTIVE_STOP"
     assert handle_line(ctl, "unlock protective stop")[0].startswith("Cannot unlock")
@@ -250,9 +273,9 @@ rtde_control = pytest.importorskip("rtde_control")
 rtde_receive = pytest.importorskip("rtde_receive")
 dashboard_client = pytest.importorskip("dashboard_client")
 
-from drivers.ursim.process import start_simulator  # noqa: E402
+from drivers.ursim.process import start_simulator
 
-SIM_KW = dict(unlock_delay_s=0.2, max_lifetime_s=120.0)
+SIM_KW = {"unlock_delay_s": 0.2, "max_lifetime_s": 120.0}
 
 
 def wait_until(pred, timeout=3.0, period=0.005):
@@ -408,7 +431,7 @@ def test_protective_stop_is_detected_then_cleared(fresh):
     time.sleep(0.2)
     h.inject("protective_stop")
     assert wait_until(r.isProtectiveStopped, 1.0)
-    assert r.getSafetyMode() == 3 and not c.isProgramRunning()
+    assert r.getSafetyMode() == 3 and wait_until(lambda: not c.isProgramRunning(), 1.0)
     assert wait_until(lambda: np.abs(r.getActualQd()).max() < 1e-6, 1.0)
     assert not c.servoJ(q0.tolist(), 0.5, 0.5, 0.002, 0.1, 300)   # refused while stopped
     assert "PROTECTIVE_STOP" in cl.d.safetystatus()
@@ -428,7 +451,8 @@ def test_emergency_stop_is_detected_then_recovered(fresh):
     r, c = cl.r, cl.c
     h.inject("emergency_stop")
     assert wait_until(r.isEmergencyStopped, 1.0)
-    assert r.getSafetyMode() == 7 and not c.isProgramRunning() and r.getRobotMode() == 3
+    assert r.getSafetyMode() == 7 and r.getRobotMode() == 3
+    assert wait_until(lambda: not c.isProgramRunning(), 1.0)
     h.inject("estop_release")
     assert wait_until(lambda: not r.isEmergencyStopped(), 1.0)
     assert not c.reuploadScript() or not wait_until(c.isProgramRunning, 0.5)  # unpowered: no program
@@ -444,7 +468,8 @@ def test_program_stopped_by_the_operator(fresh):
     r, c = cl.r, cl.c
     h.inject("program_stop")
     assert wait_until(lambda: not c.isProgramRunning(), 1.0)
-    assert r.getRuntimeState() == 1 and r.getSafetyMode() == 1 and c.isConnected()
+    assert wait_until(lambda: r.getRuntimeState() == 1, 1.0)     # the two interfaces update independently
+    assert r.getSafetyMode() == 1 and c.isConnected()
     assert not c.servoJ(r.getActualQ(), 0.5, 0.5, 0.002, 0.1, 300)
     assert c.reuploadScript() and wait_until(c.isProgramRunning, 3.0)
 
@@ -564,3 +589,18 @@ def test_cli_runs_a_simulator_the_client_connects_to():
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+@pytest.mark.timeout(60)
+def test_handle_api_errors_and_address_collisions(sim):
+    from drivers.ursim.process import SimulatorError
+    st = sim.status()
+    assert st["host"] == sim.host and "rtde_clients" in st and len(st["q"]) == 6
+    with pytest.raises(SimulatorError, match="unknown fault"):
+        sim.inject("meteor_strike")
+    with pytest.raises(SimulatorError, match="could not bind"):
+        start_simulator(sim.host, ready_timeout=20.0)               # the address is taken
+    with pytest.raises(SimulatorError, match="loopback"):
+        start_simulator("192.168.1.10", ready_timeout=20.0)
+    with pytest.raises(TypeError):
+        start_simulator(None, warp_drive=True)

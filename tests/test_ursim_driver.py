@@ -13,14 +13,14 @@ pytest.importorskip("rtde_control")
 pytest.importorskip("rtde_receive")
 dashboard_client = pytest.importorskip("dashboard_client")
 
-from drivers.clock import WallClock  # noqa: E402
-from drivers.control_loop import ControlLoop  # noqa: E402
-from drivers.ur_rtde_robot import URRTDERobot  # noqa: E402
-from drivers.ursim.process import start_simulator  # noqa: E402
-from planning.motion import JointStreamer  # noqa: E402
-from planning.ur5e import UR5e  # noqa: E402
+from drivers.clock import WallClock
+from drivers.control_loop import ControlLoop
+from drivers.ur_rtde_robot import URRTDERobot
+from drivers.ursim.process import start_simulator
+from planning.motion import JointStreamer
+from planning.ur5e import UR5e
 
-SIM_KW = dict(unlock_delay_s=0.2, max_lifetime_s=120.0)
+SIM_KW = {"unlock_delay_s": 0.2, "max_lifetime_s": 120.0}
 
 
 def wait_until(pred, timeout=3.0, period=0.005):
@@ -53,7 +53,7 @@ def start_loop(robot, target):
 
 @pytest.mark.timeout(60)
 def test_driver_streams_a_ruckig_trajectory_through_the_wire(rig):
-    sim, robot = rig
+    _sim, robot = rig
     st = robot.state()
     assert st.can_move and st.reason == "" and np.allclose(st.q, UR5e.HOME_Q, atol=1e-3)
     target = st.q + np.r_[0.25, -0.15, 0.2, 0.1, -0.1, 0.3]
@@ -148,3 +148,16 @@ def test_frozen_state_stream_stops_the_loop(rig):
     # 1 s is inside ur_rtde's 2.5 s receive timeout: the stream resumes on the same connection.
     assert wait_until(lambda: robot.connected and robot.state().t > loop.last_state.t, 2.0)
     assert wait_until(lambda: np.abs(robot.state().dq).max() < 1e-6, 2.0)
+
+
+@pytest.mark.timeout(60)
+def test_delayed_packages_show_as_state_age(rig):
+    sim, robot = rig
+    clock = robot.clock
+    age0 = clock.now() - robot.state().t
+    sim.inject("delay", seconds=0.2, duration=1.5)
+    time.sleep(0.5)
+    age = clock.now() - robot.state().t
+    assert age > age0 + 0.15                      # what a freshness monitor trips on
+    time.sleep(1.3)
+    assert clock.now() - robot.state().t < age0 + 0.05

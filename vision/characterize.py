@@ -169,8 +169,16 @@ def characterize(obs_xy: np.ndarray, node, ctx: Context, regressor: Regressor | 
         cands["plan_observed_base"] = _vec(planned[refine.IK], ctx.p_inflection, planned[refine.IQ], ob, l0)
         if stage == 1:
             cands["straight"] = _vec(0.01, ctx.p_inflection, 0.5, ob, 0.0)
-    pb = refine.Problem(obs=pts, s=s_fit, L_f=ctx.L_f, base_prior=base_plan if stage == int(node.stage)
-                        else _observed_base(obs, stage, l0, ctx),
+    prior = base_plan.copy() if stage == int(node.stage) else _observed_base(obs, stage, l0, ctx)
+    # contact: a stage II tip and a stage III lift-off point lie on the tray; the lift-off
+    # tangent is the tray's. Stage I's tip is free.
+    sig_y = None if stage == 1 else 0.001
+    sig_phi = 0.03 if stage == 3 else 0.5
+    if stage != 1:
+        prior[1] = ctx.surface_h
+    if stage == 3:
+        prior[2] = ctx.phi_flat
+    pb = refine.Problem(obs=pts, s=s_fit, L_f=ctx.L_f, base_prior=prior, sigma_y=sig_y, sigma_phi=sig_phi,
                         free_l=(stage == 3), l_prior=l0, sigma_l=0.5 * ctx.L_f)
     best = refine.best_fit(pb, cands, n_polish=n_polish, max_nfev=max_nfev)
     s_out = np.linspace(0.0, ctx.L_f, N_SHAPE)

@@ -78,8 +78,9 @@ class Problem:
     s: np.ndarray          # (M,) their arclengths in [0, L_f]
     L_f: float
     base_prior: np.ndarray  # (3,) planned base
-    sigma_xy: float = 0.02  # m, weak prior on the base position
+    sigma_xy: float = 0.02  # m, weak prior on the base position (x)
     sigma_phi: float = 0.5  # rad
+    sigma_y: float | None = None  # m, base height prior (stages II/III: on the tray); None = sigma_xy
     sigma_pt: float = 0.001  # m, point scale of the residuals
     free_l: bool = False    # stage III: the flat length is a parameter
     l_prior: float = 0.0
@@ -95,10 +96,11 @@ def _free_index(pb: Problem) -> np.ndarray:
 
 def _residuals_batch(pb: Problem, X: np.ndarray) -> np.ndarray:
     pts = model_points(X, pb.s, pb.L_f)[..., :2]
-    r_pts = ((pts - pb.obs[None]) / pb.sigma_pt).reshape(len(X), -1) / np.sqrt(len(pb.s))
+    r_pts = ((pts - pb.obs[None]) / pb.sigma_pt).reshape(len(X), -1)
     d = X[:, [IBX, IBY, IBF]] - pb.base_prior[None]
     d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
-    r_pr = d / np.array([pb.sigma_xy, pb.sigma_xy, pb.sigma_phi])
+    sy = pb.sigma_xy if pb.sigma_y is None else pb.sigma_y
+    r_pr = d / np.array([pb.sigma_xy, sy, pb.sigma_phi])
     r_l = ((X[:, IL] - pb.l_prior) / pb.sigma_l)[:, None]
     return np.concatenate([r_pts, r_pr, r_l], axis=1)
 

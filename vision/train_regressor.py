@@ -113,7 +113,9 @@ def train(args) -> dict:
     if dev == "cuda" and not torch.cuda.is_available():
         raise ConfigError("--device: cuda requested but no GPU is visible (fix: --device cpu)")
     device = torch.device(dev)
-    train_d = load_arrays(args.data, args.limit)
+    parts = [load_arrays(d, args.limit) for d in (args.data if isinstance(args.data, (list, tuple)) else [args.data])]
+    train_d = Arrays(np.concatenate([p.x for p in parts]), np.concatenate([p.y for p in parts]),
+                     np.concatenate([p.w for p in parts]), [d for p in parts for d in p.labels])
     val_d = load_arrays(args.val, args.val_limit) if args.val else None
     if val_d is None:   # hold out 10 % deterministically
         n_val = max(1, len(train_d.x) // 10)
@@ -183,10 +185,11 @@ def train(args) -> dict:
         net.load_state_dict(best_state)
     net = net.cpu().eval()
     final = evaluate(net, val_d, torch.device("cpu"))
-    reg = rg.Regressor(net=net, arch=args.arch, img_size=size,
-                       line_px=float(_meta(args.data).get("line_px", 1.5)))
+    first = args.data[0] if isinstance(args.data, (list, tuple)) else args.data
+    reg = rg.Regressor(net=net, arch=args.arch, img_size=size, line_px=float(_meta(first).get("line_px", 1.5)))
     meta = {"loss": args.loss, "seed": seed, "epochs_run": len(history), "train_n": int(len(train_d.x)),
-            "val_n": int(len(val_d.x)), "data": str(args.data), "val": str(args.val or "10% of data"),
+            "val_n": int(len(val_d.x)),
+            "data": ",".join(args.data) if isinstance(args.data, (list, tuple)) else str(args.data), "val": str(args.val or "10% of data"),
             "lr": args.lr, "batch": args.batch, "metrics": final, "command": getattr(args, "command_line", ""),
             "train_minutes": round((time.perf_counter() - t_start) / 60, 2), "device": dev,
             "threads": int(args.threads)}
@@ -204,7 +207,7 @@ def _meta(folder) -> dict:
 def write_card(model_path: Path, meta: dict, sha: str, history: list, arch: str, size: int) -> Path:
     card = model_path.with_suffix(".md")
     m = meta["metrics"]
-    dm = _meta(meta["data"])
+    dm = _meta(meta["data"].split(",")[0])
     lines = [
         f"# {model_path.name}: elastica regressor ({arch}, {size}x{size} px, 1 channel)",
         "",

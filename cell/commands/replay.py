@@ -29,10 +29,13 @@ def _perception(data, args):
         models = load_config(args.config).perception.models_dir
     else:
         from cell.config import ROOT, _path
-        models = _path((cfg_doc.get("perception") or {}).get("models_dir", "models"), ROOT)
+        pdoc = cfg_doc.get("perception") or {}
+        models = None if ("models_dir" in pdoc and pdoc["models_dir"] is None) else _path(
+            pdoc.get("models_dir", "models"), ROOT)
     perception = Perception(models, session_camera(data), threads=1)
     logged = ((data.provenance.get("hashes") or {}).get("regressor"))
-    now = getattr(getattr(perception, "regressor", None), "sha256", None) or file_sha256(Path(models) / "regressor.pt")
+    now = getattr(getattr(perception, "regressor", None), "sha256", None) or (
+        file_sha256(Path(models) / "regressor.pt") if models is not None else "absent")
     note = "" if logged in (None, now) else (f"the session was recorded with regressor {str(logged)[:12]}..., "
                                               f"replaying with {str(now)[:12]}...: differences are expected")
     return perception, note

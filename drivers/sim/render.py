@@ -281,18 +281,27 @@ class SceneRenderer:
         return self._photometric(img, rng), mask > 0
 
 
-def render_with_mask(camera: PinholeCamera, strip_xyphi, dlo: DLO, *, gripper_xyphi=None, tray=None,
-                     style: RenderStyle | None = None, rng: np.random.Generator | None = None,
-                     geometry: GripperGeometry | None = None) -> tuple[np.ndarray, np.ndarray]:
+def _extras(extras, gripper_xyphi, tray, style, geometry):
+    """INTERFACES.md's positional ``extras`` dict (gripper, tray, style, geometry) or the keywords."""
+    ex = dict(extras or {})
+    return (ex.get("gripper", gripper_xyphi), ex.get("tray", tray), ex.get("style", style),
+            ex.get("geometry", geometry))
+
+
+def render_with_mask(camera: PinholeCamera, strip_xyphi, dlo: DLO, extras: dict | None = None,
+                     rng: np.random.Generator | None = None, *, gripper_xyphi=None, tray=None,
+                     style: RenderStyle | None = None, geometry: GripperGeometry | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """One frame and its strip mask. ``tray`` = (surface_height, (x_min, x_max)) or None."""
+    gripper_xyphi, tray, style, geometry = _extras(extras, gripper_xyphi, tray, style, geometry)
     rng = rng if rng is not None else np.random.default_rng(0)
     r = SceneRenderer(camera, dlo, tray=tray, style=style, rng=rng, geometry=geometry, noise_bank=False)
     return r.render(strip_xyphi, gripper_xyphi, rng)
 
 
-def render_scene(camera: PinholeCamera, strip_xyphi, dlo: DLO, *, gripper_xyphi=None, tray=None,
-                 style: RenderStyle | None = None, rng: np.random.Generator | None = None,
-                 geometry: GripperGeometry | None = None) -> np.ndarray:
+def render_scene(camera: PinholeCamera, strip_xyphi, dlo: DLO, extras: dict | None = None,
+                 rng: np.random.Generator | None = None, *, gripper_xyphi=None, tray=None,
+                 style: RenderStyle | None = None, geometry: GripperGeometry | None = None) -> np.ndarray:
     """One BGR uint8 frame of the scene (see ``render_with_mask``)."""
-    return render_with_mask(camera, strip_xyphi, dlo, gripper_xyphi=gripper_xyphi, tray=tray, style=style,
-                            rng=rng, geometry=geometry)[0]
+    return render_with_mask(camera, strip_xyphi, dlo, extras, rng, gripper_xyphi=gripper_xyphi, tray=tray,
+                            style=style, geometry=geometry)[0]

@@ -366,8 +366,8 @@ class SimStrip:
                 break                                   # a local minimum
             except LinAlgError:
                 pass
-            if escapes >= 3:
-                break
+            if escapes >= 3 or self._pending_contact(z, unpack):
+                break                                   # stick new contacts first, then buckle
             escapes += 1
             budget = it + max_iter
             _, V = eigh(H)
@@ -382,6 +382,13 @@ class SimStrip:
         info.energy = float(E)
         info.grad_norm = float(np.max(np.abs(g)))
         return info
+
+    def _pending_contact(self, z, unpack) -> bool:
+        """A node below the tray that has no stick anchor yet (it touched down in this pass)."""
+        th, r = unpack(z)
+        _, y = self._xy(th, r)
+        n = self.N + 1 if self.held else self.M + 1
+        return bool(np.any((y[:n] < self.h - _STICK_TOL) & np.isnan(self.anchor[:n])))
 
     # -- friction -------------------------------------------------------------------
     def _equilibrate(self, drag=None, before=None, max_outer: int = 30) -> None:
@@ -402,7 +409,8 @@ class SimStrip:
         touching = (y <= h + _STICK_TOL) & np.isnan(self.anchor)
         touching[n_contact:] = False
         self.anchor[touching] = x[touching]            # already down: stick before the first pass
-        left_from = np.full(self.M + 1, np.nan)
+        a0 = self.anchor.copy()                        # contact points at the start of the step
+        gone_slide = np.zeros(self.M + 1)
         last_x = np.full(self.M + 1, np.nan)
         for _ in range(max_outer):
             self.last_solve = self._minimise(drag)
@@ -419,22 +427,12 @@ class SimStrip:
                     f = np.clip((by - h) / np.maximum(by - y[new], 1e-300), 0.0, 1.0)
                     ax = np.where(by > h, bx + f * (ax - bx), ax)
                 self.anchor[new] = ax
-                hop = new & ~np.isnan(left_from)
-                if np.any(hop):
-                    self.slip[hop] += np.abs(self.anchor[hop] - left_from[hop])
-                    self.slip_total = float(np.max(self.slip))
-                    left_from[hop] = np.nan
                 changed = True
             lift = known & (y > h + CONTACT_TOL)
             if np.any(lift):
-                gone = lift & (self._slide_dir != 0.0) & ~np.isnan(last_x)   # slid, then left the tray
-                if np.any(gone):
-                    self.slip[gone] += np.abs(last_x[gone] - self.anchor[gone])
-                    self.slip_total = float(np.max(self.slip))
-                    self._slide_dir[gone] = 0.0
-                # remember where a node left the tray within this step: if it comes down again
-                # before the step ends it hopped along the tray, which counts as slip
-                left_from[lift] = self.anchor[lift]
+                # slid, then left the tray: the slide up to where it was last on the tray counts
+                gone = lift & (self._slide_dir != 0.0) & ~np.isnan(last_x) & ~np.isnan(a0)
+                gone_slide[gone] = np.maximum(gone_slide[gone], np.abs(last_x[gone] - a0[gone]))
                 self.anchor[lift] = np.nan
                 self._slide_dir[lift] = 0.0
                 changed = True
@@ -464,12 +462,16 @@ class SimStrip:
         sliding = ~np.isnan(self.anchor) & (self._slide_dir != 0.0)
         if np.any(sliding):
             x, y = self._xy(self.theta, self.root)
-            target = x[sliding] - self._slide_dir[sliding] * mu * self._slide_fn[sliding] / self.Kt
-            moved = np.abs(target - self.anchor[sliding])
-            self.anchor[sliding] = target
-            self.slip[sliding] += moved
-            self.slip_total = float(np.max(self.slip))
+            self.anchor[sliding] = x[sliding] - self._slide_dir[sliding] * mu * self._slide_fn[sliding] / self.Kt
             self._slide_dir[:] = 0.0
+        # slip of this step, booked once per node: how far its contact point moved along the tray
+        # (a hop that lands again within the step included), or how far it slid before leaving
+        both = ~np.isnan(a0) & ~np.isnan(self.anchor)
+        step = np.where(both, np.abs(np.where(both, self.anchor, 0.0) - np.where(both, a0, 0.0)), gone_slide)
+        step[step < 1e-12] = 0.0                       # the stick springs' own stretch, not slip
+        if np.any(step):
+            self.slip += step
+            self.slip_total = float(np.max(self.slip))
 
     # -- stepping -------------------------------------------------------------------
     def _predict(self, dg) -> None:

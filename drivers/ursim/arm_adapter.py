@@ -13,6 +13,7 @@ from __future__ import annotations
 from typing import Protocol
 
 import numpy as np
+import pinocchio as pin
 
 from drivers.mock_robot import STEP, ArmParams, SimArm
 from drivers.robot import RobotMode, RobotState, RuntimeState, SafetyMode
@@ -164,7 +165,5 @@ class ArmAdapter:
         self.sim.kin = self.kin
 
     def tcp_offset(self) -> np.ndarray:
-        from drivers.ursim.motion import se3_to_pose
-        import pinocchio as pin
         T = self.kin.flange_T_tcp
-        return se3_to_pose(pin.SE3(T[:3, :3], T[:3, 3]))
+        return np.concatenate([T[:3, 3], pin.log3(T[:3, :3])])

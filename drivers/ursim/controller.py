@@ -67,7 +67,7 @@ class LinkFaults:
 class Snapshot:
     """One published controller cycle: every RTDE output value by name."""
 
-    __slots__ = ("tick", "t", "values")
+    __slots__ = ("t", "tick", "values")
 
     def __init__(self, tick: int, t: float, values: dict):
         self.tick, self.t, self.values = tick, t, values

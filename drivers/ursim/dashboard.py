@@ -64,11 +64,10 @@ def handle_line(ctl, line: str) -> tuple[str, bool]:
             return "Failed to execute: play", False
         if not arm.safe_to_run():
             return "Failed to execute: play", False
-        from drivers.ursim.script_port import make_program
+        from drivers.ursim.script_port import IdleProgram
         stem = ctl.loaded_program.rsplit("/", 1)[-1].removesuffix(".urp")
         stem = "".join(ch if ch.isalnum() or ch == "_" else "_" for ch in stem) or "program"
-        # A loaded .urp is not simulated: it plays as an idle program until stopped.
-        ctl.submit_program(make_program(f"def {stem}():\n  while True:\n    sync()\n  end\nend\n"), "dashboard")
+        ctl.submit_program(IdleProgram(stem), "dashboard")
         return "Starting program", False
     if low == "stop":
         ctl.stop_program("stopped from the dashboard")

@@ -45,6 +45,10 @@ def pose_to_se3(pose) -> pin.SE3:
     return pin.SE3(pin.exp3(p[3:]), p[:3].copy())
 
 
+def rotvec(R) -> np.ndarray:
+    return np.asarray(pin.log3(np.asarray(R, dtype=float)))
+
+
 def se3_to_pose(M: pin.SE3) -> np.ndarray:
     return np.concatenate([M.translation, pin.log3(M.rotation)])
 

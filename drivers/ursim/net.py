@@ -62,7 +62,7 @@ class Listener:
                 continue
             try:
                 conn, _ = sock.accept()
-            except (socket.timeout, TimeoutError):
+            except TimeoutError:
                 continue
             except OSError:
                 continue                         # closed under us by refuse() or close()

@@ -20,7 +20,6 @@ import subprocess
 import sys
 import tempfile
 import threading
-import time
 import weakref
 from dataclasses import asdict, fields
 from pathlib import Path
@@ -55,6 +54,7 @@ class SimulatorHandle:
     def __init__(self, proc: subprocess.Popen, log_path: str):
         self.proc = proc
         self.log_path = log_path
+        self.keep_log = False                   # True: keep the child's log even after a clean stop
         self.host: str | None = None
         self._lines: queue.Queue = queue.Queue()
         self._lock = threading.Lock()
@@ -116,13 +116,18 @@ class SimulatorHandle:
             except subprocess.TimeoutExpired:
                 self.proc.terminate()
         _kill(self.proc)
+        if self.proc.returncode == 0 and not self.keep_log:
+            try:
+                os.unlink(self.log_path)        # a clean run leaves nothing behind
+            except OSError:
+                pass
         for f in (self.proc.stdin, self.proc.stdout):
             try:
                 f.close()
             except (OSError, ValueError):
                 pass
 
-    def __enter__(self) -> "SimulatorHandle":
+    def __enter__(self) -> SimulatorHandle:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -196,6 +201,8 @@ def _child_main() -> int:
         send({"error": "could not bind: " + "; ".join(errors[:3])})
         return 3
     send({"ready": sim.cfg.host})
+    import gc
+    gc.freeze()                            # start-up objects never need collecting: shorter GC pauses
 
     done = threading.Event()
 

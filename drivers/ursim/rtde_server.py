@@ -140,7 +140,7 @@ class RTDEConnection:
 
     _ids = itertools.count(1)
 
-    def __init__(self, sock: socket.socket, server: "RTDEServer"):
+    def __init__(self, sock: socket.socket, server: RTDEServer):
         self.sock = sock
         self.server = server
         self.ctl = server.ctl

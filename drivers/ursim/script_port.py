@@ -231,6 +231,17 @@ class Program:
             k += 1
 
 
+class IdleProgram(Program):
+    """A PolyScope program (.urp) played from the dashboard: not simulated, it runs until stopped."""
+
+    def __init__(self, name: str):
+        super().__init__(f"def {name}():\nend\n")
+
+    def main(self):
+        while True:
+            yield
+
+
 class GenericProgram(Program):
     """A user program: statements in order; moves, stops, sleep and sync take controller cycles."""
 
@@ -513,8 +524,7 @@ class ControlScript(Program):
             self.wi(1, 1 if arm.at_rest(1e-4) else 0)
         elif cmd == 58:
             T = arm.kin.fk_flange(arm.q)
-            import pinocchio as pin
-            self.wq(0, motion.se3_to_pose(pin.SE3(T[:3, :3], T[:3, 3])))
+            self.wq(0, np.concatenate([T[:3, 3], motion.rotvec(T[:3, :3])]))
         elif cmd == STOP_SCRIPT:
             ctl.log_event("Received stop script!")
         else:

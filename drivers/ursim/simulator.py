@@ -54,7 +54,7 @@ class Simulator:
         self.script = ScriptServer(self.ctl, self.listeners[2])
         self.started_at = None
 
-    def start(self) -> "Simulator":
+    def start(self) -> Simulator:
         """Bind all three ports (OSError if any is taken), then start the clock and the servers."""
         try:
             for lst in self.listeners:

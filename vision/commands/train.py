@@ -13,7 +13,7 @@ REPO = Path(__file__).resolve().parents[2]
 def configure(parser) -> None:
     sub = parser.add_subparsers(dest="what", required=True, metavar="{regressor,segmenter}")
     p = sub.add_parser("regressor", help="the elastica ResNet on a skeleton dataset (dataset 2)")
-    p.add_argument("data", help="skeleton dataset folder (dlo-cell dataset skeleton)")
+    p.add_argument("data", nargs="+", help="skeleton dataset folder(s) (dlo-cell dataset skeleton)")
     p.add_argument("--val", default=None, help="validation skeleton dataset (default: 10%% of DATA)")
     p.add_argument("--out", default=str(REPO / "models" / "regressor.pt"))
     p.add_argument("--arch", default="resnet18s", choices=("resnet18s", "resnet18", "resnet50"),
@@ -58,7 +58,7 @@ def run(args) -> int:
     if args.work is None:
         args.work = str(REPO / "runs" / "train" / Path(args.out).stem)
     args.command_line = "dlo-cell train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) \
-        if sys.argv and sys.argv[0].endswith("dlo-cell") else "dlo-cell train regressor " + args.data
+        if sys.argv and sys.argv[0].endswith("dlo-cell") else "dlo-cell train regressor " + " ".join(args.data)
     m = train_regressor.train(args)
     print(f"regressor: val shape error {m['shape_err_mm_mean']:.2f} mm mean, "
           f"{m['shape_err_mm_p95']:.2f} mm p95 -> {args.out} (sha256 {m['sha256'][:12]})")

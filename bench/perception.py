@@ -1,0 +1,103 @@
+"""Perception latency per step and fps on rendered frames, alone or beside a 500 Hz loop.
+
+    .venv/bin/python bench/perception.py [--frames 200] [--with-loop] [--threads 2] [--no-refine]
+
+Renders valid planner nodes with the mock camera's renderer (clean style, the
+colour segmenter; ``--yolo`` uses models/segmenter.pt), runs Perception.process
+on each and prints mean / p95 per step. ``--with-loop`` runs a busy 500 Hz
+thread (sleep-until then spin, like the control loop) beside it and reports its
+missed deadlines.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from vision import regressor as rg  # noqa: E402
+from vision import shape_dataset as sd  # noqa: E402
+from vision.pipeline import Perception  # noqa: E402
+
+
+def loop_500hz(stop: threading.Event, stats: dict) -> None:
+    dt = 0.002
+    t_next = time.perf_counter() + dt
+    late = n = 0
+    worst = 0.0
+    while not stop.is_set():
+        x = 0.0
+        for i in range(200):  # a little work per cycle
+            x += i * 1e-9
+        now = time.perf_counter()
+        if now > t_next + dt:
+            late += 1
+        worst = max(worst, now - t_next)
+        while time.perf_counter() < t_next - 0.001:
+            time.sleep(0.0005)
+        while time.perf_counter() < t_next:
+            pass
+        t_next += dt
+        n += 1
+    stats.update(cycles=n, late=late, worst_ms=worst * 1000)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--with-loop", action="store_true")
+    ap.add_argument("--no-refine", action="store_true")
+    ap.add_argument("--yolo", action="store_true")
+    ap.add_argument("--models", default=str(Path(__file__).resolve().parents[1] / "models"))
+    a = ap.parse_args()
+    from drivers.sim.render import RenderStyle
+
+    rng = np.random.default_rng(0)
+    nodes = sd.sample_nodes(sd.default_jobs(), a.frames, rng)
+    cam = sd.dataset_camera(nodes)
+    frames = [sd.render(cam, j, n, np.random.default_rng(i), style=RenderStyle.clean())[0]
+              for i, (j, n) in enumerate(nodes)]
+    reg = rg.load(Path(a.models) / "regressor.pt", threads=a.threads)
+    seg = None
+    if a.yolo:
+        from vision.segment import YoloSegmenter
+
+        seg = YoloSegmenter(Path(a.models) / "segmenter.pt")
+    p = Perception(None, cam, seg, regressor=reg, use_refine=not a.no_refine, threads=a.threads)
+    for i in range(3):   # warm-up
+        p.process(frames[i], nodes[i][1], nodes[i][0])
+    stop, stats = threading.Event(), {}
+    th = threading.Thread(target=loop_500hz, args=(stop, stats), daemon=True) if a.with_loop else None
+    if th:
+        th.start()
+    T: dict = {}
+    err = []
+    for img, (job, node) in zip(frames, nodes):
+        e = p.process(img, node, job)
+        for k, v in e.timings.items():
+            T.setdefault(k, []).append(v * 1000)
+        err.append(e.errors["shape"])
+    if th:
+        stop.set()
+        th.join()
+    print(f"perception on {len(frames)} frames ({a.threads} threads, refine={not a.no_refine}, "
+          f"segmenter={'yolo' if a.yolo else 'color'}{', beside a 500 Hz loop' if a.with_loop else ''})")
+    for k, v in T.items():
+        v = np.asarray(v)
+        print(f"  {k:14s} mean {v.mean():6.2f} ms   p95 {np.quantile(v, 0.95):6.2f} ms")
+    tot = np.asarray(T["total"])
+    print(f"  fps {1000.0 / tot.mean():.1f}; shape error mean {np.nanmean(err) * 1000:.2f} mm")
+    if th:
+        print(f"  500 Hz loop: {stats['cycles']} cycles, {stats['late']} late by > 1 period, "
+              f"worst {stats['worst_ms']:.2f} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,79 @@
+"""`dlo-cell plan JOB.yaml [--json PLAN.json] [--plot PLAN.png]`: plan a placement job offline.
+
+Prints a one-screen summary (nodes per stage, planning time, the smallest
+constraint margins). Exit status: 0 planned, 1 no plan exists (the line names the
+blocking constraint and where), 2 bad input.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+from planning.validate import ConfigError
+
+
+def configure(parser) -> None:
+    parser.add_argument("job", help="job YAML (config/jobs/*.yaml)")
+    parser.add_argument("--json", metavar="PLAN.json", help="write the plan (DESIGN §6 schema)")
+    parser.add_argument("--plot", metavar="PLAN.png", help="draw the planned frames and the gripper path")
+    parser.add_argument("--weight", type=float, default=None,
+                        help="weighted-A* factor (default 8; 1 = plain A*, slower, shorter paths)")
+
+
+def _writable(path: str, what: str) -> Path:
+    p = Path(path)
+    if p.exists() and p.is_dir():
+        raise ConfigError(f"--{what}: {p} is a directory (fix: give a file name)")
+    if not p.parent.exists():
+        raise ConfigError(f"--{what}: folder {p.parent} does not exist (fix: create it or choose another path)")
+    return p
+
+
+def summary(plan) -> str:
+    m = plan.meta
+    per = m.get("nodes_per_stage", {})
+    mg = m.get("margins", {})
+    last = plan.nodes[-1]
+    lines = [
+        f"job {plan.job.name}: {plan.job.dlo.name} (L = {plan.job.dlo.length:.3f} m, EI = {plan.job.dlo.EI:g} N m^2), "
+        f"{plan.direction}ward, mu = {plan.job.surface.mu:g}",
+        f"planned in {m.get('planning_time_s', float('nan')):.3f} s: {len(plan.nodes)} nodes "
+        f"(I {per.get('1', 0)}, II {per.get('2', 0)}, III {per.get('3', 0)}), "
+        f"{plan.nodes[-1].t:.1f} s of motion",
+        f"search: expansions {m.get('search', {}).get('expansions')}, repairs {m.get('search', {}).get('repairs')}",
+        f"end: l = {last.l:.3f} m laid of {plan.job.dlo.free_length:.3f} m, k = {last.k:.3f}, "
+        f"L~ = {last.Ltilde:.3f} m, gripper ({last.gripper[0]:.3f}, {last.gripper[1]:.3f}) m "
+        f"at {math.degrees(last.gripper[2]):.0f} deg",
+        f"min margins: stability {mg.get('stability_m', float('nan')) * 1e3:.1f} mm, "
+        f"friction {math.degrees(mg.get('friction_rad', float('nan'))):.1f} deg, "
+        f"finger clearance {mg.get('finger_clearance_m', float('nan')) * 1e3:.1f} mm over "
+        f"{plan.job.clearance * 1e3:.0f} mm, penetration {mg.get('penetration_m', float('nan')) * 1e3:.2f} mm",
+    ]
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    from planning.job import load_job
+    from planning.planner import Planner, PlannerSettings, PlanningError
+
+    job = load_job(args.job)
+    json_path = _writable(args.json, "json") if args.json else None
+    plot_path = _writable(args.plot, "plot") if args.plot else None
+    settings = PlannerSettings() if args.weight is None else PlannerSettings(weight=args.weight)
+    if settings.weight < 1.0 or not math.isfinite(settings.weight):
+        raise ConfigError(f"--weight: must be >= 1, got {settings.weight:g}")
+    try:
+        plan = Planner(job, settings=settings).plan()
+    except PlanningError as e:
+        print(f"dlo-cell plan: no plan: {e}", file=sys.stderr)
+        return 1
+    print(summary(plan))
+    if json_path:
+        plan.save(json_path)
+        print(f"wrote {json_path}")
+    if plot_path:
+        from planning.plot import plot_plan
+        plot_plan(plan, plot_path)
+        print(f"wrote {plot_path}")
+    return 0

@@ -1,0 +1,152 @@
+"""Each constraint alone (fault injection: a configuration built to violate it), and the batch codes."""
+import math
+
+import numpy as np
+import pytest
+
+from planning import constraints as C
+from planning import stages as S
+from planning.frames import CellGeometry, GripperGeometry
+from planning.job import load_job
+from planning.ur5e import UR5e
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return S.Setup(load_job("config/jobs/default.yaml"), CellGeometry())
+
+
+def test_stability_check_threshold():
+    assert C.stability_check(2, 0.5, 1.0, 0.95) is None
+    r = C.stability_check(2, 0.5, 1.0, 0.96)
+    assert r and r.startswith("stability")
+    assert C.stability_check(1, 0.0, 0.0, 10.0) is None
+
+
+def test_self_intersection_detects_a_loop_and_passes_an_arc():
+    t = np.linspace(0, 1.7 * math.pi, 101)
+    loop = np.stack([np.sin(t) + 0.3 * t, 1 - np.cos(t), t], axis=1)   # a prolate cycloid-like loop
+    arc = np.stack([np.cos(t / 3), np.sin(t / 3), t / 3 + math.pi / 2], axis=1)
+    assert C.self_intersection(arc) is None
+    # the figure-eight elastica crosses itself within half a period
+    from planning import elastica as E
+    sh = E.shape(0.95, 0.25, 1.0, np.linspace(0, 0.8, 101)).xyphi()
+    r = C.self_intersection(sh)
+    assert r and "crosses" in r
+    assert C.curl(sh, math.radians(170)) is not None
+
+
+def test_penetration_anywhere_along_the_arc():
+    sh = np.zeros((101, 3))
+    sh[:, 0] = np.linspace(0, 0.1, 101)
+    sh[:, 1] = 0.01
+    assert C.penetration(sh, 0.0) is None
+    sh[60, 1] = -0.002
+    r = C.penetration(sh, 0.0)
+    assert r and "sample 60/100" in r
+
+
+def test_friction_cone_and_unilateral():
+    mu = 0.5
+    g = math.atan(mu)
+    assert C.friction(2, math.pi / 2 + 0.99 * g, mu) is None
+    assert C.friction(2, math.pi / 2 + 1.01 * g, mu).startswith("friction")
+    assert C.friction(3, math.pi / 2 - 1.01 * g, mu).startswith("friction")
+    assert "pull" in C.friction(2, -math.pi / 2, 5.0)      # inside a wide cone but pulling
+    assert C.friction(1, 0.0, mu) is None
+
+
+def test_stage3_friction_window_from_design():
+    """mu = 0.5: k in [0.526, 0.851] (DESIGN §4)."""
+    g = math.atan(0.5)
+    lo, hi = math.sin(math.pi / 4 - g / 2), math.sin(math.pi / 4 + g / 2)
+    assert abs(lo - 0.526) < 1e-3 and abs(hi - 0.851) < 1e-3
+    for k, ok in ((lo - 0.01, False), (lo + 0.01, True), (hi - 0.01, True), (hi + 0.01, False)):
+        assert (C.friction(3, 2 * math.asin(k), 0.5) is None) == ok
+
+
+def test_finger_clearance_tray_and_strip():
+    geom = GripperGeometry()
+    th = 0.01
+    shape = np.zeros((101, 3))
+    shape[:, 1] = np.linspace(0.0, 0.2, 101)
+    shape[:, 2] = math.pi / 2
+    grip = shape[-1]
+    assert C.finger_clearance(grip, shape, geom, th, 0.0, 0.01) is None
+    low = grip.copy()
+    low[1] = 0.005
+    shape_low = shape.copy()
+    shape_low[:, 1] -= 0.195
+    assert "above the tray" in C.finger_clearance(low, shape_low, geom, th, 0.0, 0.01)
+    # a strip that runs back into the lower finger pad
+    bad = shape.copy()
+    bad[40, :2] = grip[:2] + np.array([0.5 * th + 0.5 * geom.finger_width, 0.02])
+    assert "runs into" in C.finger_clearance(grip, bad, geom, th, 0.0, 0.01)
+
+
+def test_gripper_tilt_and_workspace():
+    assert C.gripper_tilt(math.pi / 2, "right", math.radians(20)) is None
+    assert C.gripper_tilt(math.pi / 2 + math.radians(25), "right", math.radians(20)) is not None
+    assert C.gripper_tilt(math.pi / 2 + math.radians(25), "left", math.radians(20)) is None
+    box = (-0.5, -0.5, 0.0, 0.5, 0.5, 0.5)
+    assert C.workspace([0.1, 0.1, 0.1], box) is None
+    assert C.workspace([0.1, 0.1, -0.01], box).startswith("workspace")
+
+
+def test_tray_footprint():
+    assert C.tray_footprint([[0.0, 0.0], [0.19, 0.1]], (0.4, 0.3)) is None
+    assert C.tray_footprint([[0.0, 0.0], [0.21, 0.1]], (0.4, 0.3)).startswith("tray footprint")
+
+
+def test_reachability_limits_jump_and_far_pose():
+    kin = UR5e()
+    T = kin.fk(kin.HOME_Q)
+    q, r = C.reachability(kin, T, kin.HOME_Q, kin.HOME_Q)
+    assert r is None and np.allclose(kin.fk(q), T, atol=1e-5)
+    far = T.copy()
+    far[:3, 3] = (2.0, 0.0, 0.3)
+    assert C.reachability(kin, far, kin.HOME_Q)[1].startswith("reachability")
+    q_prev = kin.HOME_Q + np.array([0, 0, 0, 0, 0, 1.0])
+    assert "jumps" in C.reachability(kin, T, kin.HOME_Q, q_prev)[1]
+
+
+def test_reach_envelope_agrees_with_fk():
+    kin = UR5e()
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        q = kin.HOME_Q + rng.normal(0, 0.8, 6)
+        T = kin.fk(q)
+        ok = C.reach_envelope(T[:3, 3][None], T[:3, 2][None], 0.174, 0.0, 0.3, q1_ref=q[0])[0]
+        assert ok == (abs(math.sin(q[4])) >= 0.3)
+    T = kin.fk(kin.HOME_Q)
+    T[:3, 3] = (1.5, 0.0, 0.2)
+    assert not C.reach_envelope(T[:3, 3][None], T[:3, 2][None], 0.174, 0.0)[0]
+
+
+def test_batch_codes_agree_with_single_checks(setup):
+    rng = np.random.default_rng(3)
+    n = 300
+    phi = rng.uniform(0, math.pi / 2, n)
+    k = rng.integers(2, 190, n) * 0.005
+    Lt = rng.uniform(0.1, 0.6, n)
+    b = S.stage2(setup, phi, k, Lt, fast=False)
+    codes = C.batch_codes(setup, b)
+    nodes = S.nodes_from_batch(setup, b)
+    job = setup.job
+    tol = C.Tolerances()
+    seen = set()
+    for i, nd in enumerate(nodes):
+        r = (C.friction(2, nd.psi, job.surface.mu)
+             or C.stability_check(2, nd.k, nd.Ltilde, setup.L_f)
+             or C.self_intersection(nd.shape) or C.curl(nd.shape, tol.max_turn)
+             or C.penetration(nd.shape, setup.h)
+             or C.finger_clearance(nd.gripper, nd.shape, setup.geometry.gripper, job.dlo.thickness, setup.h,
+                                   job.clearance)
+             or C.gripper_tilt(nd.gripper[2], "right", tol.back_tilt))
+        seen.add(C.CODES[codes[i]])
+        if codes[i] in (C.OK,):
+            assert r is None, r
+        if r is None and codes[i] not in (C.OK, C.WORKSPACE, C.REACH):
+            # the batch may only be stricter by its tiny search margin
+            assert codes[i] == C.FINGERS
+    assert {"ok", "friction", "stability"} <= seen
