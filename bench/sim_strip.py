@@ -147,16 +147,21 @@ def bench_accuracy() -> None:
               f"{beam * 1e3:.4f} mm ({(sag / beam - 1) * 100:+.2f} %)")
 
 
-def _stage3_kept(k: float, l_frac: float, ratio: float, n: int, gravity: float = 0.0) -> float:
-    """Deviation (in L_f) after perturbing the arc of a closed-form stage III shape and
-    re-minimising, tray unilateral, contact nodes stuck. ``ratio`` = (L_f - l) / (c_PC(k) L~)."""
+def _kept(k: float, l_frac: float, ratio: float, n: int, phi0: float = 0.0) -> float:
+    """Deviation (in L_f) after perturbing the suspended arc of a closed-form shape and
+    re-minimising (tray unilateral, contact nodes stuck, no gravity).
+
+    ``l_frac`` > 0: stage III, the laid part [0, l] flat on the tray and the arc from the
+    lift-off inflection (phi = 0). ``l_frac`` = 0: stage II, the tip pinned at an inflection
+    with tangent ``phi0``. ``ratio`` = (L_f - l) / (c_PC(k) L~)."""
     dlo = load_dlo_profile("steak")
-    sim = SimStrip(dlo, Surface(0.0, mu_dlo_tray=5.0, mu_tray_table=5.0), ModelError(gravity_scale=gravity), n)
+    sim = SimStrip(dlo, Surface(0.0, mu_dlo_tray=50.0, mu_tray_table=50.0), ModelError.none(), n)
     Lf = sim.Lf
     l = l_frac * Lf
     Lt = (Lf - l) / (ratio * c_pc(k))
     s = sim.s
-    sh = el.shape(k, Lt / 4, Lt, np.maximum(s - l, 0.0), l, 0.0, 0.0)
+    base_phi = 0.0 if l_frac > 0 else phi0
+    sh = el.shape(k, Lt / 4, Lt, np.maximum(s - l, 0.0), l, 0.0, base_phi)
     xy = np.column_stack([np.where(s <= l, s, sh.x), np.where(s <= l, 0.0, sh.y)])
     g = np.array([sh.x[-1], sh.y[-1], sh.phi[-1]])
     sim.reset(g, xy)
@@ -165,37 +170,44 @@ def _stage3_kept(k: float, l_frac: float, ratio: float, n: int, gravity: float =
     arc = np.flatnonzero(s[:-1] >= l)                   # perturb the suspended arc only
     sim.theta[arc] += 2e-3 * np.random.default_rng(0).standard_normal(arc.size)
     sim.update(g)
-    return float(np.max(np.abs(sim.shape()[:, :2] - ref))) / Lf
+    # lost if already the unperturbed minimisation left the closed form, or the perturbed one
+    # did not come back
+    return max(float(np.max(np.abs(ref - xy))), float(np.max(np.abs(sim.shape()[:, :2] - ref)))) / Lf
+
+
+def _critical(k, l_frac, n, steps, phi0=0.0, lo=0.7, hi=1.6):
+    """Bisection on ratio for the first loss of the shape; None if kept up to ``hi``."""
+    if _kept(k, l_frac, hi, n, phi0) < 1e-3:
+        return None, hi
+    if _kept(k, l_frac, lo, n, phi0) > 1e-3:
+        return lo, 0.0
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        if _kept(k, l_frac, mid, n, phi0) < 1e-3:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi), 0.5 * (hi - lo)
 
 
 def bench_stage3(quick: bool) -> None:
-    print("\n== stage III lift-off stability: energy minimisation with the tray unilateral vs the\n"
-          "   pinned-clamped test on the suspended arc (L_f - l < c_PC(k) L~) ==")
+    print("\n== lift-off stability: energy minimisation with the tray unilateral (no gravity, laid part\n"
+          "   stuck, 2e-3 rad perturbation of the suspended arc) vs the pinned-clamped test L_f-l < c_PC(k) L~ ==")
     n = 60 if quick else 80
+    steps = 5 if quick else 7
     ks = (0.5, 0.7) if quick else (0.3, 0.5, 0.7, 0.85)
-    ls = (0.3,) if quick else (0.2, 0.5)
-    print(f"N = {n} segments; 'kept' = deviation < 1e-2 L_f after a 2e-3 rad perturbation")
     for k in ks:
-        for lf in ls:
-            lo, hi = 0.8, 1.3
-            Lt = (1 - lf) / (lo * c_pc(k))
-            arc = el.shape(k, Lt / 4, Lt, np.linspace(0, lo * c_pc(k) * Lt, 200), 0.0, 0.0, 0.0)
-            if arc.y[1:].min() < 0:
-                print(f"k={k:.2f} l={lf:.1f} L_f: the closed-form arc dips below the tray (k > 1/sqrt 2"
-                      " or past its next inflection): not a stage III shape")
-                continue
-            if _stage3_kept(k, lf, lo, n) > 1e-2 or _stage3_kept(k, lf, hi, n) < 1e-2:
-                print(f"k={k:.2f} l={lf:.1f} L_f: no transition in [{lo}, {hi}] c_PC")
-                continue
-            for _ in range(6 if quick else 8):
-                mid = 0.5 * (lo + hi)
-                if _stage3_kept(k, lf, mid, n) < 1e-2:
-                    lo = mid
-                else:
-                    hi = mid
-            crit = 0.5 * (lo + hi)
-            print(f"k={k:.2f} l={lf:.1f} L_f: sim loses the shape at (L_f-l)/L~ = {crit * c_pc(k):.4f}"
-                  f"   c_PC(k) = {c_pc(k):.4f}   ratio {crit:.4f} (+-{(hi - lo) / 2:.4f})")
+        crit, pm = _critical(k, 0.0, n, steps, phi0=math.pi / 2)
+        txt = "kept up to 1.6 c_PC" if crit is None else f"lost at ratio {crit:.3f} +- {pm:.3f}"
+        print(f"k={k:.2f} stage II control (tip pinned, phi(0)=pi/2): {txt}   (pinned-clamped predicts 1)")
+        for lf in ((0.3,) if quick else (0.2, 0.5)):
+            Lt = (1 - lf) / (0.7 * c_pc(k))
+            arc = el.shape(k, Lt / 4, Lt, np.linspace(0, 1.6 * 0.7 * (1 - lf), 300), 0.0, 0.0, 0.0)
+            crit, pm = _critical(k, lf, n, steps)
+            txt = "kept up to 1.6 c_PC" if crit is None else f"lost at ratio {crit:.3f} +- {pm:.3f}"
+            dip = " (the arc would dip below the tray further on)" if arc.y[1:].min() < 0 else ""
+            c = "" if crit is None else f" = (L_f-l)/L~ {crit * c_pc(k):.3f}"
+            print(f"k={k:.2f} stage III l={lf:.1f} L_f: {txt}{c}   c_PC = {c_pc(k):.4f}{dip}")
 
 
 def main() -> int:

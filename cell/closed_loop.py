@@ -80,7 +80,8 @@ class ClosedLoop:
             e = accuracy_error(errors, p.weights)
             conf = float(confidence) if confidence is not None else math.nan
             if not math.isfinite(e) or not math.isfinite(conf) or conf < p.min_confidence:
-                why = reason or ("error not finite" if not math.isfinite(e) else f"confidence {conf:.2f}")
+                why = "error not finite" if not math.isfinite(e) else f"confidence {conf:.2f}"
+                why += f" ({reason})" if reason else ""
                 d = Decision(frame_t, Verdict.UNUSABLE, e, self.run, why)
             elif e > p.eps:
                 self.run += 1

@@ -86,8 +86,10 @@ class PinholeCamera:
         p = np.asarray(xyz_plane, dtype=float).reshape(-1, 3)
         if p.shape[0] == 0:
             return np.zeros((0, 2))
-        rvec, _ = cv2.Rodrigues(self.R)
-        px, _ = cv2.projectPoints(p, rvec, self.t.reshape(3, 1), self.K, self.dist)
+        # rigid part in float64 here: cv2.Rodrigues loses ~1e-8 near a half turn (a camera
+        # facing the plane is one); OpenCV then does the perspective divide and distortion
+        pc = self.to_camera(p)
+        px, _ = cv2.projectPoints(pc, np.zeros(3), np.zeros(3), self.K, self.dist)
         return px.reshape(-1, 2)
 
     def project(self, xy) -> np.ndarray:
@@ -108,9 +110,7 @@ class PinholeCamera:
         px = np.asarray(px, dtype=float).reshape(-1, 2)
         if px.shape[0] == 0:
             return np.zeros((0, 2))
-        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
-        nrm = cv2.undistortPoints(px.reshape(-1, 1, 2), self.K, self.dist, None, None, None, crit)
-        d = np.column_stack([nrm.reshape(-1, 2), np.ones(len(px))])     # ray directions (camera)
+        d = np.column_stack([self._undistort(px), np.ones(len(px))])      # ray directions (camera)
         n = self.R[:, 2]                                                  # plane normal (camera)
         denom = d @ n
         lam = np.full(len(px), np.nan)
@@ -119,6 +119,31 @@ class PinholeCamera:
         lam[lam <= 0] = np.nan
         P = lam[:, None] * d
         return ((P - self.t) @ self.R)[:, :2]
+
+    def _undistort(self, px: np.ndarray) -> np.ndarray:
+        """Pixels -> normalised undistorted coordinates: OpenCV's estimate, then Newton steps on
+        the distortion model in float64 (OpenCV's own result is good to ~1e-8 only)."""
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
+        x, y = cv2.undistortPoints(px.reshape(-1, 1, 2), self.K, self.dist, None, None, None,
+                                   crit).reshape(-1, 2).T.astype(float)
+        K = self.K
+        yd = (px[:, 1] - K[1, 2]) / K[1, 1]
+        xd = (px[:, 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+        k1, k2, p1, p2, k3 = self.dist
+        for _ in range(4):
+            r2 = x * x + y * y
+            rad = 1 + k1 * r2 + k2 * r2 ** 2 + k3 * r2 ** 3
+            dr = k1 + 2 * k2 * r2 + 3 * k3 * r2 ** 2
+            fx = x * rad + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd
+            fy = y * rad + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - yd
+            a = rad + 2 * x * x * dr + 2 * p1 * y + 6 * p2 * x
+            b = 2 * x * y * dr + 2 * p1 * x + 2 * p2 * y
+            c = rad + 2 * y * y * dr + 6 * p1 * y + 2 * p2 * x
+            det = a * c - b * b
+            ok = np.abs(det) > 1e-12
+            x = np.where(ok, x - (c * fx - b * fy) / np.where(ok, det, 1.0), x)
+            y = np.where(ok, y - (a * fy - b * fx) / np.where(ok, det, 1.0), y)
+        return np.column_stack([x, y])
 
     def in_image(self, px, margin: float = 0.0) -> np.ndarray:
         px = np.asarray(px, dtype=float).reshape(-1, 2)

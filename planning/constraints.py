@@ -19,8 +19,8 @@ from planning.stages import Batch, Setup, tcp_positions_axes
 
 OK = 0
 CODES = ("ok", "stability", "self-intersection", "penetration", "friction", "finger clearance",
-         "workspace", "reachability", "tray footprint")
-STABILITY, SELF_INTERSECTION, PENETRATION, FRICTION, FINGERS, WORKSPACE, REACH, FOOTPRINT = range(1, 9)
+         "workspace", "reachability", "tray footprint", "tool tilt")
+STABILITY, SELF_INTERSECTION, PENETRATION, FRICTION, FINGERS, WORKSPACE, REACH, FOOTPRINT, TILT = range(1, 10)
 
 PEN_TOL = 1e-5        # m: table interpolation error is ~2e-6 L~
 SEARCH_MARGIN = 1e-5  # m: the batched checks are this much stricter than the per-node ones
@@ -192,7 +192,7 @@ def gripper_tilt(gripper_phi: float, direction: str, back_tilt: float) -> str | 
     """
     lean = (gripper_phi - math.pi / 2) * (1.0 if direction == "right" else -1.0)
     if lean > back_tilt + 1e-9 or math.sin(gripper_phi) <= 0.0:
-        return (f"workspace: the strip leaves the fingers at {math.degrees(gripper_phi):.0f} deg, "
+        return (f"tool tilt: the strip leaves the fingers at {math.degrees(gripper_phi):.0f} deg, "
                 f"outside the allowed tool tilt")
     return None
 
@@ -306,7 +306,7 @@ def batch_codes(setup: Setup, batch: Batch, tol: Tolerances = Tolerances(),
         mark(_strip_in_gripper(batch.shape, geom.gripper, job.dlo.thickness), FINGERS)
     gphi = batch.gripper[:, 2]
     lean = (gphi - math.pi / 2) * setup.sign
-    mark((lean > tol.back_tilt + 1e-9) | (np.sin(gphi) <= 0.0), WORKSPACE)
+    mark((lean > tol.back_tilt + 1e-9) | (np.sin(gphi) <= 0.0), TILT)
     p, z = tcp_positions_axes(setup, batch)
     box = np.asarray(geom.workspace, dtype=float)
     mark(np.any(p < box[:3], axis=1) | np.any(p > box[3:], axis=1), WORKSPACE)

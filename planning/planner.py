@@ -570,24 +570,29 @@ class Planner:
             self._fail(srch, 2, srch.cfg)
         return path, first
 
-    def _snap(self, srch: _Stage23, stage: int, a: float, k: float, Lt: float) -> list:
-        key = srch.nearest_key(stage, a, k, Lt)
-        st, i, ik, iL = key
+    def _snap(self, srch: "_Stage23", stage: int, a: float, k: float, Lt: float) -> list:
+        """Grid nodes around an observed configuration: the enclosing cell's corners first, then
+        growing shells until some are valid (an observed state may sit just off the valid set)."""
         if stage == 2:
-            lo_i = int(math.floor((math.pi / 2 - a) * self.setup.sign / srch.dphi + 1e-9))
-            cand_i = {min(max(lo_i, 0), srch.n_phi), min(max(lo_i + 1, 0), srch.n_phi)}
+            f_i = (math.pi / 2 - a) * self.setup.sign / srch.dphi
+            n_i = srch.n_phi
         else:
-            lo_i = int(math.floor(a / srch.dl + 1e-9))
-            cand_i = {min(lo_i, srch.n_l), min(lo_i + 1, srch.n_l)}
-        kk = int(math.floor(k / self.settings.dk))
-        ll = int(math.floor(Lt / srch.dLt))
-        out = []
-        for ci in cand_i:
-            for dk_ in (-1, 0, 1, 2):
-                for dl_ in (-1, 0, 1, 2):
-                    c = (stage, ci, min(max(kk + dk_, 1), srch.n_k), min(max(ll + dl_, 1), srch.n_L))
-                    if c not in out:
-                        out.append(c)
+            f_i = a / srch.dl
+            n_i = srch.n_l
+        f = (f_i, k / self.settings.dk, Lt / srch.dLt)
+        base = [int(math.floor(v + 1e-9)) for v in f]
+        hi = (n_i, srch.n_k, srch.n_L)
+        lo = (0, 1, 1)
+        for r in range(0, 6):
+            rng = [range(b - r, b + r + 2) for b in base]
+            out = []
+            for c in itertools.product(*rng):
+                if all(lo[j] <= c[j] <= hi[j] for j in range(3)):
+                    out.append((stage, *c))
+            srch.evaluate(out)
+            good = [c for c in out if srch.info[c][0] == C.OK]
+            if good:
+                return good
         return out
 
     def _fast(self, stage: int, a, k, Lt) -> S.Batch:

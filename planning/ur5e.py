@@ -253,6 +253,9 @@ class UR5e:
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             return None
         seed = self.HOME_Q if q_seed is None else np.asarray(q_seed, dtype=float)
+        if not self.maybe_reachable(T):
+            self.last_ik = IKStats(0, False, float("inf"))
+            return None
         target = pin.SE3(T[:3, :3], T[:3, 3])
         q, it, err = self._dls(target, seed.copy(), tol, max_iter, damping)
         if q is not None:
@@ -277,6 +280,16 @@ class UR5e:
                 self.last_ik = IKStats(it + it2, True, err2)
             break
         return best
+
+    def maybe_reachable(self, T) -> bool:
+        """Cheap necessary condition: the wrist centre (flange - d6 z) lies outside the d4 cylinder
+        about the base axis and within shoulder-to-wrist reach. False: certainly unreachable."""
+        Tf = np.asarray(T, dtype=float) @ self.tcp_T_flange
+        c = Tf[:3, 3] - D[5] * Tf[:3, 2]
+        if np.hypot(c[0], c[1]) < D[3] - 1e-9:
+            return False
+        reach = np.hypot(abs(A[1]) + abs(A[2]), D[3]) + D[4]
+        return bool(np.linalg.norm(c - (0.0, 0.0, D[0])) <= reach + 1e-9)
 
     def ik_pose(self, pose, q_seed=None, **kw) -> np.ndarray | None:
         """IK for a UR pose [x, y, z, rx, ry, rz]."""

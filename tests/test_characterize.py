@@ -50,7 +50,8 @@ def test_refinement_recovers_a_stage2_shape_from_a_wrong_plan(phi0, k, Lt):
     assert er.shape_error(res.shape, true.shape[0]) < 5e-4
     assert er.tangent_error(res.shape, true.shape[0]) < 0.02
     p = res.params(L_F)
-    assert abs(p["k"] - k) < 0.04
+    if k >= 0.2:     # a nearly straight arc fixes its shape, not its (k, L~): the inverse is multi-valued
+        assert abs(p["k"] - k) < 0.04
 
 
 def test_stage3_flat_length_and_lift_off_are_estimated():

@@ -98,7 +98,7 @@ def test_single_perception_nan_is_rejected_and_recorded(cfg, tmp_path):
     assert res.state is State.ABORT and "test over" in res.reason    # the NaN did not end the run
     events = [m for _, m in read_session(tmp_path / "nan.mcap").topic("/cell/events")]
     rejected = [e for e in events if e["kind"] == "estimate_rejected"]
-    assert rejected and "not finite" in rejected[0]["reason"]
+    assert any("not finite" in e["reason"] for e in rejected)
     nan_dec = [d for d in run.closed.decisions if d.verdict.value == "unusable" and "not finite" in d.reason]
     assert nan_dec and all(d.run == 0 or d.run < run.closed.params.n_frames for d in nan_dec)
 

@@ -167,23 +167,35 @@ def _stage3(sim, k, l, Lt):
     return np.column_stack([x, y]), np.array([sh.x[-1], sh.y[-1], sh.phi[-1]])
 
 
-def _perturbed_deviation(k, ratio, n=60):
-    sim = SimStrip(STEAK, _surface(5.0), ModelError.none(), n)
-    l = 0.3 * sim.Lf
+def _lost(k, ratio, l_frac=0.3, n=60):
+    """How far (in L_f) energy minimisation takes a closed-form shape: the unperturbed discrete
+    equilibrium vs the closed form, and a perturbed arc vs that equilibrium. No gravity; the
+    laid part (stage III) or the tip (l_frac = 0, stage II with phi(0) = pi/2) stuck."""
+    sim = SimStrip(STEAK, _surface(50.0), ModelError.none(), n)
+    l = l_frac * sim.Lf
     Lt = (sim.Lf - l) / (ratio * C_PC[k])
-    xy, g = _stage3(sim, k, l, Lt)
+    if l_frac > 0:
+        xy, g = _stage3(sim, k, l, Lt)
+    else:
+        sh = el.shape(k, Lt / 4, Lt, sim.s, 0.0, 0.0, math.pi / 2)
+        xy, g = np.column_stack([sh.x, sh.y]), np.array([sh.x[-1], sh.y[-1], sh.phi[-1]])
     sim.reset(g, xy)
-    sim.theta[: sim.N] += 3e-3 * np.random.default_rng(0).standard_normal(sim.N)
-    sim.update(g + [0.0, 0.0, 1e-9])           # re-equilibrate from the perturbed shape
-    return float(np.max(np.abs(sim.shape()[:, :2] - xy))) / sim.Lf
+    sim.update(g + [0.0, 0.0, 1e-9])
+    ref = sim.shape()[:, :2].copy()
+    arc = np.flatnonzero(sim.s[:-1] >= l)
+    sim.theta[arc] += 2e-3 * np.random.default_rng(0).standard_normal(arc.size)
+    sim.update(g)
+    return max(np.max(np.abs(ref - xy)), np.max(np.abs(sim.shape()[:, :2] - ref))) / sim.Lf
 
 
 @pytest.mark.parametrize("k", [0.5, 0.7])
 def test_stage3_liftoff_stability_follows_the_pinned_clamped_test(k):
-    # DESIGN §4's claim, checked with the tray as a unilateral constraint: the shape is kept when
-    # the suspended arc is below c_PC(k) L~ and lost above it
-    assert _perturbed_deviation(k, 0.85) < 2e-3
-    assert _perturbed_deviation(k, 1.2) > 5e-2
+    # DESIGN §4's claim, checked with the tray as a unilateral constraint and the laid part stuck:
+    # the shape is kept below c_PC(k) L~ and lost above it, like the pinned tip of stage II
+    assert _lost(k, 0.85) < 1e-3
+    assert _lost(k, 1.2) > 1e-2
+    if k == 0.5:
+        assert _lost(k, 0.85, l_frac=0.0) < 1e-3 < 1e-2 < _lost(k, 1.2, l_frac=0.0)
 
 
 def test_release_lays_the_strip_flat_where_it_was_rolled():

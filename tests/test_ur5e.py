@@ -208,3 +208,19 @@ def test_link_points_match_partial_dh(kin):
     for row, n in enumerate((2, 3, 4, 5, 6)):
         np.testing.assert_allclose(pts[row], naive_fk(q, n)[:3, 3], atol=1e-12)
     np.testing.assert_allclose(pts[5], kin.fk(q)[:3, 3], atol=1e-12)
+
+
+@settings(max_examples=200, deadline=None)
+@given(qs)
+def test_reach_precheck_never_rejects_a_reachable_pose(q):
+    k = UR5e()
+    assert k.maybe_reachable(k.fk(q))
+
+
+def test_reach_precheck_rejects_far_poses(kin):
+    for p in ((1.5, 0, 0.3), (0, 0, 1.4), (0.0, 0.05, 0.5)):
+        T = np.eye(4); T[:3, 3] = p
+        T[:3, :3] = [[1, 0, 0], [0, -1, 0], [0, 0, -1]]
+        _, valid = kin.ik_analytic(T)
+        assert not kin.maybe_reachable(T)          # beyond reach / inside the base cylinder
+        assert not valid.any() and kin.ik(T, kin.HOME_Q) is None

@@ -34,7 +34,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
                         help="frame dataset folder with data.yaml (from 'dlo-cell dataset frames')")
     parser.add_argument("--epochs", type=int, default=20)
     parser.add_argument("--imgsz", type=int, default=320)
-    parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--nbs", type=int, default=0,
+                        help="nominal batch for gradient accumulation (0: = --batch, one optimizer step per batch; "
+                             "ultralytics' 64 would leave a CPU run with a quarter of the steps)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=1, help="dataloader workers (keep small on 2 cores)")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
@@ -88,7 +91,8 @@ def train(args, data_yaml: Path) -> Path:
     if args.resume:
         if not last.is_file():
             raise ConfigError(f"--resume: {last} not found (fix: start without --resume)")
-        ul.YOLO(str(last)).train(resume=True, workers=args.workers, device=args.device)
+        extra = {"time": args.time} if args.time > 0 else {}
+        ul.YOLO(str(last)).train(resume=True, workers=args.workers, device=args.device, **extra)
         return run_dir
     if last.is_file():
         raise ConfigError(f"{run_dir}: a run exists (fix: --resume to continue it, or another --name)")
@@ -98,7 +102,7 @@ def train(args, data_yaml: Path) -> Path:
         seed=args.seed, deterministic=True, workers=args.workers, project=str(Path(args.runs).resolve()),
         name=args.name, exist_ok=True, cache=False if args.cache == "none" else args.cache,
         mask_ratio=args.mask_ratio, close_mosaic=max(1, args.epochs // 4), patience=max(10, args.epochs),
-        mosaic=args.mosaic, scale=args.scale, warmup_epochs=min(3.0, max(0.5, args.epochs / 10)),
+        mosaic=args.mosaic, scale=args.scale, nbs=args.nbs or args.batch, warmup_epochs=min(3.0, max(0.5, args.epochs / 10)),
         val=args.val_each_epoch, verbose=True, **({"time": args.time} if args.time > 0 else {}),
         **{**OFFLINE_TRAIN_ARGS, "device": args.device},
     )
@@ -154,7 +158,7 @@ def write_card(path: Path, weights: Path, metrics: dict, data: dict, args, comma
         f"- size: {weights.stat().st_size} bytes",
         f"- command: `{command}`",
         f"- seed: {args.seed} (deterministic=True), epochs: {args.epochs}, imgsz: {args.imgsz}, "
-        f"batch: {args.batch}, mask_ratio: {args.mask_ratio}, mosaic: {args.mosaic}, scale: {args.scale}, "
+        f"batch: {args.batch} (nbs {args.nbs or args.batch}), mask_ratio: {args.mask_ratio}, mosaic: {args.mosaic}, scale: {args.scale}, "
         f"time budget: {args.time or '-'} h, device: {args.device}, amp: False",
         f"- training wall time: {wall_s / 60:.1f} min on this machine's CPU (2 cores, shared)",
         "",
@@ -201,12 +205,30 @@ def export(run_dir: Path, out: Path, prefer_best: bool = True) -> Path:
     return out
 
 
+def _training_seconds(run_dir: Path) -> float:
+    """Training wall time summed over the legs of a (resumed) run: results.csv's clock restarts per leg."""
+    csv = run_dir / "results.csv"
+    if not csv.is_file():
+        return 0.0
+    rows = csv.read_text().strip().splitlines()
+    head = [h.strip() for h in rows[0].split(",")]
+    if "time" not in head:
+        return 0.0
+    times = [float(r.split(",")[head.index("time")]) for r in rows[1:]]
+    total, prev = 0.0, 0.0
+    for t in times:
+        if t < prev:      # a new leg started
+            total += prev
+        prev = t
+    return total + prev
+
+
 def training_command(args) -> str:
     """The command line that reproduces this training (every option that shapes the weights)."""
     parts = ["dlo-cell train segmenter", f"--data {shlex.quote(str(args.data))}", f"--epochs {args.epochs}"]
     if args.time > 0:
         parts.append(f"--time {args.time:g}")
-    parts += [f"--imgsz {args.imgsz}", f"--batch {args.batch}", f"--seed {args.seed}", f"--workers {args.workers}",
+    parts += [f"--imgsz {args.imgsz}", f"--batch {args.batch}", f"--nbs {args.nbs or args.batch}", f"--seed {args.seed}", f"--workers {args.workers}",
               f"--mosaic {args.mosaic:g}", f"--scale {args.scale:g}", f"--mask-ratio {args.mask_ratio}",
               f"--device {args.device}"]
     if args.val_each_epoch:
@@ -224,14 +246,12 @@ def run(args) -> int:
             run_dir.mkdir(parents=True, exist_ok=True)
             if not (run_dir / "weights" / "last.pt").is_file():
                 record.write_text(training_command(args) + "\n")
+        elif record.is_file():   # the card lists every leg of a resumed run
+            leg = f"dlo-cell train segmenter --name {args.name} --resume" + (f" --time {args.time:g}" if args.time else "")
+            record.write_text(record.read_text().rstrip() + " ; then " + leg + "\n")
         run_dir = train(args, data_yaml)
-    wall = time.time() - t0 if not args.export_only else 0.0
     command = record.read_text().strip() if record.is_file() else training_command(args)
-    if wall == 0.0 and (run_dir / "results.csv").is_file():   # export only: the training's own time
-        rows = (run_dir / "results.csv").read_text().strip().splitlines()
-        head = [h.strip() for h in rows[0].split(",")]
-        if "time" in head and len(rows) > 1:
-            wall = float(rows[-1].split(",")[head.index("time")])
+    wall = _training_seconds(run_dir) or (time.time() - t0)
     out = export(run_dir, Path(args.out), prefer_best=args.val_each_epoch)
     metrics = validate(out, data_yaml, args.imgsz, args.batch, args.device)
     write_card(out.with_suffix(".md"), out, metrics, _dataset_summary(data_yaml), args, command, wall, run_dir)

@@ -9,12 +9,21 @@ rod whose unknowns are the segment angles (so inextensibility is exact), with
     stick     sum_stuck  Kt/2 (x_i - a_i)^2                        (Coulomb stick at anchor a_i)
 
 minimised by a modified Newton method (exact Hessian, Levenberg shift when it is
-not positive definite, Armijo backtracking), warm-started from the previous frame.
-Node positions are built from the clamp node (s = L_f, the finger exit) so the
-gripper clamp (position and tangent) is exact; the tangent at s = L_f enters as a
-half-cell bending term. Friction is a return mapping: a node that touches down
-sticks where it touched; if its stick force exceeds mu times its normal force the
-anchor moves to the cone boundary and the move is counted as slip.
+not positive definite, Armijo backtracking), warm-started from the previous frame
+by an Euler predictor along the equilibrium path. A saddle (a perfectly straight
+column pushed onto the tray) is left along its negative-curvature direction, so
+the rod buckles as imperfect food would. Node positions are built from the clamp
+node (s = L_f, the finger exit) so the gripper clamp (position and tangent) is
+exact; the tangent at s = L_f enters as a half-cell bending term.
+
+Coulomb friction with stick/slip: a node that touches down sticks where it
+crossed the surface; while its stick force stays inside mu N it stays there;
+outside, it slides with the friction force mu N against its motion until the
+contact states are consistent. Slip is how far a contact point moved along the
+tray (per node, accumulated; ``slip_total`` is the largest). Events: touchdown,
+slip (every ``slip_event_threshold``), fold (self-overlap, a crease tighter than
+half the thickness, or the laid part doubling back), snap (a jump to another
+equilibrium) and release.
 
 Arclength s = 0 is the free tip; nodes 0..N span the free part [0, L_f], nodes
 N..M the grasped part [L_f, L] (rigid at the gripper angle while held).
@@ -91,10 +100,11 @@ class SimStrip:
         rho_a = self.dlo.density * self.dlo.width * self.dlo.thickness
         self.q = rho_a * self.model_error.gravity          # N/m, weight per length
         self._w = self.q * lump
-        # penalty stiffness: penetration ~1e-5 L_f under the largest elastica forces (~70 EI/L^2)
         self._hb_clamp = self._bending_hessian(self._c_clamp)
         self._hb_release = self._bending_hessian(self._c_release)
         self._stick_key = None
+        # penalty stiffness: penetration ~1e-5 L_f under the largest elastica forces (~70 EI/L^2),
+        # yet only ~(1e7 / N^3) times the discrete bending stiffness, so Newton stays well conditioned
         self.Kc = penalty * self.EI / self.Lf ** 3
         self.Kt = self.Kc
         self.slip_event_threshold = float(slip_event_threshold)
@@ -150,6 +160,7 @@ class SimStrip:
         self._slide_dir[:] = 0.0
         self.slip[:] = 0.0
         self.slip_total = 0.0
+        self.release_slip = 0.0
         self._slip_reported = 0.0
         self.events.clear()
         self._latched.clear()

@@ -1,0 +1,129 @@
+"""Planning time: the bundled jobs, a 20-job sweep, and re-plans from stage II/III states.
+
+    .venv/bin/python bench/planning.py [--jobs 20] [--replans 4]
+
+Prints one line per plan and the medians. Timings are wall-clock on this machine
+(warm process: the per-k tables and c_PC are built once, the cold first plan is
+printed separately). Targets (issue 2): median <= 1 s per plan, <= 100 ms per re-plan.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from planning.job import job_from_dict, load_job  # noqa: E402
+from planning.plan import ObservedState  # noqa: E402
+from planning.planner import Planner, PlanningError  # noqa: E402
+
+
+def sweep_jobs(n: int, seed: int = 7) -> list:
+    """Lengths 0.1-0.4 m, mu 0.3-0.8, both directions, semi-spatial starts; strip centred on the tray."""
+    rng = np.random.default_rng(seed)
+    jobs = []
+    for i in range(n):
+        L = float(np.linspace(0.1, 0.4, n)[i])
+        mu = float(rng.uniform(0.3, 0.8))
+        direction = "right" if i % 2 == 0 else "left"
+        sign = 1.0 if direction == "right" else -1.0
+        g = 0.02
+        Lf = L - g
+        EI = float(0.08 * (L / 0.2) ** 2)
+        yaw = float(rng.uniform(-0.3, 0.3))
+        doc = {
+            "name": f"sweep{i:02d}",
+            "dlo": {"name": "strip", "length": L, "EI": EI, "width": 0.05, "thickness": 0.008, "grasp_length": g},
+            "surface": {"height": 0.0, "mu_dlo_tray": mu, "mu_tray_table": float(rng.uniform(mu, 0.9))},
+            "plane": {"x": 0.0, "y": float(rng.uniform(-0.05, 0.05)), "z": 0.0, "yaw": yaw},
+            "start": {"x": float(-sign * 0.45 * Lf - sign * 0.06), "y": float(rng.uniform(-0.05, 0.05)),
+                      "z": float(Lf + rng.uniform(0.05, 0.12)), "yaw": float(yaw + rng.uniform(-0.35, 0.35))},
+            "target": {"x": float(-sign * 0.45 * Lf), "direction": direction},
+        }
+        jobs.append(job_from_dict(doc, f"sweep{i:02d}"))
+    return jobs
+
+
+def timed_plan(job):
+    planner = Planner(job)
+    t = time.perf_counter()
+    try:
+        plan = planner.plan()
+    except PlanningError as e:
+        return planner, None, time.perf_counter() - t, str(e)
+    return planner, plan, time.perf_counter() - t, ""
+
+
+def replans(planner, plan, n: int, rng) -> list[float]:
+    out = []
+    for stage in (2, 3):
+        nodes = plan.stage_nodes(stage)
+        for j in range(n):
+            node = nodes[int(rng.integers(0, len(nodes)))]
+            obs = ObservedState.from_node(node)
+            obs.k = float(np.clip(obs.k + rng.normal(0, 0.01), 0.01, 0.98))
+            obs.Ltilde *= float(1 + rng.normal(0, 0.02))
+            t = time.perf_counter()
+            try:
+                planner.replan(obs)
+                out.append((stage, time.perf_counter() - t, ""))
+            except PlanningError as e:
+                out.append((stage, time.perf_counter() - t, str(e)))
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--jobs", type=int, default=20)
+    ap.add_argument("--replans", type=int, default=3, help="re-plans per stage (II, III) per job")
+    a = ap.parse_args(argv)
+    rng = np.random.default_rng(1)
+    root = Path(__file__).resolve().parents[1]
+    t = time.perf_counter()
+    _, plan, dt, err = timed_plan(load_job(root / "config/jobs/default.yaml"))
+    print(f"cold first plan (tables built in-process): {time.perf_counter() - t:.3f} s")
+    times, rtimes = [], {2: [], 3: []}
+    fails = 0
+    bundled = sorted((root / "config/jobs").glob("*.yaml"))
+    jobs = [(p.stem, load_job(p)) for p in bundled] + [(j.name, j) for j in sweep_jobs(a.jobs)]
+    print(f"{'job':14s} {'L':>5s} {'mu':>5s} {'dir':5s} {'time':>7s} {'nodes':>6s} {'I/II/III':>10s} {'exp':>9s} "
+          f"{'l end':>6s} {'replan II/III med (ms)':>22s}")
+    for name, job in jobs:
+        planner, plan, dt, err = timed_plan(job)
+        if plan is None:
+            fails += 1
+            print(f"{name:14s} {job.dlo.length:5.2f} {job.surface.mu:5.2f} {job.direction:5s} {dt:7.3f} FAILED: {err}")
+            continue
+        times.append(dt)
+        per = plan.meta["nodes_per_stage"]
+        ex = plan.meta["search"]["expansions"]
+        rp = replans(planner, plan, a.replans, rng)
+        med = {}
+        for st in (2, 3):
+            v = [x[1] for x in rp if x[0] == st and not x[2]]
+            rtimes[st] += v
+            med[st] = 1e3 * statistics.median(v) if v else float("nan")
+        nfail = sum(1 for x in rp if x[2])
+        print(f"{name:14s} {job.dlo.length:5.2f} {job.surface.mu:5.2f} {job.direction:5s} {dt:7.3f} "
+              f"{len(plan.nodes):6d} {per['1']:>3}/{per['2']:>2}/{per['3']:>2} "
+              f"{ex.get('I', 0):>4}/{ex.get('II+III', 0):<4} {plan.nodes[-1].l:6.3f} "
+              f"{med[2]:9.0f} / {med[3]:5.0f}" + (f"  ({nfail} replan failures)" if nfail else ""))
+    print()
+    if times:
+        print(f"plans: {len(times)} planned, {fails} failed; median {statistics.median(times):.3f} s, "
+              f"p90 {np.percentile(times, 90):.3f} s, max {max(times):.3f} s (target median <= 1 s)")
+    for st in (2, 3):
+        if rtimes[st]:
+            print(f"re-plan from stage {'II' if st == 2 else 'III'}: {len(rtimes[st])} runs, median "
+                  f"{1e3 * statistics.median(rtimes[st]):.0f} ms, p90 {1e3 * np.percentile(rtimes[st], 90):.0f} ms "
+                  f"(target <= 100 ms)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

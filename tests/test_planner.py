@@ -1,0 +1,131 @@
+"""The planner end to end: all bundled jobs plan, every node passes, stages chain, re-plans, errors."""
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planning import constraints as C
+from planning.job import load_job
+from planning.plan import ObservedState, Plan
+from planning.planner import Planner, PlanningError
+
+JOBS = sorted(Path("config/jobs").glob("*.yaml"))
+
+
+@pytest.fixture(scope="module")
+def plans():
+    out = {}
+    for p in JOBS:
+        pl = Planner(load_job(p))
+        out[p.stem] = (pl, pl.plan())
+    return out
+
+
+@pytest.mark.parametrize("name", [p.stem for p in JOBS])
+def test_bundled_job_plans_and_every_node_passes(plans, name):
+    planner, plan = plans[name]
+    job = planner.job
+    stages = [n.stage for n in plan.nodes]
+    assert stages == sorted(stages) and set(stages) == {1, 2, 3}     # I -> II -> III in order
+    for n in plan.nodes:
+        assert planner.check_node(n) is None
+        assert n.q is not None and planner.kin.within_limits(n.q)
+    # every node's q reaches its TCP pose
+    from planning.frames import pose_to_matrix
+    for n in plan.nodes[:: max(1, len(plan.nodes) // 15)]:
+        assert np.allclose(planner.kin.fk(n.q), pose_to_matrix(n.tcp), atol=1e-4)
+    # continuity: no joint jump, small gripper steps, increasing time
+    q = np.array([n.q for n in plan.nodes])
+    assert np.max(np.abs(np.diff(q, axis=0))) <= planner.settings.tol.joint_jump + 1e-9
+    g = np.array([n.gripper for n in plan.nodes])
+    assert np.max(np.hypot(*np.diff(g[:, :2], axis=0).T)) < 0.02
+    t = np.array([n.t for n in plan.nodes])
+    assert t[0] == 0.0 and np.all(np.diff(t) > 0)
+    # stage I ends with the tip on the target; stage II ends flat; stage III ends at the clearance
+    s1, s2, s3 = plan.stage_nodes(1), plan.stage_nodes(2), plan.stage_nodes(3)
+    assert abs(s1[-1].base[0] - job.target.x) < 1e-9 and abs(s1[-1].base[1] - job.surface.height) < 1e-9
+    assert abs(math.remainder(s2[-1].base[2] - (0.0 if job.direction == "right" else math.pi), 2 * math.pi)) < 1e-9
+    fh = C.finger_height(s3[-1].gripper, planner.geometry.gripper, job.dlo.thickness, job.surface.height)[0]
+    assert job.clearance - 1e-9 <= fh <= job.clearance + planner.settings.goal_tol * job.dlo.length + 1e-9
+    assert s3[-1].l > 0.3 * job.dlo.free_length
+    # the tip never moves during II/III (non-slip)
+    for n in s2 + s3:
+        assert abs(n.base[0] - job.target.x) < 1e-9 and abs(n.base[1] - job.surface.height) < 1e-9
+    # semi-spatial stage I: yaw from the start's to the plane's
+    assert abs(s1[0].frame[3] - job.start.yaw) < 1e-9 and abs(s1[-1].frame[3] - job.plane.yaw) < 1e-9
+
+
+def test_plan_json_round_trip(plans, tmp_path):
+    _, plan = plans["default"]
+    path = tmp_path / "plan.json"
+    plan.save(path)
+    back = Plan.load(path)
+    assert len(back.nodes) == len(plan.nodes) and back.direction == plan.direction
+    assert np.allclose(back.nodes[-1].shape, plan.nodes[-1].shape)
+    assert back.job.dlo == plan.job.dlo
+
+
+@pytest.mark.parametrize("stage", [2, 3])
+def test_replan_from_observed_state(plans, stage):
+    planner, plan = plans["default"]
+    n = plan.stage_nodes(stage)[len(plan.stage_nodes(stage)) // 2]
+    obs = ObservedState.from_node(n)
+    obs.k += 0.011
+    obs.Ltilde *= 1.02
+    re = planner.replan(obs)
+    assert re.nodes[0].stage == stage and re.nodes[-1].stage == 3
+    assert all(planner.check_node(m) is None for m in re.nodes)
+    assert re.meta["replan"] and re.meta["from_stage"] == stage
+
+
+def test_replan_from_stage1_and_moved_tip(plans):
+    planner, plan = plans["salmon_left"]
+    n = plan.stage_nodes(1)[3]
+    re = planner.replan(ObservedState.from_node(n))
+    assert [m.stage for m in re.nodes][0] == 1 and re.nodes[-1].stage == 3
+    m = plan.stage_nodes(2)[5]
+    obs = ObservedState.from_node(m)
+    obs.base = (m.base[0] - 0.004, m.base[1], m.base[2])      # the tip slipped 4 mm
+    re = planner.replan(obs)
+    assert all(abs(x.base[0] - obs.base[0]) < 1e-9 for x in re.nodes)
+
+
+def test_unreachable_job_names_the_constraint():
+    job = load_job("config/jobs/default.yaml")
+    far = dataclasses.replace(job, plane=dataclasses.replace(job.plane, x=0.6),
+                              start=dataclasses.replace(job.start, x=0.55))
+    with pytest.raises(PlanningError) as e:
+        Planner(far).plan()
+    assert "tray footprint" in str(e.value)
+    # a start pose out of the arm's reach: the error names the constraint and the pose
+    high = dataclasses.replace(job, start=dataclasses.replace(job.start, z=1.5))
+    with pytest.raises(PlanningError) as e:
+        Planner(high).plan()
+    assert e.value.reason.startswith(("reachability", "workspace")) and "stage I" in e.value.where
+
+
+def test_planner_never_returns_an_invalid_node_under_fault_injection(monkeypatch):
+    """Make the IK refuse a band of poses: the lazy repair must route around it or fail loudly."""
+    job = load_job("config/jobs/yellow_cheese.yaml")
+    planner = Planner(job)
+    real = planner.kin.ik
+    calls = {"n": 0}
+
+    def flaky(T, seed=None, **kw):
+        calls["n"] += 1
+        if 0.10 < T[2, 3] < 0.11 and T[2, 2] > -0.9:   # tilted tool in a 1 cm height band
+            return None
+        return real(T, seed, **kw)
+
+    monkeypatch.setattr(planner.kin, "ik", flaky)
+    try:
+        plan = planner.plan()
+    except PlanningError as e:
+        assert "reachability" in str(e)
+        return
+    from planning.frames import pose_to_matrix
+    for n in plan.nodes:
+        T = pose_to_matrix(n.tcp)
+        assert not (0.10 < T[2, 3] < 0.11 and T[2, 2] > -0.9)
