@@ -9,6 +9,7 @@ printed separately). Targets (issue 2): median <= 1 s per plan, <= 100 ms per re
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -41,9 +42,10 @@ def sweep_jobs(n: int, seed: int = 7) -> list:
             "dlo": {"name": "strip", "length": L, "EI": EI, "width": 0.05, "thickness": 0.008, "grasp_length": g},
             "surface": {"height": 0.0, "mu_dlo_tray": mu, "mu_tray_table": float(rng.uniform(mu, 0.9))},
             "plane": {"x": 0.0, "y": float(rng.uniform(-0.05, 0.05)), "z": 0.0, "yaw": yaw},
-            "start": {"x": float(-sign * 0.45 * Lf - sign * 0.06), "y": float(rng.uniform(-0.05, 0.05)),
-                      "z": float(Lf + rng.uniform(0.05, 0.12)), "yaw": float(yaw + rng.uniform(-0.35, 0.35))},
-            "target": {"x": float(-sign * 0.45 * Lf), "direction": direction},
+            "start": {"x": float(-sign * 0.5 * Lf - sign * rng.uniform(0.02, 0.06)),
+                      "y": float(rng.uniform(-0.05, 0.05)),
+                      "z": float(Lf + rng.uniform(0.04, 0.10)), "yaw": float(yaw + rng.uniform(-0.35, 0.35))},
+            "target": {"x": float(-sign * 0.5 * Lf), "direction": direction},
         }
         jobs.append(job_from_dict(doc, f"sweep{i:02d}"))
     return jobs
@@ -51,12 +53,12 @@ def sweep_jobs(n: int, seed: int = 7) -> list:
 
 def timed_plan(job):
     planner = Planner(job)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     try:
         plan = planner.plan()
     except PlanningError as e:
-        return planner, None, time.perf_counter() - t, str(e)
-    return planner, plan, time.perf_counter() - t, ""
+        return planner, None, (time.perf_counter() - t, time.process_time() - c), str(e)
+    return planner, plan, (time.perf_counter() - t, time.process_time() - c), ""
 
 
 def replans(planner, plan, n: int, rng) -> list[float]:
@@ -68,12 +70,12 @@ def replans(planner, plan, n: int, rng) -> list[float]:
             obs = ObservedState.from_node(node)
             obs.k = float(np.clip(obs.k + rng.normal(0, 0.01), 0.01, 0.98))
             obs.Ltilde *= float(1 + rng.normal(0, 0.02))
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             try:
                 planner.replan(obs)
-                out.append((stage, time.perf_counter() - t, ""))
+                out.append((stage, time.perf_counter() - t, "", time.process_time() - c))
             except PlanningError as e:
-                out.append((stage, time.perf_counter() - t, str(e)))
+                out.append((stage, time.perf_counter() - t, str(e), time.process_time() - c))
     return out
 
 
@@ -87,19 +89,26 @@ def main(argv=None) -> int:
     t = time.perf_counter()
     _, plan, dt, err = timed_plan(load_job(root / "config/jobs/default.yaml"))
     print(f"cold first plan (tables built in-process): {time.perf_counter() - t:.3f} s")
-    times, rtimes = [], {2: [], 3: []}
+    try:
+        print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (wall times include waiting "
+              f"for a core; cpu = this process's CPU time)")
+    except OSError:
+        pass
+    times, cpus, rtimes, rcpus = [], [], {2: [], 3: []}, {2: [], 3: []}
     fails = 0
     bundled = sorted((root / "config/jobs").glob("*.yaml"))
     jobs = [(p.stem, load_job(p)) for p in bundled] + [(j.name, j) for j in sweep_jobs(a.jobs)]
-    print(f"{'job':14s} {'L':>5s} {'mu':>5s} {'dir':5s} {'time':>7s} {'nodes':>6s} {'I/II/III':>10s} {'exp':>9s} "
+    print(f"{'job':14s} {'L':>5s} {'mu':>5s} {'dir':5s} {'wall':>7s} {'cpu':>6s} {'nodes':>6s} {'I/II/III':>10s} {'exp':>9s} "
           f"{'l end':>6s} {'replan II/III med (ms)':>22s}")
     for name, job in jobs:
-        planner, plan, dt, err = timed_plan(job)
+        planner, plan, (dt, dc), err = timed_plan(job)
         if plan is None:
             fails += 1
-            print(f"{name:14s} {job.dlo.length:5.2f} {job.surface.mu:5.2f} {job.direction:5s} {dt:7.3f} FAILED: {err}")
+            print(f"{name:14s} {job.dlo.length:5.2f} {job.surface.mu:5.2f} {job.direction:5s} {dt:7.3f} {dc:6.3f} "
+                  f"FAILED: {err}")
             continue
         times.append(dt)
+        cpus.append(dc)
         per = plan.meta["nodes_per_stage"]
         ex = plan.meta["search"]["expansions"]
         rp = replans(planner, plan, a.replans, rng)
@@ -107,21 +116,24 @@ def main(argv=None) -> int:
         for st in (2, 3):
             v = [x[1] for x in rp if x[0] == st and not x[2]]
             rtimes[st] += v
+            rcpus[st] += [x[3] for x in rp if x[0] == st and not x[2]]
             med[st] = 1e3 * statistics.median(v) if v else float("nan")
         nfail = sum(1 for x in rp if x[2])
-        print(f"{name:14s} {job.dlo.length:5.2f} {job.surface.mu:5.2f} {job.direction:5s} {dt:7.3f} "
+        print(f"{name:14s} {job.dlo.length:5.2f} {job.surface.mu:5.2f} {job.direction:5s} {dt:7.3f} {dc:6.3f} "
               f"{len(plan.nodes):6d} {per['1']:>3}/{per['2']:>2}/{per['3']:>2} "
               f"{ex.get('I', 0):>4}/{ex.get('II+III', 0):<4} {plan.nodes[-1].l:6.3f} "
-              f"{med[2]:9.0f} / {med[3]:5.0f}" + (f"  ({nfail} replan failures)" if nfail else ""))
+              f"{med[2]:9.0f} / {med[3]:5.0f}" + (f"  ({nfail} replan failures)" if nfail else "")
+              + ("" if plan.meta.get("goal", "").startswith("fingers") else f"  [{plan.meta['goal']}]"))
     print()
     if times:
-        print(f"plans: {len(times)} planned, {fails} failed; median {statistics.median(times):.3f} s, "
-              f"p90 {np.percentile(times, 90):.3f} s, max {max(times):.3f} s (target median <= 1 s)")
+        print(f"plans: {len(times)} planned, {fails} failed; wall median {statistics.median(times):.3f} s, "
+              f"p90 {np.percentile(times, 90):.3f} s, max {max(times):.3f} s; cpu median "
+              f"{statistics.median(cpus):.3f} s (target median <= 1 s)")
     for st in (2, 3):
         if rtimes[st]:
             print(f"re-plan from stage {'II' if st == 2 else 'III'}: {len(rtimes[st])} runs, median "
-                  f"{1e3 * statistics.median(rtimes[st]):.0f} ms, p90 {1e3 * np.percentile(rtimes[st], 90):.0f} ms "
-                  f"(target <= 100 ms)")
+                  f"{1e3 * statistics.median(rtimes[st]):.0f} ms, p90 {1e3 * np.percentile(rtimes[st], 90):.0f} ms, "
+                  f"cpu median {1e3 * statistics.median(rcpus[st]):.0f} ms (target <= 100 ms)")
     return 0
 
 

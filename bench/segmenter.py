@@ -15,8 +15,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from vision import frame_dataset as fd  # noqa: E402
-from vision.segment import YoloSegmenter  # noqa: E402
+from vision import frame_dataset as fd
+from vision.segment import YoloSegmenter
 
 
 def iou(a, b) -> float:
@@ -42,7 +42,6 @@ def main() -> int:
     torch.set_num_threads(a.threads)
     seg = YoloSegmenter(a.weights)
     profiles = fd.food_profiles()
-    rng = np.random.default_rng(a.seed)
     seg.segment(np.full((a.size[1], a.size[0], 3), 100, np.uint8))   # warm-up
 
     by_food, by_stage, lat, missed = defaultdict(list), defaultdict(list), [], 0

@@ -16,12 +16,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from drivers.camera_model import looking_at_plane  # noqa: E402
-from drivers.sim.model_error import ModelError  # noqa: E402
-from drivers.sim.render import SceneRenderer  # noqa: E402
-from drivers.sim.strip import SimStrip  # noqa: E402
-from planning import elastica as el  # noqa: E402
-from planning.job import Surface, load_dlo_profile  # noqa: E402
+from drivers.camera_model import looking_at_plane
+from drivers.sim.model_error import ModelError
+from drivers.sim.render import SceneRenderer
+from drivers.sim.strip import SimStrip
+from planning import elastica as el
+from planning.job import Surface, load_dlo_profile
 
 try:
     from planning.stability import c_pc as _c_pc
@@ -180,7 +180,7 @@ def _critical(k, l_frac, n, steps, phi0=0.0, lo=0.7, hi=1.6):
     if _kept(k, l_frac, hi, n, phi0) < 1e-3:
         return None, hi
     if _kept(k, l_frac, lo, n, phi0) > 1e-3:
-        return lo, 0.0
+        return -1.0, 0.0                                # not reproducible even at ``lo``
     for _ in range(steps):
         mid = 0.5 * (lo + hi)
         if _kept(k, l_frac, mid, n, phi0) < 1e-3:
@@ -188,6 +188,14 @@ def _critical(k, l_frac, n, steps, phi0=0.0, lo=0.7, hi=1.6):
         else:
             hi = mid
     return 0.5 * (lo + hi), 0.5 * (hi - lo)
+
+
+def _verdict(crit, pm) -> str:
+    if crit is None:
+        return "kept up to 1.6 c_PC"
+    if crit < 0:
+        return "n/a: the shape is not reproduced even at 0.7 c_PC (it meets the tray)"
+    return f"lost at ratio {crit:.3f} +- {pm:.3f}"
 
 
 def bench_stage3(quick: bool) -> None:
@@ -198,15 +206,15 @@ def bench_stage3(quick: bool) -> None:
     ks = (0.5, 0.7) if quick else (0.3, 0.5, 0.7, 0.85)
     for k in ks:
         crit, pm = _critical(k, 0.0, n, steps, phi0=math.pi / 2)
-        txt = "kept up to 1.6 c_PC" if crit is None else f"lost at ratio {crit:.3f} +- {pm:.3f}"
+        txt = _verdict(crit, pm)
         print(f"k={k:.2f} stage II control (tip pinned, phi(0)=pi/2): {txt}   (pinned-clamped predicts 1)")
         for lf in ((0.3,) if quick else (0.2, 0.5)):
             Lt = (1 - lf) / (0.7 * c_pc(k))
             arc = el.shape(k, Lt / 4, Lt, np.linspace(0, 1.6 * 0.7 * (1 - lf), 300), 0.0, 0.0, 0.0)
             crit, pm = _critical(k, lf, n, steps)
-            txt = "kept up to 1.6 c_PC" if crit is None else f"lost at ratio {crit:.3f} +- {pm:.3f}"
+            txt = _verdict(crit, pm)
             dip = " (the arc would dip below the tray further on)" if arc.y[1:].min() < 0 else ""
-            c = "" if crit is None else f" = (L_f-l)/L~ {crit * c_pc(k):.3f}"
+            c = "" if crit is None or crit < 0 else f" = (L_f-l)/L~ {crit * c_pc(k):.3f}"
             print(f"k={k:.2f} stage III l={lf:.1f} L_f: {txt}{c}   c_PC = {c_pc(k):.4f}{dip}")
 
 

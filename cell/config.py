@@ -34,6 +34,7 @@ class ControlConfig:
     home_speed: float = 0.5       # rad/s, moveJ to home
     rest_speed: float = 1e-3      # rad/s: below this on every joint the arm is at rest
     plan_speed: float = 0.05      # m/s, gripper speed along the plan when nodes carry no time
+    contact_speed_scale: float = 1.0   # stages II/III streamed at this fraction of the planned speed
     watchdog_hz: float = 10.0     # the controller stops the arm when the loop is silent for 1/this s
 
 
@@ -201,6 +202,7 @@ def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
         rest_speed=c.num("rest_speed", dc.rest_speed, gt=0.0),
         plan_speed=c.num("plan_speed", dc.plan_speed, gt=0.0, le=0.25),
         watchdog_hz=c.num("watchdog_hz", dc.watchdog_hz, ge=1.0, le=500.0),
+        contact_speed_scale=c.num("contact_speed_scale", dc.contact_speed_scale, gt=0.0, le=1.0),
     )
     p = f.sub("perception", {})
     p.unknown({"models_dir", "thresholds", "eps", "n_frames", "max_age", "min_confidence"})

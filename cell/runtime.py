@@ -174,7 +174,8 @@ class CellRun:
         scale = c.speed_scale
         js = JointStreamer(dof=6, dt=1.0 / c.rate_hz, v_max=np.asarray(kin.v_max) * scale,
                            a_max=np.asarray(kin.a_max) * scale)
-        self.streamer = PlanStreamer(js, kin=kin, tcp_speed=float(cfg.limits.get("tcp_speed", 0.25)) * 0.7)
+        self.streamer = PlanStreamer(js, kin=kin, tcp_speed=float(cfg.limits.get("tcp_speed", 0.25)) * 0.7,
+                                     settled=self._settled)
         # the loop kicks the controller's watchdog every cycle: if the link or the loop dies, the
         # controller stops the arm by itself
         self.loop = ControlLoop(parts.gated, self.streamer, self.clock, period=1.0 / c.rate_hz,
@@ -192,6 +193,7 @@ class CellRun:
         self._last_frame_t = -math.inf
         self._frame_digest = None
         self._frozen_count = 0
+        self._n_ticks = 0
         self._frozen_since = -math.inf
         self._last_good_estimate_t = -math.inf
         self._last_estimate = None
@@ -301,13 +303,23 @@ class CellRun:
         else:
             self.clock.sleep_until(self.clock.now() + self.loop.period)
             self.loop.tick()
+            self._n_ticks += 1
+            w = self.p.world
+            if w is not None and self._n_ticks % 5 == 0 and hasattr(w, "follow"):
+                w.follow()          # the simulated strip follows the arm's actual path (dry run)
         self._check_safety()
         self._log_state()
+
+    def _settled(self) -> bool:
+        """The measured arm on the streamer's command and (nearly) still: called from the loop."""
+        st = self.loop.last_state if hasattr(self, "loop") else None
+        return (st is not None and float(np.max(np.abs(st.dq))) < 10 * self.cfg.control.rest_speed
+                and float(np.max(np.abs(np.asarray(st.q) - self.streamer.js.q))) < 2e-5)
 
     def _at_rest(self) -> bool:
         """Measured joint speeds below rest_speed and the arm on the streamer's (stopped) command."""
         st = self.loop.last_state
-        return (st is not None and self.streamer.js.done
+        return (st is not None and self.streamer.idle()
                 and float(np.max(np.abs(st.dq))) < self.cfg.control.rest_speed
                 and float(np.max(np.abs(np.asarray(st.q) - self.streamer.js.q))) < 5e-4)
 
@@ -350,7 +362,7 @@ class CellRun:
                 if float(np.max(np.abs(st.dq))) < self.cfg.control.rest_speed:
                     return True
                 continue
-            if not self.streamer.pending and self.streamer.js.done and self._at_rest():
+            if self.streamer.idle() and self._at_rest():
                 return True
         return False
 
@@ -664,7 +676,7 @@ class CellRun:
         if self.session is not None:
             self.session.write("/cell/plan", self.clock.now(), {"generation": self.streamer.generation + 1,
                                                                 "plan": plan.to_json()})
-        self.streamer.load(paths_from_nodes(plan.nodes))
+        self.streamer.load(paths_from_nodes(plan.nodes, contact_scale=self.cfg.control.contact_speed_scale))
         self.closed.reset()
         stage = int(plan.nodes[0].stage)
         self.sup.fire(STAGE_EVENT[stage], cause)

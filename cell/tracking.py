@@ -2,7 +2,7 @@
 
 ``ControlLoop`` steps whatever ``streamer`` it is given; ``PlanStreamer`` is that
 object for the cell. It wraps one ``JointStreamer`` (ruckig) and, while a plan
-runs, a ``WaypointTrack`` over the plan's joint waypoints. Other threads never
+runs, a ``SplineTrack`` over the plan's joint waypoints. Other threads never
 touch ruckig directly: ``load`` and ``stop`` post to a mailbox that the control
 thread applies at its next ``step()``, so a re-plan or a stop arrives between
 two cycles, never inside one.
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planning.motion import JointStreamer, WaypointTrack
+from planning.motion import JointStreamer
 
 
 @dataclass(frozen=True)
@@ -25,9 +25,11 @@ class JointPath:
     Q: np.ndarray            # (M, 6) waypoints
     node_index: np.ndarray   # (M,) plan node of each waypoint
     times: np.ndarray | None  # (M-1,) segment durations or None (derived from the limits)
+    scale: float = 1.0       # speed scale of this segment (< 1: slower than planned)
 
 
-def paths_from_nodes(nodes, min_dt: float = 1e-3, max_jump: float = np.pi / 2) -> list[JointPath]:
+def paths_from_nodes(nodes, min_dt: float = 1e-3, max_jump: float = np.pi / 2,
+                     contact_scale: float = 1.0) -> list[JointPath]:
     """The plan as joint paths, split where stage I ends: the arm comes to rest with the tip on the
     target before it starts rolling (streaming through that node would carry the descent on, press
     the straight strip onto the tray and buckle it)."""
@@ -36,7 +38,10 @@ def paths_from_nodes(nodes, min_dt: float = 1e-3, max_jump: float = np.pi / 2) -
     out, lo = [], 0
     for hi in cuts + [len(nodes)]:
         p = path_from_nodes(nodes[lo:hi], min_dt, max_jump)
-        out.append(JointPath(p.Q, p.node_index + lo, p.times))
+        # with the tip on the tray (stages II, III) the strip follows the gripper's tracking error:
+        # stream those parts slower than planned so the arm stays on the planned path
+        scale = contact_scale if stages[lo] != 1 else 1.0
+        out.append(JointPath(p.Q, p.node_index + lo, p.times, scale))
         lo = hi
     return out
 
@@ -61,18 +66,129 @@ def path_from_nodes(nodes, min_dt: float = 1e-3, max_jump: float = np.pi / 2) ->
     return JointPath(Q, idx, times)
 
 
+class SplineTrack:
+    """Follows joint waypoints on a monotone cubic Hermite curve through the planned node times.
+
+    Between two nodes every joint moves monotonically (PCHIP slopes: no overshoot of a node, so the
+    gripper never rocks the strip back and forth), starting and ending at rest; the curve is C1 and
+    its accelerations stay small at planned speeds. Segments without times get durations from the
+    joint and TCP speed limits. ``request_stop`` hands the current (q, dq, ddq) to ruckig, which
+    brings the arm to rest jerk-limited.
+    """
+
+    def __init__(self, streamer: JointStreamer, waypoints_q, times=None, *, kin=None,
+                 tcp_speed: float | None = None, scale: float = 1.0):
+        from scipy.interpolate import CubicHermiteSpline, PchipInterpolator
+
+        from planning.motion import segment_times
+        Q = np.atleast_2d(np.asarray(waypoints_q, dtype=float))
+        q0 = np.asarray(streamer.q, dtype=float)
+        T = None if times is None else np.asarray(times, dtype=float) / scale
+        if np.max(np.abs(Q[0] - q0)) > 1e-7:        # reach the first waypoint from where the arm is
+            first = segment_times(np.vstack([q0, Q[0]]), streamer.v_max, streamer.a_max, kin, tcp_speed, scale)
+            Q = np.vstack([q0, Q])
+            T = None if T is None else np.concatenate([first, T])
+        if T is None and len(Q) > 1:
+            T = segment_times(Q, streamer.v_max, streamer.a_max, kin, tcp_speed, scale)
+        self.js = streamer
+        self.Q = Q
+        self.dt = streamer.dt
+        self.index = 0
+        self.t = 0.0
+        self.stopped = False
+        self.finished = len(Q) < 2
+        if self.finished:
+            self.node_t = np.zeros(1)
+            self.q, self.dq, self.ddq = Q[0].copy(), np.zeros(Q.shape[1]), np.zeros(Q.shape[1])
+            return
+        T = np.maximum(T, 1e-3)
+        n = len(Q)
+        # geometry: a cubic through the nodes over a node parameter u (Catmull-Rom tangents, shared by
+        # every joint), so the arm stays on the planned polyline to second order between nodes;
+        # timing: a monotone scalar profile u(t) through the node times, at rest at both ends.
+        # Speeding up or slowing down then never bends the path.
+        u_nodes = np.arange(n, dtype=float)
+        M = np.empty_like(Q)
+        M[1:-1] = 0.5 * (Q[2:] - Q[:-2])
+        M[0] = Q[1] - Q[0]
+        M[-1] = Q[-1] - Q[-2]
+        self.geo = CubicHermiteSpline(u_nodes, Q, M, axis=0)
+        self.geo1 = self.geo.derivative()
+        self.geo2 = self.geo1.derivative()
+        v_lim, a_lim = np.asarray(streamer.v_max), np.asarray(streamer.a_max)
+        for _ in range(8):   # stretch the segments whose speed or acceleration exceeds the limits
+            tt = np.concatenate([[0.0], np.cumsum(T)])
+            du = PchipInterpolator(tt, u_nodes).derivative()(tt) if n > 2 else np.zeros(n)
+            du[0] = du[-1] = 0.0
+            self.time = CubicHermiteSpline(tt, u_nodes, du)
+            w = np.linspace(0.0, 1.0, 9)
+            ts = (tt[:-1, None] + w[None, :] * T[:, None]).ravel()
+            _, dq, ddq = self._eval(ts)
+            vr = (np.abs(dq) / v_lim).max(axis=1).reshape(len(T), -1).max(axis=1)
+            ar = (np.abs(ddq) / a_lim).max(axis=1).reshape(len(T), -1).max(axis=1)
+            stretch = np.maximum(np.maximum(vr, np.sqrt(ar)), 1.0)
+            if np.all(stretch <= 1.0 + 1e-9):
+                break
+            T = T * np.where(stretch > 1.0, stretch * 1.05, 1.0)
+        self.node_t = tt
+        self.duration = float(tt[-1])
+        self.q, self.dq, self.ddq = Q[0].copy(), np.zeros(Q.shape[1]), np.zeros(Q.shape[1])
+
+    def _eval(self, t):
+        u = np.clip(self.time(t), 0.0, len(self.Q) - 1.0)
+        du, ddu = self.time.derivative()(t), self.time.derivative(2)(t)
+        g1, g2 = self.geo1(u), self.geo2(u)
+        dq = g1 * np.expand_dims(du, -1)
+        ddq = g2 * np.expand_dims(du ** 2, -1) + g1 * np.expand_dims(ddu, -1)
+        return self.geo(u), dq, ddq
+
+    def step(self):
+        if self.stopped:
+            q, dq, ddq, done = self.js.step()
+            return q, dq, ddq, done
+        if self.finished:
+            return self.q, np.zeros_like(self.q), np.zeros_like(self.q), True
+        self.t = min(self.t + self.dt, self.duration)
+        self.q, self.dq, self.ddq = self._eval(self.t)
+        self.index = int(min(np.searchsorted(self.node_t, self.t + 1e-12, side="left"), len(self.Q) - 1))
+        if self.t >= self.duration:
+            self.finished = True
+            self.dq = np.zeros_like(self.q)
+            self.ddq = np.zeros_like(self.q)
+            self.js.reset(self.q)           # ruckig holds the end point
+        return self.q, self.dq, self.ddq, self.finished
+
+    def request_stop(self) -> float:
+        if not self.stopped:
+            self.stopped = True
+            if not self.finished:
+                self.js.reset(self.q, np.clip(self.dq, -self.js.v_max, self.js.v_max),
+                              np.clip(self.ddq, -self.js.a_max, self.js.a_max))
+        return self.js.request_stop()
+
+    @property
+    def progress(self):
+        from planning.motion import TrackProgress
+        if self.finished:
+            return TrackProgress(len(self.Q) - 1, 1.0, True)
+        return TrackProgress(self.index, float(self.t / self.duration), False)
+
+
 class PlanStreamer:
     """The loop's streamer: ``step/reset/set_target/request_stop`` like a JointStreamer."""
 
     def __init__(self, streamer: JointStreamer, *, kin=None, tcp_speed: float | None = None,
-                 scale: float = 1.0):
+                 scale: float = 1.0, settled=None):
         self.js = streamer
+        # the next segment waits until the measured arm has settled on the end of the previous one
+        # (the commanded end is reached a servo lag before the arm gets there)
+        self.settled = settled or (lambda: True)
         self.kin = kin
         self.tcp_speed = tcp_speed
         self.scale = scale
         self.dof = streamer.dof
         self.dt = streamer.dt
-        self.track: WaypointTrack | None = None
+        self.track: SplineTrack | None = None
         self.path: JointPath | None = None
         self._box: collections.deque = collections.deque()
         self.generation = 0          # bumped whenever a new path starts streaming
@@ -122,7 +238,7 @@ class PlanStreamer:
                 if self.stopping:
                     self._box.popleft()
                     continue
-                if not (self.track is not None and self.track.finished and self.js.done):
+                if not (self.track is not None and self.track.finished and self.settled()):
                     return
             self._box.popleft()
             if kind == "stop":
@@ -131,8 +247,8 @@ class PlanStreamer:
             else:
                 self.stopping = False
                 self.path = arg
-                self.track = WaypointTrack(self.js, arg.Q, arg.times, kin=self.kin, tcp_speed=self.tcp_speed,
-                                           scale=self.scale)
+                self.track = SplineTrack(self.js, arg.Q, arg.times, kin=self.kin, tcp_speed=self.tcp_speed,
+                                         scale=self.scale * arg.scale)
                 self.generation += 1
 
     def step(self):
@@ -167,6 +283,15 @@ class PlanStreamer:
         tr = self.track
         return 0.0 if tr is None else float(tr.progress.fraction)
 
+    def idle(self) -> bool:
+        """Nothing left to stream: a path finished, or a stop (or hold) reached rest."""
+        tr = self.track
+        if self._box:
+            return False
+        if tr is None or tr.stopped:
+            return bool(self.js.done)
+        return bool(tr.finished)
+
     def finished(self) -> bool:
         tr = self.track
-        return tr is not None and tr.finished and not self._box and bool(self.js.done)
+        return tr is not None and tr.finished and not tr.stopped and not self._box

@@ -65,6 +65,19 @@ class SimWorld:
             self.gripper_pose = g
             self.strip.update(g, self.clock.now())
 
+    def follow(self, step: float = 0.001, turn: float = math.radians(1.0)) -> None:
+        """Keep the strip on the gripper's actual path: update it whenever the fingers moved more
+        than ``step`` or turned more than ``turn`` since the last update. Updating only at camera
+        frames would move the clamp along chords of the real (curved) path, which are shorter than
+        the path and push on the strip."""
+        if not self.grasped or self.released:
+            return
+        g = self.gripper_in_plane()
+        last = self.gripper_pose
+        if last is None or math.hypot(g[0] - last[0], g[1] - last[1]) > step or abs(g[2] - last[2]) > turn:
+            self.gripper_pose = g
+            self.strip.update(g, self.clock.now())
+
     # -- what the mock camera reads ------------------------------------------------------
     def shape(self) -> np.ndarray:
         if not self.grasped:

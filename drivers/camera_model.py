@@ -175,7 +175,7 @@ class PinholeCamera:
         return p
 
     @classmethod
-    def from_dict(cls, doc: dict, source: str = "") -> "PinholeCamera":
+    def from_dict(cls, doc: dict, source: str = "") -> PinholeCamera:
         src = f"{source}: " if source else ""
         f = Fields(doc, "", src)
         width = f.integer("width", ge=1, le=100000)
@@ -200,7 +200,7 @@ class PinholeCamera:
         return cls(width, height, K, np.array(dist), T, extra)
 
     @classmethod
-    def from_yaml(cls, path: str | Path) -> "PinholeCamera":
+    def from_yaml(cls, path: str | Path) -> PinholeCamera:
         return cls.from_dict(load_yaml(path), str(path))
 
 

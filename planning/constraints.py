@@ -34,6 +34,7 @@ class Tolerances:
     joint_jump: float = 0.35       # rad: the largest joint change between consecutive nodes
     wrist_margin: float = 0.1      # |sin q5| above this (the search keeps twice that) avoids the wrist singularity
     stage1_approach: float = 0.01  # m: the hanging tip keeps this above the tray unless over the target
+    approach_radius: float = 0.005  # m: within this of the target (horizontally) the tip may descend
     back_tilt: float = math.radians(20.0)  # the strip at the gripper may lean this far back past vertical
     max_turn: float = math.radians(170.0)  # largest tangent spread along the free part (no curls)
 
@@ -102,9 +103,11 @@ def penetration(shape, height: float, tol: float = PEN_TOL) -> str | None:
     return None
 
 
-def approach(shape, height: float, dist_to_target: float, margin: float) -> str | None:
-    """Stage I: the hanging tip stays ``margin`` above the tray except right over the target."""
-    need = height + min(margin, dist_to_target)
+def approach(shape, height: float, dist_to_target: float, margin: float, radius: float = 0.0) -> str | None:
+    """Stage I: the hanging tip stays ``margin`` above the tray except right over the target
+    (a funnel: within ``radius`` horizontally it may touch down; beyond, the height grows with
+    the distance up to ``margin``), so the tip never scrapes the tray on its way in."""
+    need = height + min(margin, max(dist_to_target - radius, 0.0))
     tip = float(np.asarray(shape)[0, 1])
     if tip < need - 1e-9:
         return f"penetration: the hanging tip is {need - tip:.4f} m too low {dist_to_target:.3f} m from the target"
@@ -271,8 +274,13 @@ def reachability(kin, T, q_seed, q_prev=None, tol: Tolerances = Tolerances()):
 # ---------------------------------------------------------------- batched codes for the search
 
 def batch_codes(setup: Setup, batch: Batch, tol: Tolerances = Tolerances(),
-                tcp_offset: float = 0.174, target_tray_xy=None, q1_ref: float | None = -1.7832) -> np.ndarray:
-    """Code per configuration: OK or the first failing constraint (cheapest checks first)."""
+                tcp_offset: float = 0.174, target_tray_xy=None, q1_ref: float | None = -1.7832,
+                with_fingers: bool = False):
+    """Code per configuration: OK or the first failing constraint (cheapest checks first).
+
+    With ``with_fingers`` also the fingers' lowest height above the tray (the planner's goal
+    test and heuristic use it).
+    """
     n = len(batch)
     code = np.zeros(n, dtype=np.int8)
     job, geom = setup.job, setup.geometry
@@ -299,7 +307,8 @@ def batch_codes(setup: Setup, batch: Batch, tol: Tolerances = Tolerances(),
         if target_tray_xy is None:
             target_tray_xy = setup.touch_gripper_tray()[:2]
         dist = np.hypot(batch.grip_tray[:, 0] - target_tray_xy[0], batch.grip_tray[:, 1] - target_tray_xy[1])
-        mark(tip_y < setup.h + np.minimum(tol.stage1_approach, dist) - 1e-9, PENETRATION)
+        need = np.minimum(tol.stage1_approach, np.maximum(dist - tol.approach_radius, 0.0))
+        mark(tip_y < setup.h + need - 1e-9, PENETRATION)
     low = _outline(batch.gripper, geom.gripper, job.dlo.thickness)[..., 1].min(axis=(1, 2)) - setup.h
     mark(low < job.clearance + SEARCH_MARGIN, FINGERS)
     if batch.stage != 1:
@@ -311,4 +320,4 @@ def batch_codes(setup: Setup, batch: Batch, tol: Tolerances = Tolerances(),
     box = np.asarray(geom.workspace, dtype=float)
     mark(np.any(p < box[:3], axis=1) | np.any(p > box[3:], axis=1), WORKSPACE)
     mark(~reach_envelope(p, z, tcp_offset, tol.reach_margin, 2.0 * tol.wrist_margin, q1_ref), REACH)
-    return code
+    return (code, low) if with_fingers else code

@@ -34,6 +34,7 @@ class KTable:
     c_pc: np.ndarray        # (nk,) stability ratio
     si_ratio: np.ndarray    # (nk,) s / L~ of the first self-crossing (inf when none below W_MAX)
     dw: float
+    xyphi: np.ndarray = None  # (nk, N_W, 3) the same three columns interleaved: one gather per lookup
 
     def row(self, k) -> np.ndarray:
         """Row index of grid values k (rounded to the grid)."""
@@ -96,4 +97,5 @@ def table(direction: str) -> KTable:
     si = np.array([first_self_crossing(float(k), direction) for k in ks])
     return KTable(ks=ks, x=np.ascontiguousarray(sh.x), y=np.ascontiguousarray(sh.y),
                   phi=np.ascontiguousarray(sh.phi), kappa=np.ascontiguousarray(sh.kappa),
-                  c_pc=cpc, si_ratio=si, dw=w[1] - w[0])
+                  c_pc=cpc, si_ratio=si, dw=w[1] - w[0],
+                  xyphi=np.ascontiguousarray(np.stack([sh.x, sh.y, sh.phi], axis=-1)))

@@ -59,13 +59,16 @@ class PlannerSettings:
     dk: float = K_STEP
     dl: float = 0.05              # x L
     Lt_max: float = 8.0           # x L: longest period searched
-    k_moves: int = 3              # neighbour reach in k cells per step
+    k_moves: int = 4              # neighbour reach in k cells per step (2 asin k moves 0.57 deg per cell
+                                  # at small k, the tip angle 2 deg per step)
     Lt_moves: int = 2             # ... and in L~ cells
     weight: float = 8.0           # weighted A*: f = g + weight h (a greedy bias; see the README)
     eta: float = 0.5              # cost of tip rotation / rolled length vs gripper motion
     r_rot: float = 0.05           # m per rad of gripper rotation in the cost
     goal_tol: float = 0.01        # x L above job.clearance where stage III may stop
+    goal_relaxed: float = 0.02    # m: if the band is unreachable, end this close above the clearance
     max_expansions: int = 20000
+    time_limit: float = 5.0       # s per search: a job with no plan fails fast, with its reason
     repair_rounds: int = 5        # lazy IK: re-searches after blocking unreachable nodes
     edge_rounds: int = 40         # lazy edges: re-searches after blocking an edge that fails between nodes
     out_step: float = 0.005       # m: gripper travel between output nodes
@@ -95,6 +98,7 @@ class _Search:
         self.info: dict = {}         # key -> (code, gripper x, y, phi, finger height)
         self.blocked: set = set()
         self.blocked_edges: set = set()
+        self.edge_ok: dict = {}      # multi-cell move -> its midpoint is valid
         self.evaluated = 0
         self.expansions = 0
 
@@ -120,8 +124,7 @@ class _Search:
         if not new:
             return
         b = self.configs(new)
-        codes = C.batch_codes(self.p.setup, b, self.p.settings.tol, self.p.tcp_offset)
-        fh = C.finger_height(b.gripper, self.p.geometry.gripper, self.p.job.dlo.thickness, self.p.setup.h)
+        codes, fh = C.batch_codes(self.p.setup, b, self.p.settings.tol, self.p.tcp_offset, with_fingers=True)
         for i, k in enumerate(new):
             c = C.REACH if k in self.blocked else int(codes[i])
             self.info[k] = (c, b.gripper[i, 0], b.gripper[i, 1], b.gripper[i, 2], fh[i])
@@ -147,6 +150,7 @@ class _Search:
             return []
         closed = set()
         expansions = 0
+        t_start = time.perf_counter()
         while heap:
             _, h, _, key = heapq.heappop(heap)
             if key in closed:
@@ -162,7 +166,8 @@ class _Search:
                 self.expansions = expansions
                 return path[::-1]
             expansions += 1
-            if expansions > self.p.settings.max_expansions:
+            if expansions > self.p.settings.max_expansions or (
+                    expansions % 64 == 0 and time.perf_counter() - t_start > self.p.settings.time_limit):
                 break
             nb = [n for n in self.neighbours(key) if n not in closed and (key, n) not in self.blocked_edges]
             self.evaluate(nb)
@@ -183,7 +188,14 @@ class _Search:
                     heapq.heappush(heap, (gn + w * float(hn), float(hn), next(tie), n))
         self.expansions = expansions
         self.fail_where = best[1] if best else None
+        self.closed, self.parent = closed, parent
         return []
+
+    def path_to(self, key) -> list:
+        path = [key]
+        while self.parent[path[-1]] is not None:
+            path.append(self.parent[path[-1]])
+        return path[::-1]
 
     def blocking(self, key) -> Counter:
         """Histogram of constraint codes among the neighbours of a key."""
@@ -313,10 +325,13 @@ class _Stage23(_Search):
         far = np.max(np.abs(kb[:, 1:] - np.asarray(key[1:])), axis=1) >= 2
         if not far.any():
             return nbrs
-        mid = 0.5 * (kb[far].astype(float) + np.asarray(key, dtype=float))
-        codes = C.batch_codes(self.p.setup, self._batch(mid), self.p.settings.tol, self.p.tcp_offset)
-        bad = {tuple(k) for k in kb[far][codes != C.OK].tolist()}
-        return [n for n in nbrs if n not in bad]
+        todo = [tuple(n) for n in kb[far].tolist() if (key, tuple(n)) not in self.edge_ok]
+        if todo:
+            mid = 0.5 * (np.asarray(todo, dtype=float) + np.asarray(key, dtype=float))
+            codes = C.batch_codes(self.p.setup, self._batch(mid), self.p.settings.tol, self.p.tcp_offset)
+            for n, c in zip(todo, codes):
+                self.edge_ok[(key, n)] = c == C.OK
+        return [n for n in nbrs if self.edge_ok.get((key, n), True)]
 
     def step_cost(self, a, ia, keys, ib) -> np.ndarray:
         s = self.p.settings
@@ -402,7 +417,7 @@ class Planner:
         q_start = np.asarray(self.kin.HOME_Q, dtype=float)
         s1 = _Stage1(self, np.asarray(obs.gripper, dtype=float), self.setup.touch_gripper_tray()) \
             if obs.stage == 1 else None
-        s23 = _Stage23(self)
+        s23 = self._stage23_for(self.setup.x_tip)
         s1_cache = None
         edge_rounds = 0
         round_ = 0
@@ -456,8 +471,19 @@ class Planner:
                      "dphi": self.settings.dphi, "dLt": self.settings.dLt * self.job.dlo.length,
                      "dk": self.settings.dk, "dl": self.settings.dl * self.job.dlo.length},
             "weight": self.settings.weight, "observed": getattr(self, "observed_code", None),
+            "goal": getattr(self, "goal_note", ""),
         }
         return Plan(job=self.job, nodes=nodes, direction=self.job.direction, meta=meta)
+
+    def _stage23_for(self, x_tip: float) -> "_Stage23":
+        """A stage II/III search whose evaluated grid is kept between plans with the same tip
+        (re-plans reuse it; blocked nodes and edges from lazy repairs stay blocked)."""
+        cached = getattr(self, "_s23_cache", None)
+        if cached is not None and cached[0] == x_tip:
+            return cached[1]
+        s23 = _Stage23(self)
+        self._s23_cache = (x_tip, s23)
+        return s23
 
     def _check_footprint(self) -> None:
         p, st = self.job.plane, self.setup
@@ -566,8 +592,18 @@ class Planner:
             srch.evaluate(starts)
             g0 = [float(np.hypot(*(np.array(srch.info[k][1:3]) - f_grip[:2]))) for k in starts]
         path = srch.run(starts, g0)
+        self.goal_note = "fingers in the goal band"
         if not path:
-            self._fail(srch, 2, srch.cfg)
+            # No node rolls the strip to the band: end at the most-rolled stage III node that
+            # still got the fingers within goal_relaxed of the clearance, and say so.
+            lim = self.job.clearance + self.settings.goal_relaxed
+            cands = [k for k in getattr(srch, "closed", ()) if k[0] == 3 and srch.info[k][4] <= lim]
+            if not cands:
+                self._fail(srch, 2, srch.cfg)
+            end = max(cands, key=lambda k: (k[1], -srch.info[k][4]))
+            path = srch.path_to(end)
+            self.goal_note = (f"relaxed: the fingers end {srch.info[end][4] * 1e3:.1f} mm above the tray "
+                              f"(no valid node further down)")
         return path, first
 
     def _snap(self, srch: "_Stage23", stage: int, a: float, k: float, Lt: float) -> list:
@@ -692,7 +728,7 @@ class Planner:
             f = n.frame
             gt = (f[0] + n.gripper[0] * math.cos(f[3]), f[1] + n.gripper[0] * math.sin(f[3]))
             r = r or C.approach(n.shape, st.h, math.hypot(gt[0] - g[0], gt[1] - g[1]),
-                                self.settings.tol.stage1_approach)
+                                self.settings.tol.stage1_approach, self.settings.tol.approach_radius)
         else:
             r = r or C.penetration(n.shape, st.h)
         r = r or C.friction(n.stage, n.psi, job.surface.mu, job.surface.normal_angle)
@@ -741,7 +777,13 @@ class Planner:
         """The exact one-line reason for a code (re-evaluated on the node)."""
         nodes = S.nodes_from_batch(self.setup, batch)
         r = self.check_node(nodes[i])
-        return r or f"{C.CODES[code]}: violated"
+        if r:
+            return r
+        if code == C.REACH:
+            return ("reachability: the TCP pose is outside the UR5e's reach envelope or within "
+                    f"{math.degrees(math.asin(min(1.0, 2 * self.settings.tol.wrist_margin))):.0f} deg "
+                    "of its wrist singularity")
+        return f"{C.CODES[code]}: violated"
 
     def _fail(self, srch: _Search, stage: int, cfg_of) -> None:
         key = srch.fail_where

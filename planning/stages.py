@@ -135,25 +135,23 @@ def _s_grid(L_f: float) -> np.ndarray:
 def _local(setup: Setup, k, w, fast: bool):
     """Tip-local unit-period (x, y, phi) of the inflection-tip elastica at w = s / L~ (N, M)."""
     if fast:
-        # Bilinear in (k row, w); exact rows on the grid, O(dk^2) between them.
+        # Bilinear in (k row, w) on the interleaved table; exact rows on the grid, O(dk^2) between.
         tab = setup.table()
         kf = np.clip(np.asarray(k, dtype=float) / fasteval.K_STEP - 1.0, 0.0, len(tab.ks) - 1.0)
         r0 = np.minimum(kf.astype(int), len(tab.ks) - 2)
-        tk = (kf - r0)[:, None]
+        tk = kf - r0
         tk = np.where(tk < 1e-9, 0.0, tk)
         f = np.clip(w / tab.dw, 0.0, fasteval.N_W - 1 - 1e-9)
         j = f.astype(int)
-        t = f - j
+        t = (f - j)[..., None]
         r = r0[:, None]
-
-        def lerp(a):
-            lo = a[r, j] * (1.0 - t) + a[r, j + 1] * t
-            if not np.any(tk):
-                return lo
+        a = tab.xyphi
+        out = a[r, j] * (1.0 - t) + a[r, j + 1] * t
+        if np.any(tk):
             hi = a[r + 1, j] * (1.0 - t) + a[r + 1, j + 1] * t
-            return lo * (1.0 - tk) + hi * tk
-
-        return lerp(tab.x), lerp(tab.y), lerp(tab.phi)
+            tk3 = tk[:, None, None]
+            out = out * (1.0 - tk3) + hi * tk3
+        return out[..., 0], out[..., 1], out[..., 2]
     sh = elastica.shape(np.asarray(k)[:, None], setup.s0_frac, 1.0, w)
     return sh.x, sh.y, sh.phi
 
@@ -234,9 +232,26 @@ def stage3(setup: Setup, l, k, Lt, fast: bool = True) -> Batch:
 
 
 def tcp_poses(setup: Setup, batch: Batch) -> np.ndarray:
-    """UR TCP poses (N, 6) in the robot base frame for the batch's gripper poses."""
-    return np.array([frames.tcp_pose(batch.gripper[i], frame_pose(batch.frame[i]), setup.geometry)
-                     for i in range(len(batch))])
+    """UR TCP poses (N, 6) in the robot base frame for the batch's gripper poses (vectorised
+    ``frames.tcp_pose``: the same frames, one rotation conversion for the whole batch)."""
+    from scipy.spatial.transform import Rotation
+    g = batch.gripper
+    n = len(g)
+    t = np.stack([np.cos(g[:, 2]), np.sin(g[:, 2]), np.zeros(n)], axis=-1)
+    nrm = np.stack([-np.sin(g[:, 2]), np.cos(g[:, 2]), np.zeros(n)], axis=-1)
+    z = -t
+    R_pt = np.stack([nrm, np.cross(z, nrm), z], axis=-1)              # plane_T_tcp rotation
+    p_pt = np.concatenate([g[:, :2], np.zeros((n, 1))], axis=1) + setup.geometry.gripper.tcp_depth * t
+    yaw = batch.frame[:, 3]
+    c, s = np.cos(yaw), np.sin(yaw)
+    R_tp = np.zeros((n, 3, 3))                                        # tray_T_plane rotation
+    R_tp[:, :, 0] = np.stack([c, s, np.zeros(n)], axis=-1)
+    R_tp[:, 2, 1] = 1.0
+    R_tp[:, :, 2] = np.stack([s, -c, np.zeros(n)], axis=-1)
+    bT = _base_T_tray(tuple(setup.geometry.base_T_tray))
+    R = bT[:3, :3] @ R_tp @ R_pt
+    p = (bT[:3, :3] @ (np.einsum("nij,nj->ni", R_tp, p_pt) + batch.frame[:, :3]).T).T + bT[:3, 3]
+    return np.concatenate([p, Rotation.from_matrix(R).as_rotvec()], axis=1)
 
 
 def tcp_positions_axes(setup: Setup, batch: Batch) -> tuple[np.ndarray, np.ndarray]:

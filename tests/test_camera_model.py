@@ -6,7 +6,8 @@ import math
 import numpy as np
 import pytest
 import yaml
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from drivers.camera_model import PinholeCamera, looking_at_plane, plane_to_camera_from
 from planning.frames import pose_to_matrix

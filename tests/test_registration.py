@@ -13,8 +13,17 @@ from cell.cli import main as cli
 from planning.frames import CellGeometry, plane_point_to_base, pose_to_matrix
 from planning.job import PlanePose
 from vision.calibration import BoardSpec, render_board_view
-from vision.registration import (RegistrationError, invert, pixel_to_plane, plane_to_camera, plane_to_pixel,
-                                 register_camera, register_tray, rigid_fit, tray_T_board_from)
+from vision.registration import (
+    RegistrationError,
+    invert,
+    pixel_to_plane,
+    plane_to_camera,
+    plane_to_pixel,
+    register_camera,
+    register_tray,
+    rigid_fit,
+    tray_T_board_from,
+)
 
 BASE_T_TRAY = pose_to_matrix([0.45, -0.10, 0.02, 0.0, 0.0, 0.12])
 K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])

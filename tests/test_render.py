@@ -57,7 +57,7 @@ def test_mask_area_matches_the_strip_footprint(cam):
 
 def test_same_seed_same_image_other_seed_other_image(cam):
     xyphi = _arc()
-    kw = dict(gripper_xyphi=xyphi[-1], tray=TRAY, style=RenderStyle())
+    kw = {"gripper_xyphi": xyphi[-1], "tray": TRAY, "style": RenderStyle()}
     a = render_scene(cam, xyphi, STEAK, rng=np.random.default_rng(3), **kw)
     b = render_scene(cam, xyphi, STEAK, rng=np.random.default_rng(3), **kw)
     c = render_scene(cam, xyphi, STEAK, rng=np.random.default_rng(4), **kw)

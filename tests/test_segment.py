@@ -135,7 +135,7 @@ def test_ultralytics_makes_no_network_call(tmp_path):
         env = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path), "YOLO_CONFIG_DIR": str(tmp_path / sub / "cfg"),
                "PYTHONPATH": str(REPO)}
         out = subprocess.run([sys.executable, str(tmp_path / "s.py"), str(tmp_path / sub), mode], cwd=REPO,
-                             env=env, capture_output=True, text=True, timeout=240)
+                             env=env, capture_output=True, text=True, timeout=240, check=False)
         line = [ln for ln in out.stdout.splitlines() if ln.startswith("EVENTS ")]
         assert line, out.stderr[-2000:]
         return json.loads(line[-1][7:])
@@ -164,3 +164,30 @@ def test_colour_refinement_sharpens_a_coarse_mask():
     same = np.full_like(img, (60, 80, 200))
     out, used = refine_mask(same, coarse)
     assert not used and (out == coarse).all()
+
+
+@needs_model
+def test_model_card_matches_the_shipped_weights():
+    from vision.train_segmenter import MAX_MODEL_BYTES, sha256
+
+    card = (REPO / "models" / "segmenter.md").read_text()
+    assert f"SHA-256: `{sha256(WEIGHTS)}`" in card
+    assert "mask mAP50:" in card and "mask mAP50-95:" in card and "command: `dlo-cell train segmenter" in card
+    assert WEIGHTS.stat().st_size <= MAX_MODEL_BYTES
+
+
+def test_train_command_rejects_bad_arguments(tmp_path, capsys):
+    import argparse
+
+    from planning.validate import ConfigError
+    from vision import train_segmenter as ts
+
+    p = argparse.ArgumentParser()
+    ts.configure_parser(p)
+    with pytest.raises(ConfigError, match="dlo-cell dataset frames"):
+        ts.run(p.parse_args(["--data", str(tmp_path / "none")]))
+    (tmp_path / "data.yaml").write_text("train: images/train\nval: images/val\nnc: 1\nnames: {0: strip}\n")
+    with pytest.raises(ConfigError, match="--imgsz: must be a multiple of 32"):
+        ts.run(p.parse_args(["--data", str(tmp_path), "--imgsz", "300"]))
+    with pytest.raises(ConfigError, match="--resume: .* not found"):
+        ts.run(p.parse_args(["--data", str(tmp_path), "--resume", "--runs", str(tmp_path / "runs")]))

@@ -189,13 +189,15 @@ def _lost(k, ratio, l_frac=0.3, n=60):
 
 
 @pytest.mark.parametrize("k", [0.5, 0.7])
-def test_stage3_liftoff_stability_follows_the_pinned_clamped_test(k):
+def test_stage3_liftoff_stability_near_the_pinned_clamped_limit(k):
     # DESIGN §4's claim, checked with the tray as a unilateral constraint and the laid part stuck:
-    # the shape is kept below c_PC(k) L~ and lost above it, like the pinned tip of stage II
+    # kept below c_PC(k) L~, lost a little above it (bench/sim_strip.py: at ~1.05 c_PC, about one
+    # full period L~, i.e. the pinned-clamped test is slightly conservative for stage III)
     assert _lost(k, 0.85) < 1e-3
     assert _lost(k, 1.2) > 1e-2
     if k == 0.5:
-        assert _lost(k, 0.85, l_frac=0.0) < 1e-3 < 1e-2 < _lost(k, 1.2, l_frac=0.0)
+        assert _lost(k, 0.85, l_frac=0.0) < 1e-3
+        assert _lost(k, 1.2, l_frac=0.0) > 1e-2
 
 
 def test_release_lays_the_strip_flat_where_it_was_rolled():
@@ -224,7 +226,7 @@ def test_analytic_gradient_and_hessian_match_finite_differences():
         sim.held = held
         z, _, fun = sim._pack()
         z = z + 1e-2 * np.random.default_rng(1).standard_normal(len(z))
-        E, g, H = fun(z, None)
+        _, g, H = fun(z, None)
         e = 1e-6
         I = np.eye(len(z))
         gfd = np.array([(fun(z + e * I[i], None, 0) - fun(z - e * I[i], None, 0)) / (2 * e)

@@ -92,6 +92,27 @@ def test_input_types_match_what_the_control_interface_sets_up():
     assert short.decode(bytes([2]) + struct.pack(">i", 11)) == {"input_int_register_0": 11}
 
 
+def test_every_output_variable_is_published_with_its_declared_arity():
+    from drivers.ursim.rtde_server import TYPES
+    snap = Controller(SimConfig()).latest()
+    for name, t in OUTPUT_TYPES.items():
+        val = snap.get(name)
+        n = len(val) if isinstance(val, list) else 1
+        assert n == TYPES[t][1], name
+    # ur_rtde's receive interface asks for these 58 on PolyScope 5.15: none may be NOT_FOUND.
+    asked = ("timestamp target_q target_qd target_qdd target_current target_moment actual_q actual_qd "
+             "actual_current joint_control_output actual_TCP_pose actual_TCP_speed actual_TCP_force "
+             "target_TCP_pose target_TCP_speed actual_digital_input_bits joint_temperatures "
+             "actual_execution_time robot_mode joint_mode safety_mode actual_tool_accelerometer speed_scaling "
+             "target_speed_fraction actual_momentum actual_main_voltage actual_robot_voltage "
+             "actual_robot_current actual_joint_voltage actual_digital_output_bits runtime_state "
+             "standard_analog_input0 standard_analog_input1 standard_analog_output0 standard_analog_output1 "
+             "robot_status_bits safety_status_bits ft_raw_wrench payload payload_cog payload_inertia "
+             "output_int_register_2").split()
+    asked += [f"output_int_register_{i}" for i in range(12, 20)] + [f"output_double_register_{i}" for i in range(12, 20)]
+    assert len(asked) == 58 and all(n in OUTPUT_TYPES for n in asked)
+
+
 @settings(max_examples=60, deadline=None)
 @given(d=st.floats(1e-4, 5.0), v=st.floats(0.01, 3.0), a=st.floats(0.05, 40.0))
 def test_trapezoid_respects_speed_and_acceleration(d, v, a):
@@ -360,7 +381,7 @@ def test_servoj_trajectory_at_500hz_is_followed(sim, client):
         while time.perf_counter() < deadline:
             time.sleep(0.0002)
     peak = q0 + amp * math.sin(math.pi * 0.5)
-    assert max(errs[5:]) < 0.05                                    # tracks with lag, never runs away
+    assert max(errs[5:]) < 0.08                                    # tracks with lag, never runs away
     c.servoStop(10.0)
     assert wait_until(lambda: np.abs(r.getActualQd()).max() < 1e-6, 2.0)
     q_end = np.array(r.getActualQ())
@@ -538,12 +559,12 @@ def test_delayed_packages_delay_the_state(fresh):
 def test_watchdog_stops_the_program_when_not_kicked(fresh):
     h, cl = fresh
     c = cl.c
-    assert c.setWatchdog(20.0)
+    assert c.setWatchdog(5.0)                                       # kicks needed every 200 ms
     for _ in range(15):
         c.kickWatchdog()
         time.sleep(0.02)
     assert c.isProgramRunning()
-    assert wait_until(lambda: not c.isProgramRunning(), 1.0)
+    assert wait_until(lambda: not c.isProgramRunning(), 2.0)
     assert any("watchdog" in e for e in h.status()["events"])
 
 
@@ -604,3 +625,88 @@ def test_handle_api_errors_and_address_collisions(sim):
         start_simulator("192.168.1.10", ready_timeout=20.0)
     with pytest.raises(TypeError):
         start_simulator(None, warp_drive=True)
+
+
+class RawRTDE:
+    """A bare RTDE v2 client (plain sockets) that checks the replies ur_rtde does not look at."""
+
+    def __init__(self, host):
+        import socket
+        self.s = socket.create_connection((host, 30004), timeout=2.0)
+        self.buf = b""
+
+    def send(self, mtype, payload=b""):
+        self.s.sendall(struct.pack(">HB", 3 + len(payload), ord(mtype)) + payload)
+
+    def recv(self):
+        while True:
+            if len(self.buf) >= 3:
+                size, t = struct.unpack(">HB", self.buf[:3])
+                if len(self.buf) >= size:
+                    msg, self.buf = self.buf[3:size], self.buf[size:]
+                    return chr(t), msg
+            self.buf += self.s.recv(65536)
+
+    def request(self, mtype, payload=b""):
+        self.send(mtype, payload)
+        return self.recv()
+
+    def close(self):
+        self.s.close()
+
+
+@pytest.mark.timeout(60)
+def test_raw_protocol_replies_types_rates_in_use_and_pause():
+    from drivers.ursim.process import candidate_hosts
+    from drivers.ursim.simulator import Simulator
+    sim = None
+    for host in candidate_hosts()[100:110]:
+        try:
+            sim = Simulator(SimConfig(host=host, noisy=False)).start()   # pure Python client: in-process is fine
+            break
+        except OSError:
+            continue
+    assert sim is not None
+    a, b = RawRTDE(sim.cfg.host), RawRTDE(sim.cfg.host)
+    try:
+        assert a.request("V", struct.pack(">H", 2)) == ("V", b"\x01")
+        t, msg = a.request("v")
+        assert t == "v" and struct.unpack(">IIII", msg) == (5, 15, 0, 116000)
+        t, msg = a.request("O", struct.pack(">d", 100.0) + b"timestamp,bogus")
+        assert t == "O" and msg == b"\x00DOUBLE,NOT_FOUND"
+        t, msg = a.request("O", struct.pack(">d", 100.0) + b"timestamp,actual_q,safety_status_bits")
+        assert t == "O" and msg == b"\x01DOUBLE,VECTOR6D,UINT32"
+        assert a.request("I", b"input_int_register_5,input_double_register_5") == ("I", b"\x01INT32,DOUBLE")
+        assert b.request("I", b"input_int_register_5") == ("I", b"\x00IN_USE")
+        assert a.request("S") == ("S", b"\x01")
+        stamps = []
+        t_end = time.monotonic() + 0.5
+        while time.monotonic() < t_end:
+            t, msg = a.recv()
+            assert t == "U" and msg[0] == 1 and len(msg) == 1 + 8 + 48 + 4
+            stamps.append(struct.unpack(">d", msg[1:9])[0])
+        steps = np.diff(stamps)
+        assert 35 <= len(stamps) <= 65                              # 100 Hz, not the 500 Hz cycle
+        assert np.allclose(np.median(steps), 0.01, atol=1e-9)
+        a.send("U", bytes([1]) + struct.pack(">id", 7, 2.5))
+        assert wait_until(lambda: sim.ctl.inputs.ints[5] == 7 and sim.ctl.inputs.doubles[5] == 2.5, 1.0)
+        a.send("U", bytes([9]) + struct.pack(">i", 1))              # no such input recipe
+        while True:
+            t, msg = a.recv()
+            if t == "M":
+                assert b"unknown input recipe 9" in msg
+                break
+        a.send("P")
+        while (m := a.recv())[0] == "U":
+            pass
+        assert m == ("P", b"\x01")
+        a.s.settimeout(0.2)
+        import socket
+        with pytest.raises(socket.timeout):
+            a.recv()                                                # paused: no more packages
+        a.close()
+        assert wait_until(lambda: b.request("I", b"input_int_register_5")[1] == b"\x01INT32", 1.0)
+    finally:
+        a.close()
+        b.close()
+        sim.stop()

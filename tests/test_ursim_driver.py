@@ -75,6 +75,7 @@ def test_driver_streams_a_ruckig_trajectory_through_the_wire(rig):
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("fault,reason", [("protective_stop", "protective stop"),
                                           ("emergency_stop", "emergency stop"),
+                                          ("safeguard_stop", "SAFEGUARD_STOP"),
                                           ("program_stop", "control script not running")])
 def test_arm_faults_stop_the_loop_with_the_reason(rig, fault, reason):
     sim, robot = rig

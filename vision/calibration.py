@@ -44,7 +44,7 @@ class BoardSpec:
     def __post_init__(self):
         if self.kind not in BOARD_KINDS:
             raise ConfigError(f"board: must be one of {'|'.join(BOARD_KINDS)}, got {self.kind!r}")
-        low = 3 if self.kind == "chessboard" else 3
+        low = 3
         if self.cols < low or self.rows < low - (self.kind == "chessboard"):
             raise ConfigError(f"board: cols and rows must be >= {low}, got {self.cols}x{self.rows} "
                               f"(fix: count the {'inner corners' if self.kind == 'chessboard' else 'squares'})")

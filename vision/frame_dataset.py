@@ -85,7 +85,7 @@ def _stage3(rng, Lf, x_tip, direction) -> np.ndarray | None:
     k = rng.uniform(0.526, 0.851)
     l_flat = rng.uniform(0.0, 0.8) * Lf
     Lt = rng.uniform(1.4, 4.0) * (Lf - l_flat)
-    n_flat = max(2, int(round(N_SAMPLES * l_flat / Lf)))
+    n_flat = max(2, round(N_SAMPLES * l_flat / Lf))
     sign, phi_flat = (1.0, 0.0) if direction == "right" else (-1.0, np.pi)
     s_flat = np.linspace(0.0, l_flat, n_flat)
     flat = np.column_stack([x_tip + sign * s_flat, np.zeros(n_flat), np.full(n_flat, phi_flat)])
@@ -250,7 +250,7 @@ def mask_to_polygon(mask: np.ndarray, min_area: float = 4.0, eps_px: float = 0.3
         return None
     if len(pieces) == 1:
         return pieces[0]
-    from ultralytics.data.converter import merge_multi_segment   # bridge pieces the way COCO conversion does
+    from ultralytics.data.converter import merge_multi_segment  # bridge pieces the way COCO conversion does
 
     merged = merge_multi_segment([p.reshape(-1).tolist() for p in pieces])
     return np.concatenate(merged, axis=0).reshape(-1, 2)
@@ -323,7 +323,7 @@ def generate(out: Path, n: int, seed: int = 0, val_fraction: float = 0.15, size=
     _layout(out)
     profiles = food_profiles()
     rng = np.random.default_rng(seed)
-    n_val = int(round(n * val_fraction))
+    n_val = round(n * val_fraction)
     records = []
     t0 = time.time()
     it = range(n)
@@ -344,8 +344,7 @@ def generate(out: Path, n: int, seed: int = 0, val_fraction: float = 0.15, size=
         records.append({"image": f"images/{split}/{name}.png", "split": split, "source": "synthetic",
                         **fr.info, "instances": len(lines)})
     with open(out / "frames.jsonl", "a") as f:
-        for rec in records:
-            f.write(json.dumps(rec) + "\n")
+        f.writelines(json.dumps(rec) + "\n" for rec in records)
     write_data_yaml(out)
     meta = {"generator": "vision.frame_dataset", "seed": seed, "n_synthetic": n, "n_val": n_val,
             "size": list(size), "p_two": p_two, "p_empty": p_empty, "p_cut": p_cut,
@@ -385,7 +384,7 @@ def merge_real(out: Path, real: Path, val_fraction: float = 0.2, repeat: int = 1
     pairs = find_real_frames(real)
     _layout(out)
     order = np.random.default_rng(seed).permutation(len(pairs))
-    n_val = int(round(len(pairs) * val_fraction)) if len(pairs) > 1 else 0
+    n_val = round(len(pairs) * val_fraction) if len(pairs) > 1 else 0
     records = []
     for rank, j in enumerate(order):
         img, lab = pairs[j]
@@ -398,8 +397,7 @@ def merge_real(out: Path, real: Path, val_fraction: float = 0.2, repeat: int = 1
             records.append({"image": f"images/{split}/{name}{img.suffix.lower()}", "split": split,
                             "source": f"real:{img.name}", "instances": len(read_label_file(lab))})
     with open(out / "frames.jsonl", "a") as f:
-        for rec in records:
-            f.write(json.dumps(rec) + "\n")
+        f.writelines(json.dumps(rec) + "\n" for rec in records)
     write_data_yaml(out)
     info = {"real_dir": str(real), "n_real": len(pairs), "n_real_val": n_val, "real_repeat": repeat}
     _update_meta(out, info)

@@ -69,9 +69,9 @@ class ColorSegmenter:
         a0 = stats[big[0], cv2.CC_STAT_AREA]
         # a broken strip gives small extra pieces; a second strip is about as big as the first
         strips = [i for i in big if stats[i, cv2.CC_STAT_AREA] >= 0.3 * a0]
-        mask = np.isin(lab, [i for i in big if stats[i, cv2.CC_STAT_AREA] >= 0.05 * a0])
-        if len(strips) > 1:
-            mask = lab == big[0]
+        keep = np.zeros(n, bool)
+        keep[[i for i in big if stats[i, cv2.CC_STAT_AREA] >= 0.05 * a0] if len(strips) == 1 else [big[0]]] = True
+        mask = keep[lab]
         ys, xs = np.nonzero(mask)
         box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
         reasons = []

@@ -82,6 +82,7 @@ class Problem:
     sigma_phi: float = 0.5  # rad
     sigma_y: float | None = None  # m, base height prior (stages II/III: on the tray); None = sigma_xy
     sigma_pt: float = 0.001  # m, point scale of the residuals
+    sigma_p: float | None = 0.02  # prior pulling s0/L~ to the nearest inflection (None: off)
     free_l: bool = False    # stage III: the flat length is a parameter
     l_prior: float = 0.0
     sigma_l: float = 0.05
@@ -102,7 +103,13 @@ def _residuals_batch(pb: Problem, X: np.ndarray) -> np.ndarray:
     sy = pb.sigma_xy if pb.sigma_y is None else pb.sigma_y
     r_pr = d / np.array([pb.sigma_xy, sy, pb.sigma_phi])
     r_l = ((X[:, IL] - pb.l_prior) / pb.sigma_l)[:, None]
-    return np.concatenate([r_pts, r_pr, r_l], axis=1)
+    parts = [r_pts, r_pr, r_l]
+    if pb.sigma_p is not None:
+        # the tip (free or pinned) and the lift-off point carry no moment: kappa = 0 there,
+        # i.e. s0/L~ = 1/4 or 3/4; a soft pull, so a real strip that is no exact elastica still fits
+        dp = (X[:, IP] - 0.25 + 0.25) % 0.5 - 0.25
+        parts.append((dp / pb.sigma_p)[:, None])
+    return np.concatenate(parts, axis=1)
 
 
 def fit(pb: Problem, x0: np.ndarray, start: str = "", max_nfev: int = 40) -> Fit:

@@ -129,7 +129,7 @@ def load_yolo(weights_path: str | Path):
     ul = ultralytics_offline()
     try:
         model = ul.YOLO(str(p), task="segment")
-    except Exception as e:  # torch.load/pickle/zip errors: all mean a corrupt file
+    except Exception as e:  # noqa: BLE001  torch.load/pickle/zip errors all mean a corrupt file
         raise ModelFileError(f"{p}: segmenter weights unreadable ({type(e).__name__}) (fix: run '{REBUILD}')") from None
     if getattr(model, "task", None) != "segment":
         raise ModelFileError(f"{p}: not a segmentation model (task {model.task!r}) (fix: run '{REBUILD}')")

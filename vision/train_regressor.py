@@ -155,7 +155,11 @@ def train(args) -> dict:
         tot, cnt = 0.0, 0
         bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{args.epochs}", unit="batch",
                    mininterval=2.0, disable=args.quiet)
+        out_of_time = False
         for b in bar:
+            if args.max_minutes and (time.perf_counter() - t_start) / 60 >= args.max_minutes:
+                out_of_time = True       # stop mid-epoch: the budget is wall time, not epochs
+                break
             idx = perm[b * args.batch:(b + 1) * args.batch]
             xb = xs[idx].float().div_(255.0).unsqueeze(1).to(device)
             yb, wb = ys[idx].to(device), ws[idx].to(device)
@@ -178,8 +182,9 @@ def train(args) -> dict:
             best = m["shape_err_norm_mean"]
             best_state = {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
         torch.save(_state(net, opt, sched, epoch + 1, best, history), ckpt_path)
-        if args.max_minutes and (time.perf_counter() - t_start) / 60 >= args.max_minutes and epoch + 1 < args.epochs:
-            print(f"stopping after epoch {epoch + 1}: --max-minutes {args.max_minutes} reached")
+        if out_of_time or (args.max_minutes and (time.perf_counter() - t_start) / 60 >= args.max_minutes):
+            if epoch + 1 < args.epochs or out_of_time:
+                print(f"stopping in epoch {epoch + 1}: --max-minutes {args.max_minutes} reached")
             break
     if best_state is not None:
         net.load_state_dict(best_state)
@@ -196,6 +201,36 @@ def train(args) -> dict:
     sha = reg.save(args.out, meta)
     write_card(Path(args.out), meta, sha, history, args.arch, size)
     (work / "history.json").write_text(json.dumps(history, indent=1))
+    return dict(final, sha256=sha)
+
+
+def export_checkpoint(args) -> dict:
+    """Write the shipped model and its card from the work folder's last.pt (e.g. after a stop)."""
+    ckpt_path = Path(args.work) / "last.pt"
+    if not ckpt_path.is_file():
+        raise ConfigError(f"{ckpt_path}: no checkpoint (fix: train first, or give --work)")
+    st = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    net = rg.build(args.arch)
+    net.load_state_dict(st["net"])
+    net.eval()
+    val_d = load_arrays(args.val, args.val_limit) if args.val else None
+    if val_d is None:
+        raise ConfigError("--val: needed to export a checkpoint (fix: give the validation dataset)")
+    final = evaluate(net, val_d, torch.device("cpu"))
+    history = list(st["history"])
+    first = args.data[0] if isinstance(args.data, (list, tuple)) else args.data
+    reg = rg.Regressor(net=net, arch=args.arch, img_size=int(val_d.x.shape[1]),
+                       line_px=float(_meta(first).get("line_px", 1.5)))
+    n_train = sum(len(read_labels(d)) for d in (args.data if isinstance(args.data, (list, tuple)) else [args.data]))
+    meta = {"loss": args.loss, "seed": int(args.seed), "epochs_run": len(history), "train_n": n_train,
+            "val_n": int(len(val_d.x)),
+            "data": ",".join(args.data) if isinstance(args.data, (list, tuple)) else str(args.data),
+            "val": str(args.val), "lr": args.lr, "batch": args.batch, "metrics": final,
+            "command": getattr(args, "command_line", ""),
+            "train_minutes": round(float(history[-1]["minutes"]) if history else 0.0, 2),
+            "device": args.device, "threads": int(args.threads), "exported_from": str(ckpt_path)}
+    sha = reg.save(args.out, meta)
+    write_card(Path(args.out), meta, sha, history, args.arch, reg.img_size)
     return dict(final, sha256=sha)
 
 

@@ -53,6 +53,9 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", default="train", help="run name under --runs")
     parser.add_argument("--runs", default=str(DEFAULT_RUNS), help="ultralytics project folder (git-ignored)")
     parser.add_argument("--resume", action="store_true", help="continue the run's last.pt")
+    parser.add_argument("--init", default=None,
+                        help="start from these weights instead of from scratch (fine-tuning on real frames, "
+                             "e.g. models/segmenter.pt after 'dlo-cell dataset frames --n 0 --real DIR')")
     parser.add_argument("--out", default=str(DEFAULT_OUT), help="where to export the weights (fp16)")
     parser.add_argument("--export-only", action="store_true",
                         help="skip training: export and validate the run's best.pt")
@@ -96,7 +99,12 @@ def train(args, data_yaml: Path) -> Path:
         return run_dir
     if last.is_file():
         raise ConfigError(f"{run_dir}: a run exists (fix: --resume to continue it, or another --name)")
-    model = ul.YOLO("yolov8n-seg.yaml", task="segment")
+    if args.init:
+        from vision.segment import load_yolo
+
+        model = load_yolo(args.init)        # checks the file; its weights seed the run
+    else:
+        model = ul.YOLO("yolov8n-seg.yaml", task="segment")
     model.train(
         data=str(data_yaml.resolve()), epochs=args.epochs, imgsz=args.imgsz, batch=args.batch,
         seed=args.seed, deterministic=True, workers=args.workers, project=str(Path(args.runs).resolve()),
@@ -104,7 +112,7 @@ def train(args, data_yaml: Path) -> Path:
         mask_ratio=args.mask_ratio, close_mosaic=max(1, args.epochs // 4), patience=max(10, args.epochs),
         mosaic=args.mosaic, scale=args.scale, nbs=args.nbs or args.batch, warmup_epochs=min(3.0, max(0.5, args.epochs / 10)),
         val=args.val_each_epoch, verbose=True, **({"time": args.time} if args.time > 0 else {}),
-        **{**OFFLINE_TRAIN_ARGS, "device": args.device},
+        **{**OFFLINE_TRAIN_ARGS, "device": args.device, "pretrained": bool(args.init)},
     )
     return run_dir
 
@@ -152,14 +160,17 @@ def write_card(path: Path, weights: Path, metrics: dict, data: dict, args, comma
         "# segmenter.pt — YOLOv8n-seg strip segmenter",
         "",
         "One class (`strip`): the food strip held by the gripper, seen from the side of the placement plane.",
-        "Trained from scratch (no pretrained weights) with ultralytics, fully offline; weights stored in fp16.",
+        ("Fine-tuned from the weights named in the command below" if args.init else
+         "Trained from scratch (built from yolov8n-seg.yaml, no pretrained weights)")
+        + " with ultralytics, fully offline; weights stored in fp16.",
         "",
         f"- SHA-256: `{digest}`",
         f"- size: {weights.stat().st_size} bytes",
         f"- command: `{command}`",
-        f"- seed: {args.seed} (deterministic=True), epochs: {args.epochs}, imgsz: {args.imgsz}, "
-        f"batch: {args.batch} (nbs {args.nbs or args.batch}), mask_ratio: {args.mask_ratio}, mosaic: {args.mosaic}, scale: {args.scale}, "
-        f"time budget: {args.time or '-'} h, device: {args.device}, amp: False",
+        (f"- seed: {args.seed} (deterministic=True), epochs: {args.epochs}, imgsz: {args.imgsz}, "
+         f"batch: {args.batch} (nbs {args.nbs or args.batch}), mask_ratio: {args.mask_ratio}, "
+         f"mosaic: {args.mosaic}, scale: {args.scale}, time budget: {args.time or '-'} h, "
+         f"device: {args.device}, amp: False"),
         f"- training wall time: {wall_s / 60:.1f} min on this machine's CPU (2 cores, shared)",
         "",
         "## Data",
@@ -233,6 +244,8 @@ def training_command(args) -> str:
               f"--device {args.device}"]
     if args.val_each_epoch:
         parts.append("--val-each-epoch")
+    if args.init:
+        parts.append(f"--init {shlex.quote(str(args.init))}")
     return " ".join(parts)
 
 

@@ -43,7 +43,7 @@ class ModelError:
     friction_scale: float = 1.0
 
     @classmethod
-    def none(cls) -> "ModelError":
+    def none(cls) -> ModelError:
         """The planner's own model: no gravity, nominal everything."""
         return cls(gravity_scale=0.0)
 
@@ -68,7 +68,7 @@ class ModelError:
 
     @classmethod
     def from_config(cls, doc: dict | None, source: str = "", rng: np.random.Generator | None = None
-                    ) -> "ModelError":
+                    ) -> ModelError:
         """Fixed values or ranges; ranges are sampled with ``rng`` or the doc's ``seed``."""
         bounds = ModelErrorBounds.from_config(doc, source)
         if rng is None:
@@ -95,7 +95,7 @@ class ModelErrorBounds:
         return ModelError(**vals)
 
     @classmethod
-    def from_config(cls, doc: dict | None, source: str = "") -> "ModelErrorBounds":
+    def from_config(cls, doc: dict | None, source: str = "") -> ModelErrorBounds:
         src = f"{source}: " if source else ""
         f = Fields(doc or {}, "model_error", src)
         f.unknown(set(_RANGES) | {"seed"})

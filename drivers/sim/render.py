@@ -49,12 +49,12 @@ class RenderStyle:
     draw_gripper: bool = True
 
     @classmethod
-    def clean(cls) -> "RenderStyle":
+    def clean(cls) -> RenderStyle:
         """Exact geometry: plain background, no clutter, texture, lighting, blur or noise."""
         return cls(background_jitter=0, clutter=(0, 0), texture=0.0, edge_shade=0.0, gain=(1.0, 1.0),
                    offset=(0.0, 0.0), gradient=0.0, blur_sigma=(0.0, 0.0), noise_sigma=(0.0, 0.0))
 
-    def with_(self, **kw) -> "RenderStyle":
+    def with_(self, **kw) -> RenderStyle:
         return replace(self, **kw)
 
 

@@ -76,7 +76,7 @@ class SimStrip:
         self.L = self.dlo.length
         self.Lf = self.dlo.free_length
         dsf = self.Lf / self.N
-        self.Ng = max(1, int(round(self.dlo.grasp_length / dsf)))
+        self.Ng = max(1, round(self.dlo.grasp_length / dsf))
         self.M = self.N + self.Ng
         self.ds = np.concatenate([np.full(self.N, dsf), np.full(self.Ng, self.dlo.grasp_length / self.Ng)])
         self.s_nodes = np.concatenate([[0.0], np.cumsum(self.ds)])
@@ -361,15 +361,18 @@ class SimStrip:
                 p = -cho_solve(cf, g, check_finite=False)
                 slope = g @ p
                 alpha = 1.0
+                full = fun(z + p, drag)                 # the full step is usually taken: evaluate it all
+                En = full[0]
                 for _ in range(40):
                     zn = z + alpha * p
-                    En = fun(zn, drag, 0)
                     if En <= E + 1e-4 * alpha * slope or abs(En - E) <= 1e-14 * max(abs(E), 1e-30):
                         break
                     alpha *= 0.5
+                    full = None
+                    En = fun(z + alpha * p, drag, 0)
                 converged = float(np.max(np.abs(zn - z))) < 1e-13
                 z = zn
-                E, g, H = fun(z, drag)
+                E, g, H = full if full is not None else fun(z, drag)
                 if not converged:
                     continue
             try:
@@ -528,14 +531,17 @@ class SimStrip:
                 return
             st, ct = np.sin(self.theta[:N]), np.cos(self.theta[:N])
             C = np.vstack([A * (-ds * st), A * (ds * ct)])
-            dth = -C.T @ np.linalg.lstsq(C @ C.T + 1e-14 * np.eye(len(r)), r, rcond=None)[0]
+            # min-norm least squares: a laid part makes the rows redundant (rank deficient)
+            dth = -np.linalg.lstsq(C, r, rcond=1e-10)[0]
+            if float(np.max(np.abs(dth))) > 0.2:
+                return                      # not a small correction: leave it to the minimiser
             self.theta[:N] += dth
 
     def update(self, gripper_xyphi, t: float | None = None) -> np.ndarray:
         """Move the clamp to the gripper pose (x, y, phi) at s = L_f; returns ``shape()``.
 
-        Large moves are split into sub-steps (<= ds/2, <= 2 deg) so contact, stick and
-        slip follow the path rather than jump to its end.
+        Large moves are split into sub-steps (<= ds/2, <= 2 deg, and cut at a touchdown) so
+        contact, stick and slip follow the path rather than jump to its end.
         """
         g = np.asarray(gripper_xyphi, dtype=float).reshape(3)
         if not np.all(np.isfinite(g)):
@@ -552,17 +558,33 @@ class SimStrip:
         if not np.any(d):
             self._check_events(self.t)
             return self.shape()
-        n_sub = int(min(200, max(1, math.ceil(max(np.hypot(d[0], d[1]) / (0.5 * self.ds[0]),
-                                                     abs(d[2]) / math.radians(2.0))))))
-        for i in range(1, n_sub + 1):
+        n_sub = min(200, max(1, math.ceil(max(np.hypot(d[0], d[1]) / (0.5 * self.ds[0]),
+                                                     abs(d[2]) / math.radians(2.0)))))
+        done, step = 0.0, 1.0 / n_sub
+        n = self.N + 1
+        while done < 1.0 - 1e-12:
+            f = min(step, 1.0 - done)
             before = self.nodes()
-            self._predict(d / n_sub)
-            self.gripper = start + d * (i / n_sub)
-            stuck = ~np.isnan(self.anchor[: self.N + 1])
-            self._project_stuck(before[: self.N + 1][stuck])
+            saved = (self.theta.copy(), self.gripper.copy())
+            for _ in range(14):
+                self._predict(d * f)
+                self.gripper = start + d * (done + f)
+                self.root = self.gripper[:2].copy()        # held: the clamp node is the gripper
+                stuck = ~np.isnan(self.anchor[:n])
+                self._project_stuck(before[:n][stuck])
+                # a node must not arrive deep in the tray unanchored: a stiff column would store
+                # the penetration as penalty energy and fly off. Shorten the step to the touchdown.
+                y = self.nodes()[:n, 1]
+                deep = np.isnan(self.anchor[:n]) & (y < self.h - 2e-5) & (before[:n, 1] > self.h - 1e-9)
+                if not np.any(deep) or f < 1e-4 * step:
+                    break
+                self.theta, self.gripper = saved[0].copy(), saved[1].copy()
+                self.root = self.gripper[:2].copy()
+                f *= 0.5
             self._equilibrate(before=before)
+            done += f
             jump = float(np.max(np.linalg.norm(self.nodes() - before, axis=1)))
-            moved = float(np.hypot(*(d[:2] / n_sub))) + abs(d[2] / n_sub) * self.Lf
+            moved = f * (float(np.hypot(d[0], d[1])) + abs(d[2]) * self.Lf)
             if jump > 5.0 * moved + 0.5 * self.ds[0]:
                 self._event("snap", float(self.s_nodes[int(np.argmax(np.linalg.norm(
                     self.nodes() - before, axis=1)))]), jump, "the strip jumped to another equilibrium")
@@ -614,6 +636,17 @@ class SimStrip:
         elif not active:
             self._latched.discard(key)
 
+    def _far_pairs(self, n: int):
+        """Node pairs (i < j) of the first n nodes farther apart along s than a U-turn of the
+        strip's thickness could bring together without it passing through itself."""
+        cache = self.__dict__.setdefault("_far_cache", {})
+        if n not in cache:
+            s = self.s_nodes[:n]
+            i, j = np.triu_indices(n, 1)
+            keep = (s[j] - s[i]) > 2.0 * self.dlo.thickness + 1.5 * self.ds[0]
+            cache[n] = (i[keep], j[keep])
+        return cache[n]
+
     def fold_checks(self) -> dict[str, tuple[bool, float, float]]:
         """Each fold test -> (active, s where, measure)."""
         p = self.nodes()
@@ -623,12 +656,13 @@ class SimStrip:
         t = self.dlo.thickness
         out = {}
         # self-overlap: parts of the strip far apart along s but closer than its thickness
-        D = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
-        far = np.abs(s[:, None] - s[None, :]) > 2.0 * t + 1.5 * self.ds[0]
-        close = far & (D < 0.9 * t)
-        if np.any(close):
-            i, j = np.argwhere(close)[0]
-            out["fold_overlap"] = (True, float(s[min(i, j)]), float(D[i, j]))
+        far = self._far_pairs(n)
+        i, j = far
+        d2 = (p[i, 0] - p[j, 0]) ** 2 + (p[i, 1] - p[j, 1]) ** 2
+        close = np.flatnonzero(d2 < (0.9 * t) ** 2)
+        if close.size:
+            c = close[0]
+            out["fold_overlap"] = (True, float(s[i[c]]), float(np.sqrt(d2[c])))
         else:
             out["fold_overlap"] = (False, 0.0, 0.0)
         # kink: bent tighter than the strip's half thickness (food creases there)

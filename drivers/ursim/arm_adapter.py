@@ -16,7 +16,7 @@ import numpy as np
 import pinocchio as pin
 
 from drivers.mock_robot import STEP, ArmParams, SimArm
-from drivers.robot import RobotMode, RobotState, RuntimeState, SafetyMode
+from drivers.robot import RobotMode, RobotState, RuntimeState, SafetyBit, SafetyMode
 from planning.ur5e import UR5e
 
 TRACK_GAIN = 2000.0     # the top of the servo gain range
@@ -141,6 +141,16 @@ class ArmAdapter:
     def emergency_stop(self, reason: str) -> None:
         self.sim.emergency_stop(reason)
         self.sim.robot_mode = RobotMode.POWER_OFF     # an e-stop cuts arm power
+
+    def safeguard_stop(self, reason: str) -> None:
+        """A safeguard input opened (light curtain, door): category 2 stop; the program halts here."""
+        self.sim.safety_mode = SafetyMode.SAFEGUARD_STOP
+        self.sim.bits = SafetyBit.SAFEGUARD_STOPPED | SafetyBit.STOPPED_DUE_TO_SAFETY
+        self.sim.program_fault(reason)
+
+    def release_safeguard_stop(self) -> None:
+        if self.sim.safety_mode == SafetyMode.SAFEGUARD_STOP:
+            self.sim.safety_mode, self.sim.bits = SafetyMode.NORMAL, SafetyBit.NORMAL_MODE
 
     def unlock_protective_stop(self) -> None:
         self.sim.unlock_protective_stop()

@@ -25,6 +25,8 @@ def configure(parser) -> None:
                         help="seconds after a protective stop before it may be unlocked (PolyScope: 5)")
     parser.add_argument("--no-remote-control", action="store_true",
                         help="answer 'false' to 'is in remote control' (ur_rtde then refuses to connect)")
+    parser.add_argument("--tcp", type=float, nargs=6, metavar=("X", "Y", "Z", "RX", "RY", "RZ"), default=None,
+                        help="flange -> TCP as a UR pose (default: the Robotiq 2F-85 TCP, z = 0.174 m)")
     parser.add_argument("--quiet-sensors", action="store_true", help="no encoder or force noise")
     parser.add_argument("--seed", type=int, default=0, help="noise seed")
     parser.add_argument("-v", "--verbose", action="store_true", help="log every controller event")
@@ -39,13 +41,16 @@ def run(args) -> int:
                           "(fix: e.g. --host 127.0.0.2)")
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration {args.duration}: must be > 0 seconds (fix: e.g. --duration 60)")
+    if args.tcp is not None and not all(abs(v) < 1.0 for v in args.tcp[:3]):
+        raise ConfigError(f"--tcp {args.tcp}: the TCP offset must be within 1 m of the flange (fix: metres, "
+                          "e.g. --tcp 0 0 0.174 0 0 0)")
     if not args.unlock_delay >= 0:
         raise ConfigError(f"--unlock-delay {args.unlock_delay}: must be >= 0 (fix: e.g. --unlock-delay 5)")
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, stream=sys.stderr,
                         format="%(asctime)s %(name)s %(message)s")
     sys.setswitchinterval(0.0005)
     cfg = SimConfig(host=args.host, unlock_delay_s=args.unlock_delay, remote_control=not args.no_remote_control,
-                    noisy=not args.quiet_sensors, seed=args.seed)
+                    noisy=not args.quiet_sensors, seed=args.seed, tcp_offset=args.tcp)
     try:
         sim = Simulator(cfg).start()
     except OSError as e:

@@ -381,6 +381,14 @@ class Controller:
         with self.lock:
             self.arm.emergency_stop(reason)
 
+    def safeguard_stop(self, reason: str) -> None:
+        with self.lock:
+            self.arm.safeguard_stop(reason)
+
+    def release_safeguard_stop(self) -> None:
+        with self.lock:
+            self.arm.release_safeguard_stop()
+
     def release_emergency_stop(self) -> None:
         with self.lock:
             self.arm.release_emergency_stop()

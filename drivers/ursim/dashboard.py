@@ -64,7 +64,7 @@ def handle_line(ctl, line: str) -> tuple[str, bool]:
             return "Failed to execute: play", False
         if not arm.safe_to_run():
             return "Failed to execute: play", False
-        from drivers.ursim.script_port import IdleProgram
+        from drivers.ursim.programs import IdleProgram
         stem = ctl.loaded_program.rsplit("/", 1)[-1].removesuffix(".urp")
         stem = "".join(ch if ch.isalnum() or ch == "_" else "_" for ch in stem) or "program"
         ctl.submit_program(IdleProgram(stem), "dashboard")

@@ -44,9 +44,18 @@ class Listener:
         """Close the listening socket for ``seconds``: new connects are refused meanwhile."""
         with self._lock:
             self._refuse_until = time.monotonic() + float(seconds)
-            if self._sock is not None:
-                self._sock.close()
-                self._sock = None
+            self._drop_socket()
+
+    def _drop_socket(self) -> None:
+        # shutdown first: it wakes an accept() blocked in the loop thread and stops listening at once
+        # (a bare close() would leave the blocked call accepting on the old socket).
+        if self._sock is not None:
+            try:
+                self._sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            self._sock.close()
+            self._sock = None
 
     def _loop(self) -> None:
         while not self._stop.is_set():
@@ -77,8 +86,6 @@ class Listener:
     def close(self) -> None:
         self._stop.set()
         with self._lock:
-            if self._sock is not None:
-                self._sock.close()
-                self._sock = None
+            self._drop_socket()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout=1.0)

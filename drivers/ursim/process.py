@@ -116,7 +116,7 @@ class SimulatorHandle:
             except subprocess.TimeoutExpired:
                 self.proc.terminate()
         _kill(self.proc)
-        if self.proc.returncode == 0 and not self.keep_log:
+        if (self.proc.returncode == 0 or not self.log_tail(1)) and not self.keep_log:
             try:
                 os.unlink(self.log_path)        # a clean run leaves nothing behind
             except OSError:

@@ -10,8 +10,10 @@ Faults (``inject(name, **kw)``; the drivers' ``Fault`` names are accepted too):
   ``duration`` (default 1 s).
 - ``freeze`` / ``frozen_state``: no state packages for ``seconds`` (default 3 s, beyond
   ur_rtde's 2.5 s receive timeout).
-- ``protective_stop``, ``emergency_stop`` (``estop``), ``estop_release``,
-  ``program_stop`` (the operator presses stop on the pendant), ``clear`` (ends link faults).
+- ``protective_stop``, ``emergency_stop`` (``estop``), ``estop_release``, ``safeguard_stop``,
+  ``safeguard_release``,
+  ``program_stop`` (the operator presses stop on the pendant), ``watchdog`` / ``ik_failure``
+  (a runtime error halts the control script), ``clear`` (ends link faults).
 """
 from __future__ import annotations
 
@@ -32,7 +34,7 @@ FAULT_ALIASES = {
     "operator_stop": "program_stop", "stop_program": "program_stop",
 }
 FAULTS = ("drop_connection", "delay", "freeze", "protective_stop", "emergency_stop", "estop_release",
-          "program_stop", "clear")
+          "safeguard_stop", "safeguard_release", "program_stop", "watchdog", "ik_failure", "clear")
 
 
 def is_loopback(host: str) -> bool:
@@ -103,6 +105,14 @@ class Simulator:
             ctl.emergency_stop(kw.get("reason", "emergency stop pressed (injected)"))
         elif name == "estop_release":
             ctl.release_emergency_stop()
+        elif name == "safeguard_stop":
+            ctl.safeguard_stop(kw.get("reason", "safeguard stop (injected)"))
+        elif name == "safeguard_release":
+            ctl.release_safeguard_stop()
+        elif name in ("watchdog", "ik_failure"):
+            # The drivers' Fault names for a control-script runtime error: the program halts.
+            ctl.runtime_error(kw.get("reason", "watchdog timeout" if name == "watchdog"
+                                     else "inverse kinematics failed"))
         elif name == "program_stop":
             ctl.stop_program(kw.get("reason", "program stopped by the operator"))
         elif name == "clear":

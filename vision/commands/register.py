@@ -15,7 +15,7 @@ job's plane_to_camera.
 from __future__ import annotations
 
 import argparse
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 import cv2
 import numpy as np
@@ -24,8 +24,14 @@ from planning.frames import matrix_to_pose
 from planning.validate import ConfigError, Fields, load_yaml
 from vision.calibration import write_yaml
 from vision.commands.calibrate import add_board_args, board_from_args
-from vision.registration import (MAX_TRAY_RMS, load_tray_yaml, plane_to_camera, register_camera,
-                                 register_tray, tray_T_board_from)
+from vision.registration import (
+    MAX_TRAY_RMS,
+    load_tray_yaml,
+    plane_to_camera,
+    register_camera,
+    register_tray,
+    tray_T_board_from,
+)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -64,7 +70,7 @@ def _load_points(path: str):
 
 
 def _stamp() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+    return datetime.now(UTC).isoformat(timespec="seconds")
 
 
 def run_tray(args) -> int:

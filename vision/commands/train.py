@@ -31,6 +31,8 @@ def configure(parser) -> None:
     p.add_argument("--max-minutes", type=float, default=None, help="stop at the first epoch end past this")
     p.add_argument("--work", default=None, help="checkpoint folder (default runs/train/<out name>)")
     p.add_argument("--resume", action="store_true", help="continue from the work folder's last.pt")
+    p.add_argument("--export-checkpoint", action="store_true",
+                   help="only write --out (and its card) from the work folder's last.pt")
     p.add_argument("--quiet", action="store_true")
     try:
         from vision import train_segmenter
@@ -59,7 +61,7 @@ def run(args) -> int:
         args.work = str(REPO / "runs" / "train" / Path(args.out).stem)
     args.command_line = "dlo-cell train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) \
         if sys.argv and sys.argv[0].endswith("dlo-cell") else "dlo-cell train regressor " + " ".join(args.data)
-    m = train_regressor.train(args)
+    m = train_regressor.export_checkpoint(args) if args.export_checkpoint else train_regressor.train(args)
     print(f"regressor: val shape error {m['shape_err_mm_mean']:.2f} mm mean, "
           f"{m['shape_err_mm_p95']:.2f} mm p95 -> {args.out} (sha256 {m['sha256'][:12]})")
     return 0

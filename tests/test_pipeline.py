@@ -1,0 +1,146 @@
+"""Algorithm 1 end to end on rendered frames, and every kind of bad input."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from drivers.sim.render import RenderStyle
+from planning import stages
+from planning.frames import CellGeometry
+from planning.job import load_job
+from planning.validate import ConfigError
+from vision import errors as er
+from vision import regressor as rg
+from vision import shape_dataset as sd
+from vision import thresholds as th
+from vision.pipeline import ColorSegmenter, Perception
+from vision.shape_dataset import LabelNode
+
+JOB = load_job("config/jobs/default.yaml")
+SETUP = stages.Setup(JOB, CellGeometry())
+CLEAN = RenderStyle.clean()
+
+
+def lnode(batch, i=0):
+    n = stages.nodes_from_batch(SETUP, batch)[i]
+    return LabelNode(n.stage, n.k, n.s0, n.Ltilde, n.l, n.base, n.gripper, n.shape)
+
+
+NODE2 = lnode(stages.stage2(SETUP, 0.9, 0.5, 0.26, fast=False))
+NODE3 = lnode(stages.stage3(SETUP, 0.05, 0.7, 0.2, fast=False))
+CAM = sd.dataset_camera([(JOB, NODE2), (JOB, NODE3)])
+
+
+def frame(node, seed=0, style=CLEAN):
+    return sd.render(CAM, JOB, node, np.random.default_rng(seed), style=style)[0]
+
+
+class NaNRegressor:
+    img_size, line_px, sha256 = 64, 1.5, "0" * 64
+
+    def predict(self, images):
+        return np.full((len(images), 4), np.nan)
+
+
+@pytest.fixture(scope="module")
+def perc():
+    return Perception(None, CAM, regressor=None)
+
+
+@pytest.mark.parametrize("node", [NODE2, NODE3], ids=["stage2", "stage3"])
+def test_a_frame_that_follows_the_plan(perc, node):
+    est = perc.process(frame(node), node, JOB)
+    assert est.reason == "" and est.confidence >= 0.5
+    assert est.stage == node.stage
+    assert est.errors["shape"] < 1.5e-3 and est.errors["tangent"] < 0.06
+    assert est.shape.shape == (101, 3) and np.all(np.isfinite(est.shape))
+    assert set(est.timings) >= {"segment", "medial_axis", "to_plane", "characterize", "errors", "total"}
+    assert est.observed.stage == node.stage
+
+
+def test_a_frame_off_the_plan_is_seen_as_it_is(perc):
+    true = lnode(stages.stage2(SETUP, 0.6, 0.7, 0.23, fast=False))
+    est = perc.process(frame(true), NODE2, JOB)        # planned NODE2, the strip is elsewhere
+    assert est.confidence >= 0.5
+    assert er.shape_error(est.shape, true.shape) < 1.5e-3
+    assert est.errors["shape"] > 5e-3                   # far from the plan: what triggers a recovery
+    assert est.observed.k == pytest.approx(0.7, abs=0.06)
+
+
+def bad(est, word):
+    assert est.confidence < 0.5 and word in est.reason
+    assert est.shape.shape == (101, 3)
+    assert all(math.isnan(v) for v in est.errors.values())
+
+
+def test_empty_frame(perc):
+    bad(perc.process(np.zeros((480, 640, 3), np.uint8), NODE2, JOB), "empty")
+    bad(perc.process(None, NODE2, JOB), "empty")
+    bad(perc.process(np.zeros((0, 0, 3), np.uint8), NODE2, JOB), "empty")
+
+
+def test_no_strip_in_view(perc):
+    away = LabelNode(2, NODE2.k, NODE2.s0, NODE2.Ltilde, 0.0, NODE2.base, NODE2.gripper,
+                     NODE2.shape + np.array([5.0, 0.0, 0.0]))
+    bad(perc.process(frame(away), NODE2, JOB), "no strip")
+
+
+def test_two_strips(perc):
+    a = frame(NODE2)
+    other = NODE2.shape + np.array([0.09, 0.0, 0.0])
+    b = frame(LabelNode(2, 0, 0, 1, 0, list(other[0]), list(other[-1]), other))
+    m = np.all(b == np.array(JOB.dlo.color_bgr, np.uint8), axis=2)
+    img = a.copy()
+    img[m] = b[m]
+    bad(perc.process(img, NODE2, JOB), "strips")
+
+
+def test_mask_touching_the_edge(perc):
+    img = frame(NODE2)
+    m = np.all(img == np.array(JOB.dlo.color_bgr, np.uint8), axis=2)
+    ys, xs = np.nonzero(m)
+    cut = img[:, xs.min() + 10:]                       # the left part of the strip is out of view
+    bad(perc.process(np.ascontiguousarray(cut), NODE2, JOB), "edge")
+
+
+def test_nan_from_the_network_is_never_confident():
+    p = Perception(None, CAM, regressor=NaNRegressor())
+    est = p.process(frame(NODE2), NODE2, JOB)
+    assert est.confidence < 0.5 and "not finite" in est.reason
+    assert np.all(np.isfinite(est.shape))               # the refinement from the plan still ran
+
+
+def test_the_regressor_path_and_model_files(tmp_path):
+    torch.manual_seed(0)
+    reg = rg.Regressor(rg.build("resnet18s").eval(), "resnet18s", 64)
+    path = tmp_path / "regressor.pt"
+    sha = reg.save(path)
+    loaded = rg.load(path)
+    assert loaded.sha256 == sha == rg.file_sha256(path)
+    p = Perception(tmp_path, CAM)
+    est = p.process(frame(NODE2), NODE2, JOB)
+    assert est.resnet and est.resnet["shape"].shape == (101, 3)
+    assert est.errors["shape"] < 1.5e-3                 # an untrained net: the refinement still wins
+    # thresholds made for another model are refused
+    th.Thresholds({"shape": 1, "elastica": 1, "tangent": 1}, 1.0, 3, "f" * 64).save(tmp_path / "thresholds.yaml")
+    with pytest.raises(ConfigError, match="model_sha256"):
+        Perception(tmp_path, CAM)
+    th.Thresholds({"shape": 100, "elastica": 1, "tangent": 10}, 1.0, 3, sha).save(tmp_path / "thresholds.yaml")
+    est = Perception(tmp_path, CAM).process(frame(NODE2), NODE2, JOB)
+    assert est.exceeds is False and math.isfinite(est.errors["accuracy"])
+
+
+def test_missing_and_corrupt_model_files_name_the_rebuild_command(tmp_path):
+    with pytest.raises(rg.ModelFileError, match="dlo-cell train regressor"):
+        Perception(tmp_path, CAM)
+    (tmp_path / "regressor.pt").write_bytes(b"not a model at all")
+    with pytest.raises(rg.ModelFileError, match="dlo-cell train regressor"):
+        Perception(tmp_path, CAM)
+    assert issubclass(rg.ModelFileError, ConfigError)   # the CLI turns it into exit 2
+
+
+def test_colour_segmenter_alone():
+    seg = ColorSegmenter(JOB.dlo.color_bgr)
+    r = seg.segment(frame(NODE2))
+    assert r.n_instances == 1 and r.reason == "" and r.mask.sum() > 200
