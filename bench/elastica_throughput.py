@@ -19,10 +19,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from planning import elastica as E  # noqa: E402
-from planning import stages as S  # noqa: E402
-from planning.frames import CellGeometry  # noqa: E402
-from planning.job import load_job  # noqa: E402
+from planning import elastica as E
+from planning import stages as S
+from planning.frames import CellGeometry
+from planning.job import load_job
 
 
 def main(argv=None) -> int:

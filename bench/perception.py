@@ -4,15 +4,14 @@
 
 Renders valid planner nodes with the mock camera's renderer (clean style, the
 colour segmenter; ``--yolo`` uses models/segmenter.pt), runs Perception.process
-on each and prints mean / p95 per step. ``--with-loop`` runs a busy 500 Hz
-thread (sleep-until then spin, like the control loop) beside it and reports its
+on each and prints mean / p95 per step. ``--with-loop`` runs a 500 Hz process
+(sleep-until then spin, like the control loop) beside it and reports its
 missed deadlines.
 """
 from __future__ import annotations
 
 import argparse
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -25,7 +24,14 @@ from vision import shape_dataset as sd  # noqa: E402
 from vision.pipeline import Perception  # noqa: E402
 
 
-def loop_500hz(stop: threading.Event, stats: dict) -> None:
+def loop_500hz(stop, queue) -> None:
+    """A stand-in 500 Hz control process: sleep until ~1 ms before the deadline, then spin."""
+    stats: dict = {}
+    _loop(stop, stats)
+    queue.put(stats)
+
+
+def _loop(stop, stats: dict) -> None:
     dt = 0.002
     t_next = time.perf_counter() + dt
     late = n = 0
@@ -72,10 +78,14 @@ def main() -> int:
     p = Perception(None, cam, seg, regressor=reg, use_refine=not a.no_refine, threads=a.threads)
     for i in range(3):   # warm-up
         p.process(frames[i], nodes[i][1], nodes[i][0])
-    stop, stats = threading.Event(), {}
-    th = threading.Thread(target=loop_500hz, args=(stop, stats), daemon=True) if a.with_loop else None
+    import multiprocessing as mp
+
+    # its own process, as on the cell (DESIGN §3): a thread would fight perception for the GIL
+    stop, queue = mp.Event(), mp.Queue()
+    th = mp.Process(target=loop_500hz, args=(stop, queue), daemon=True) if a.with_loop else None
     if th:
         th.start()
+        time.sleep(0.5)
     T: dict = {}
     err = []
     for img, (job, node) in zip(frames, nodes):
@@ -83,8 +93,10 @@ def main() -> int:
         for k, v in e.timings.items():
             T.setdefault(k, []).append(v * 1000)
         err.append(e.errors["shape"])
+    stats = {}
     if th:
         stop.set()
+        stats = queue.get(timeout=10)
         th.join()
     print(f"perception on {len(frames)} frames ({a.threads} threads, refine={not a.no_refine}, "
           f"segmenter={'yolo' if a.yolo else 'color'}{', beside a 500 Hz loop' if a.with_loop else ''})")

@@ -19,9 +19,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from planning.job import job_from_dict, load_job  # noqa: E402
-from planning.plan import ObservedState  # noqa: E402
-from planning.planner import Planner, PlanningError  # noqa: E402
+from planning.job import job_from_dict, load_job
+from planning.plan import ObservedState
+from planning.planner import Planner, PlanningError
 
 
 def sweep_jobs(n: int, seed: int = 7) -> list:

@@ -139,9 +139,15 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
         gripper = make_gripper(cfg.gripper, clock, source=src)
     camera = make_camera(cfg.camera, clock, camera_model=camera_model, world=world, dlo=job.dlo, render=render,
                          source=src)
+    vision_proc = None
     if perception is None:
         from vision.pipeline import Perception
-        perception = Perception(cfg.perception.models_dir, camera_model, threads=1 if not realtime else None)
+        perception = Perception(cfg.perception.models_dir, camera_model, threads=1)
+        if realtime:
+            # the live estimates come from a child process (the GIL would starve the 500 Hz thread);
+            # the in-process instance above only serves the checks (regressor hash, thresholds)
+            from cell.vision_proc import VisionProcess
+            vision_proc = VisionProcess(cfg.perception.models_dir, camera_model, threads=1)
     thr_info = {}
     if loop is None:
         loop, thr_info = loop_params(cfg, perception)
@@ -164,7 +170,7 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
 
     def close():
         for fn in (getattr(camera, "stop", None), getattr(gripper, "disconnect", None),
-                   getattr(robot, "disconnect", None)):
+                   getattr(robot, "disconnect", None), getattr(vision_proc, "close", None)):
             try:
                 if fn is not None:
                     fn()
@@ -172,7 +178,7 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
                 pass
 
     parts = CellParts(clock=clock, robot=robot, gated=gated, gripper=gripper, camera=camera, kin=kin,
-                      perception=perception, planner_factory=lambda j: Planner(j, geometry, kin),
+                      perception=vision_proc or perception, planner_factory=lambda j: Planner(j, geometry, kin),
                       loop_params=loop, monitors=monitors, world=world, camera_model=camera_model,
                       geometry=geometry, camera_monitor=CameraStalenessMonitor(limits.camera_timeout),
                       provenance=provenance, checks=checks, close=close)

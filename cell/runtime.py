@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -568,14 +569,19 @@ class CellRun:
         if bad:
             raise CellFault(Event.CONNECT_FAILED, "; ".join(f"{k}: {v}" for k, v in bad.items()))
         self.loop.sync_from_robot()
+        self._start = self._start_q()   # warm the stage tables and IK before the loop thread runs
+        if self.realtime:
+            # threads share the GIL: switch often so the 500 Hz loop gets its turns while the
+            # supervisor plans and the vision thread runs perception (the lab cell uses processes)
+            sys.setswitchinterval(0.0005)
+            self._control_thread = self.loop.start_thread(self._stop_event, priority=None, lock_memory=False)
+            self._vision_thread = threading.Thread(target=self._vision_worker, name="vision", daemon=True)
+            self._vision_thread.start()
         try:
             self.p.gated.set_watchdog(self.cfg.control.watchdog_hz)
         except ConnectionError as e:
             raise CellFault(Event.CONNECT_FAILED, f"robot watchdog: {e}")
-        if self.realtime:
-            self._control_thread = self.loop.start_thread(self._stop_event, priority=None, lock_memory=False)
-            self._vision_thread = threading.Thread(target=self._vision_worker, name="vision", daemon=True)
-            self._vision_thread.start()
+
         self.sup.fire(Event.CONNECTED, "; ".join(checks))
 
     def _start_q(self):
@@ -594,7 +600,7 @@ class CellRun:
         return np.asarray(q), node
 
     def _home(self) -> None:
-        q, self._start_node = self._start_q()
+        q, self._start_node = self._start
         if self.confirm is not None and not self.confirm(
                 f"first motion: move to the job's start pose (q = {np.round(q, 3).tolist()})"):
             raise OperatorStop("operator declined the first motion")

@@ -23,3 +23,8 @@ sim:
     gravity_scale: 1.0
     grasp_offset: [-0.003, 0.003]
     friction_scale: [0.9, 1.2]
+control:
+  # tight servo tracking: with the tip on the tray the strip follows the gripper's path error,
+  # and the mock's servoJ model lags like the real controller does at lookahead 0.1 / gain 300
+  lookahead: 0.03
+  gain: 1000

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers import rt
-from drivers.robot import describe_stop
+from drivers.robot import RobotError, describe_stop
 
 
 @dataclass
@@ -53,12 +53,17 @@ class LoopSummary:
 class LoopStats:
     """Cycle timing in preallocated rings (no allocation per cycle beyond the float boxes)."""
 
-    def __init__(self, period: float, size: int = 1 << 16):
+    def __init__(self, period: float, size: int = 1 << 16, arrays=None):
+        """``arrays``: (period_err, late, compute) float64 views of length ``size`` to record
+        into (shared memory, so another process can read the rings without copying here)."""
         self.period = float(period)
         self.size = int(size)
-        self.period_err = np.zeros(self.size)   # actual period - nominal (s)
-        self.late = np.zeros(self.size)         # start - deadline (s)
-        self.compute = np.zeros(self.size)      # tick duration (s)
+        if arrays is None:
+            arrays = (np.zeros(self.size), np.zeros(self.size), np.zeros(self.size))
+        for a in arrays:
+            if a.shape != (self.size,) or a.dtype != np.float64:
+                raise ValueError(f"LoopStats: arrays must be float64 of shape ({self.size},), got {a.shape} {a.dtype}")
+        self.period_err, self.late, self.compute = arrays   # actual - nominal period; start - deadline; tick
         self.reset()
 
     def reset(self) -> None:
@@ -109,7 +114,8 @@ class LoopStats:
 class ControlLoop:
     def __init__(self, robot, streamer, clock, period: float = 0.002, lookahead: float = 0.1,
                  gain: float = 300.0, stop_decel: float = 10.0, kick_watchdog: bool = False,
-                 stale_limit: int = 25, stats_size: int = 1 << 16):
+                 stale_limit: int = 25, stats_size: int = 1 << 16, refusal_grace: float = 0.01,
+                 stats_arrays=None):
         if not period > 0:
             raise ValueError(f"ControlLoop: period must be > 0, got {period}")
         self.robot = robot
@@ -122,7 +128,9 @@ class ControlLoop:
         self.kick = bool(kick_watchdog)
         # Cycles without a new state timestamp before the loop stops the arm (25 = 50 ms; 0 = never).
         self.stale_limit = int(stale_limit)
-        self.stats = LoopStats(period, stats_size)
+        # After a refused command: how long to wait for the state to show why (s, loop clock).
+        self.refusal_grace = float(refusal_grace)
+        self.stats = LoopStats(period, stats_size, stats_arrays)
         self.fault = ""                 # why streaming stopped ("" while it runs)
         self.last_state = None
         self.last_command = None        # (q, dq, ddq, done) of the last cycle
@@ -204,10 +212,33 @@ class ControlLoop:
             if self.kick:
                 robot.kick_watchdog()
         except Exception as e:  # noqa: BLE001 -- a gate trip, a lost link, a refused command: stop streaming
-            self._halt(f"{type(e).__name__}: {e}")
+            reason = self._stop_reason_after_refusal() if isinstance(e, RobotError) else ""
+            self._halt(reason or f"{type(e).__name__}: {e}")
             self._stop_arm()
             return False
         return True
+
+    def _stop_reason_after_refusal(self) -> str:
+        """The robot's own stop reason once a command was refused ("" if it does not show one).
+
+        The controller halts the script (so servoJ is refused) up to a cycle before the
+        state stream shows the safety mode: wait up to ``refusal_grace`` on the loop's
+        clock for it. Off the hot path: this runs only after a refusal. A simulated clock
+        does not move while we wait, so it gets one re-read."""
+        deadline = self.clock.now() + self.refusal_grace
+        simulated = getattr(self.clock, "is_simulated", False)
+        while True:
+            try:
+                st = self.robot.state()
+            except ConnectionError as e:
+                return f"link lost: {e}"
+            if not st.can_move:
+                self.last_state = st
+                return st.reason or describe_stop(st.safety_mode, st.safety_status_bits, st.runtime_state,
+                                                  st.connected)
+            if simulated or self.clock.now() >= deadline:
+                return ""
+            time.sleep(0.0005)
 
     def _stop_arm(self) -> None:
         try:

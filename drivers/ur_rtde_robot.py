@@ -10,7 +10,14 @@ Facts this follows (../shared/notes/ur-rtde.md, DESIGN §7):
 - ur_rtde skips its remote-control check only for localhost/127.0.0.1/192.168.56.101:
   any other host must be in remote control on the pendant;
 - a lost link shows as ``isConnected() == False`` (and RuntimeErrors from calls): this
-  driver raises ConnectionError then, and ``reconnect()`` re-establishes both interfaces.
+  driver raises ConnectionError then, and ``reconnect()`` re-establishes both interfaces;
+- ``triggerProtectiveStop()`` returns False even when it worked (the control script halts
+  before it can signal "done"), so the receive side decides whether the stop happened;
+- after a state stall longer than its 2.5 s receive timeout the control interface
+  reconnects from its own receive thread; ``disconnect()`` joins that thread, so this
+  driver waits until the link has settled first. (Against the loopback simulator, ur_rtde
+  1.6.5 segfaults in that reconnect path even when nobody calls anything: on the cell the
+  driver runs in its own process, drivers/control_process.py, so a crash there stays there.)
 
 ``RobotState.t`` is the controller timestamp mapped onto the host clock at connect, so
 a frozen stream shows as a timestamp that stops advancing.
@@ -26,7 +33,15 @@ import time
 import numpy as np
 
 from drivers.clock import Clock, WallClock
-from drivers.robot import RobotError, RobotState, as_joint_vector, check_servo_args, describe_stop
+from drivers.robot import (
+    RobotError,
+    RobotState,
+    SafetyBit,
+    SafetyMode,
+    as_joint_vector,
+    check_servo_args,
+    describe_stop,
+)
 from planning.validate import ConfigError
 
 log = logging.getLogger(__name__)
@@ -80,7 +95,9 @@ class URRTDERobot:
     def __init__(self, host: str, frequency: float = 500.0, flags: int = FLAGS["upload_script"],
                  ur_cap_port: int = 50002, rt_priority: int = 0, clock: Clock | None = None,
                  servo_speed: float = 0.5, servo_acc: float = 0.5, reconnect_attempts: int = 3,
-                 reconnect_backoff: float = 0.5, control_module=None, receive_module=None):
+                 reconnect_backoff: float = 0.5, control_module=None, receive_module=None,
+                 pstop_confirm_s: float = 0.25, settle_s: float = 0.3, settle_timeout_s: float = 4.0,
+                 fresh_age_s: float = 0.25):
         self.host = validate_host(host)
         self.frequency = float(frequency)
         self.flags = int(flags)
@@ -95,6 +112,12 @@ class URRTDERobot:
         self._c = None
         self._r = None
         self._t_offset = 0.0
+        # How long the receive side may take to show a stop the control side asked for.
+        self.pstop_confirm_s = float(pstop_confirm_s)
+        # disconnect(): the link must look the same for settle_s (at most settle_timeout_s).
+        self.settle_s, self.settle_timeout_s = float(settle_s), float(settle_timeout_s)
+        self.fresh_age_s = float(fresh_age_s)   # a state older than this (host clock) is not fresh
+        self._conn_lock = threading.Lock()
         if self.host not in LOCAL_HOSTS and not self.flags & FLAGS["disable_remote_control_check"]:
             log.info("ur_rtde will ask the dashboard 'is in remote control' for %s: put the pendant "
                      "in remote control", self.host)
@@ -128,16 +151,73 @@ class URRTDERobot:
     def _sync_time(self) -> None:
         self._t_offset = self.clock.now() - float(self._r.getTimestamp())
 
-    def disconnect(self) -> None:
+    def _link_sample(self) -> tuple[bool, bool, float]:
+        """(control connected, receive connected, controller timestamp; NaN if unreadable)."""
+        flags = []
         for iface in (self._c, self._r):
-            if iface is not None:
+            try:
+                flags.append(bool(iface.isConnected()))
+            except RuntimeError:
+                flags.append(False)
+        try:
+            ts = float(self._r.getTimestamp())
+        except RuntimeError:
+            ts = float("nan")
+        return flags[0], flags[1], ts
+
+    def wait_link_settled(self, timeout: float | None = None, poll: float = 0.01) -> bool:
+        """Wait until the link is steady: both interfaces connected with the state timestamp
+        advancing, or both connection flags unchanged and not both up for ``settle_s``.
+        False on timeout.
+
+        Needed before ``disconnect()`` after a frozen stream: ``disconnect`` joins the control
+        interface's receive thread, which is blocked in a read until the stream resumes or its
+        2.5 s timeout fires, and then reconnects on its own (its connection flag flaps). On a
+        simulated clock (fakes in tests) a stream cannot freeze in wall time: fresh by age."""
+        if self._c is None or self._r is None:
+            return True
+        timeout = self.settle_timeout_s if timeout is None else float(timeout)
+        simulated = getattr(self.clock, "is_simulated", False)
+        t0 = time.monotonic()
+        flags, since, ts_prev = None, t0, float("nan")
+        while True:
+            c, r, ts = self._link_sample()
+            if c and r and (ts > ts_prev or (simulated and self.clock.now() - (ts + self._t_offset)
+                                             < self.fresh_age_s)):
+                return True
+            now = time.monotonic()
+            if (c, r) != flags:
+                flags, since = (c, r), now
+            elif not (c and r) and now - since >= self.settle_s:
+                return True
+            if now - t0 >= timeout:
+                return False
+            if ts == ts:
+                ts_prev = ts
+            time.sleep(poll)
+
+    def disconnect(self) -> None:
+        """Stop the control script and close both interfaces; safe to call twice or concurrently."""
+        with self._conn_lock:
+            c, r = self._c, self._r
+            if c is None and r is None:
+                return
+            if c is not None and r is not None and not self.wait_link_settled():
+                log.warning("ur_rtde %s: link still flapping after %.1f s; disconnecting anyway",
+                            self.host, self.settle_timeout_s)
+            self._c = self._r = None            # no other call reaches the interfaces from now on
+            if c is not None:
                 try:
-                    if iface is self._c:
-                        iface.stopScript()
-                    iface.disconnect()
+                    if c.isConnected():
+                        c.stopScript()
                 except RuntimeError:
                     pass
-        self._c = self._r = None
+            for iface in (c, r):
+                if iface is not None:
+                    try:
+                        iface.disconnect()
+                    except RuntimeError:
+                        pass
 
     @property
     def connected(self) -> bool:
@@ -236,7 +316,42 @@ class URRTDERobot:
         self._call("move_j", self._c.moveJ, q.tolist(), float(v), float(a), False)
 
     def trigger_protective_stop(self) -> None:
-        self._call("trigger_protective_stop", self._c.triggerProtectiveStop)
+        """Ask the controller for a protective stop; succeed once the receive side shows it.
+
+        ur_rtde reports False (the script halts before it signals "done"), so False or an
+        error is success when, within ``pstop_confirm_s``, the state shows the stop."""
+        what = "trigger_protective_stop"
+        self._require(what)
+        try:
+            ok, err = self._c.triggerProtectiveStop(), None
+        except RuntimeError as e:
+            ok, err = False, e
+        if ok is not False and err is None:
+            return
+        t_end = time.monotonic() + self.pstop_confirm_s
+        while True:
+            if self._shows_protective_stop():
+                return
+            if time.monotonic() >= t_end:
+                break
+            time.sleep(0.002)
+        if not self.connected:
+            raise ConnectionError(f"{what}: RTDE link to {self.host} lost")
+        raise RobotError(f"{what}: refused by the controller and no protective stop seen within "
+                         f"{self.pstop_confirm_s:.2f} s" + (f" ({err})" if err else ""))
+
+    def _shows_protective_stop(self) -> bool:
+        r = self._r
+        checks = (lambda: r.isProtectiveStopped(),
+                  lambda: int(r.getSafetyMode()) == SafetyMode.PROTECTIVE_STOP,
+                  lambda: int(r.getSafetyStatusBits()) & SafetyBit.PROTECTIVE_STOPPED)
+        for check in checks:
+            try:
+                if check():
+                    return True
+            except (RuntimeError, AttributeError):
+                pass
+        return False
 
     def set_watchdog(self, min_frequency: float) -> None:
         if not min_frequency > 0:

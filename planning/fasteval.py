@@ -17,7 +17,8 @@ from functools import lru_cache
 import numpy as np
 
 from planning import elastica
-from planning.stability import K_MAX, K_STEP, _table as _cpc_table
+from planning.stability import K_MAX, K_STEP
+from planning.stability import _table as _cpc_table
 
 W_MAX = 1.0        # stability needs s / L~ < c_PC(k) < 0.958
 N_W = 1025         # linear interpolation error ~ 2e-6 L~ at k = 0.9

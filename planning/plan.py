@@ -23,6 +23,8 @@ class ObservedState:
     stage 2: ``phi0, k, Ltilde`` with the tip at ``base``;
     stage 3: ``l, k, Ltilde`` with the tip at ``base``.
     ``base`` = (x, y, phi0) of the tip; None keeps the job's target.
+    ``q`` = the arm's joint angles now, when known: the re-plan then starts on that arm branch
+    and its first node lies within a joint step of it.
     """
 
     stage: int
@@ -32,6 +34,7 @@ class ObservedState:
     l: float = 0.0
     gripper: tuple | None = None
     base: tuple | None = None
+    q: tuple | None = None
 
     def __post_init__(self):
         if self.stage not in (1, 2, 3):
@@ -42,7 +45,7 @@ class ObservedState:
             raise ValueError(f"ObservedState: stage {self.stage} needs 0 < k < 1 and Ltilde > 0")
 
     @classmethod
-    def from_node(cls, node: PlanNode) -> "ObservedState":
+    def from_node(cls, node: PlanNode) -> ObservedState:
         if node.stage == 1:
             g = node.frame
             gx = node.gripper[0]
@@ -70,7 +73,7 @@ class Plan:
         }
 
     @classmethod
-    def from_json(cls, doc: dict, source: str = "plan") -> "Plan":
+    def from_json(cls, doc: dict, source: str = "plan") -> Plan:
         if not isinstance(doc, dict):
             raise ConfigError(f"{source}: top level must be an object")
         for key in ("dlo", "surface", "plane", "direction", "nodes"):
@@ -109,7 +112,7 @@ class Plan:
         Path(path).write_text(json.dumps(self.to_json(), indent=1))
 
     @classmethod
-    def load(cls, path: str | Path) -> "Plan":
+    def load(cls, path: str | Path) -> Plan:
         p = Path(path)
         if not p.is_file():
             raise ConfigError(f"{p}: no such file (fix: give a plan JSON written by 'dlo-cell plan --json')")

@@ -62,7 +62,7 @@ class PlannerSettings:
     k_moves: int = 4              # neighbour reach in k cells per step (2 asin k moves 0.57 deg per cell
                                   # at small k, the tip angle 2 deg per step)
     Lt_moves: int = 2             # ... and in L~ cells
-    weight: float = 8.0           # weighted A*: f = g + weight h (a greedy bias; see the README)
+    weight: float = 8.0           # weighted A*: f = g + weight h (greedy: ~100 expansions per plan)
     eta: float = 0.5              # cost of tip rotation / rolled length vs gripper motion
     r_rot: float = 0.05           # m per rad of gripper rotation in the cost
     goal_tol: float = 0.01        # x L above job.clearance where stage III may stop
@@ -93,7 +93,7 @@ def _describe(stage: int, cfg) -> str:
 class _Search:
     """Weighted A* over integer keys; subclasses define the space."""
 
-    def __init__(self, planner: "Planner"):
+    def __init__(self, planner: Planner):
         self.p = planner
         self.info: dict = {}         # key -> (code, gripper x, y, phi, finger height)
         self.blocked: set = set()
@@ -414,7 +414,7 @@ class Planner:
             self.setup = S.Setup(self.job, self.geometry)
         self._check_footprint()
         stats = {"expansions": {}, "evaluated": {}, "repairs": 0}
-        q_start = np.asarray(self.kin.HOME_Q, dtype=float)
+        q_start, pinned = self._ik_seed(obs, replan)
         s1 = _Stage1(self, np.asarray(obs.gripper, dtype=float), self.setup.touch_gripper_tray()) \
             if obs.stage == 1 else None
         s23 = self._stage23_for(self.setup.x_tip)
@@ -440,7 +440,7 @@ class Planner:
             if cfgs1:
                 nodes1 = S.nodes_from_batch(self.setup, S.stage1(self.setup, np.array(cfgs1)), Lt_link)
             nodes = nodes1 + self._nodes23(cfgs23)
-            bad = self._solve_ik(nodes, q_start)
+            bad = self._solve_ik(nodes, q_start, pinned)
             if bad is None:
                 break
             round_ += 1
@@ -473,14 +473,43 @@ class Planner:
             "weight": self.settings.weight, "observed": getattr(self, "observed_code", None),
             "goal": getattr(self, "goal_note", ""),
         }
+        self._last_nodes = nodes
         return Plan(job=self.job, nodes=nodes, direction=self.job.direction, meta=meta)
 
-    def _stage23_for(self, x_tip: float) -> "_Stage23":
+    def _ik_seed(self, obs: ObservedState, replan: bool):
+        """(seed, pinned): the measured joints (pinned: the path must start next to them, on that
+        branch), else the last plan's joints at its node nearest the observed state (the first
+        seed tried, so the arm stays on the branch it is executing), else HOME; unpinned seeds fall
+        back to the closed-form branches."""
+        if obs.q is not None:
+            return np.asarray(obs.q, dtype=float), True
+        last = getattr(self, "_last_nodes", None)
+        if replan and last:
+            same = [n for n in last if n.stage == obs.stage] or last
+            if obs.stage == 1:
+                g = np.asarray(obs.gripper, dtype=float)
+                d = [float(np.linalg.norm(np.asarray(n.frame[:2]) + n.gripper[0] * np.array(
+                    [math.cos(n.frame[3]), math.sin(n.frame[3])]) - g[:2])) for n in same]
+            else:
+                a = obs.phi0 if obs.stage == 2 else obs.l
+                d = [abs((n.base[2] if n.stage == 2 else n.l) - a) + abs(n.k - obs.k) + abs(n.Ltilde - obs.Ltilde)
+                     for n in same]
+            # a guess (the observed strip need not match that node's gripper pose): seed, not pin
+            return np.asarray(same[int(np.argmin(d))].q, dtype=float), False
+        return np.asarray(self.kin.HOME_Q, dtype=float), False
+
+    def _stage23_for(self, x_tip: float) -> _Stage23:
         """A stage II/III search whose evaluated grid is kept between plans with the same tip
         (re-plans reuse it; blocked nodes and edges from lazy repairs stay blocked)."""
         cached = getattr(self, "_s23_cache", None)
         if cached is not None and cached[0] == x_tip:
-            return cached[1]
+            s23 = cached[1]
+            # geometry stays valid; lazy-repair blocks belonged to that plan's arm branch
+            for k in s23.blocked:
+                s23.info.pop(k, None)
+            s23.blocked.clear()
+            s23.blocked_edges.clear()
+            return s23
         s23 = _Stage23(self)
         self._s23_cache = (x_tip, s23)
         return s23
@@ -500,7 +529,7 @@ class Planner:
         return (n.base[2] if n.stage == 2 else n.l, n.k, n.Ltilde)
 
     # --- stage I
-    def _search1(self, srch: "_Stage1") -> list:
+    def _search1(self, srch: _Stage1) -> list:
         start_key = (0, 0, 0, 0)
         srch.evaluate([start_key, srch.goal_key])
         for key, what in ((start_key, ""), (srch.goal_key, "the touch pose, ")):
@@ -514,24 +543,34 @@ class Planner:
             self._fail(srch, 1, srch.pose)
         return path
 
-    def _smooth1(self, srch: "_Stage1", keys: list) -> list:
+    def _smooth1(self, srch: _Stage1, keys: list) -> list:
         scale = np.array([self.settings.dxyz * self.job.dlo.length] * 3 + [self.settings.dyaw])
 
-        def valid(seg):
-            return np.all(C.batch_codes(self.setup, S.stage1(self.setup, seg), self.settings.tol,
-                                        self.tcp_offset) == C.OK)
+        def valid(seg, per_point=False):
+            ok = C.batch_codes(self.setup, S.stage1(self.setup, seg), self.settings.tol, self.tcp_offset) == C.OK
+            return ok if per_point else bool(np.all(ok))
         raw = self._check_edges(srch, keys, np.array([srch.pose(k) for k in keys]), scale, valid)
         pts = _shortcut(raw, scale, valid)
         out_scale = np.array([self.settings.out_step] * 3 + [self.settings.out_rot])
         return [tuple(p) for p in _resample(pts, out_scale)]
 
-    def _check_edges(self, srch: "_Search", keys: list, raw: np.ndarray, scale, valid, cfg=None):
+    def _check_edges(self, srch: _Search, keys: list, raw: np.ndarray, scale, valid, cfg=None):
         """Lazy edge validation: densify each grid edge of the path. A bad multi-cell edge is first
         replaced by unit steps through valid nodes (a tiny local search); if none exists it is
         blocked and the caller searches again. Returns the (possibly refined) points."""
+        # all edges densified and checked in one batch; only failing ones are handled one by one
+        dense, owner = [], []
+        for i in range(len(raw) - 1):
+            d = _resample(raw[i:i + 2], 0.5 * scale)[1:-1]
+            dense.append(d)
+            owner += [i] * len(d)
+        edge_ok = np.ones(max(len(raw) - 1, 0), dtype=bool)
+        if owner:
+            ok = valid(np.concatenate(dense), per_point=True)
+            np.logical_and.at(edge_ok, np.asarray(owner), ok)
         pts = [raw[0]]
         for i in range(len(raw) - 1):
-            if valid(_resample(raw[i:i + 2], 0.5 * scale)):
+            if edge_ok[i]:
                 pts.append(raw[i + 1])
                 continue
             detour = self._local_detour(srch, keys[i], keys[i + 1], scale, valid, cfg) if cfg else None
@@ -573,7 +612,7 @@ class Planner:
         return [cfg(k) for k in path[::-1]]
 
     # --- stages II and III
-    def _search23(self, srch: "_Stage23", obs: ObservedState):
+    def _search23(self, srch: _Stage23, obs: ObservedState):
         first = None
         if obs.stage == 1:
             lo = int(math.ceil(self.setup.L_f / (0.957 * srch.dLt)))
@@ -606,7 +645,7 @@ class Planner:
                               f"(no valid node further down)")
         return path, first
 
-    def _snap(self, srch: "_Stage23", stage: int, a: float, k: float, Lt: float) -> list:
+    def _snap(self, srch: _Stage23, stage: int, a: float, k: float, Lt: float) -> list:
         """Grid nodes around an observed configuration: the enclosing cell's corners first, then
         growing shells until some are valid (an observed state may sit just off the valid set)."""
         if stage == 2:
@@ -619,7 +658,7 @@ class Planner:
         base = [int(math.floor(v + 1e-9)) for v in f]
         hi = (n_i, srch.n_k, srch.n_L)
         lo = (0, 1, 1)
-        for r in range(0, 6):
+        for r in range(6):
             rng = [range(b - r, b + r + 2) for b in base]
             out = []
             for c in itertools.product(*rng):
@@ -641,7 +680,7 @@ class Planner:
             return S.stage2(self.setup, a, k, Lt, fast=False)
         return S.stage3(self.setup, a, k, Lt, fast=False)
 
-    def _smooth23(self, srch: "_Stage23", keys: list, first) -> list:
+    def _smooth23(self, srch: _Stage23, keys: list, first) -> list:
         """Shortcut and resample each stage's polyline; every sample passes on the closed form."""
         s, L = self.settings, self.job.dlo.length
         raw = [srch.cfg(k) for k in keys]
@@ -657,9 +696,10 @@ class Planner:
             a_scale = s.dphi if stage == 2 else s.dl * L
             scale = np.array([a_scale, s.dk, s.dLt * L])
 
-            def valid(pts, stage=stage):
+            def valid(pts, per_point=False, stage=stage):
                 b = self._fast(stage, pts[:, 0], pts[:, 1], pts[:, 2])
-                return np.all(C.batch_codes(self.setup, b, s.tol, self.tcp_offset) == C.OK)
+                ok = C.batch_codes(self.setup, b, s.tol, self.tcp_offset) == C.OK
+                return ok if per_point else bool(np.all(ok))
 
             seg = self._check_edges(srch, [keys[i] for i in idx], seg, scale, valid,
                                     cfg=lambda k: np.array(srch.cfg(k)[1:]))
@@ -679,7 +719,7 @@ class Planner:
         return nodes
 
     # --- final checks
-    def _solve_ik(self, nodes: list, q_start: np.ndarray):
+    def _solve_ik(self, nodes: list, q_start: np.ndarray, pinned: bool = False):
         """Exact checks and IK along the path, warm-started node to node. None or (index, reason).
 
         The arm's branch is chosen at the first node: the seed q_start first, then the
@@ -692,13 +732,13 @@ class Planner:
                 return i, r
         T = [_pose_matrix(n.tcp) for n in nodes]
         seeds = [np.asarray(q_start, dtype=float)]
-        if hasattr(self.kin, "ik_analytic"):
+        if not pinned and hasattr(self.kin, "ik_analytic"):
             sols, ok = self.kin.ik_analytic(T[0])
             seeds += sorted((q for q in sols[ok]), key=lambda q: float(np.linalg.norm(
                 np.remainder(q - q_start + np.pi, 2 * np.pi) - np.pi)))
         first_fail = None
         for seed0 in seeds:
-            qs, bad = self._ik_path(T, seed0)
+            qs, bad = self._ik_path(T, seed0, seed0 if pinned else None)
             if bad is None:
                 for n, q in zip(nodes, qs):
                     n.q = q.tolist()
@@ -707,8 +747,8 @@ class Planner:
                 first_fail = bad      # report the branch that got furthest
         return first_fail
 
-    def _ik_path(self, T: list, seed: np.ndarray):
-        qs, q_prev = [], None
+    def _ik_path(self, T: list, seed: np.ndarray, q_prev=None):
+        qs = []
         for i, Ti in enumerate(T):
             q, r = C.reachability(self.kin, Ti, seed, q_prev, self.settings.tol)
             if r:
@@ -806,22 +846,40 @@ def _pose_matrix(pose) -> np.ndarray:
 
 
 def _shortcut(pts: np.ndarray, scale: np.ndarray, valid) -> np.ndarray:
-    """Greedy shortcutting: from each kept point jump to the farthest point reachable in a straight,
-    densely checked segment (steps <= half a grid cell)."""
+    """Greedy shortcutting: from each kept point jump to the farthest point reachable by a straight,
+    densely checked segment (steps <= half a grid cell). The farthest jump is found by doubling
+    then bisection, so the dense checks stay O(n log n) points; edges of ``pts`` are valid."""
     if len(pts) <= 2:
         return pts
     out = [pts[0]]
-    i = 0
-    n = len(pts) - 1
+    i, n = 0, len(pts) - 1
+
+    def ok(a, b):
+        return valid(_resample(np.array([pts[a], pts[b]]), 0.5 * scale))
+
     while i < n:
-        j = n
-        while j > i + 1:
-            seg = _resample(np.array([pts[i], pts[j]]), 0.5 * scale)
-            if valid(seg):
+        good, step = i + 1, 2
+        bad = None
+        while i + step <= n:
+            if ok(i, i + step):
+                good = i + step
+                step *= 2
+            else:
+                bad = i + step
                 break
-            j = i + (j - i) // 2 if j - i > 8 else j - 1
-        out.append(pts[j])
-        i = j
+        if bad is None and good < n and ok(i, n):
+            good = n
+        elif bad is not None:
+            lo, hi = good, bad
+            while hi - lo > 1:
+                mid = (lo + hi) // 2
+                if ok(i, mid):
+                    lo = mid
+                else:
+                    hi = mid
+            good = lo
+        out.append(pts[good])
+        i = good
     return np.array(out)
 
 

@@ -11,10 +11,10 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from planning.plan import Plan  # noqa: E402
+from planning.plan import Plan
 
 STAGE_COLOURS = {1: "#1f77b4", 2: "#ff7f0e", 3: "#2ca02c"}
 STAGE_NAMES = {1: "I transport", 2: "II tip rolling", 3: "III rolling placement"}
@@ -53,7 +53,7 @@ def plot_plan(plan: Plan, path: str | Path, per_stage: int = 5, title: str | Non
         ax.plot(sh[-1, 0], sh[-1, 1], "s", color=STAGE_COLOURS[n.stage], ms=4)
     g = np.array([n.gripper for n in plan.nodes])
     ax.plot(g[:, 0], g[:, 1], color="k", lw=1, alpha=0.7, label="gripper path")
-    ax.set_xlim(lo - pad, hi + pad)
+    ax.plot([lo - pad, hi + pad], [h, h], alpha=0.0)      # keep the whole tray line in view
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x along the placement plane [m]")
     ax.set_ylabel("height above the plane origin [m]")

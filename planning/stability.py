@@ -130,7 +130,7 @@ def conjugate_ratio_ode(k: float, direction: str = "right", w_max: float = 2.0) 
         out[0] = kap
         out[1] = -(lx * np.sin(ph) - ly * np.cos(ph))
         for f in range(3):
-            dx, dy, dph, dkap, dlx, dly = z[2 + 6 * f: 8 + 6 * f]
+            _, _, dph, dkap, dlx, dly = z[2 + 6 * f: 8 + 6 * f]
             out[2 + 6 * f] = -np.sin(ph) * dph
             out[3 + 6 * f] = np.cos(ph) * dph
             out[4 + 6 * f] = dkap

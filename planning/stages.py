@@ -306,7 +306,7 @@ class PlanNode:
         }
 
     @classmethod
-    def from_json(cls, d: dict) -> "PlanNode":
+    def from_json(cls, d: dict) -> PlanNode:
         return cls(stage=int(d["stage"]), k=float(d["k"]), s0=float(d["s0"]), Ltilde=float(d["Ltilde"]),
                    l=float(d["l"]), psi=float(d["psi"]), base=list(d["base"]), gripper=list(d["gripper"]),
                    tcp=list(d["tcp"]), q=None if d.get("q") is None else list(d["q"]),

@@ -24,8 +24,12 @@ def test_stability_check_threshold():
 
 
 def test_self_intersection_detects_a_loop_and_passes_an_arc():
-    t = np.linspace(0, 1.7 * math.pi, 101)
-    loop = np.stack([np.sin(t) + 0.3 * t, 1 - np.cos(t), t], axis=1)   # a prolate cycloid-like loop
+    t = np.linspace(0, 1.9 * math.pi, 101)
+    # a prolate trochoid: crosses itself at t = pi -+ 2.63 (sin d = 0.3 d)
+    x, y = np.sin(t) + 0.3 * t, 1 - np.cos(t)
+    loop = np.stack([x, y, np.unwrap(np.arctan2(np.gradient(y), np.gradient(x)))], axis=1)
+    assert C.self_intersection(loop) is not None
+    assert C.self_intersection(loop[:80]) is None            # stopped before the crossing
     arc = np.stack([np.cos(t / 3), np.sin(t / 3), t / 3 + math.pi / 2], axis=1)
     assert C.self_intersection(arc) is None
     # the figure-eight elastica crosses itself within half a period

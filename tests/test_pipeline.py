@@ -86,14 +86,26 @@ def test_no_strip_in_view(perc):
     bad(perc.process(frame(away), NODE2, JOB), "no strip")
 
 
-def test_two_strips(perc):
+def two_strip_frame(dx):
     a = frame(NODE2)
-    other = NODE2.shape + np.array([0.09, 0.0, 0.0])
+    other = NODE2.shape + np.array([dx, 0.0, 0.0])
     b = frame(LabelNode(2, 0, 0, 1, 0, list(other[0]), list(other[-1]), other))
     m = np.all(b == np.array(JOB.dlo.color_bgr, np.uint8), axis=2)
     img = a.copy()
     img[m] = b[m]
-    bad(perc.process(img, NODE2, JOB), "strips")
+    return img
+
+
+def test_two_strips(perc):
+    # crossing strips merge into one blob: never a confident shape, and the reason says why
+    est = perc.process(two_strip_frame(0.05), NODE2, JOB)
+    assert est.confidence < 0.5 and est.reason
+    # apart, the segmenter counts them and the pipeline refuses the frame
+    seg = ColorSegmenter(JOB.dlo.color_bgr)
+    img = two_strip_frame(0.10)
+    assert seg.segment(img).n_instances == 2
+    p = Perception(None, CAM, seg, regressor=None)      # an injected segmenter gets no plan hint
+    bad(p.process(img, NODE2, JOB), "strips")
 
 
 def test_mask_touching_the_edge(perc):
@@ -140,7 +152,15 @@ def test_missing_and_corrupt_model_files_name_the_rebuild_command(tmp_path):
     assert issubclass(rg.ModelFileError, ConfigError)   # the CLI turns it into exit 2
 
 
-def test_colour_segmenter_alone():
+def test_colour_segmenter_alone_and_with_the_plan_hint():
     seg = ColorSegmenter(JOB.dlo.color_bgr)
-    r = seg.segment(frame(NODE2))
+    img = frame(NODE2)
+    r = seg.segment(img)
     assert r.n_instances == 1 and r.reason == "" and r.mask.sum() > 200
+    # strip-coloured clutter far from the plan is ignored with the hint, counted without it
+    img2 = img.copy()
+    img2[300:370, 500:600] = JOB.dlo.color_bgr
+    assert seg.segment(img2).n_instances == 2
+    hint = CAM.project(NODE2.shape[:, :2])
+    r2 = seg.segment(img2, hint_px=hint, hint_radius=30)
+    assert r2.n_instances == 1 and not r2.mask[300:370, 500:600].any()

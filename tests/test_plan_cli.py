@@ -34,7 +34,8 @@ def test_plan_default_writes_json_and_png(tmp_path):
         assert len(n["shape"]) == 101 and all(len(p) == 3 for p in n["shape"])
         assert n["shape"][-1] == pytest.approx(n["gripper"], abs=1e-8)   # the last sample is the gripper
         assert n["shape"][0] == pytest.approx(n["base"], abs=1e-8)
-        arc = sum(((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2) ** 0.5 for a, b in zip(n["shape"], n["shape"][1:]))
+        sh = n["shape"]
+        arc = sum(((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2) ** 0.5 for a, b in zip(sh, sh[1:]))
         assert arc == pytest.approx(L_f, rel=2e-3)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

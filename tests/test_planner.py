@@ -46,7 +46,8 @@ def test_bundled_job_plans_and_every_node_passes(plans, name):
     # stage I ends with the tip on the target; stage II ends flat; stage III ends at the clearance
     s1, s2, s3 = plan.stage_nodes(1), plan.stage_nodes(2), plan.stage_nodes(3)
     assert abs(s1[-1].base[0] - job.target.x) < 1e-9 and abs(s1[-1].base[1] - job.surface.height) < 1e-9
-    assert abs(math.remainder(s2[-1].base[2] - (0.0 if job.direction == "right" else math.pi), 2 * math.pi)) < 1e-9
+    flat = 0.0 if job.direction == "right" else math.pi
+    assert abs(math.remainder(s2[-1].base[2] - flat, 2 * math.pi)) < 1e-9
     fh = C.finger_height(s3[-1].gripper, planner.geometry.gripper, job.dlo.thickness, job.surface.height)[0]
     assert job.clearance - 1e-9 <= fh <= job.clearance + planner.settings.goal_tol * job.dlo.length + 1e-9
     assert s3[-1].l > 0.3 * job.dlo.free_length
@@ -129,3 +130,16 @@ def test_planner_never_returns_an_invalid_node_under_fault_injection(monkeypatch
     for n in plan.nodes:
         T = pose_to_matrix(n.tcp)
         assert not (0.10 < T[2, 3] < 0.11 and T[2, 2] > -0.9)
+
+
+def test_replan_with_measured_joints_starts_next_to_them(plans):
+    planner, plan = plans["bass_fillet"]
+    n = plan.stage_nodes(3)[len(plan.stage_nodes(3)) // 3]
+    obs = dataclasses.replace(ObservedState.from_node(n), q=tuple(n.q))
+    re = planner.replan(obs)
+    assert np.max(np.abs(np.asarray(re.nodes[0].q) - np.asarray(n.q))) <= planner.settings.tol.joint_jump
+    # a measured arm state on another branch cannot be reconciled: the error says so
+    far = dataclasses.replace(obs, q=tuple(np.asarray(n.q) + np.array([0, 0, 0, 0, np.pi, 0])))
+    with pytest.raises(PlanningError) as e:
+        planner.replan(far)
+    assert "reachability" in e.value.reason

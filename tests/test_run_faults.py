@@ -123,3 +123,43 @@ def test_operator_stop_rests_the_arm_and_closes_a_valid_session(cfg, tmp_path):
     st = read_session(path).topic("/robot/state")
     assert st and max(abs(v) for v in st[-1][1]["dq"]) < 0.01
     assert _at_rest(run)
+
+
+def test_cli_sigint_leaves_a_valid_session_and_a_resting_robot(cfg, tmp_path):
+    """`dlo-cell run --dry-run` interrupted by SIGINT mid-placement: exit 130, a valid session
+    file whose last robot state is at rest, and ABORT with the reason recorded."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from _cell_util import ROOT
+    log = tmp_path / "sigint.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "cell.cli", "run", str(JOB), "--dry-run", "--config", str(cfg),
+                             "--log", str(log), "--quiet"], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        placing_seen = False
+        while time.monotonic() < deadline and proc.poll() is None and not placing_seen:
+            time.sleep(0.5)
+            if log.exists():
+                try:
+                    ev = read_session(log).topic("/cell/events")
+                except Exception:
+                    continue
+                placing_seen = any(m.get("dst") == "TIP_ROLL" for _, m in ev if m)
+        assert placing_seen, "the run never reached TIP_ROLL"
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "ABORT" in out and "operator stop" in out
+    assert has_footer(log)
+    d = read_session(log)
+    assert d.complete
+    trans = [m for _, m in d.topic("/cell/events") if m["kind"] == "transition"]
+    assert trans[-1]["dst"] == "ABORT" and "operator stop" in trans[-1]["cause"] and "at rest" in trans[-1]["cause"]
+    assert max(abs(v) for v in d.topic("/robot/state")[-1][1]["dq"]) < 1e-2

@@ -237,6 +237,24 @@ def test_analytic_gradient_and_hessian_match_finite_differences():
         assert np.max(np.abs(H - Hfd)) < 1e-4 * np.max(np.abs(H))
 
 
+def test_friction_and_contact_terms_have_consistent_derivatives():
+    sim = SimStrip(STEAK, _surface(0.5), ModelError(), 12)
+    sim.reset([0.0, sim.Lf, math.pi / 2])
+    x0 = sim.nodes()[:, 0]
+    sim.anchor[:3] = x0[:3] + np.array([2e-4, -1e-6, 0.0])    # one sliding, one inside, one fresh
+    sim._fn[:3] = [5.0, 50.0, np.inf]
+    z, _, fun = sim._pack()
+    z = z + 2e-3 * np.random.default_rng(2).standard_normal(len(z))
+    _, g, H = fun(z, None)
+    e = 1e-7
+    I = np.eye(len(z))
+    gfd = np.array([(fun(z + e * I[i], None, 0) - fun(z - e * I[i], None, 0)) / (2 * e) for i in range(len(z))])
+    Hfd = np.column_stack([(fun(z + e * I[i], None)[1] - fun(z - e * I[i], None)[1]) / (2 * e)
+                           for i in range(len(z))])
+    assert np.max(np.abs(g - gfd)) < 1e-4 * max(1.0, np.max(np.abs(g)))
+    assert np.max(np.abs(H - Hfd)) < 1e-3 * np.max(np.abs(H))
+
+
 def test_model_error_changes_the_true_strip():
     err = ModelError(stiffness_scale=1.5, length_scale=1.05, grasp_offset=0.004, friction_scale=0.5)
     sim = SimStrip(STEAK, Surface(0.0, mu_dlo_tray=0.6, mu_tray_table=0.8), err, 40)

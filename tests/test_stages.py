@@ -7,7 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from planning import elastica as E
-from planning import frames, stages as S
+from planning import frames
+from planning import stages as S
 from planning.frames import CellGeometry
 from planning.job import load_job
 
@@ -97,7 +98,8 @@ def test_plan_node_json_round_trip(setup):
     b = S.stage3(setup, [0.02], [0.6], [0.2])
     n = S.nodes_from_batch(setup, b)[0]
     d = n.to_json()
-    for key in ("stage", "k", "s0", "Ltilde", "l", "psi", "base", "gripper", "tcp", "q", "shape", "frame", "t"):
+    keys = ("stage", "k", "s0", "Ltilde", "l", "psi", "base", "gripper", "tcp", "q", "shape", "frame", "t")
+    for key in keys:
         assert key in d
     assert len(d["shape"]) == 101 and len(d["tcp"]) == 6
     m = S.PlanNode.from_json(d)

@@ -19,7 +19,7 @@ from vision import refine
 from vision.regressor import Params, Regressor, decode
 from vision.skeleton_image import ImageSpec, skeleton_image
 
-N_FIT = 32        # centreline samples the fit uses
+N_FIT = 24        # centreline samples the fit uses
 N_SHAPE = 101     # samples of the estimated shape, s = 0 .. L_f
 
 
@@ -133,7 +133,7 @@ def node_vector(node, ctx: Context) -> np.ndarray:
 
 
 def characterize(obs_xy: np.ndarray, node, ctx: Context, regressor: Regressor | None = None,
-                 spec: ImageSpec | None = None, n_polish: int = 2, max_nfev: int = 30) -> Result:
+                 spec: ImageSpec | None = None, n_polish: int = 3, max_nfev: int = 25) -> Result:
     """Estimate the elastica of the observed centreline ``obs_xy`` (tip first, plane metres)."""
     obs = np.asarray(obs_xy, float)
     stage, l_obs = observed_stage(obs, int(node.stage), ctx)
@@ -180,7 +180,9 @@ def characterize(obs_xy: np.ndarray, node, ctx: Context, regressor: Regressor | 
         prior[2] = ctx.phi_flat
     pb = refine.Problem(obs=pts, s=s_fit, L_f=ctx.L_f, base_prior=prior, sigma_y=sig_y, sigma_phi=sig_phi,
                         free_l=(stage == 3), l_prior=l0, sigma_l=0.5 * ctx.L_f)
-    best = refine.best_fit(pb, cands, n_polish=n_polish, max_nfev=max_nfev)
+    # a fit within a fraction of the strip's thickness needs no second opinion
+    best = refine.best_fit(pb, cands, n_polish=n_polish, max_nfev=max_nfev,
+                           good_rms=max(0.0006, 0.06 * ctx.thickness))
     s_out = np.linspace(0.0, ctx.L_f, N_SHAPE)
     shape = refine.model_points(best.x[None], s_out, ctx.L_f)[0]
     rshape = refine.model_points(resnet_x[None], s_out, ctx.L_f)[0] if resnet_x is not None else None

@@ -48,7 +48,9 @@ class ColorSegmenter:
     min_area_px: int = 30
     edge_margin: int = 1
 
-    def segment(self, image: np.ndarray) -> SegResult:
+    def segment(self, image: np.ndarray, hint_px: np.ndarray | None = None, hint_radius: float = 0.0) -> SegResult:
+        """``hint_px``: where the strip is expected (the planned shape in pixels); components
+        farther than ``hint_radius`` from it are background of the strip's colour (clutter)."""
         import cv2
 
         img = np.asarray(image) if image is not None else None
@@ -63,6 +65,12 @@ class ColorSegmenter:
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
         n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
         big = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= self.min_area_px]
+        if hint_px is not None and big and hint_radius > 0:
+            near = np.zeros(m.shape, np.uint8)
+            cv2.polylines(near, [np.round(np.asarray(hint_px)).astype(np.int32)], False, 1,
+                          thickness=max(1, int(round(2 * hint_radius))))
+            hit = np.bincount(lab[near > 0].ravel(), minlength=n)
+            big = [i for i in big if hit[i] > 0]
         if not big:
             return SegResult(np.zeros(img.shape[:2], bool), None, 0.0, 0, "no strip in view")
         big.sort(key=lambda i: -stats[i, cv2.CC_STAT_AREA])
@@ -237,7 +245,15 @@ class Perception:
         if image is None or not hasattr(image, "shape") or np.asarray(image).size == 0:
             tm["segment"] = time.perf_counter() - t
             return failed("empty frame", node, tm, ft, fi)
-        seg = self.segmenter_for(job).segment(np.asarray(image))
+        segm = self.segmenter_for(job)
+        if isinstance(segm, ColorSegmenter) and self._segmenter is None:
+            # the colour fallback cannot tell the strip from food-coloured clutter: look near the plan
+            hint = self.camera.project(np.asarray(node.shape, float)[:, :2])
+            r = (0.25 * job.dlo.free_length + job.dlo.thickness) / self.camera.metres_per_pixel(
+                np.asarray(node.shape, float)[50, :2])
+            seg = segm.segment(np.asarray(image), hint_px=hint, hint_radius=r)
+        else:
+            seg = segm.segment(np.asarray(image))
         tm["segment"] = time.perf_counter() - t
         if seg.n_instances == 0 or seg.box is None or not np.any(seg.mask):
             return failed(seg.reason or "no strip in view", node, tm, ft, fi)
@@ -306,6 +322,9 @@ class Perception:
             reasons.append(f"elastica fit residual {res.rms * 1000:.1f} mm")
         if reasons:
             conf = min(conf, 0.2)
+        elif conf < CONF_OK:
+            reasons.append(f"low confidence: fit residual {res.rms * 1000:.1f} mm, centreline {L_obs:.3f} m "
+                           f"of {L_f:.3f} m")
         exceeds = None
         if self.thresholds is not None and math.isfinite(e["accuracy"]):
             exceeds = bool(e["accuracy"] > self.thresholds.eps)

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import special
 from scipy.optimize import least_squares
 
 from planning import elastica
@@ -61,13 +62,31 @@ def model_points(X: np.ndarray, s: np.ndarray, L_f: float) -> np.ndarray:
     s0 = X[:, IP:IP + 1] * Lt
     bx, by, bf = X[:, IBX:IBX + 1], X[:, IBY:IBY + 1], X[:, IBF:IBF + 1]
     sa = np.maximum(s - l, 0.0)
-    sh = elastica.shape(k, s0, Lt, sa, bx, by, bf)
+    ex, ey, ephi = _elastica_fused(k, s0, Lt, sa, bx, by, bf)
     flat = s < l
     back = np.where(flat, s - l, 0.0)   # <= 0: behind the base along its tangent
-    x = np.where(flat, bx + back * np.cos(bf), sh.x)
-    y = np.where(flat, by + back * np.sin(bf), sh.y)
-    phi = np.where(flat, bf, sh.phi)
+    x = np.where(flat, bx + back * np.cos(bf), ex)
+    y = np.where(flat, by + back * np.sin(bf), ey)
+    phi = np.where(flat, bf, ephi)
     return np.stack(np.broadcast_arrays(x, y, phi), axis=-1)
+
+
+def _elastica_fused(k, s0, Lt, s, x0, y0, phi0):
+    """planning.elastica.shape with one ellipj and one E(phi|m) call (the base column s = 0
+    rides along): the same closed form, ~2x cheaper inside the least-squares loop."""
+    n = np.broadcast_shapes(np.shape(k), np.shape(s0), np.shape(Lt), np.shape(x0))[0]
+    sa = np.broadcast_to(s, (n, np.shape(s)[-1]))
+    m = np.minimum(np.asarray(k, float) ** 2, elastica.M_MAX)
+    sg = 4.0 * special.ellipk(m) / Lt
+    u = sg * (np.concatenate([np.zeros((n, 1)), sa], axis=1) + s0)
+    sn, cn, _, ph = special.ellipj(u, m)
+    X = (2.0 * elastica.ellipe_inc(ph, m) - u) / sg
+    Y = 2.0 * k * cn / sg
+    th = -2.0 * np.arcsin(np.clip(k * sn, -1.0, 1.0))
+    ps = phi0 - th[:, :1]
+    c, si = np.cos(ps), np.sin(ps)
+    dX, dY = X[:, 1:] - X[:, :1], Y[:, 1:] - Y[:, :1]
+    return x0 + c * dX - si * dY, y0 + si * dX + c * dY, ps + th[:, 1:]
 
 
 @dataclass(frozen=True)
@@ -152,10 +171,16 @@ def initial_rms(pb: Problem, X: np.ndarray) -> np.ndarray:
     return np.sqrt(np.mean(np.sum((pts - pb.obs[None]) ** 2, axis=-1), axis=-1))
 
 
-def best_fit(pb: Problem, candidates: dict[str, np.ndarray], n_polish: int = 3, max_nfev: int = 40) -> Fit:
-    """Rank candidates by their unrefined RMS, polish the best few, return the lowest cost."""
+def best_fit(pb: Problem, candidates: dict[str, np.ndarray], n_polish: int = 3, max_nfev: int = 40,
+             good_rms: float = 0.0) -> Fit:
+    """Rank candidates by their unrefined RMS and polish them in that order, stopping early
+    once a fit explains the points to ``good_rms``; return the lowest cost."""
     names = list(candidates)
     X = np.array([candidates[n] for n in names], float)
     order = np.argsort(initial_rms(pb, X))
-    fits = [fit(pb, X[i], names[i], max_nfev) for i in order[:n_polish]]
+    fits = []
+    for i in order[:n_polish]:
+        fits.append(fit(pb, X[i], names[i], max_nfev))
+        if fits[-1].rms <= good_rms:
+            break
     return min(fits, key=lambda f: f.cost)

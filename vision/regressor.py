@@ -22,9 +22,8 @@ from planning.validate import ConfigError
 
 ARCHS = ("resnet18s", "resnet18", "resnet50")
 N_OUT = 4
-REBUILD = ("dlo-cell dataset skeleton runs/datasets/skel_train --n 20000 --seed 1 && "
-           "dlo-cell dataset skeleton runs/datasets/skel_val --n 2000 --seed 2 && "
-           "dlo-cell train regressor runs/datasets/skel_train --val runs/datasets/skel_val")
+REBUILD = ("dlo-cell dataset skeleton ... && dlo-cell train regressor ... "
+           "(the exact commands are in models/regressor.md)")
 
 
 class ModelFileError(ConfigError):

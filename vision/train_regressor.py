@@ -123,6 +123,12 @@ def train(args) -> dict:
         train_d = Arrays(train_d.x[:-n_val], train_d.y[:-n_val], train_d.w[:-n_val], train_d.labels[:-n_val])
     size = int(train_d.x.shape[1])
     net = rg.build(args.arch).to(device)
+    if getattr(args, "init", None):
+        # fine-tuning (the paper's second stage): start from a trained regressor's weights
+        init = rg.load(args.init)
+        if init.arch != args.arch:
+            raise ConfigError(f"--init: {args.init} is a {init.arch}, not {args.arch} (fix: --arch {init.arch})")
+        net.load_state_dict(init.net.state_dict())
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
     steps_per_epoch = math.ceil(len(train_d.x) / args.batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=args.epochs * steps_per_epoch,
@@ -197,7 +203,7 @@ def train(args) -> dict:
             "data": ",".join(args.data) if isinstance(args.data, (list, tuple)) else str(args.data), "val": str(args.val or "10% of data"),
             "lr": args.lr, "batch": args.batch, "metrics": final, "command": getattr(args, "command_line", ""),
             "train_minutes": round((time.perf_counter() - t_start) / 60, 2), "device": dev,
-            "threads": int(args.threads)}
+            "threads": int(args.threads), "init": str(getattr(args, "init", "") or "")}
     sha = reg.save(args.out, meta)
     write_card(Path(args.out), meta, sha, history, args.arch, size)
     (work / "history.json").write_text(json.dumps(history, indent=1))

@@ -6,7 +6,7 @@ rod whose unknowns are the segment angles (so inextensibility is exact), with
     bending   sum_joints EI / h_q * (theta_{q+1} - theta_q)^2 / 2   (h_q: midpoint spacing)
     gravity   sum_nodes  w_i y_i                                   (w_i: lumped rho A g ds)
     contact   sum_nodes  Kc/2 min(0, y_i - h)^2                    (unilateral tray, penalty)
-    stick     sum_stuck  Kt/2 (x_i - a_i)^2                        (Coulomb stick at anchor a_i)
+    friction  sum_contact Huber(x_i - a_i; Kt, mu N_i)              (stick spring, capped at mu N)
 
 minimised by a modified Newton method (exact Hessian, Levenberg shift when it is
 not positive definite, Armijo backtracking), warm-started from the previous frame
@@ -16,14 +16,16 @@ the rod buckles as imperfect food would. Node positions are built from the clamp
 node (s = L_f, the finger exit) so the gripper clamp (position and tangent) is
 exact; the tangent at s = L_f enters as a half-cell bending term.
 
-Coulomb friction with stick/slip: a node that touches down sticks where it
-crossed the surface; while its stick force stays inside mu N it stays there;
-outside, it slides with the friction force mu N against its motion until the
-contact states are consistent. Slip is how far a contact point moved along the
-tray (per node, accumulated; ``slip_total`` is the largest). Events: touchdown,
-slip (every ``slip_event_threshold``), fold (self-overlap, a crease tighter than
-half the thickness, or the laid part doubling back), snap (a jump to another
-equilibrium) and release.
+Coulomb friction with stick/slip: a node that touches down is anchored where it
+crossed the surface. Its friction is an elastic-plastic potential about the anchor:
+the stick spring while its force is inside mu N, then a constant mu N against the
+slide (N frozen per pass and iterated to consistency), so friction resists motion
+and never drives it. A node pulled past its elastic range has slid; its anchor
+follows (return mapping). Slip is how far a contact point moved along the tray (per
+node, accumulated; ``slip_total`` is the largest). Events: touchdown, slip (every
+``slip_event_threshold``), fold (self-overlap, a crease tighter than half the
+thickness, or the laid part doubling back), snap (a jump to another equilibrium)
+and release.
 
 Arclength s = 0 is the free tip; nodes 0..N span the free part [0, L_f], nodes
 N..M the grasped part [L_f, L] (rigid at the gripper angle while held).
@@ -116,8 +118,8 @@ class SimStrip:
         self.root = np.array([0.0, self.h + self.Lf])
         self.gripper = np.array([0.0, self.h + self.Lf, math.pi / 2])
         self.anchor = np.full(M + 1, np.nan)
-        self._slide_dir = np.zeros(M + 1)      # +-1 while a node slides within a step
-        self._slide_fn = np.zeros(M + 1)       # its normal force, frozen per pass
+        self._fn = np.zeros(M + 1)             # normal force capping each contact's friction
+                                                # (frozen per pass; inf = stick first, just touched)
         self.slip = np.zeros(M + 1)
         self.slip_total = 0.0
         self.release_slip = 0.0             # part of slip_total that happened while laying down
@@ -157,7 +159,7 @@ class SimStrip:
             d = np.diff(p, axis=0)
             self.theta[: self.N] = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
         self.anchor[:] = np.nan
-        self._slide_dir[:] = 0.0
+        self._fn[:] = 0.0
         self.slip[:] = 0.0
         self.slip_total = 0.0
         self.release_slip = 0.0
@@ -249,20 +251,24 @@ class SimStrip:
         x = root[0] + A @ (ds * ct)
         y = root[1] + A @ (ds * st)
         pen = np.minimum(0.0, y - self.h)
-        stuck, anc, fslide = self._stick
-        dx = np.where(stuck, x - anc, 0.0)
+        has, anc, cap, dlt, dlt_fin = self._stick
+        # Coulomb friction as an elastic-plastic (Huber) potential about the anchor: the stick
+        # spring Kt until its force reaches mu N, then a constant mu N against the slide, so
+        # friction resists motion and never drives it
+        u = np.where(has, x - anc, 0.0)
+        inside = np.abs(u) <= dlt
         dth = theta[1:] - theta[:-1]
-        E = (0.5 * np.sum(c * dth * dth) + self._w @ y + 0.5 * self.Kc * pen @ pen + 0.5 * self.Kt * dx @ dx
-             + fslide @ x)
+        E = (0.5 * np.sum(c * dth * dth) + self._w @ y + 0.5 * self.Kc * pen @ pen
+             + np.sum(np.where(inside, 0.5 * self.Kt * u * u, cap * (np.abs(u) - 0.5 * dlt_fin))))
         if drag is not None:
             kd, px, py = drag
             ex, ey = x - px, y - py
             E += 0.5 * np.sum(kd * (ex * ex + ey * ey))
         if order == 0:
             return E
-        fx = self.Kt * dx + fslide
+        fx = np.where(inside, self.Kt * u, cap * np.sign(u))
         fy = self._w + self.Kc * pen
-        kx = self.Kt * stuck
+        kx = self.Kt * (has & inside)
         ky = self.Kc * (pen < 0.0)
         if drag is not None:
             fx = fx + kd * ex
@@ -293,16 +299,16 @@ class SimStrip:
 
     @property
     def _stick(self):
-        """(stuck mask, anchors with 0 where free, friction force of sliding nodes along x),
-        cached until the contact states change."""
-        key = self.anchor.tobytes() + self._slide_dir.tobytes() + self._slide_fn.tobytes()
+        """(in contact, anchors (0 where not), friction caps mu N, elastic ranges mu N / Kt (inf:
+        stick), the same finite), cached until the contact states change."""
+        key = self.anchor.tobytes() + self._fn.tobytes()
         if self._stick_key != key:
             self._stick_key = key
-            known = ~np.isnan(self.anchor)
-            sliding = known & (self._slide_dir != 0.0)
-            st = known & ~sliding
-            fs = np.where(sliding, self.mu * self._slide_fn * self._slide_dir, 0.0)
-            self._stick_val = (st, np.where(st, self.anchor, 0.0), fs)
+            has = ~np.isnan(self.anchor)
+            fresh = has & np.isinf(self._fn)
+            cap = np.where(has & ~fresh, self.mu * np.where(fresh, 0.0, self._fn), 0.0)
+            dlt = np.where(fresh, np.inf, cap / self.Kt)
+            self._stick_val = (has, np.where(has, self.anchor, 0.0), cap, dlt, np.where(fresh, 0.0, dlt))
         return self._stick_val
 
     def _pack(self):
@@ -408,13 +414,12 @@ class SimStrip:
     def _equilibrate(self, drag=None, before=None, max_outer: int = 30) -> None:
         """Minimise, then update the contact states until they are consistent.
 
-        A contact node is free, stuck (a stiff spring to its anchor) or sliding (a friction
-        force mu N against its sliding direction, N frozen per pass). A stuck node whose
-        spring force leaves the cone slides; a sliding node that would move backwards sticks.
-        At the end each slide is booked as slip and the node sticks where it stopped, with
-        the anchor set so the spring carries the same friction force. ``before`` (node
-        positions at the start of the step) places a touchdown anchor where the node
-        crossed the surface, not where the frictionless trial slid it.
+        Each contact node has an anchor (where it touched down) and a friction cap mu N with
+        N frozen per pass: every contact sticks (no cap) in the first pass, then the cap
+        follows its normal force until that settles. At the end a node pulled past its
+        elastic range has slid: its anchor moves with it (return mapping). ``before`` (node
+        positions at the start of the step) places a touchdown anchor where the node crossed
+        the surface, not where the frictionless trial slid it.
         """
         n_contact = self.N + 1 if self.held else self.M + 1
         h, mu = self.h, self.mu
@@ -423,6 +428,9 @@ class SimStrip:
         touching = (y <= h + _STICK_TOL) & np.isnan(self.anchor)
         touching[n_contact:] = False
         self.anchor[touching] = x[touching]            # already down: stick before the first pass
+        # every contact sticks in the first pass (its load may have grown since the last step);
+        # the passes after cap its friction at mu N until N settles
+        self._fn[~np.isnan(self.anchor)] = np.inf
         a0 = self.anchor.copy()                        # contact points at the start of the step
         gone_slide = np.zeros(self.M + 1)
         last_x = np.full(self.M + 1, np.nan)
@@ -441,53 +449,41 @@ class SimStrip:
                     f = np.clip((by - h) / np.maximum(by - y[new], 1e-300), 0.0, 1.0)
                     ax = np.where(by > h, bx + f * (ax - bx), ax)
                 self.anchor[new] = ax
+                self._fn[new] = np.inf
                 changed = True
             lift = known & (y > h + CONTACT_TOL)
             if np.any(lift):
                 # slid, then left the tray: the slide up to where it was last on the tray counts
-                gone = lift & (self._slide_dir != 0.0) & ~np.isnan(last_x) & ~np.isnan(a0)
+                gone = lift & ~np.isnan(last_x) & ~np.isnan(a0)
                 gone_slide[gone] = np.maximum(gone_slide[gone], np.abs(last_x[gone] - a0[gone]))
                 self.anchor[lift] = np.nan
-                self._slide_dir[lift] = 0.0
+                self._fn[lift] = 0.0
                 changed = True
             known = ~np.isnan(self.anchor)
             last_x = np.where(known, x, np.nan)          # where each contact node was last on the tray
-            a = np.where(known, self.anchor, 0.0)
             fn = self.Kc * np.maximum(0.0, h - y)
-            spring = known & (self._slide_dir == 0.0)
-            ft = self.Kt * (x - a)
-            over = spring & (np.abs(ft) > mu * fn * (1.0 + 1e-6) + tiny)
-            if np.any(over):
-                self._slide_dir[over] = np.sign(ft[over])
-                self._slide_fn[over] = fn[over]
-                changed = True
-            sliding = known & (self._slide_dir != 0.0)
-            back = sliding & ((x - a) * self._slide_dir < -1e-12)
-            if np.any(back):
-                self._slide_dir[back] = 0.0
-                changed = True
-            sliding &= ~back
-            drift = sliding & (np.abs(fn - self._slide_fn) > 1e-6 * np.max(fn) + tiny)
-            if np.any(drift):
-                self._slide_fn[drift] = fn[drift]
+            upd = known & ~(np.abs(fn - self._fn) <= 1e-3 * fn + tiny)    # inf (fresh) always updates
+            if np.any(upd):
+                self._fn[upd] = fn[upd]
                 changed = True
             if not changed:
                 break
-        sliding = ~np.isnan(self.anchor) & (self._slide_dir != 0.0)
-        if np.any(sliding):
-            x, y = self._xy(self.theta, self.root)
-            self.anchor[sliding] = x[sliding] - self._slide_dir[sliding] * mu * self._slide_fn[sliding] / self.Kt
-            self._slide_dir[:] = 0.0
+        known = ~np.isnan(self.anchor)
+        if np.any(known):
+            x, _ = self._xy(self.theta, self.root)
+            u = x - np.where(known, self.anchor, 0.0)
+            dlt = mu * np.where(np.isinf(self._fn), 0.0, self._fn) / self.Kt
+            out = known & (np.abs(u) > dlt)
+            self.anchor[out] = x[out] - np.sign(u[out]) * dlt[out]
         # slip of this step, booked once per node: how far its contact point moved along the tray
         # (a hop that lands again within the step included), or how far it slid before leaving
         both = ~np.isnan(a0) & ~np.isnan(self.anchor)
         step = np.where(both, np.abs(np.where(both, self.anchor, 0.0) - np.where(both, a0, 0.0)), gone_slide)
-        step[step < 1e-12] = 0.0                       # the stick springs' own stretch, not slip
+        step[step < 1e-9] = 0.0                        # the stick springs' own stretch, not slip
         if np.any(step):
             self.slip += step
             self.slip_total = float(np.max(self.slip))
 
-    # -- stepping -------------------------------------------------------------------
     def _predict(self, dg) -> None:
         """Euler predictor of the equilibrium path: H dtheta = -(dg/dR dR + dg/dphi dphi).
 
@@ -606,15 +602,17 @@ class SimStrip:
         kd = load / step
         for _ in range(max_steps):
             before = self.nodes()
-            saved = (self.theta.copy(), self.root.copy(), self.anchor.copy(), self.slip.copy(), self.slip_total)
+            saved = (self.theta.copy(), self.root.copy(), self.anchor.copy(), self.slip.copy(), self.slip_total,
+                     self._fn.copy())
             for _ in range(12):
                 self._equilibrate(drag=(kd, before[:, 0], before[:, 1]), before=before)
                 moved = float(np.max(np.linalg.norm(self.nodes() - before, axis=1)))
                 if moved <= 2.0 * step:
                     break
                 # the stored bending energy drove it further than one flow step: stiffer drag
-                self.theta, self.root, self.anchor, self.slip, self.slip_total = (
-                    saved[0].copy(), saved[1].copy(), saved[2].copy(), saved[3].copy(), saved[4])
+                self.theta, self.root, self.anchor, self.slip, self.slip_total, self._fn = (
+                    saved[0].copy(), saved[1].copy(), saved[2].copy(), saved[3].copy(), saved[4],
+                    saved[5].copy())
                 kd = kd * 4.0
             if moved < 1e-7:
                 break

@@ -31,6 +31,7 @@ def configure(parser) -> None:
     p.add_argument("--max-minutes", type=float, default=None, help="stop at the first epoch end past this")
     p.add_argument("--work", default=None, help="checkpoint folder (default runs/train/<out name>)")
     p.add_argument("--resume", action="store_true", help="continue from the work folder's last.pt")
+    p.add_argument("--init", default=None, help="start from this regressor file's weights (fine-tuning)")
     p.add_argument("--export-checkpoint", action="store_true",
                    help="only write --out (and its card) from the work folder's last.pt")
     p.add_argument("--quiet", action="store_true")

@@ -1,0 +1,96 @@
+"""Replay of a recorded dry-run session reproduces its decisions; damaged files are handled."""
+from __future__ import annotations
+
+import math
+import shutil
+
+import pytest
+
+from _cell_util import JOBS, after_placing, make_run, write_config
+from cell.cli import main
+from cell.replay import replay, session_camera
+from cell.session import read_session
+from vision.pipeline import Perception
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("replay")
+    cfg = write_config(tmp)
+    path = tmp / "rec.mcap"
+    run, parts, sess = make_run(JOBS / "default.yaml", cfg, path,
+                                faults=[(after_placing(3.0), lambda: run.request_stop("recorded enough"), "stop")])
+    res = run.run()
+    sess.close()
+    return path, res, run
+
+
+def test_replay_reproduces_every_decision(session):
+    path, res, run = session
+    data = read_session(path)
+    out = replay(data, Perception(None, session_camera(data)))
+    acted = [f for f in out.frames if f.logged_verdict is not None]
+    assert len(acted) >= 5
+    assert [d.verdict.value for d in run.closed.decisions] == [f.logged_verdict for f in acted]
+    assert out.differences == []
+    for f in acted:
+        if math.isfinite(f.logged_error):
+            assert f.replay_error == pytest.approx(f.logged_error, rel=1e-6, abs=1e-9)
+
+
+class Biased:
+    def __init__(self, inner):
+        self.inner = inner
+
+    def process(self, frame, node, job):
+        est = self.inner.process(frame, node, job)
+        est.errors = {k: v * 3.0 + 0.01 for k, v in est.errors.items()}
+        return est
+
+
+def test_replay_reports_a_changed_controller(session):
+    path, _, _ = session
+    data = read_session(path)
+    out = replay(data, Biased(Perception(None, session_camera(data))))
+    assert out.differences     # the comparison can fail
+
+
+def test_replay_cli_writes_the_report(session, tmp_path, capsys):
+    path, _, _ = session
+    rc = main(["replay", str(path), "--report", str(tmp_path / "rep")])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "reproduces every logged decision" in out
+    for name in ("summary.md", "summary.json", "errors.png", "boxplots.png"):
+        assert (tmp_path / "rep" / name).stat().st_size > 0
+
+
+def test_truncated_session_replays_what_it_can(session, tmp_path, capsys):
+    path, _, _ = session
+    cut = tmp_path / "cut.mcap"
+    raw = path.read_bytes()
+    cut.write_bytes(raw[: int(len(raw) * 0.7)])
+    rc = main(["replay", str(cut)])
+    cap = capsys.readouterr()
+    assert rc == 1
+    assert "incomplete" in cap.err
+    assert "replayed" in cap.out
+
+
+def test_unreadable_session_exits_2(tmp_path, capsys):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file at all")
+    assert main(["replay", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "not an MCAP file" in err and "\n" not in err
+    assert main(["replay", str(tmp_path / "none.mcap")]) == 2
+
+
+def test_header_only_session_exits_2(session, tmp_path, capsys):
+    path, _, _ = session
+    head = tmp_path / "head.mcap"
+    shutil.copyfile(path, head)
+    head.write_bytes(path.read_bytes()[:40])
+    rc = main(["replay", str(head)])
+    assert rc == 2
+    assert capsys.readouterr().err.strip()
