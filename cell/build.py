@@ -50,8 +50,8 @@ def mock_camera_model(job, cfg: CellConfig):
 
 
 def _real_geometry_and_camera(job, cfg: CellConfig):
-    from vision.registration import camera_for_job, load_tray_yaml
     from planning.frames import matrix_to_pose
+    from vision.registration import camera_for_job, load_tray_yaml
     geometry = cfg.geometry
     checks = {}
     tray = cfg.calibration.get("tray")
@@ -125,9 +125,9 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
     gated = GatedRobot(robot, SafetyGate(limits, kin))
     monitors = MonitorSet.from_limits(limits, camera=False)
     if simulated:
+        from cell.world import SimWorld
         from drivers.sim.model_error import ModelError
         from drivers.sim.strip import SimStrip
-        from cell.world import SimWorld
         sim = cfg.sim
         me = ModelError.from_config(dict(sim.model_error) if sim else {}, src.rstrip(": "),
                                     rng=np.random.default_rng(sim.seed if sim else 0))

@@ -10,7 +10,6 @@ passed whole to ``drivers.factory``, which owns the rest.
 from __future__ import annotations
 
 import copy
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 

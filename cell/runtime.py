@@ -23,8 +23,8 @@ import math
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
@@ -123,6 +123,7 @@ class Status:
     loop_missed: int = 0
     recoveries: int = 0
     t: float = 0.0
+    lockstep: bool = False    # dry run on the simulated clock: no period error to show
 
 
 def _finite(x) -> bool:
@@ -231,9 +232,10 @@ class CellRun:
             s = self.status
             s.t = self.clock.now() - self._t_start
             s.recoveries = self.recoveries
-            if self.loop.stats.n > 10:
+            if self.loop.stats.n > 10 and self.realtime:
                 summ = self.loop.stats.summary()
                 s.loop_p99_us, s.loop_missed = summ.p99 * 1e6, summ.missed
+            s.lockstep = not self.realtime
             self.on_status(s)
 
     def _log_state(self, force: bool = False) -> None:
@@ -525,7 +527,7 @@ class CellRun:
         if item is None or seq == getattr(self, "_consumed_seq", 0):
             return None
         self._consumed_seq = seq
-        frame_t, payload = item
+        _, payload = item
         if payload[0] == "fault":
             raise payload[1]
         frame, node, est, dt = payload
@@ -628,7 +630,6 @@ class CellRun:
         measured = self._measure_length()
         L_f = self.job.dlo.free_length
         if measured is not None and abs(measured - L_f) > self.cfg.recovery.length_tolerance * L_f:
-            from planning.job import DLO
             new_len = measured + self.job.dlo.grasp_length
             self._event("length_corrected", planned=L_f, measured=measured)
             self.job = dataclasses.replace(self.job, dlo=dataclasses.replace(self.job.dlo, length=new_len))
@@ -717,7 +718,8 @@ class CellRun:
     def _recover(self) -> None:
         if not self._to_rest():
             self._check_safety()
-            raise CellFault(Event.SAFETY_TRIP, "recovery: the arm did not come to rest")
+            raise CellFault(Event.SAFETY_TRIP, f"recovery: the arm did not come to rest within "
+                                               f"{self.cfg.recovery.rest_timeout:.1f} s")
         self.recoveries += 1
         if self.recoveries > self.cfg.recovery.max_recoveries:
             self.sup.fire(Event.RECOVERY_EXHAUSTED,

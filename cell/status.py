@@ -18,7 +18,10 @@ def status_line(s) -> str:
     bar = "#" * filled + "." * (bar_n - filled)
     err = _num(s.error, ".2f")
     eps = _num(s.eps, ".2f")
-    loop = f"{_num(s.loop_p99_us, '.0f')}us p99" + (f" {s.loop_missed} missed" if s.loop_missed else "")
+    if getattr(s, "lockstep", False):
+        loop = "lock-step 500 Hz"
+    else:
+        loop = f"{_num(s.loop_p99_us, '.0f')}us p99" + (f" {s.loop_missed} missed" if s.loop_missed else "")
     return (f"[{s.t:6.1f}s] {s.state:<9} {STAGE_NAMES.get(s.stage, '?'):<11} [{bar}] {100 * s.progress:3.0f}%  "
             f"e {err}/{eps}  {s.fps:4.1f} fps  loop {loop}  rec {s.recoveries}")
 

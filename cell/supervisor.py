@@ -11,9 +11,9 @@ supervisor resolves it to the remembered state.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from enum import Enum
-from typing import Callable
 
 
 class State(str, Enum):

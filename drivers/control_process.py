@@ -196,6 +196,12 @@ class _MailboxLoop(ControlLoop):
             self._stops = cmd[C_STOPS]
             self.request_stop()
 
+    def _halt(self, reason: str) -> None:
+        super()._halt(reason)
+        # Publish the reason before the loop stops the arm: ur_rtde's servoStop waits for the
+        # controller's answer, which a frozen stream delays by seconds.
+        self.publish()
+
     def tick(self) -> bool:
         self._poll_commands()
         ok = super().tick()

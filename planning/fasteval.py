@@ -22,7 +22,7 @@ from planning.stability import _table as _cpc_table
 
 W_MAX = 1.0        # stability needs s / L~ < c_PC(k) < 0.958
 N_W = 1025         # linear interpolation error ~ 2e-6 L~ at k = 0.9
-N_SI = 257         # polyline resolution of the self-intersection scan
+N_SI = 129         # polyline resolution of the self-intersection scan (ratio rounded down by < 1/128)
 
 
 @dataclass(frozen=True)
@@ -85,6 +85,10 @@ def first_self_crossing(k: float, direction: str = "right", w_max: float = W_MAX
         return float("inf")
     w = np.linspace(0.0, w_max, N_SI)
     sh = elastica.shape(k, elastica.inflection_phase(1.0, direction), 1.0, w)
+    # no crossing before the tangent has swept pi (the same half-plane argument along the arc)
+    spread = np.maximum.accumulate(sh.phi) - np.minimum.accumulate(sh.phi)
+    if spread[-1] < np.pi:
+        return float("inf")
     j = _polyline_first_crossing(sh.x, sh.y)
     return float("inf") if j is None else float(w[j])
 

@@ -144,13 +144,15 @@ def _local(setup: Setup, k, w, fast: bool):
         f = np.clip(w / tab.dw, 0.0, fasteval.N_W - 1 - 1e-9)
         j = f.astype(int)
         t = (f - j)[..., None]
-        r = r0[:, None]
-        a = tab.xyphi
-        out = a[r, j] * (1.0 - t) + a[r, j + 1] * t
+        flat = tab.xyphi.reshape(-1, 3)
+        idx = r0[:, None] * fasteval.N_W + j          # flat row-major index: one take per corner
+        out = np.take(flat, idx, axis=0)
+        out += (np.take(flat, idx + 1, axis=0) - out) * t
         if np.any(tk):
-            hi = a[r + 1, j] * (1.0 - t) + a[r + 1, j + 1] * t
-            tk3 = tk[:, None, None]
-            out = out * (1.0 - tk3) + hi * tk3
+            idx += fasteval.N_W
+            hi = np.take(flat, idx, axis=0)
+            hi += (np.take(flat, idx + 1, axis=0) - hi) * t
+            out += (hi - out) * tk[:, None, None]
         return out[..., 0], out[..., 1], out[..., 2]
     sh = elastica.shape(np.asarray(k)[:, None], setup.s0_frac, 1.0, w)
     return sh.x, sh.y, sh.phi

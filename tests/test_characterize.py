@@ -45,7 +45,8 @@ def test_model_points_match_the_planner_stage_builders(k, q, l):
 def test_refinement_recovers_a_stage2_shape_from_a_wrong_plan(phi0, k, Lt):
     true = stages.stage2(SETUP, phi0, k, Lt, fast=False)
     plan = node_of(stages.stage2(SETUP, phi0 + 0.15, max(0.02, k - 0.1), Lt * 1.15, fast=False))
-    res = ch.characterize(observe(true.shape[0]), plan, CTX, regressor=None)
+    # the plan's gripper is elsewhere too: no gripper anchor
+    res = ch.characterize(observe(true.shape[0]), plan, CTX, regressor=None, gripper_known=False)
     assert res.stage == 2
     assert er.shape_error(res.shape, true.shape[0]) < 5e-4
     assert er.tangent_error(res.shape, true.shape[0]) < 0.02
@@ -57,7 +58,7 @@ def test_refinement_recovers_a_stage2_shape_from_a_wrong_plan(phi0, k, Lt):
 def test_stage3_flat_length_and_lift_off_are_estimated():
     true = stages.stage3(SETUP, 0.06, 0.7, 0.2, fast=False)
     plan = node_of(stages.stage3(SETUP, 0.04, 0.65, 0.21, fast=False))
-    res = ch.characterize(observe(true.shape[0]), plan, CTX, regressor=None)
+    res = ch.characterize(observe(true.shape[0]), plan, CTX, regressor=None, gripper_known=False)
     assert res.stage == 3
     p = res.params(L_F)
     assert p["l"] == pytest.approx(0.06, abs=0.006)
@@ -91,7 +92,7 @@ def test_slipped_tip_moves_the_base_not_the_parameters():
     true = stages.stage2(SETUP, 0.9, 0.5, 0.26, fast=False).shape[0].copy()
     true[:, 0] += 0.008                          # the tip slid 8 mm along the tray
     plan = node_of(stages.stage2(SETUP, 0.9, 0.5, 0.26, fast=False))
-    res = ch.characterize(observe(true), plan, CTX, regressor=None)
+    res = ch.characterize(observe(true), plan, CTX, regressor=None, gripper_known=False)
     p = res.params(L_F)
     assert p["base"][0] == pytest.approx(SETUP.x_tip + 0.008, abs=0.0015)
     assert abs(p["k"] - 0.5) < 0.03
@@ -103,3 +104,12 @@ def test_elastica_base_of_a_stage3_node_is_the_lift_off_point():
     b = ch.elastica_base(n, CTX)
     assert b[0] == pytest.approx(SETUP.x_tip + 0.05) and b[1] == 0.0 and b[2] == 0.0
     assert math.isclose(ch.node_vector(n, CTX)[refine.IL], 0.05)
+
+
+def test_gripper_anchor_restores_an_end_the_fingers_hide():
+    true = stages.stage3(SETUP, 0.15, 0.6, 0.04, fast=False).shape[0]
+    plan = node_of(stages.stage3(SETUP, 0.15, 0.6, 0.04, fast=False))
+    seen = true[:85]                                   # the last 15 % hidden behind the fingers
+    with_anchor = ch.characterize(observe(seen), plan, CTX, regressor=None)
+    assert er.shape_error(with_anchor.shape, true) < 1e-3
+    assert np.hypot(*(with_anchor.shape[-1, :2] - true[-1, :2])) < 2e-3

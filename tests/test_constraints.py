@@ -154,3 +154,20 @@ def test_batch_codes_agree_with_single_checks(setup):
             # the batch may only be stricter by its tiny search margin
             assert codes[i] == C.FINGERS
     assert {"ok", "friction", "stability"} <= seen
+
+
+@pytest.mark.parametrize("k", [0.5, 0.85, 0.92, 0.96])
+def test_self_crossing_table_is_conservative(k):
+    """The planner's per-k first-crossing ratio: arcs up to it never cross (fine polyline), a bit
+    beyond it they do (k above the figure-eight modulus); below sin(pi/4) nothing crosses."""
+    from planning import elastica as E
+    from planning import fasteval
+    tab = fasteval.table("right")
+    r = tab.si_ratio[tab.row(k)]
+    if k < 0.9089:
+        assert not np.isfinite(r)
+        return
+    fine = E.shape(k, 0.25, 1.0, np.linspace(0, r, 1001)).xyphi()
+    assert C.self_intersection(fine) is None
+    over = E.shape(k, 0.25, 1.0, np.linspace(0, r + 0.02, 1001)).xyphi()
+    assert C.self_intersection(over) is not None

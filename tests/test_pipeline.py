@@ -59,9 +59,10 @@ def test_a_frame_that_follows_the_plan(perc, node):
     assert est.observed.stage == node.stage
 
 
-def test_a_frame_off_the_plan_is_seen_as_it_is(perc):
+def test_a_frame_off_the_plan_is_seen_as_it_is():
     true = lnode(stages.stage2(SETUP, 0.6, 0.7, 0.23, fast=False))
-    est = perc.process(frame(true), NODE2, JOB)        # planned NODE2, the strip is elsewhere
+    # planned NODE2, the strip (and the gripper) elsewhere: no gripper anchor from the plan
+    est = Perception(None, CAM, regressor=None, gripper_anchor=False).process(frame(true), NODE2, JOB)
     assert est.confidence >= 0.5
     assert er.shape_error(est.shape, true.shape) < 1.5e-3
     assert est.errors["shape"] > 5e-3                   # far from the plan: what triggers a recovery
@@ -164,3 +165,14 @@ def test_colour_segmenter_alone_and_with_the_plan_hint():
     hint = CAM.project(NODE2.shape[:, :2])
     r2 = seg.segment(img2, hint_px=hint, hint_radius=30)
     assert r2.n_instances == 1 and not r2.mask[300:370, 500:600].any()
+
+
+def test_a_slipped_tip_is_seen_with_the_gripper_where_planned(perc):
+    slid = NODE2.shape.copy()
+    w = np.linspace(1.0, 0.0, 101)[:, None]             # the tip slid 6 mm, the fingers held on
+    slid[:, 0:1] += 0.006 * w
+    true = LabelNode(2, NODE2.k, NODE2.s0, NODE2.Ltilde, 0.0, list(slid[0]), list(slid[-1]), slid)
+    est = perc.process(frame(true), NODE2, JOB)
+    assert est.confidence >= 0.5
+    assert est.base[0] == pytest.approx(slid[0, 0], abs=0.002)
+    assert er.shape_error(est.shape, slid) < 1.5e-3

@@ -5,8 +5,8 @@ import math
 import shutil
 
 import pytest
-
 from _cell_util import JOBS, after_placing, make_run, write_config
+
 from cell.cli import main
 from cell.replay import replay, session_camera
 from cell.session import read_session

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from _cell_util import JOBS, make_run, write_config
+
 from cell.cli import main
 from cell.session import has_footer, read_session
 from cell.supervisor import State

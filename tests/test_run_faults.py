@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 import pytest
-
 from _cell_util import JOBS, after_placing, make_run, write_config
+
 from cell.session import has_footer, read_session
 from cell.supervisor import Event, State
 

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import base64
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -15,8 +14,14 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from cell.session import (SessionUnreadable, SessionWriter, has_footer, package_versions, read_session,
-                          recover_session)
+from cell.session import (
+    SessionUnreadable,
+    SessionWriter,
+    has_footer,
+    package_versions,
+    read_session,
+    recover_session,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -66,9 +71,8 @@ def test_round_trip_and_foxglove_payloads(tmp_path):
 
 
 def test_unknown_topic_is_refused(tmp_path):
-    with SessionWriter(tmp_path / "s.mcap", {}) as w:
-        with pytest.raises(KeyError):
-            w.write("/nope", 0.0, {})
+    with SessionWriter(tmp_path / "s.mcap", {}) as w, pytest.raises(KeyError):
+        w.write("/nope", 0.0, {})
 
 
 def test_provenance_defaults():

@@ -7,8 +7,17 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cell.supervisor import (ACTIVE, HISTORY, MOTION, TERMINAL, TRANSITIONS, Event, State, Supervisor,
-                             TransitionError)
+from cell.supervisor import (
+    ACTIVE,
+    HISTORY,
+    MOTION,
+    TERMINAL,
+    TRANSITIONS,
+    Event,
+    State,
+    Supervisor,
+    TransitionError,
+)
 
 
 def _at(state: State, paused_from: State = State.TRANSPORT) -> Supervisor:

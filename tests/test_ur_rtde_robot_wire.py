@@ -139,3 +139,37 @@ def test_disconnect_after_a_frozen_stream_waits_for_the_link_to_settle(rig):
     assert robot._c is None and not robot.connected
     robot.connect()                                   # the controller takes a new client
     assert robot.state().connected
+
+
+@pytest.mark.timeout(60)
+def test_a_stall_past_the_receive_timeout_is_contained_in_the_control_process():
+    """ur_rtde 1.6.5's control interface reconnects from its own receive thread after a > 2.5 s
+    stall and can crash the process doing it; in the control process that crash (or its
+    recovery) stays in the child, and the owner is told why streaming stopped."""
+    from drivers.control_process import ControlProcess
+    sim = start_simulator(None, **SIM_KW)
+    try:
+        with ControlProcess({"type": "ur_rtde", "host": sim.host}, {}, v_max=np.full(6, 0.3),
+                            a_max=np.full(6, 1.0), priority=None, lock_memory=False,
+                            start_timeout=45.0) as cp:
+            q0 = cp.state().q
+            cp.set_targets(q0 + np.r_[0.2, 0, 0, 0, 0, 0])
+            assert wait_until(lambda: abs(cp.state().dq[0]) > 0.05, 5.0), cp.fault()
+            sim.inject("freeze", seconds=3.0)
+            assert wait_until(lambda: "frozen" in cp.fault(), 2.0), cp.fault()
+            time.sleep(4.0)                               # past the 2.5 s timeout and the reconnect
+            f = cp.fault()
+            assert "frozen" in f                          # the first reason is kept, dead or alive
+            assert cp.alive or "control process died" in f
+        assert sim.alive                                  # the owner and the controller carry on
+        assert wait_until(lambda: np.abs(sim.status()["dq"]).max() < 1e-6, 3.0)   # the arm is at rest
+    finally:
+        sim.stop()
+
+
+@pytest.mark.timeout(60)
+def test_control_process_that_cannot_connect_says_why():
+    from drivers.control_process import ControlProcess, ControlProcessError
+    with pytest.raises(ControlProcessError, match="startup: ConnectionError"):
+        ControlProcess({"type": "ur_rtde", "host": "127.0.0.254"}, {}, priority=None, lock_memory=False,
+                       start_timeout=45.0).start()

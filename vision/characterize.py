@@ -133,12 +133,20 @@ def node_vector(node, ctx: Context) -> np.ndarray:
 
 
 def characterize(obs_xy: np.ndarray, node, ctx: Context, regressor: Regressor | None = None,
-                 spec: ImageSpec | None = None, n_polish: int = 3, max_nfev: int = 25) -> Result:
-    """Estimate the elastica of the observed centreline ``obs_xy`` (tip first, plane metres)."""
+                 spec: ImageSpec | None = None, n_polish: int = 3, max_nfev: int = 25,
+                 gripper_known: bool = True) -> Result:
+    """Estimate the elastica of the observed centreline ``obs_xy`` (tip first, plane metres).
+
+    ``gripper_known``: the node's gripper pose is where the robot holds the strip (it tracks the
+    plan), an anchor for the end the fingers hide."""
     obs = np.asarray(obs_xy, float)
     stage, l_obs = observed_stage(obs, int(node.stage), ctx)
-    pts, _ = resample_arclength(obs, N_FIT)
-    s_fit = np.linspace(0.0, ctx.L_f, N_FIT)
+    # correspondence by arclength from the tip (seen whole); the gripper end may be hidden by the
+    # fingers, so the observed length is not stretched onto L_f
+    # (a whole centreline is matched by normalised arclength: noise and a slightly long or short
+    # measurement then cost nothing; one shorter than 97 % is taken as cut at the gripper end)
+    pts, L_obs = resample_arclength(obs, N_FIT)
+    s_fit = np.linspace(0.0, ctx.L_f if L_obs >= 0.97 * ctx.L_f else L_obs, N_FIT)
     planned = node_vector(node, ctx)
     base_plan = planned[[refine.IBX, refine.IBY, refine.IBF]]
     l_plan = float(planned[refine.IL])
@@ -178,8 +186,14 @@ def characterize(obs_xy: np.ndarray, node, ctx: Context, regressor: Regressor | 
         prior[1] = ctx.surface_h
     if stage == 3:
         prior[2] = ctx.phi_flat
+    grip = np.asarray(node.gripper, float)[:2] if gripper_known else None
+    if grip is not None:
+        # next to the fingers the mask is cut by them: those points say little; the anchor says more
+        keep = np.hypot(*(pts - grip).T) > ctx.thickness + 0.003
+        if keep.sum() >= N_FIT // 2:
+            pts, s_fit = pts[keep], s_fit[keep]
     pb = refine.Problem(obs=pts, s=s_fit, L_f=ctx.L_f, base_prior=prior, sigma_y=sig_y, sigma_phi=sig_phi,
-                        free_l=(stage == 3), l_prior=l0, sigma_l=0.5 * ctx.L_f)
+                        free_l=(stage == 3), l_prior=l0, sigma_l=0.5 * ctx.L_f, gripper=grip)
     # a fit within a fraction of the strip's thickness needs no second opinion
     best = refine.best_fit(pb, cands, n_polish=n_polish, max_nfev=max_nfev,
                            good_rms=max(0.0006, 0.06 * ctx.thickness))
@@ -188,6 +202,17 @@ def characterize(obs_xy: np.ndarray, node, ctx: Context, regressor: Regressor | 
     rshape = refine.model_points(resnet_x[None], s_out, ctx.L_f)[0] if resnet_x is not None else None
     return Result(stage=stage, x=best.x, shape=shape, rms=best.rms, resnet_x=resnet_x,
                   resnet_shape=rshape, start=best.start, candidates=cands)
+
+
+def _cut(xy: np.ndarray, length: float) -> np.ndarray:
+    """The polyline's first ``length`` metres."""
+    seg = np.hypot(*np.diff(xy, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    i = int(np.searchsorted(s, length))
+    if i >= len(xy):
+        return xy
+    t = (length - s[i - 1]) / max(seg[i - 1], 1e-12)
+    return np.vstack([xy[:i], xy[i - 1] + t * (xy[i] - xy[i - 1])])
 
 
 def _observed_base(obs: np.ndarray, stage: int, l: float, ctx: Context) -> np.ndarray:

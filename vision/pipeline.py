@@ -191,7 +191,8 @@ class Perception:
     """
 
     def __init__(self, models_dir, camera, segmenter=None, *, regressor=None, thresholds=None,
-                 use_refine: bool = True, threads: int | None = None, crop_pad: int = 12):
+                 use_refine: bool = True, threads: int | None = None, crop_pad: int = 12,
+                 gripper_anchor: bool = True):
         self.models_dir = Path(models_dir) if models_dir is not None else None
         self.camera = camera
         if threads:
@@ -212,6 +213,7 @@ class Perception:
         self._color_cache: dict = {}
         self.use_refine = use_refine
         self.crop_pad = int(crop_pad)
+        self.gripper_anchor = bool(gripper_anchor)   # the planned gripper is where the robot holds the strip
 
     def segmenter_for(self, job):
         if self._segmenter is not None:
@@ -285,7 +287,7 @@ class Perception:
         L_obs = float(np.hypot(*np.diff(xy, axis=0).T).sum())
 
         t = time.perf_counter()
-        res = ch.characterize(xy, node, ctx, self.regressor)
+        res = ch.characterize(xy, node, ctx, self.regressor, gripper_known=self.gripper_anchor)
         tm["characterize"] = time.perf_counter() - t
 
         t = time.perf_counter()

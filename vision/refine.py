@@ -102,6 +102,8 @@ class Problem:
     sigma_y: float | None = None  # m, base height prior (stages II/III: on the tray); None = sigma_xy
     sigma_pt: float = 0.001  # m, point scale of the residuals
     sigma_p: float | None = 0.02  # prior pulling s0/L~ to the nearest inflection (None: off)
+    gripper: np.ndarray | None = None  # (2,) where the robot holds the strip's end s = L_f
+    sigma_g: float = 0.0015  # m: the TCP is known to a few mm (kinematics, grasp offset)
     free_l: bool = False    # stage III: the flat length is a parameter
     l_prior: float = 0.0
     sigma_l: float = 0.05
@@ -115,7 +117,9 @@ def _free_index(pb: Problem) -> np.ndarray:
 
 
 def _residuals_batch(pb: Problem, X: np.ndarray) -> np.ndarray:
-    pts = model_points(X, pb.s, pb.L_f)[..., :2]
+    s = pb.s if pb.gripper is None else np.append(pb.s, pb.L_f)
+    allp = model_points(X, s, pb.L_f)[..., :2]
+    pts = allp[:, : len(pb.s)]
     r_pts = ((pts - pb.obs[None]) / pb.sigma_pt).reshape(len(X), -1)
     d = X[:, [IBX, IBY, IBF]] - pb.base_prior[None]
     d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
@@ -123,6 +127,9 @@ def _residuals_batch(pb: Problem, X: np.ndarray) -> np.ndarray:
     r_pr = d / np.array([pb.sigma_xy, sy, pb.sigma_phi])
     r_l = ((X[:, IL] - pb.l_prior) / pb.sigma_l)[:, None]
     parts = [r_pts, r_pr, r_l]
+    if pb.gripper is not None:
+        # the fingers often hide the strip's last centimetres; the robot says where that end is
+        parts.append((allp[:, -1] - pb.gripper[None]) / pb.sigma_g)
     if pb.sigma_p is not None:
         # the tip (free or pinned) and the lift-off point carry no moment: kappa = 0 there,
         # i.e. s0/L~ = 1/4 or 3/4; a soft pull, so a real strip that is no exact elastica still fits

@@ -47,8 +47,9 @@ def summary(plan) -> str:
         f"at {math.degrees(last.gripper[2]):.0f} deg",
         f"min margins: stability {mg.get('stability_m', float('nan')) * 1e3:.1f} mm, "
         f"friction {math.degrees(mg.get('friction_rad', float('nan'))):.1f} deg, "
-        f"finger clearance {mg.get('finger_clearance_m', float('nan')) * 1e3:.1f} mm over "
-        f"{plan.job.clearance * 1e3:.0f} mm, penetration {mg.get('penetration_m', float('nan')) * 1e3:.2f} mm",
+        f"fingers {mg.get('finger_clearance_m', float('nan')) * 1e3:.1f} mm above the "
+        f"{plan.job.clearance * 1e3:.0f} mm clearance, strip {mg.get('penetration_m', float('nan')) * 1e3:.2f} mm "
+        f"above the tray (0 = in contact)",
     ]
     return "\n".join(lines)
 

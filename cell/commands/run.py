@@ -93,8 +93,9 @@ def run(args) -> int:
     realtime = bool(args.realtime or args.wire)
     if args.wire:
         # the real ur_rtde driver against the loopback controller simulator (wall clock only)
-        from drivers.ursim.process import start_simulator
         import dataclasses
+
+        from drivers.ursim.process import start_simulator
         sim = start_simulator(None)
         cfg = dataclasses.replace(cfg, robot={"type": "ur_rtde", "host": sim.host})
         print(f"dlo-cell run: UR simulator on {sim.host} (log {sim.log_path})", file=sys.stderr)
