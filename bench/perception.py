@@ -19,9 +19,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from vision import regressor as rg  # noqa: E402
-from vision import shape_dataset as sd  # noqa: E402
-from vision.pipeline import Perception  # noqa: E402
+from vision import regressor as rg
+from vision import shape_dataset as sd
+from vision.pipeline import Perception
 
 
 def loop_500hz(stop, queue) -> None:

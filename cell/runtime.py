@@ -538,7 +538,8 @@ class CellRun:
         p = self.p
         checks = {}
         try:
-            p.robot.connect()
+            if not getattr(p.robot, "connected", False):
+                p.robot.connect()
             st = p.robot.state()
         except ConnectionError as e:
             raise CellFault(Event.CONNECT_FAILED, f"robot: {e}")

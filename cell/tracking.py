@@ -116,20 +116,21 @@ class SplineTrack:
         self.geo1 = self.geo.derivative()
         self.geo2 = self.geo1.derivative()
         v_lim, a_lim = np.asarray(streamer.v_max), np.asarray(streamer.a_max)
-        for _ in range(8):   # stretch the segments whose speed or acceleration exceeds the limits
+        for _ in range(12):   # stretch the segments whose speed or acceleration exceeds the limits
             tt = np.concatenate([[0.0], np.cumsum(T)])
             du = PchipInterpolator(tt, u_nodes).derivative()(tt) if n > 2 else np.zeros(n)
             du[0] = du[-1] = 0.0
             self.time = CubicHermiteSpline(tt, u_nodes, du)
-            w = np.linspace(0.0, 1.0, 9)
+            w = np.linspace(0.0, 1.0, 33)
             ts = (tt[:-1, None] + w[None, :] * T[:, None]).ravel()
             _, dq, ddq = self._eval(ts)
             vr = (np.abs(dq) / v_lim).max(axis=1).reshape(len(T), -1).max(axis=1)
             ar = (np.abs(ddq) / a_lim).max(axis=1).reshape(len(T), -1).max(axis=1)
-            stretch = np.maximum(np.maximum(vr, np.sqrt(ar)), 1.0)
+            # aim at 90 % of the limits: the samples may miss a peak between them
+            stretch = np.maximum(np.maximum(vr, np.sqrt(ar)) / 0.9, 1.0)
             if np.all(stretch <= 1.0 + 1e-9):
                 break
-            T = T * np.where(stretch > 1.0, stretch * 1.05, 1.0)
+            T = T * np.where(stretch > 1.0, stretch * 1.02, 1.0)
         self.node_t = tt
         self.duration = float(tt[-1])
         self.q, self.dq, self.ddq = Q[0].copy(), np.zeros(Q.shape[1]), np.zeros(Q.shape[1])
@@ -231,6 +232,13 @@ class PlanStreamer:
         return self.js.request_stop()
 
     def _apply(self) -> None:
+        if any(k == "stop" for k, _ in self._box):
+            # a stop overtakes the later segments of the current plan (but not a newer plan
+            # posted after it: those stay queued)
+            last = max(i for i, (k, _) in enumerate(self._box) if k == "stop")
+            rest = [x for x in list(self._box)[last + 1:] if x[0] != "then"]
+            self._box = collections.deque(rest)
+            self.request_stop()
         while self._box:
             kind, arg = self._box[0]
             if kind == "then":

@@ -16,7 +16,11 @@ Other threads talk to a running loop through ``set_target``/``request_stop``
 ``stats`` and ``fault``. The loop stops sending commands (and says why in
 ``fault``) when the state read fails (link lost), when the robot reports it may
 not move (protective/emergency stop, program stopped), or when a command raises
-(a safety trip from the gate). Deciding what happens next is the supervisor's job.
+(a safety trip from the gate). When the controller refuses a command (the script
+halted), the state stream may show the reason a cycle later: the loop then waits up
+to ``refusal_grace`` (10 ms, on its clock) and reports the robot's own stop reason
+("protective stop") rather than the refusal. Deciding what happens next is the
+supervisor's job. drivers/control_process.py runs this loop in its own process.
 """
 from __future__ import annotations
 

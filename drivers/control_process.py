@@ -3,7 +3,7 @@
     cp = ControlProcess({"type": "mock"}, limits_cfg={}).start()
     cp.set_targets([q1, q2, q3])       # joint waypoints, streamed in order through the safety gate
     cp.state().waypoint_index, cp.stats().p999, cp.fault()
-    cp.request_stop(); cp.close()
+    cp.request_stop(); cp.reset_fault(); cp.close()
 
 Why a process: the loop must not share a GIL with vision or planning, and a crash of
 the native robot client (ur_rtde 1.6.5 segfaults in its own reconnect path after a
@@ -35,6 +35,7 @@ import threading
 import time
 from dataclasses import dataclass
 from multiprocessing import shared_memory
+from typing import Self
 
 import numpy as np
 
@@ -44,13 +45,13 @@ from drivers.control_loop import ControlLoop, LoopStats, LoopSummary
 SEQ, STATUS, T = 0, 1, 2
 Q, DQ, POSE = slice(3, 9), slice(9, 15), slice(15, 21)
 ROBOT_MODE, SAFETY_MODE, SAFETY_BITS, RUNTIME, CONNECTED = 21, 22, 23, 24, 25
-WP_INDEX, WP_COUNT, DONE, GEN_APPLIED, STOPS_APPLIED = 26, 27, 28, 29, 30
+WP_INDEX, WP_COUNT, DONE, GEN_APPLIED, STOPS_APPLIED, RESETS_APPLIED = 26, 27, 28, 29, 30, 39
 CYCLES, OVER_2X, MISSED, MAX_ERR, MAX_COMPUTE, HEARTBEAT, FAULT_LEN, FIFO = 31, 32, 33, 34, 35, 36, 37, 38
 HDR = 40
 FAULT_BYTES = 512
 STARTING, RUNNING, FAILED, EXITED = 0.0, 1.0, 2.0, 3.0
 # -- command block layout ---------------------------------------------------------------------
-C_SEQ, C_GEN, C_COUNT, C_STOPS, C_QUIT = 0, 1, 2, 3, 4
+C_SEQ, C_GEN, C_COUNT, C_STOPS, C_QUIT, C_RESETS = 0, 1, 2, 3, 4, 5
 C_HDR = 8
 
 
@@ -178,6 +179,7 @@ class _MailboxLoop(ControlLoop):
         self.box = box
         self._gen = 0.0
         self._stops = 0.0
+        self._resets = 0.0
         self._fault_pub = ""
 
     def _poll_commands(self) -> None:
@@ -195,6 +197,17 @@ class _MailboxLoop(ControlLoop):
         if cmd[C_STOPS] != self._stops:
             self._stops = cmd[C_STOPS]
             self.request_stop()
+        if cmd[C_RESETS] != self._resets:
+            # The operator's reset (rare; it may block on a state read): clear the gate's latch
+            # and the loop's fault, and hold where the arm is.
+            self._resets = cmd[C_RESETS]
+            reset = getattr(self.robot, "reset", None)
+            if reset is not None:
+                reset()
+            try:
+                self.clear_fault()
+            except ConnectionError as e:
+                self._halt(f"link lost: {e}")
 
     def _halt(self, reason: str) -> None:
         super()._halt(reason)
@@ -230,6 +243,7 @@ class _MailboxLoop(ControlLoop):
         s[DONE] = self.done
         s[GEN_APPLIED] = self._gen
         s[STOPS_APPLIED] = self._stops
+        s[RESETS_APPLIED] = self._resets
         s[CYCLES] = stats.n
         s[OVER_2X] = stats.over_2x
         s[MISSED] = stats.missed
@@ -321,6 +335,7 @@ class ControlState:
     done: bool
     targets_applied: int        # generation of the last waypoint list the loop took
     stops_applied: int
+    resets_applied: int
     cycles: int
     age: float                  # s since the loop last published
     alive: bool
@@ -367,7 +382,7 @@ class ControlProcess:
         self._last_fault = ""
 
     # -- life cycle -------------------------------------------------------------------
-    def start(self) -> ControlProcess:
+    def start(self) -> Self:
         if self._proc is not None:
             raise ControlProcessError("start: already started (fix: close() first)")
         self._box = _Mailbox(self.opts["max_waypoints"], self.opts["stats_size"])
@@ -412,7 +427,7 @@ class ControlProcess:
         self._proc, self._box = None, None
         return summary
 
-    def __enter__(self) -> ControlProcess:
+    def __enter__(self) -> Self:
         return self.start()
 
     def __exit__(self, *exc) -> None:
@@ -435,6 +450,8 @@ class ControlProcess:
     def set_targets(self, q_waypoints) -> int:
         """Replace the waypoint list (N x 6 joint angles, or one 6-vector); returns its generation."""
         box = self._require("set_targets")
+        if not self.alive:
+            raise ControlProcessError(f"set_targets: the control process is not running ({self.fault()})")
         w = np.asarray(q_waypoints, dtype=float)
         if w.ndim == 1:
             w = w.reshape(1, -1)
@@ -461,6 +478,16 @@ class ControlProcess:
         with self._lock:
             box.cmd[C_STOPS] += 1.0
 
+    def reset_fault(self) -> int:
+        """After the operator's reset: clear the gate's latch and the loop's fault; the loop
+        holds the arm where it is until new targets come. Returns the reset count to wait for
+        in ``state().resets_applied``. (A protective stop on the real arm must be unlocked on
+        the pendant first; restarting the control script is the driver's ``reupload_script``.)"""
+        box = self._require("reset_fault")
+        with self._lock:
+            box.cmd[C_RESETS] += 1.0
+            return int(box.cmd[C_RESETS])
+
     # -- reads ------------------------------------------------------------------------
     def state(self) -> ControlState:
         box = self._require("state")
@@ -472,7 +499,7 @@ class ControlProcess:
             robot_mode=int(s[ROBOT_MODE]), safety_mode=int(s[SAFETY_MODE]), safety_status_bits=int(s[SAFETY_BITS]),
             runtime_state=int(s[RUNTIME]), connected=bool(s[CONNECTED]), waypoint_index=int(s[WP_INDEX]),
             waypoint_count=int(s[WP_COUNT]), done=bool(s[DONE]), targets_applied=int(s[GEN_APPLIED]),
-            stops_applied=int(s[STOPS_APPLIED]), cycles=int(s[CYCLES]),
+            stops_applied=int(s[STOPS_APPLIED]), resets_applied=int(s[RESETS_APPLIED]), cycles=int(s[CYCLES]),
             age=time.monotonic() - float(s[HEARTBEAT]) if s[HEARTBEAT] else float("inf"), alive=self.alive)
 
     def stats(self) -> LoopSummary:

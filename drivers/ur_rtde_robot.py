@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import ipaddress
 import logging
+import math
 import re
 import threading
 import time
@@ -192,7 +193,7 @@ class URRTDERobot:
                 return True
             if now - t0 >= timeout:
                 return False
-            if ts == ts:
+            if not math.isnan(ts):
                 ts_prev = ts
             time.sleep(poll)
 

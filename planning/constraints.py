@@ -19,8 +19,8 @@ from planning.stages import Batch, Setup, tcp_positions_axes
 
 OK = 0
 CODES = ("ok", "stability", "self-intersection", "penetration", "friction", "finger clearance",
-         "workspace", "reachability", "tray footprint", "tool tilt")
-STABILITY, SELF_INTERSECTION, PENETRATION, FRICTION, FINGERS, WORKSPACE, REACH, FOOTPRINT, TILT = range(1, 10)
+         "workspace", "reachability", "tray footprint", "tool tilt", "bend radius")
+STABILITY, SELF_INTERSECTION, PENETRATION, FRICTION, FINGERS, WORKSPACE, REACH, FOOTPRINT, TILT, BEND = range(1, 11)
 
 PEN_TOL = 1e-5        # m: table interpolation error is ~2e-6 L~
 SEARCH_MARGIN = 1e-5  # m: the batched checks are this much stricter than the per-node ones
@@ -37,6 +37,10 @@ class Tolerances:
     approach_radius: float = 0.005  # m: within this of the target (horizontally) the tip may descend
     back_tilt: float = math.radians(20.0)  # the strip at the gripper may lean this far back past vertical
     max_turn: float = math.radians(170.0)  # largest tangent spread along the free part (no curls)
+    # Smallest bend radius along the free arc, in strip thicknesses. The simulated strip
+    # (drivers/sim/strip.py, fold_kink) creases food bent tighter than thickness / 2; twice the
+    # thickness keeps a factor 4 on that, which covers its discrete curvature and model error.
+    bend_radius_factor: float = 1.0
 
 
 # ---------------------------------------------------------------- single-node checks
@@ -49,6 +53,32 @@ def stability_check(stage: int, k: float, Lt: float, suspended: float) -> str | 
     if not math.isfinite(c) or suspended >= c * Lt:
         return (f"stability: suspended length {suspended:.4f} m >= c_PC({k:.3f}) L~ = "
                 f"{c:.4f} x {Lt:.4f} m (a conjugate point lies on the arc)")
+    return None
+
+
+def max_curvature(k: float, s0: float, Lt: float, suspended: float) -> float:
+    """Largest |kappa| (1/m) of the elastica on the free arc s in [0, suspended] (closed form).
+
+    The arc starts at an inflection (the pinned tip in stage II, the lift-off point in stage
+    III), where kappa = 0; |kappa| = 2 k sigma |cn| then grows monotonically for a quarter period
+    and reaches its peak 2 k sigma there, so the maximum is |kappa(suspended)| on shorter arcs.
+    """
+    if k <= 0.0 or suspended <= 0.0:
+        return 0.0
+    from planning import elastica
+    if suspended >= 0.25 * Lt:
+        return float(2.0 * k * elastica.sigma(k, Lt))
+    return float(abs(elastica.curvature(k, s0, Lt, suspended)))
+
+
+def min_bend_radius(stage: int, k: float, s0: float, Lt: float, suspended: float, r_min: float) -> str | None:
+    """The free arc bends nowhere tighter than ``r_min``: max |kappa| <= 1 / r_min (stage I is straight)."""
+    if stage == 1:
+        return None
+    kap = max_curvature(k, s0, Lt, suspended)
+    if kap * r_min > 1.0 + 1e-9:
+        return (f"bend radius: the strip bends to a radius of {1e3 / kap:.1f} mm, "
+                f"tighter than the minimum {1e3 * r_min:.1f} mm")
     return None
 
 
@@ -301,6 +331,9 @@ def batch_codes(setup: Setup, batch: Batch, tol: Tolerances = Tolerances(),
         mark(~(batch.suspended < si * batch.Lt), SELF_INTERSECTION)
         ph = batch.shape[:, :, 2]
         mark(ph.max(axis=1) - ph.min(axis=1) > tol.max_turn + 1e-9, SELF_INTERSECTION)
+        r_min = tol.bend_radius_factor * job.dlo.thickness
+        kap = tab.max_curvature(batch.k, batch.suspended / batch.Lt) / batch.Lt
+        mark(kap * r_min * (1.0 + 1e-4) > 1.0, BEND)   # a hair stricter than the per-node check
         mark(batch.shape[:, :, 1].min(axis=1) < setup.h - 0.5 * PEN_TOL, PENETRATION)
     else:
         tip_y = batch.shape[:, 0, 1]

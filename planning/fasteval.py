@@ -36,6 +36,17 @@ class KTable:
     si_ratio: np.ndarray    # (nk,) s / L~ of the first self-crossing (inf when none below W_MAX)
     dw: float
     xyphi: np.ndarray = None  # (nk, N_W, 3) the same three columns interleaved: one gather per lookup
+    kappa_max: np.ndarray = None  # (nk, N_W) max |kappa| L~ over [0, w]: the bend-radius check is one gather
+
+    def max_curvature(self, k, ratio) -> np.ndarray:
+        """Upper bound of max |kappa| L~ over w in [0, ratio] for any k between grid rows: the
+        next sample at or beyond ``ratio`` and the larger of the two enclosing rows (the prefix
+        maximum grows with w by construction, and with k since kappa_max = 8 k K(k) / L~)."""
+        kf = np.clip(np.asarray(k, dtype=float) / K_STEP - 1.0, 0.0, len(self.ks) - 1.0)
+        lo = np.floor(kf + 1e-9).astype(int)
+        hi = np.minimum(np.ceil(kf - 1e-9).astype(int), len(self.ks) - 1)
+        j = np.clip(np.ceil(np.asarray(ratio, dtype=float) / self.dw - 1e-9).astype(int), 0, N_W - 1)
+        return np.maximum(self.kappa_max[lo, j], self.kappa_max[np.maximum(hi, lo), j])
 
     def row(self, k) -> np.ndarray:
         """Row index of grid values k (rounded to the grid)."""
@@ -103,4 +114,5 @@ def table(direction: str) -> KTable:
     return KTable(ks=ks, x=np.ascontiguousarray(sh.x), y=np.ascontiguousarray(sh.y),
                   phi=np.ascontiguousarray(sh.phi), kappa=np.ascontiguousarray(sh.kappa),
                   c_pc=cpc, si_ratio=si, dw=w[1] - w[0],
-                  xyphi=np.ascontiguousarray(np.stack([sh.x, sh.y, sh.phi], axis=-1)))
+                  xyphi=np.ascontiguousarray(np.stack([sh.x, sh.y, sh.phi], axis=-1)),
+                  kappa_max=np.maximum.accumulate(np.abs(sh.kappa), axis=1))

@@ -68,6 +68,8 @@ class PlannerSettings:
     goal_tol: float = 0.01        # x L above job.clearance where stage III may stop
     goal_relaxed: float = 0.02    # m: if the band is unreachable, end this close above the clearance
     max_expansions: int = 20000
+    goal_expansions: int = 500    # stage II/III: a plan to the band takes ~100; past this the band is out
+                                  # of reach (e.g. the bend radius forbids it) and the relaxed end is used
     time_limit: float = 5.0       # s per search: a job with no plan fails fast, with its reason
     repair_rounds: int = 5        # lazy IK: re-searches after blocking unreachable nodes
     edge_rounds: int = 40         # lazy edges: re-searches after blocking an edge that fails between nodes
@@ -130,7 +132,7 @@ class _Search:
             self.info[k] = (c, b.gripper[i, 0], b.gripper[i, 1], b.gripper[i, 2], fh[i])
         self.evaluated += len(new)
 
-    def run(self, starts: list[tuple], start_g: list[float]) -> list:
+    def run(self, starts: list[tuple], start_g: list[float], budget: int | None = None) -> list:
         self.evaluate(starts)
         w = self.p.settings.weight
         heap = []
@@ -166,7 +168,7 @@ class _Search:
                 self.expansions = expansions
                 return path[::-1]
             expansions += 1
-            if expansions > self.p.settings.max_expansions or (
+            if expansions > (budget or self.p.settings.max_expansions) or (
                     expansions % 64 == 0 and time.perf_counter() - t_start > self.p.settings.time_limit):
                 break
             nb = [n for n in self.neighbours(key) if n not in closed and (key, n) not in self.blocked_edges]
@@ -356,6 +358,9 @@ class _Stage23(_Search):
         rolled: the strip lies flat up to where the fingers allow, release takes over."""
         if key[0] != 3 or i[4] > self.c_goal:
             return False
+        relaxed = getattr(self, "relaxed", None)
+        if relaxed is not None and key[1] >= relaxed[0] and i[4] <= relaxed[1]:
+            return True        # as rolled and as low as the band-less end an earlier plan found
         nb = [n for n in self.neighbours(key) if n[1] > key[1]]
         self.evaluate(nb)
         return not any(self.info[n][0] == C.OK for n in nb)
@@ -472,9 +477,23 @@ class Planner:
                      "dk": self.settings.dk, "dl": self.settings.dl * self.job.dlo.length},
             "weight": self.settings.weight, "observed": getattr(self, "observed_code", None),
             "goal": getattr(self, "goal_note", ""),
+            "end": self._end_meta(nodes),
+            "stage_boundaries": _boundaries(nodes),
         }
         self._last_nodes = nodes
         return Plan(job=self.job, nodes=nodes, direction=self.job.direction, meta=meta)
+
+    def _end_meta(self, nodes: list) -> dict:
+        """Where the plan leaves the strip: goal band reached or not, finger height, laid length."""
+        last = nodes[-1]
+        fh = float(C.finger_height(last.gripper, self.geometry.gripper, self.job.dlo.thickness, self.setup.h)[0])
+        laid = float(last.l) if last.stage == 3 else 0.0
+        out = {"goal_reached": bool(getattr(self, "goal_end", {}).get("reached", True)),
+               "finger_height_m": fh, "laid_length_m": laid, "suspended_m": self.setup.L_f - laid,
+               "min_bend_radius_m": self.settings.tol.bend_radius_factor * self.job.dlo.thickness}
+        if "blocked_by" in getattr(self, "goal_end", {}):
+            out["blocked_by"] = self.goal_end["blocked_by"]
+        return out
 
     def _ik_seed(self, obs: ObservedState, replan: bool):
         """(seed, pinned): the measured joints (pinned: the path must start next to them, on that
@@ -630,19 +649,35 @@ class Planner:
             starts = self._snap(srch, obs.stage, a, obs.k, obs.Ltilde)
             srch.evaluate(starts)
             g0 = [float(np.hypot(*(np.array(srch.info[k][1:3]) - f_grip[:2]))) for k in starts]
-        path = srch.run(starts, g0)
-        self.goal_note = "fingers in the goal band"
+        band = self.job.clearance + self.settings.goal_tol * self.job.dlo.length
+        # A previous plan with this tip found the band out of reach: aim straight for the level it
+        # reached instead of exhausting the search budget again (re-plans stay fast).
+        srch.c_goal = max(band, srch.relaxed[1]) if getattr(srch, "relaxed", None) else band
+        path = srch.run(starts, g0, budget=self.settings.goal_expansions)
+        end = path[-1] if path else None
         if not path:
-            # No node rolls the strip to the band: end at the most-rolled stage III node that
-            # still got the fingers within goal_relaxed of the clearance, and say so.
+            # No node rolls the strip to the band: end at the most-rolled stage III node (preferring
+            # one with the fingers within goal_relaxed of the clearance) and say so, with what
+            # blocks the next roll step: the release then drops the rest from that height.
             lim = self.job.clearance + self.settings.goal_relaxed
-            cands = [k for k in getattr(srch, "closed", ()) if k[0] == 3 and srch.info[k][4] <= lim]
+            iii = [k for k in getattr(srch, "closed", ()) if k[0] == 3]
+            cands = [k for k in iii if srch.info[k][4] <= lim] or iii
             if not cands:
                 self._fail(srch, 2, srch.cfg)
             end = max(cands, key=lambda k: (k[1], -srch.info[k][4]))
             path = srch.path_to(end)
-            self.goal_note = (f"relaxed: the fingers end {srch.info[end][4] * 1e3:.1f} mm above the tray "
-                              f"(no valid node further down)")
+            srch.relaxed = (end[1], float(srch.info[end][4]) + 1e-3)
+        fh = float(srch.info[end][4])
+        self.goal_end = {"reached": fh <= band}
+        self.goal_note = "fingers in the goal band"
+        if fh > band:
+            hist = srch.blocking(end)
+            why = ", ".join(f"{n} ({c})" for n, c in hist.most_common(2)) or "no valid neighbour"
+            self.goal_note = (f"relaxed: the fingers end {fh * 1e3:.1f} mm above the tray, "
+                              f"{(fh - self.job.clearance) * 1e3:.1f} mm above the clearance, with "
+                              f"{(self.setup.L_f - end[1] * srch.dl) * 1e3:.0f} mm of strip still suspended "
+                              f"(further rolling blocked by {why})")
+            self.goal_end.update(finger_height_m=fh, blocked_by=why)
         return path, first
 
     def _snap(self, srch: _Stage23, stage: int, a: float, k: float, Lt: float) -> list:
@@ -763,6 +798,8 @@ class Planner:
         r = C.stability_check(n.stage, n.k, n.Ltilde, st.L_f - n.l if n.stage == 3 else st.L_f)
         r = r or C.self_intersection(n.shape)
         r = r or C.curl(n.shape, self.settings.tol.max_turn)
+        r = r or C.min_bend_radius(n.stage, n.k, n.s0, n.Ltilde, st.L_f - n.l if n.stage == 3 else st.L_f,
+                                   self.settings.tol.bend_radius_factor * job.dlo.thickness)
         if n.stage == 1:
             g = self.setup.touch_gripper_tray()
             f = n.frame
@@ -838,6 +875,19 @@ class Planner:
             where = _describe(c[0], c[1:])
         what = "stage I transport" if stage == 1 else "stages II-III"
         raise PlanningError(f"no {what} path: blocked by {top}", where)
+
+
+def _boundaries(nodes: list) -> dict:
+    """Node indices where the stages change. ``touch`` is the last stage I node (the tip at the
+    target, exact touch): the cell checks tip contact (vision) there before it starts stage II
+    at ``stage2_start``; a strip shorter than modelled hangs above the tray at that node."""
+    st = [n.stage for n in nodes]
+    first = {s: st.index(s) for s in (1, 2, 3) if s in st}
+    out = {"stage1_end": None, "touch": None, "stage2_start": first.get(2), "stage3_start": first.get(3)}
+    if 1 in first:
+        last1 = len(st) - 1 - st[::-1].index(1)
+        out["stage1_end"] = out["touch"] = last1
+    return out
 
 
 def _pose_matrix(pose) -> np.ndarray:

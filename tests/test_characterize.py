@@ -3,7 +3,8 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from planning import stages
 from planning.frames import CellGeometry
@@ -110,6 +111,6 @@ def test_gripper_anchor_restores_an_end_the_fingers_hide():
     true = stages.stage3(SETUP, 0.15, 0.6, 0.04, fast=False).shape[0]
     plan = node_of(stages.stage3(SETUP, 0.15, 0.6, 0.04, fast=False))
     seen = true[:85]                                   # the last 15 % hidden behind the fingers
-    with_anchor = ch.characterize(observe(seen), plan, CTX, regressor=None)
+    with_anchor = ch.characterize(observe(seen, noise=1e-4), plan, CTX, regressor=None)
     assert er.shape_error(with_anchor.shape, true) < 1e-3
     assert np.hypot(*(with_anchor.shape[-1, :2] - true[-1, :2])) < 2e-3

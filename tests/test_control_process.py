@@ -92,6 +92,14 @@ def test_a_gate_trip_stops_the_arm_and_the_reason_is_published():
         assert "SafetyTrip" in proc.fault() and "speed" in proc.fault()
         assert wait_until(lambda: np.abs(proc.state().dq).max() < 1e-4, 5.0)
         assert proc.alive                                       # faulted, not dead: it still publishes
+        n = proc.reset_fault()                                  # the operator's reset
+        assert wait_until(lambda: proc.state().resets_applied == n and proc.fault() == "", 5.0), proc.fault()
+        q1 = proc.state().q
+        gen = proc.set_targets(q1 + np.r_[0, 0, 0, 0, 0, 0.2])  # the last wrist turns the tool in place
+        assert wait_until(lambda: proc.state().targets_applied == gen and proc.state().done, 10.0), proc.fault()
+        assert proc.fault() == "" and abs(proc.state().q[5] - q1[5] - 0.2) < 0.02
+        proc.set_targets(q1 + np.r_[0.5, 0, 0, 0, 0, 0])      # and the gate still trips
+        assert wait_until(lambda: proc.fault() != "", 10.0)
     assert "SafetyTrip" in proc.fault()                         # the last words outlive close()
     assert not proc.alive
 
@@ -102,6 +110,8 @@ def test_a_killed_child_is_reported_and_close_is_idempotent():
     os.kill(proc.pid, signal.SIGKILL)
     assert wait_until(lambda: not proc.alive, 5.0)
     assert proc.fault() == "control process died (SIGKILL)"
+    with pytest.raises(ControlProcessError, match="not running"):
+        proc.set_targets(np.zeros(6))
     proc.close()
     proc.close()
     assert "died (SIGKILL)" in proc.fault()

@@ -320,6 +320,82 @@ def test_ur_rtde_refused_command_is_a_robot_error():
         s.robot.servo_j(s.true_q(), STEP, 0.1, 300)       # the script is stopped: servoJ returns False
 
 
+def test_ur_rtde_protective_stop_reported_false_is_success_when_the_state_shows_it(monkeypatch):
+    from drivers.robot import RobotError
+    s = RealSide()
+    s.robot.connect()
+    ctl = s.robot._c
+
+    def like_ur_rtde():             # the script halts before it can say "done": False
+        s.ctrl.arm.protective_stop()
+        s.clock.advance(STEP)       # the state shows it from the controller's next cycle
+        return False
+    monkeypatch.setattr(ctl, "triggerProtectiveStop", like_ur_rtde)
+    s.robot.trigger_protective_stop()
+    assert s.robot.state().protective_stopped
+    s2 = RealSide()
+    s2.robot.connect()
+    s2.robot.pstop_confirm_s = 0.02
+    monkeypatch.setattr(s2.robot._c, "triggerProtectiveStop", lambda: False)   # refused, nothing happened
+    with pytest.raises(RobotError, match="no protective stop seen"):
+        s2.robot.trigger_protective_stop()
+
+
+def test_ur_rtde_disconnect_is_idempotent():
+    s = RealSide()
+    s.robot.connect()
+    s.robot.disconnect()
+    s.robot.disconnect()
+    assert [c[0] for c in s.ctrl.calls if c[0] in ("stopScript", "c.disconnect", "r.disconnect")] == \
+        ["stopScript", "c.disconnect", "r.disconnect"]
+    assert not s.robot.connected
+
+
+def _stub_robot(c_flags, r_flags, stamp):
+    """A URRTDERobot on the wall clock over stubs: connection flags from iterators, a timestamp fn."""
+    class C:
+        def __init__(self, *a):
+            pass
+
+        def isConnected(self):
+            return next(c_flags)
+
+        def stopScript(self):
+            pass
+
+        def disconnect(self):
+            pass
+
+    class R(C):
+        def isConnected(self):
+            return next(r_flags)
+
+        def getTimestamp(self):
+            return stamp()
+    return URRTDERobot("127.0.0.1", clock=WallClock(), control_module=types.SimpleNamespace(RTDEControlInterface=C),
+                       receive_module=types.SimpleNamespace(RTDEReceiveInterface=R), settle_s=0.05,
+                       settle_timeout_s=0.3)
+
+
+def test_ur_rtde_link_settles_only_when_steady():
+    import itertools
+    import time
+    live = _stub_robot(itertools.repeat(True), itertools.repeat(True), time.monotonic)
+    live.connect()
+    t0 = time.monotonic()
+    assert live.wait_link_settled() and time.monotonic() - t0 < 0.1          # a live stream: at once
+    frozen = _stub_robot(itertools.repeat(True), itertools.repeat(True), lambda: 5.0)
+    frozen.connect()
+    assert not frozen.wait_link_settled()                                     # up but not advancing
+    flapping = _stub_robot(itertools.cycle([True, False]), itertools.repeat(False), lambda: 5.0)
+    flapping.connect()
+    assert not flapping.wait_link_settled()                                   # reconnecting on its own
+    down = _stub_robot(itertools.repeat(False), itertools.repeat(False), lambda: 5.0)
+    down.connect()
+    t0 = time.monotonic()
+    assert down.wait_link_settled() and 0.04 < time.monotonic() - t0 < 0.3  # steadily down
+
+
 @pytest.mark.parametrize("host", ["192.168.1.10", "ur5e-lab.local", "localhost", "::1"])
 def test_valid_hosts(host):
     assert validate_host(host) == host

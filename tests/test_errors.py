@@ -1,7 +1,8 @@
 """The three errors, the equivalences of the elastica parameters, thresholds.yaml."""
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from planning import elastica
 from planning.validate import ConfigError

@@ -149,3 +149,45 @@ def test_a_command_that_raises_stops_streaming_and_stops_the_arm():
     assert "tcp speed" in loop.fault
     assert robot.arm.mode == "stop"
     assert comes_to_rest(robot, clock, 1.0)
+
+
+def test_a_refused_servo_is_reported_by_the_stop_the_state_shows_a_moment_later():
+    """The controller halts the script a cycle before the state stream shows the safety mode:
+    the loop waits (only after the refusal, up to refusal_grace) and reports the stop itself."""
+    import time
+
+    from drivers.clock import WallClock
+    from drivers.robot import RobotError
+    clock = WallClock()
+    robot = MockRobot(clock, params=ArmParams(noise_q=0.0))
+    robot.connect()
+
+    class Racing:
+        """servoJ refused at once; the protective stop shows in the state 3 ms later."""
+        def __init__(self):
+            self.t_stop = None
+
+        def __getattr__(self, name):
+            return getattr(robot, name)
+
+        def servo_j(self, *a):
+            if self.t_stop is None:
+                self.t_stop = time.monotonic() + 0.003
+                raise RobotError("servo_j: refused by the controller (is the control script running?)")
+
+        def state(self):
+            if self.t_stop is not None and time.monotonic() >= self.t_stop and robot.state().can_move:
+                robot.inject(Fault.PROTECTIVE_STOP)
+            return robot.state()
+
+    loop = ControlLoop(Racing(), JointStreamer(dt=STEP, v_max=np.full(6, 1.0), a_max=np.full(6, 4.0)), clock)
+    loop.sync_from_robot()
+    loop.set_target(robot.true_q + 0.1)
+    assert not loop.tick()
+    assert loop.fault.startswith("protective stop") and "refused" not in loop.fault
+    # Without a stop showing within the grace, the refusal itself is the reason.
+    loop2 = ControlLoop(Racing(), JointStreamer(dt=STEP), clock, refusal_grace=0.0)
+    robot.reset()
+    loop2.sync_from_robot()
+    assert not loop2.tick()
+    assert "refused" in loop2.fault

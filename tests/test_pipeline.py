@@ -110,11 +110,12 @@ def test_two_strips(perc):
 
 
 def test_mask_touching_the_edge(perc):
-    img = frame(NODE2)
-    m = np.all(img == np.array(JOB.dlo.color_bgr, np.uint8), axis=2)
-    ys, xs = np.nonzero(m)
-    cut = img[:, xs.min() + 10:]                       # the left part of the strip is out of view
-    bad(perc.process(np.ascontiguousarray(cut), NODE2, JOB), "edge")
+    # the strip (and the plan) partly out of view on the left
+    sh = NODE2.shape - np.array([0.11, 0.0, 0.0])
+    out = LabelNode(2, NODE2.k, NODE2.s0, NODE2.Ltilde, 0.0, list(sh[0]), list(sh[-1]), sh)
+    img = frame(out)
+    assert np.any(np.all(img[:, :2] == np.array(JOB.dlo.color_bgr, np.uint8), axis=2))   # precondition
+    bad(perc.process(img, out, JOB), "edge")
 
 
 def test_nan_from_the_network_is_never_confident():

@@ -42,8 +42,11 @@ def rig():
     sim.stop()
 
 
-def start_loop(robot, target):
-    loop = ControlLoop(robot, JointStreamer(dt=0.002, v_max=np.full(6, 0.8), a_max=np.full(6, 2.0)), WallClock())
+def start_loop(robot, target, refusal_grace=0.03):
+    # 30 ms rather than the loop's 10 ms default: on the shared 2-core CI machine the client's
+    # receive thread can lag a few cycles behind the refusal.
+    loop = ControlLoop(robot, JointStreamer(dt=0.002, v_max=np.full(6, 0.8), a_max=np.full(6, 2.0)), WallClock(),
+                       refusal_grace=refusal_grace)
     loop.sync_from_robot()
     loop.set_target(np.asarray(target, dtype=float))
     stop = threading.Event()
@@ -83,7 +86,7 @@ def test_a_stop_while_streaming_is_reported_by_its_reason_not_as_a_refused_servo
         loop, stop, th = start_loop(robot, robot.state().q + np.r_[0.4, 0, 0, 0, 0, 0])
         time.sleep(0.2)
         sim.inject(fault)
-        assert wait_until(lambda: bool(loop.fault), 2.0)
+        assert wait_until(lambda lp=loop: bool(lp.fault), 2.0)
         stop.set()
         th.join(3.0)
         assert reason in loop.fault and "refused" not in loop.fault, loop.fault

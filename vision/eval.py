@@ -147,8 +147,7 @@ def evaluate(folder: str | Path, perception, out_dir: str | Path, limit: int | N
     boxplots(run, out_dir / "errors_boxplot.png", f"{Path(folder).name}: {len(run['records'])} frames")
     (out_dir / "report.json").write_text(json.dumps(rep, indent=1))
     with open(out_dir / "frames.jsonl", "w") as f:
-        for r in run["records"]:
-            f.write(json.dumps(r) + "\n")
+        f.writelines(json.dumps(r) + "\n" for r in run["records"])
     return rep
 
 

@@ -19,7 +19,9 @@ import numpy as np
 
 from vision import characterize as ch
 from vision import errors as er
-from vision import medial_axis, regressor as rg, thresholds as th
+from vision import medial_axis
+from vision import regressor as rg
+from vision import thresholds as th
 
 CONF_OK = 0.5   # the cell ignores frames below this (cell.config min_confidence default)
 
@@ -59,6 +61,18 @@ class ColorSegmenter:
             return SegResult(np.zeros(shp, bool), None, 0.0, 0, "bad frame: expected an HxWx3 BGR image")
         if int(img.max()) - int(img.min()) < 3:
             return SegResult(np.zeros(img.shape[:2], bool), None, 0.0, 0, "empty frame: no contrast")
+        H, W = img.shape[:2]
+        ox = oy = 0
+        if hint_px is not None and hint_radius > 0:
+            # only the corridor around the plan is searched: cheaper, and clutter elsewhere is ignored
+            hp = np.asarray(hint_px, float)
+            pad = hint_radius + 2
+            ox, oy = int(max(0, np.floor(hp[:, 0].min() - pad))), int(max(0, np.floor(hp[:, 1].min() - pad)))
+            x1, y1 = int(min(W, np.ceil(hp[:, 0].max() + pad))), int(min(H, np.ceil(hp[:, 1].max() + pad)))
+            if x1 - ox < 8 or y1 - oy < 8:
+                return SegResult(np.zeros((H, W), bool), None, 0.0, 0, "no strip in view (the plan is out of view)")
+            img = img[oy:y1, ox:x1]
+            hint_px = hp - (ox, oy)
         c = np.asarray(self.color_bgr, float)
         m = cv2.inRange(img, np.clip(c - self.tol, 0, 255), np.clip(c + self.tol, 0, 255))
         m = (m > 0).astype(np.uint8)
@@ -72,16 +86,18 @@ class ColorSegmenter:
             hit = np.bincount(lab[near > 0].ravel(), minlength=n)
             big = [i for i in big if hit[i] > 0]
         if not big:
-            return SegResult(np.zeros(img.shape[:2], bool), None, 0.0, 0, "no strip in view")
+            return SegResult(np.zeros((H, W), bool), None, 0.0, 0, "no strip in view")
         big.sort(key=lambda i: -stats[i, cv2.CC_STAT_AREA])
         a0 = stats[big[0], cv2.CC_STAT_AREA]
         # a broken strip gives small extra pieces; a second strip is about as big as the first
         strips = [i for i in big if stats[i, cv2.CC_STAT_AREA] >= 0.3 * a0]
         keep = np.zeros(n, bool)
         keep[[i for i in big if stats[i, cv2.CC_STAT_AREA] >= 0.05 * a0] if len(strips) == 1 else [big[0]]] = True
-        mask = keep[lab]
-        ys, xs = np.nonzero(mask)
-        box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
+        sub = keep[lab]
+        ys, xs = np.nonzero(sub)
+        box = (int(xs.min()) + ox, int(ys.min()) + oy, int(xs.max()) + 1 + ox, int(ys.max()) + 1 + oy)
+        mask = np.zeros((H, W), bool)
+        mask[oy:oy + sub.shape[0], ox:ox + sub.shape[1]] = sub
         reasons = []
         if len(strips) > 1:
             reasons.append(f"{len(strips)} strips in view")

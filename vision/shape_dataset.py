@@ -183,7 +183,7 @@ class LabelNode:
     shape: np.ndarray
 
     @classmethod
-    def from_label(cls, d: dict) -> "LabelNode":
+    def from_label(cls, d: dict) -> LabelNode:
         return cls(int(d["stage"]), float(d["k"]), float(d["s0"]), float(d["Ltilde"]), float(d["l"]),
                    list(d["base"]), list(d["gripper"]), np.asarray(d["shape"], float))
 
@@ -255,8 +255,7 @@ def _fallback_render(camera, xyphi, dlo, gripper, rng, surface_h=0.0, image=True
 
 def _write_labels(path: Path, labels: list[dict]) -> None:
     with open(path, "w") as f:
-        for d in labels:
-            f.write(json.dumps(d) + "\n")
+        f.writelines(json.dumps(d) + "\n" for d in labels)
 
 
 def read_labels(folder: str | Path) -> list[dict]:
@@ -360,7 +359,7 @@ def analytic_skeleton(job: Job, node, spec, rng, base_noise=(0.0005, 0.01), line
     xy = np.asarray(node.shape, float)[:, :2].copy()
     wob = gaussian_filter1d(rng.normal(0.0, 1.0, xy.shape), 6.0, axis=0, mode="nearest")
     xy += wob / max(np.std(wob), 1e-12) * line_noise
-    pts, L = ch.resample_arclength(xy, 200)
+    pts, _L = ch.resample_arclength(xy, 200)
     a, b = rng.uniform(-end_noise, end_noise, 2)
     t0, t1 = pts[1] - pts[0], pts[-1] - pts[-2]
     pts = np.vstack([pts[0] - t0 / np.hypot(*t0) * a, pts, pts[-1] + t1 / np.hypot(*t1) * b])

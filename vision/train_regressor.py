@@ -92,7 +92,7 @@ def evaluate(net, data: Arrays, device, batch: int = 256) -> dict:
     return {"k_mae": float(dk.mean()), "q_mae": float(dq[bent].mean()) if bent.any() else 0.0,
             "phase_mae": float(dp[bent].mean()) if bent.any() else 0.0,
             "shape_err_norm_mean": float(se.mean()), "shape_err_mm_mean": float((se * L).mean() * 1000),
-            "shape_err_mm_p95": float(np.quantile(se * L, 0.95) * 1000), "n": int(len(pred))}
+            "shape_err_mm_p95": float(np.quantile(se * L, 0.95) * 1000), "n": len(pred)}
 
 
 def _state(net, opt, sched, epoch, best, history):
@@ -198,8 +198,8 @@ def train(args) -> dict:
     final = evaluate(net, val_d, torch.device("cpu"))
     first = args.data[0] if isinstance(args.data, (list, tuple)) else args.data
     reg = rg.Regressor(net=net, arch=args.arch, img_size=size, line_px=float(_meta(first).get("line_px", 1.5)))
-    meta = {"loss": args.loss, "seed": seed, "epochs_run": len(history), "train_n": int(len(train_d.x)),
-            "val_n": int(len(val_d.x)),
+    meta = {"loss": args.loss, "seed": seed, "epochs_run": len(history), "train_n": len(train_d.x),
+            "val_n": len(val_d.x),
             "data": ",".join(args.data) if isinstance(args.data, (list, tuple)) else str(args.data), "val": str(args.val or "10% of data"),
             "lr": args.lr, "batch": args.batch, "metrics": final, "command": getattr(args, "command_line", ""),
             "train_minutes": round((time.perf_counter() - t_start) / 60, 2), "device": dev,
@@ -229,7 +229,7 @@ def export_checkpoint(args) -> dict:
                        line_px=float(_meta(first).get("line_px", 1.5)))
     n_train = sum(len(read_labels(d)) for d in (args.data if isinstance(args.data, (list, tuple)) else [args.data]))
     meta = {"loss": args.loss, "seed": int(args.seed), "epochs_run": len(history), "train_n": n_train,
-            "val_n": int(len(val_d.x)),
+            "val_n": len(val_d.x),
             "data": ",".join(args.data) if isinstance(args.data, (list, tuple)) else str(args.data),
             "val": str(args.val), "lr": args.lr, "batch": args.batch, "metrics": final,
             "command": getattr(args, "command_line", ""),
@@ -252,21 +252,21 @@ def write_card(model_path: Path, meta: dict, sha: str, history: list, arch: str,
     lines = [
         f"# {model_path.name}: elastica regressor ({arch}, {size}x{size} px, 1 channel)",
         "",
-        "Regresses (L_arc/L~, k, sin 2pi s0/L~, cos 2pi s0/L~) from the rotated skeleton image "
-        "(vision.skeleton_image); weights=None, trained from scratch; fp16 state dict.",
+        ("Regresses (L_arc/L~, k, sin 2pi s0/L~, cos 2pi s0/L~) from the rotated skeleton image "
+        "(vision.skeleton_image); weights=None, trained from scratch; fp16 state dict."),
         "",
         f"- SHA-256: `{sha}`",
-        f"- data: `{meta['data']}` ({meta['train_n']} images; generator seed {dm.get('seed', '?')}, "
-        f"{dm.get('kind', '?')} dataset of valid planner nodes), validation `{meta['val']}` ({meta['val_n']})",
-        f"- seed: {meta['seed']}; loss: {meta['loss']}; lr {meta['lr']}, batch {meta['batch']}, "
-        f"{meta['epochs_run']} epochs, {meta['train_minutes']} min on {meta['device']} ({meta['threads']} threads)",
+        (f"- data: `{meta['data']}` ({meta['train_n']} images; generator seed {dm.get('seed', '?')}, "
+        f"{dm.get('kind', '?')} dataset of valid planner nodes), validation `{meta['val']}` ({meta['val_n']})"),
+        (f"- seed: {meta['seed']}; loss: {meta['loss']}; lr {meta['lr']}, batch {meta['batch']}, "
+        f"{meta['epochs_run']} epochs, {meta['train_minutes']} min on {meta['device']} ({meta['threads']} threads)"),
         f"- command: `{meta['command']}`",
         "",
         "## Validation metrics (ResNet only, before the geometric refinement)",
         "",
         f"- k MAE {m['k_mae']:.4f}; L_arc/L~ MAE {m['q_mae']:.4f}; phase s0/L~ MAE {m['phase_mae']:.4f}",
-        f"- shape error from the planned base: mean {m['shape_err_mm_mean']:.2f} mm, "
-        f"p95 {m['shape_err_mm_p95']:.2f} mm ({m['n']} images)",
+        (f"- shape error from the planned base: mean {m['shape_err_mm_mean']:.2f} mm, "
+        f"p95 {m['shape_err_mm_p95']:.2f} mm ({m['n']} images)"),
         "",
         "Per epoch (val shape error mm, mean):",
         "",

@@ -108,6 +108,13 @@ def run(args) -> int:
     session = None
     try:
         parts = build_parts(job, cfg, realtime=realtime)
+        if cfg.robot.get("type") == "ur_rtde":
+            # ur_rtde's constructors hold the GIL: connect before any thread of ours starts
+            try:
+                parts.robot.connect()
+            except ConnectionError as e:
+                raise ConfigError(f"robot.host: cannot connect to {cfg.robot.get('host')} ({e}) "
+                                  f"(fix: check the network and that remote control is enabled)") from None
         session = SessionWriter(log, provenance(job, cfg, args, parts), flush_s=cfg.session.flush_s,
                                 image_format=cfg.session.image_format)
         printer = None if args.quiet else StatusPrinter()
