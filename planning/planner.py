@@ -68,7 +68,7 @@ class PlannerSettings:
     goal_tol: float = 0.01        # x L above job.clearance where stage III may stop
     goal_relaxed: float = 0.02    # m: if the band is unreachable, end this close above the clearance
     max_expansions: int = 20000
-    goal_expansions: int = 500    # stage II/III: a plan to the band takes ~100; past this the band is out
+    goal_expansions: int = 200    # stage II/III: a plan to the band takes ~100; past this the band is out
                                   # of reach (e.g. the bend radius forbids it) and the relaxed end is used
     time_limit: float = 5.0       # s per search: a job with no plan fails fast, with its reason
     repair_rounds: int = 5        # lazy IK: re-searches after blocking unreachable nodes
@@ -280,6 +280,7 @@ class _Stage23(_Search):
         self.off[3] = off3[np.any(off3 != 0, axis=1)]
         self.c_goal = planner.job.clearance + s.goal_tol * L
         self.eta = s.eta
+        self.known: dict = {}        # key -> (a path this search returned, index): re-plans splice onto it
 
     def phi0(self, i):
         return math.pi / 2 - self.p.setup.sign * np.asarray(i, dtype=float) * self.dphi
@@ -353,9 +354,29 @@ class _Stage23(_Search):
         roll = self.eta * self.dl * np.where(kb[:, 0] == 2, self.n_l, self.n_l - kb[:, 1])
         return rot + roll + down
 
+    def remember(self, path: list) -> None:
+        """Keep a returned path: a later search that reaches any of its nodes continues along it."""
+        path = tuple(path)
+        for i, key in enumerate(path):
+            self.known[key] = (path, i)     # the latest path wins (older ones may hold blocked nodes)
+
+    def known_suffix(self, key):
+        """The rest of a remembered path from ``key`` to its goal, unless a lazy repair has since
+        blocked one of its nodes or edges."""
+        hit = self.known.get(key)
+        if hit is None:
+            return None
+        suf = hit[0][hit[1]:]
+        if any(k in self.blocked for k in suf) or any(e in self.blocked_edges for e in zip(suf, suf[1:])):
+            return None
+        return suf
+
     def is_goal(self, key, i) -> bool:
         """Stage III with the fingers in the goal band above the tray and no valid node further
-        rolled: the strip lies flat up to where the fingers allow, release takes over."""
+        rolled: the strip lies flat up to where the fingers allow, release takes over. A node of
+        a path found before counts too (its suffix reaches such a node: re-plans stay short)."""
+        if key in self.known and self.known_suffix(key) is not None:
+            return True
         if key[0] != 3 or i[4] > self.c_goal:
             return False
         relaxed = getattr(self, "relaxed", None)
@@ -601,33 +622,48 @@ class Planner:
         return np.array(pts)
 
     def _local_detour(self, srch, a, b, scale, valid, cfg):
-        """Unit-step path a -> b inside their bounding box through valid nodes and valid edges."""
+        """Unit-step path a -> b inside their bounding box through valid nodes and valid edges.
+
+        Kept on the search (geometry only, so it holds across re-plans with the same tip) unless
+        it crosses a node blocked by this plan's lazy IK."""
         if a[0] != b[0] or len(a) != 4:
             return None
+        cache = srch.__dict__.setdefault("detours", {})
+        hit = cache.get((a, b))
+        if hit is not None and not any(k in srch.blocked for k in hit):
+            return [cfg(k) for k in hit]
         lo = [min(x, y) - 1 for x, y in zip(a[1:], b[1:])]
         hi = [max(x, y) + 1 for x, y in zip(a[1:], b[1:])]
         steps = [d for d in itertools.product((-1, 0, 1), repeat=3) if any(d)]
         prev = {a: None}
         frontier = [a]
         while frontier and b not in prev:
-            nxt = []
+            pairs = []
             for key in frontier:
                 cand = [(key[0], key[1] + d[0], key[2] + d[1], key[3] + d[2]) for d in steps]
                 cand = [c for c in cand if c not in prev
                         and all(lo[j] <= c[j + 1] <= hi[j] for j in range(3)) and c[2] >= 1 and c[3] >= 1]
                 srch.evaluate(cand)
-                for c in cand:
-                    if srch.info[c][0] != C.OK or c in prev:
-                        continue
-                    if valid(_resample(np.array([cfg(key), cfg(c)]), 0.5 * scale)):
-                        prev[c] = key
-                        nxt.append(c)
+                pairs += [(key, c) for c in cand if srch.info[c][0] == C.OK]
+            if not pairs:
+                break
+            # every candidate edge of this BFS layer densified and checked in one batch
+            segs = [_resample(np.array([cfg(key), cfg(c)]), 0.5 * scale) for key, c in pairs]
+            ok = valid(np.concatenate(segs), per_point=True)
+            ends = np.cumsum([len(x) for x in segs])
+            edge_ok = np.logical_and.reduceat(ok, np.concatenate([[0], ends[:-1]]))
+            nxt = []
+            for (key, c), good in zip(pairs, edge_ok):
+                if good and c not in prev:
+                    prev[c] = key
+                    nxt.append(c)
             frontier = nxt
         if b not in prev:
             return None
         path = [b]
         while prev[path[-1]] is not None:
             path.append(prev[path[-1]])
+        cache[(a, b)] = path[::-1]
         return [cfg(k) for k in path[::-1]]
 
     # --- stages II and III
@@ -654,6 +690,8 @@ class Planner:
         # reached instead of exhausting the search budget again (re-plans stay fast).
         srch.c_goal = max(band, srch.relaxed[1]) if getattr(srch, "relaxed", None) else band
         path = srch.run(starts, g0, budget=self.settings.goal_expansions)
+        if path:
+            path = path + list(srch.known_suffix(path[-1]) or (path[-1],))[1:]
         end = path[-1] if path else None
         if not path:
             # No node rolls the strip to the band: end at the most-rolled stage III node (preferring
@@ -678,6 +716,7 @@ class Planner:
                               f"{(self.setup.L_f - end[1] * srch.dl) * 1e3:.0f} mm of strip still suspended "
                               f"(further rolling blocked by {why})")
             self.goal_end.update(finger_height_m=fh, blocked_by=why)
+        srch.remember(path)
         return path, first
 
     def _snap(self, srch: _Stage23, stage: int, a: float, k: float, Lt: float) -> list:
@@ -723,9 +762,16 @@ class Planner:
             raw = [first] + raw
             keys = [("obs",)] + keys
         out = []
+        # Smoothing is deterministic in the grid keys and the geometry: a re-plan that splices
+        # onto a known path (its whole stage III part, typically) reuses that part as it was.
+        cache = srch.__dict__.setdefault("smoothed", {})
         for stage in (2, 3):
             idx = [i for i, c in enumerate(raw) if c[0] == stage]
             if not idx:
+                continue
+            ck = (stage, tuple(keys[i] for i in idx))
+            if ck in cache:
+                out += cache[ck]
                 continue
             seg = np.array([raw[i][1:] for i in idx])
             a_scale = s.dphi if stage == 2 else s.dl * L
@@ -742,7 +788,10 @@ class Planner:
             dense = _resample(pts, 0.5 * scale)
             b = self._fast(stage, dense[:, 0], dense[:, 1], dense[:, 2])
             keep = _pick_by_gripper(b.gripper, s.out_step, s.out_rot)
-            out += [(stage, *dense[i]) for i in keep]
+            part = [(stage, *map(float, dense[i])) for i in keep]
+            if ("obs",) not in ck[1]:
+                cache[ck] = part
+            out += part
         return out
 
     def _nodes23(self, cfgs: list) -> list:
@@ -785,7 +834,9 @@ class Planner:
     def _ik_path(self, T: list, seed: np.ndarray, q_prev=None):
         qs = []
         for i, Ti in enumerate(T):
-            q, r = C.reachability(self.kin, Ti, seed, q_prev, self.settings.tol)
+            # seed extrapolated from the last two nodes: the path is smooth, DLS converges sooner
+            guess = seed if len(qs) < 2 else qs[-1] + (qs[-1] - qs[-2])
+            q, r = C.reachability(self.kin, Ti, guess, q_prev, self.settings.tol)
             if r:
                 return None, (i, r)
             qs.append(q)

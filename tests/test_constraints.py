@@ -3,6 +3,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from planning import constraints as C
 from planning import stages as S
@@ -146,13 +148,14 @@ def test_batch_codes_agree_with_single_checks(setup):
              or C.penetration(nd.shape, setup.h)
              or C.finger_clearance(nd.gripper, nd.shape, setup.geometry.gripper, job.dlo.thickness, setup.h,
                                    job.clearance)
-             or C.gripper_tilt(nd.gripper[2], "right", tol.back_tilt))
+             or C.gripper_tilt(nd.gripper[2], "right", tol.back_tilt)
+             or C.min_bend_radius(2, nd.k, nd.s0, nd.Ltilde, setup.L_f, tol.bend_radius_factor * job.dlo.thickness))
         seen.add(C.CODES[codes[i]])
         if codes[i] in (C.OK,):
             assert r is None, r
         if r is None and codes[i] not in (C.OK, C.WORKSPACE, C.REACH):
-            # the batch may only be stricter by its tiny search margin
-            assert codes[i] == C.FINGERS
+            # the batch may only be stricter by its tiny search margin / its conservative table bound
+            assert codes[i] in (C.FINGERS, C.BEND)
     assert {"ok", "friction", "stability"} <= seen
 
 
@@ -171,3 +174,64 @@ def test_self_crossing_table_is_conservative(k):
     assert C.self_intersection(fine) is None
     over = E.shape(k, 0.25, 1.0, np.linspace(0, r + 0.02, 1001)).xyphi()
     assert C.self_intersection(over) is not None
+
+
+@settings(max_examples=60, deadline=None)
+@given(k=st.floats(0.02, 0.97), Lt=st.floats(0.05, 2.0), frac=st.floats(0.0, 0.95),
+       left=st.booleans())
+def test_max_curvature_against_dense_samples_and_the_shape(k, Lt, frac, left):
+    """Closed-form max |kappa| on the free arc = the max over dense samples of the curvature, and
+    = the max turning rate of the tangent of the sampled shape (an independent oracle)."""
+    from planning import elastica as E
+    s0 = (0.75 if left else 0.25) * Lt
+    susp = frac * Lt
+    got = C.max_curvature(k, s0, Lt, susp)
+    s = np.linspace(0.0, susp, 4001)
+    dense = float(np.max(np.abs(E.curvature(k, s0, Lt, s)))) if susp > 0 else 0.0
+    assert got >= dense - 1e-9 and got <= dense * (1 + 1e-4) + 1e-9
+    if susp > 0.05 * Lt:
+        sh = E.shape(k, s0, Lt, s)
+        turn = np.abs(np.diff(sh.phi) / np.diff(s))
+        assert abs(float(turn.max()) - got) <= 2e-3 * got + 1e-9
+
+
+@settings(max_examples=60, deadline=None)
+@given(k=st.floats(0.006, 0.975), Lt=st.floats(0.05, 1.0), frac=st.floats(0.0, 0.95),
+       direction=st.sampled_from(["right", "left"]))
+def test_batch_bend_bound_is_conservative_and_tight(k, Lt, frac, direction):
+    """The search's table bound (any k between grid rows) never under-states the exact value and
+    stays within a few per cent of it."""
+    from planning import fasteval
+    tab = fasteval.table(direction)
+    s0 = (0.25 if direction == "right" else 0.75) * Lt
+    exact = C.max_curvature(k, s0, Lt, frac * Lt)
+    bound = float(tab.max_curvature(np.array([k]), np.array([frac]))[0]) / Lt
+    assert bound >= exact * (1 - 1e-9) - 1e-12
+    # ... and is no looser than the exact value one table step on, at the next grid k
+    k_hi = min(math.ceil(k / fasteval.K_STEP - 1e-9) * fasteval.K_STEP, tab.ks[-1])
+    s0_hi = (0.25 if direction == "right" else 0.75) * Lt
+    assert bound <= C.max_curvature(k_hi, s0_hi, Lt, min(frac + tab.dw, fasteval.W_MAX) * Lt) * (1 + 1e-6) + 1e-9
+
+
+def test_min_bend_radius_fault_injection(setup):
+    """A valid stage III configuration fails only the bend radius once the minimum radius exceeds
+    its tightest bend, in the single check and in the batch codes, and passes just below it."""
+    l = 0.05
+    kk, LL = np.meshgrid(np.arange(20, 190, 10) * 0.005, np.linspace(0.1, 0.6, 26))
+    grid = S.stage3(setup, l, kk.ravel(), LL.ravel())
+    ok = np.flatnonzero(C.batch_codes(setup, grid, C.Tolerances(bend_radius_factor=1e-6)) == C.OK)
+    assert ok.size
+    i = int(ok[len(ok) // 2])
+    k, Lt = float(kk.ravel()[i]), float(LL.ravel()[i])
+    b = S.stage3(setup, l, k, Lt, fast=False)
+    susp = setup.L_f - l
+    kap = C.max_curvature(k, setup.s0_frac * Lt, Lt, susp)
+    assert kap > 0
+    th = setup.job.dlo.thickness
+    above = C.Tolerances(bend_radius_factor=1.01 / (kap * th))
+    below = C.Tolerances(bend_radius_factor=0.99 / (kap * th))
+    assert C.min_bend_radius(3, k, setup.s0_frac * Lt, Lt, susp, 1.01 / kap).startswith("bend radius")
+    assert C.min_bend_radius(3, k, setup.s0_frac * Lt, Lt, susp, 0.99 / kap) is None
+    assert C.min_bend_radius(1, 0.0, 0.0, 1.0, 1.0, 1.0) is None        # stage I is straight
+    assert int(C.batch_codes(setup, b, below)[0]) == C.OK
+    assert int(C.batch_codes(setup, b, above)[0]) == C.BEND and C.CODES[C.BEND] == "bend radius"

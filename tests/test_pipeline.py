@@ -177,3 +177,12 @@ def test_a_slipped_tip_is_seen_with_the_gripper_where_planned(perc):
     assert est.confidence >= 0.5
     assert est.base[0] == pytest.approx(slid[0, 0], abs=0.002)
     assert er.shape_error(est.shape, slid) < 1.5e-3
+
+
+def test_a_segmenter_that_raises_gives_a_reason_not_a_crash():
+    class Broken:
+        def segment(self, image):
+            raise RuntimeError("CUDA out of memory")
+
+    est = Perception(None, CAM, Broken(), regressor=None).process(frame(NODE2), NODE2, JOB)
+    bad(est, "segmenter failed")

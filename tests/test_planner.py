@@ -49,13 +49,43 @@ def test_bundled_job_plans_and_every_node_passes(plans, name):
     flat = 0.0 if job.direction == "right" else math.pi
     assert abs(math.remainder(s2[-1].base[2] - flat, 2 * math.pi)) < 1e-9
     fh = C.finger_height(s3[-1].gripper, planner.geometry.gripper, job.dlo.thickness, job.surface.height)[0]
-    assert job.clearance - 1e-9 <= fh <= job.clearance + planner.settings.goal_tol * job.dlo.length + 1e-9
+    band = job.clearance + planner.settings.goal_tol * job.dlo.length
+    end = plan.meta["end"]
+    assert fh >= job.clearance - 1e-9 and abs(end["finger_height_m"] - fh) < 1e-12
+    if end["goal_reached"]:
+        assert fh <= band + 1e-9 and plan.meta["goal"].startswith("fingers in the goal band")
+    else:   # the band is out of reach (e.g. the bend radius): the end says so, and where it is
+        assert fh > band and plan.meta["goal"].startswith("relaxed") and f"{fh * 1e3:.1f} mm" in plan.meta["goal"]
+        assert end["blocked_by"]
+    # the free arc never bends tighter than the minimum radius
+    r_min = planner.settings.tol.bend_radius_factor * job.dlo.thickness
+    assert all(C.max_curvature(n.k, n.s0, n.Ltilde, planner.setup.L_f - n.l) * r_min <= 1 + 1e-9
+               for n in s2 + s3)
+    # the stage I -> II boundary the cell checks tip contact at
+    b = plan.meta["stage_boundaries"]
+    assert b["touch"] == b["stage1_end"] == len(s1) - 1 and b["stage2_start"] == len(s1)
+    assert b["stage3_start"] == len(s1) + len(s2)
+    assert plan.nodes[b["touch"]].stage == 1 and plan.nodes[b["stage2_start"]].stage == 2
     assert s3[-1].l > 0.3 * job.dlo.free_length
     # the tip never moves during II/III (non-slip)
     for n in s2 + s3:
         assert abs(n.base[0] - job.target.x) < 1e-9 and abs(n.base[1] - job.surface.height) < 1e-9
     # semi-spatial stage I: yaw from the start's to the plane's
     assert abs(s1[0].frame[3] - job.start.yaw) < 1e-9 and abs(s1[-1].frame[3] - job.plane.yaw) < 1e-9
+
+
+def test_bend_radius_is_checked_on_every_node(plans):
+    """A planner that asks for a larger minimum radius rejects the tightest node of the plan with
+    a bend-radius reason (the last stage III nodes bend the strip the most)."""
+    planner, plan = plans["default"]
+    job = planner.job
+    worst = max((n for n in plan.nodes if n.stage > 1),
+                key=lambda n: C.max_curvature(n.k, n.s0, n.Ltilde, planner.setup.L_f - n.l))
+    kap = C.max_curvature(worst.k, worst.s0, worst.Ltilde, planner.setup.L_f - worst.l)
+    strict = Planner(job, settings=dataclasses.replace(
+        planner.settings, tol=C.Tolerances(bend_radius_factor=1.05 / (kap * job.dlo.thickness))))
+    r = strict.check_node(worst)
+    assert r is not None and r.startswith("bend radius") and "mm" in r
 
 
 def test_plan_json_round_trip(plans, tmp_path):

@@ -66,12 +66,12 @@ def _hessian_min_eig(k: float, w: float, n: int = 300) -> float:
     return float(np.linalg.eigvalsh(Z.T @ Hl @ Z)[0])
 
 
-def _hessian_ratio(k: float) -> float:
+def _hessian_ratio(k: float, n: int = 300) -> float:
     lo, hi = 0.3, 1.2
-    assert _hessian_min_eig(k, lo) > 0 and _hessian_min_eig(k, hi) < 0
+    assert _hessian_min_eig(k, lo, n) > 0 and _hessian_min_eig(k, hi, n) < 0
     for _ in range(22):
         mid = 0.5 * (lo + hi)
-        if _hessian_min_eig(k, mid) > 0:
+        if _hessian_min_eig(k, mid, n) > 0:
             lo = mid
         else:
             hi = mid
@@ -80,9 +80,12 @@ def _hessian_ratio(k: float) -> float:
 
 @pytest.mark.parametrize("k", [0.3, 0.7, 0.9])
 def test_second_method_energy_hessian_agrees(k):
-    h = _hessian_ratio(k)
+    # The discretisation error is first order in 1/n (~0.5/n): Richardson-extrapolate two small
+    # grids (dense eigen-solves of n = 300 stall on a loaded 2-core machine) to ~1e-4.
+    h1, h2 = _hessian_ratio(k, 100), _hessian_ratio(k, 200)
     c = float(S.c_pc(k))
-    assert abs(h - c) / c < 5e-3, (h, c)
+    assert abs(h2 - c) / c < 5e-3, (h2, c)
+    assert abs(2.0 * h2 - h1 - c) / c < 1e-3, (h1, h2, c)
 
 
 def test_stable_ratio_and_conservative_lookup():

@@ -133,7 +133,7 @@ def node_vector(node, ctx: Context) -> np.ndarray:
 
 
 def characterize(obs_xy: np.ndarray, node, ctx: Context, regressor: Regressor | None = None,
-                 spec: ImageSpec | None = None, n_polish: int = 3, max_nfev: int = 25,
+                 spec: ImageSpec | None = None, n_polish: int = 3, max_nfev: int = 12,
                  gripper_known: bool = True) -> Result:
     """Estimate the elastica of the observed centreline ``obs_xy`` (tip first, plane metres).
 

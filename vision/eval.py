@@ -111,7 +111,9 @@ def boxplots(run: dict, path: str | Path, title: str = "") -> Path:
             v = np.array([r[mode][n] for r in recs], float)
             v = v[np.isfinite(v) & (v > 0)]
             data.append(v if v.size else np.array([np.nan]))
-        ax.boxplot(data, showmeans=True, tick_labels=["ResNet", "ResNet+refine"],
+        # whiskers at the 5th/95th percentiles: exact zeros (a straight strip from the planned
+        # base) would otherwise stretch the log axis over ten decades
+        ax.boxplot(data, showmeans=True, whis=(5, 95), tick_labels=["ResNet", "ResNet+refine"],
                    meanprops={"marker": "^", "markerfacecolor": "green", "markeredgecolor": "green"})
         ax.set_yscale("log")
         ax.set_title(f"{n} error" + (f" [{units[n]}]" if units[n] else ""))

@@ -77,7 +77,11 @@ class ColorSegmenter:
         m = cv2.inRange(img, np.clip(c - self.tol, 0, 255), np.clip(c + self.tol, 0, 255))
         m = (m > 0).astype(np.uint8)
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
-        n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+        # texture and shaded edges break one strip into pieces a few pixels apart: join them
+        # for the labelling only (the mask keeps the thresholded pixels)
+        joined = cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7)))
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(joined, connectivity=8)
+        lab = np.where(m > 0, lab, 0)
         big = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= self.min_area_px]
         if hint_px is not None and big and hint_radius > 0:
             near = np.zeros(m.shape, np.uint8)
@@ -225,6 +229,10 @@ class Perception:
         if thresholds is not None and self.regressor is not None:
             thresholds.check_model(self.regressor.sha256)
         self.thresholds = thresholds
+        if segmenter is None and self.models_dir is not None and (self.models_dir / "segmenter.pt").is_file():
+            from vision.segment import YoloSegmenter  # a bad weights file fails here, at start-up
+
+            segmenter = YoloSegmenter(self.models_dir / "segmenter.pt")
         self._segmenter = segmenter
         self._color_cache: dict = {}
         self.use_refine = use_refine
@@ -233,11 +241,6 @@ class Perception:
 
     def segmenter_for(self, job):
         if self._segmenter is not None:
-            return self._segmenter
-        if self.models_dir is not None and (self.models_dir / "segmenter.pt").is_file():
-            from vision.segment import YoloSegmenter
-
-            self._segmenter = YoloSegmenter(self.models_dir / "segmenter.pt")
             return self._segmenter
         key = tuple(job.dlo.color_bgr)
         if key not in self._color_cache:
@@ -271,7 +274,11 @@ class Perception:
                 np.asarray(node.shape, float)[50, :2])
             seg = segm.segment(np.asarray(image), hint_px=hint, hint_radius=r)
         else:
-            seg = segm.segment(np.asarray(image))
+            try:
+                seg = segm.segment(np.asarray(image))
+            except Exception as e:  # noqa: BLE001 - a model failing on one frame must not stop the cell
+                tm["segment"] = time.perf_counter() - t
+                return failed(f"segmenter failed: {type(e).__name__}: {str(e)[:60]}", node, tm, ft, fi)
         tm["segment"] = time.perf_counter() - t
         if seg.n_instances == 0 or seg.box is None or not np.any(seg.mask):
             return failed(seg.reason or "no strip in view", node, tm, ft, fi)

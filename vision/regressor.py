@@ -126,7 +126,7 @@ def load(path: str | Path, threads: int | None = None) -> Regressor:
                              for k, v in ckpt["state_dict"].items()})
     except ModelFileError:
         raise
-    except Exception as e:  # torch raises many types for a damaged file
+    except Exception as e:  # noqa: BLE001 - torch raises many types for a damaged file
         raise ModelFileError(f"{path}: regressor model unreadable ({type(e).__name__}: {str(e)[:80]}) "
                              f"(fix: rebuild it with `{REBUILD}`)") from None
     if threads:

@@ -51,6 +51,12 @@ def summary(plan) -> str:
         f"{plan.job.clearance * 1e3:.0f} mm clearance, strip {mg.get('penetration_m', float('nan')) * 1e3:.2f} mm "
         f"above the tray (0 = in contact)",
     ]
+    if m.get("goal"):
+        lines.append(f"goal: {m['goal']}")
+    end, b = m.get("end") or {}, m.get("stage_boundaries") or {}
+    if "min_bend_radius_m" in end:
+        lines.append(f"min bend radius {end['min_bend_radius_m'] * 1e3:.1f} mm; tip touch at node {b.get('touch')} "
+                     f"(check contact before stage II starts at node {b.get('stage2_start')})")
     return "\n".join(lines)
 
 
