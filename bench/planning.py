@@ -51,8 +51,8 @@ def sweep_jobs(n: int, seed: int = 7) -> list:
     return jobs
 
 
-def timed_plan(job):
-    planner = Planner(job)
+def timed_plan(job, settings=None):
+    planner = Planner(job, settings=settings)
     t, c = time.perf_counter(), time.process_time()
     try:
         plan = planner.plan()
@@ -83,11 +83,19 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--jobs", type=int, default=20)
     ap.add_argument("--replans", type=int, default=3, help="re-plans per stage (II, III) per job")
+    ap.add_argument("--bend-factor", type=float, default=None,
+                    help="minimum bend radius in strip thicknesses (default: the planner's, 1.0; "
+                         "1e-6 switches the constraint off to compare with older figures)")
     a = ap.parse_args(argv)
+    settings = None
+    if a.bend_factor is not None:
+        from planning.constraints import Tolerances
+        from planning.planner import PlannerSettings
+        settings = PlannerSettings(tol=Tolerances(bend_radius_factor=a.bend_factor))
     rng = np.random.default_rng(1)
     root = Path(__file__).resolve().parents[1]
     t = time.perf_counter()
-    _, plan, dt, err = timed_plan(load_job(root / "config/jobs/default.yaml"))
+    _, plan, dt, err = timed_plan(load_job(root / "config/jobs/default.yaml"), settings)
     print(f"cold first plan (tables built in-process): {time.perf_counter() - t:.3f} s")
     try:
         print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (wall times include waiting "
@@ -95,19 +103,20 @@ def main(argv=None) -> int:
     except OSError:
         pass
     times, cpus, rtimes, rcpus = [], [], {2: [], 3: []}, {2: [], 3: []}
-    fails = 0
+    fails = relaxed = 0
     bundled = sorted((root / "config/jobs").glob("*.yaml"))
     jobs = [(p.stem, load_job(p)) for p in bundled] + [(j.name, j) for j in sweep_jobs(a.jobs)]
     print(f"{'job':14s} {'L':>5s} {'mu':>5s} {'dir':5s} {'wall':>7s} {'cpu':>6s} {'nodes':>6s} {'I/II/III':>10s} {'exp':>9s} "
           f"{'l end':>6s} {'replan II/III med (ms)':>22s}")
     for name, job in jobs:
-        planner, plan, (dt, dc), err = timed_plan(job)
+        planner, plan, (dt, dc), err = timed_plan(job, settings)
         if plan is None:
             fails += 1
             print(f"{name:14s} {job.dlo.length:5.2f} {job.surface.mu:5.2f} {job.direction:5s} {dt:7.3f} {dc:6.3f} "
                   f"FAILED: {err}")
             continue
         times.append(dt)
+        relaxed += not plan.meta.get("goal", "").startswith("fingers")
         cpus.append(dc)
         per = plan.meta["nodes_per_stage"]
         ex = plan.meta["search"]["expansions"]
@@ -128,7 +137,7 @@ def main(argv=None) -> int:
     if times:
         print(f"plans: {len(times)} planned, {fails} failed; wall median {statistics.median(times):.3f} s, "
               f"p90 {np.percentile(times, 90):.3f} s, max {max(times):.3f} s; cpu median "
-              f"{statistics.median(cpus):.3f} s (target median <= 1 s)")
+              f"{statistics.median(cpus):.3f} s (target median <= 1 s); {relaxed} end relaxed (goal band out of reach)")
     for st in (2, 3):
         if rtimes[st]:
             print(f"re-plan from stage {'II' if st == 2 else 'III'}: {len(rtimes[st])} runs, median "

@@ -45,7 +45,7 @@ class KTable:
         kf = np.clip(np.asarray(k, dtype=float) / K_STEP - 1.0, 0.0, len(self.ks) - 1.0)
         lo = np.floor(kf + 1e-9).astype(int)
         hi = np.minimum(np.ceil(kf - 1e-9).astype(int), len(self.ks) - 1)
-        j = np.clip(np.ceil(np.asarray(ratio, dtype=float) / self.dw - 1e-9).astype(int), 0, N_W - 1)
+        j = np.clip(np.ceil(np.asarray(ratio, dtype=float) / self.dw).astype(int), 0, N_W - 1)
         return np.maximum(self.kappa_max[lo, j], self.kappa_max[np.maximum(hi, lo), j])
 
     def row(self, k) -> np.ndarray:

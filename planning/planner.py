@@ -9,15 +9,24 @@ Two searches on the paper's grids, chained automatically:
    stage III nodes (l, k, L~) until the fingers are ``job.clearance`` (+ a
    tolerance) above the tray. Stage II starts from the straight strip: every L~
    at the smallest grid k, since the straight strip is the k -> 0 limit of all.
+   When no node reaches that band (``goal_expansions`` spent: e.g. the minimum
+   bend radius forbids the tight bend it needs) the plan ends at the most-rolled
+   node found and ``meta["goal"]`` / ``meta["end"]`` say how high and why.
 
 Weighted A* (binary heap, hashed integer grid keys), validity checked for all new
 neighbours of an expansion in one vectorised batch (per-k tables). The exact IK
 runs lazily on the final, smoothed and resampled path; a node that fails it is
 blocked in the grid and the search repeats. Every returned node passed every
 constraint on the closed-form shape.
+
+Re-planning keeps, per tip position, the evaluated grid, the paths found (a new
+search ends as soon as it reaches one and follows it), their smoothed parts,
+closed-form nodes and local detours, and the band-less end level: only the IK
+and the exact per-node checks are redone for every plan.
 """
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import itertools
 import math
@@ -367,7 +376,7 @@ class _Stage23(_Search):
         if hit is None:
             return None
         suf = hit[0][hit[1]:]
-        if any(k in self.blocked for k in suf) or any(e in self.blocked_edges for e in zip(suf, suf[1:])):
+        if any(k in self.blocked for k in suf) or any(e in self.blocked_edges for e in itertools.pairwise(suf)):
             return None
         return suf
 
@@ -465,7 +474,7 @@ class Planner:
             Lt_link = next((c[3] for c in cfgs23 if c[0] == 2), cfgs23[0][3])
             if cfgs1:
                 nodes1 = S.nodes_from_batch(self.setup, S.stage1(self.setup, np.array(cfgs1)), Lt_link)
-            nodes = nodes1 + self._nodes23(cfgs23)
+            nodes = nodes1 + self._nodes23(cfgs23, s23)
             bad = self._solve_ik(nodes, q_start, pinned)
             if bad is None:
                 break
@@ -794,12 +803,19 @@ class Planner:
             out += part
         return out
 
-    def _nodes23(self, cfgs: list) -> list:
+    def _nodes23(self, cfgs: list, srch: _Stage23 | None = None) -> list:
+        """Closed-form nodes of the configurations; a stage's nodes are kept on the search (same
+        tip, same geometry) and handed out as fresh copies (q and t are filled in per plan)."""
         nodes = []
+        cache = srch.__dict__.setdefault("nodes", {}) if srch is not None else {}
         for stage in (2, 3):
-            c = np.array([x[1:] for x in cfgs if x[0] == stage])
-            if len(c):
-                nodes += S.nodes_from_batch(self.setup, self._exact(stage, c[:, 0], c[:, 1], c[:, 2]))
+            part = tuple(x for x in cfgs if x[0] == stage)
+            if not part:
+                continue
+            if part not in cache:
+                c = np.array([x[1:] for x in part])
+                cache[part] = S.nodes_from_batch(self.setup, self._exact(stage, c[:, 0], c[:, 1], c[:, 2]))
+            nodes += [dataclasses.replace(n, q=None, t=0.0, shape=n.shape.copy()) for n in cache[part]]
         return nodes
 
     # --- final checks

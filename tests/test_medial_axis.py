@@ -95,5 +95,7 @@ def test_random_arcs(curv, ang, th):
         - np.array([np.cos(ang), np.sin(ang)]) * 90
     cl = centreline(strip_mask(c, th, (240, 320)), gripper_px=c[0])
     dist, _ = cKDTree(c).query(cl.points)
-    assert dist.max() < 1.5
-    assert np.hypot(*(cl.points[0] - c[0])) < 2.0 and np.hypot(*(cl.points[-1] - c[-1])) < 2.0
+    ends = int(3 * th)             # the extrapolated ends of a thin strip are the least certain part
+    assert dist[ends:-ends].max() < 1.0
+    assert dist.max() < 2.5
+    assert np.hypot(*(cl.points[0] - c[0])) < 2.5 and np.hypot(*(cl.points[-1] - c[-1])) < 2.5

@@ -38,6 +38,13 @@ def test_plan_default_writes_json_and_png(tmp_path):
         arc = sum(((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2) ** 0.5 for a, b in zip(sh, sh[1:]))
         assert arc == pytest.approx(L_f, rel=2e-3)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the end condition and the stage I -> II boundary travel in the plan (the cell checks tip
+    # contact at the touch node before it starts stage II)
+    assert "goal: " in r.stdout and "min bend radius" in r.stdout
+    b, end = doc["meta"]["stage_boundaries"], doc["meta"]["end"]
+    st = [n["stage"] for n in doc["nodes"]]
+    assert st[b["touch"]] == 1 and st[b["touch"] + 1] == 2 and b["stage2_start"] == b["touch"] + 1
+    assert isinstance(end["goal_reached"], bool) and end["min_bend_radius_m"] > 0
 
 
 def test_bad_yaml_exits_2_one_line(tmp_path):

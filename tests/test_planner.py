@@ -111,6 +111,28 @@ def test_replan_from_observed_state(plans, stage):
     assert re.meta["replan"] and re.meta["from_stage"] == stage
 
 
+def test_replan_reuses_the_known_path_and_respects_new_blocks(plans):
+    """Re-plans splice onto the path found before (kept on the planner): the same observed state
+    gives the same plan; a node blocked since (lazy IK) takes the suffix through it off the table."""
+    planner, plan = plans["default"]
+    obs = ObservedState.from_node(plan.stage_nodes(2)[len(plan.stage_nodes(2)) // 2])
+    a, b = planner.replan(obs), planner.replan(obs)
+    cfg = [(m.stage, m.k, m.Ltilde, m.l, m.base[2]) for m in a.nodes]
+    assert cfg == [(m.stage, m.k, m.Ltilde, m.l, m.base[2]) for m in b.nodes]
+    assert b.meta["search"]["expansions"]["II+III"] <= 3
+    assert all(planner.check_node(m) is None for m in b.nodes)
+    s23 = planner._s23_cache[1]
+    path = max((v[0] for v in s23.known.values()), key=len)
+    mid = path[len(path) // 2]
+    s23.blocked.add(mid)
+    try:
+        assert s23.known_suffix(path[0]) is None and s23.known_suffix(mid) is None
+        assert s23.known_suffix(path[-1]) == (path[-1],)
+    finally:
+        s23.blocked.discard(mid)
+    assert s23.known_suffix(path[0]) == path
+
+
 def test_replan_from_stage1_and_moved_tip(plans):
     planner, plan = plans["salmon_left"]
     n = plan.stage_nodes(1)[3]

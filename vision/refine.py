@@ -146,7 +146,7 @@ def fit(pb: Problem, x0: np.ndarray, start: str = "", max_nfev: int = 40) -> Fit
     hi = np.full(NP, np.inf)
     lo[IK], hi[IK] = 0.0, 0.98
     lo[IP], hi[IP] = -1.0, 2.0
-    lo[IQ], hi[IQ] = 0.01, 1.2
+    lo[IQ], hi[IQ] = 0.1, 1.2     # L~ <= 10 arc lengths: a flatter arc is a smaller k, not a longer period
     lo[IL], hi[IL] = 0.0, 0.95 * pb.L_f
     full = np.clip(full, lo + 1e-9, hi - 1e-9)
     steps = np.array([1e-4, 1e-4, 1e-4, 1e-5, 1e-5, 1e-4, 1e-5])[idx]

@@ -57,7 +57,7 @@ def decode(y) -> list[Params]:
     out = []
     for q, k, sn, cs in y:
         p = (np.arctan2(sn, cs) / (2 * np.pi)) % 1.0
-        out.append(Params(q=float(np.clip(q, 0.01, 1.2)), k=float(np.clip(k, 0.0, 0.98)), p=float(p)))
+        out.append(Params(q=float(np.clip(q, 0.1, 1.2)), k=float(np.clip(k, 0.0, 0.98)), p=float(p)))
     return out
 
 
