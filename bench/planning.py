@@ -1,6 +1,6 @@
 """Planning time: the bundled jobs, a 20-job sweep, and re-plans from stage II/III states.
 
-    .venv/bin/python bench/planning.py [--jobs 20] [--replans 4]
+    .venv/bin/python bench/planning.py [--jobs 20] [--replans 3] [--bend-factor F]
 
 Prints one line per plan and the medians. Timings are wall-clock on this machine
 (warm process: the per-k tables and c_PC are built once, the cold first plan is

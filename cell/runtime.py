@@ -684,7 +684,9 @@ class CellRun:
         if self.session is not None:
             self.session.write("/cell/plan", self.clock.now(), {"generation": self.streamer.generation + 1,
                                                                 "plan": plan.to_json()})
-        self.streamer.load(paths_from_nodes(plan.nodes, contact_scale=self.cfg.control.contact_speed_scale))
+        setup = getattr(self.planner, "setup", None)
+        self.streamer.load(paths_from_nodes(plan.nodes, contact_scale=self.cfg.control.contact_speed_scale,
+                                            setup=setup, kin=self.p.kin if setup is not None else None))
         self.closed.reset()
         stage = int(plan.nodes[0].stage)
         self.sup.fire(STAGE_EVENT[stage], cause)
@@ -700,11 +702,19 @@ class CellRun:
             dec = self._vision_step(act=True)
             self._check_frozen()
             now = self.clock.now()
-            if now - max(self._last_good_estimate_t, self._placing_since) > self.cfg.recovery.stale_limit:
-                raise CellFault(Event.LINK_LOST, f"no usable estimate for {self.cfg.recovery.stale_limit:.1f} s"
-                                + (f" (last: {self._last_decision.reason})" if self._last_decision else ""))
             node_i = self.streamer.node_index()
             stage = int(self.plan.nodes[node_i].stage)
+            if stage == 1:
+                # the hanging strip is the gripper pose: transport goes on through unusable frames
+                # (none is acted on); from the tip contact on, a usable estimate is required
+                self._stage1_t = now
+                if dec is not None and dec.verdict in (Verdict.HIGH, Verdict.RECOVER):
+                    self.closed.reset()
+                    dec = None
+            ref = max(self._last_good_estimate_t, self._placing_since, getattr(self, "_stage1_t", -math.inf))
+            if now - ref > self.cfg.recovery.stale_limit:
+                raise CellFault(Event.LINK_LOST, f"no usable estimate for {self.cfg.recovery.stale_limit:.1f} s"
+                                + (f" (last: {self._last_decision.reason})" if self._last_decision else ""))
             self.status.stage, self.status.progress = stage, node_i / max(1, len(self.plan.nodes) - 1)
             self._push_status()
             if dec is not None and dec.verdict is Verdict.RECOVER:

@@ -29,15 +29,24 @@ class JointPath:
 
 
 def paths_from_nodes(nodes, min_dt: float = 1e-3, max_jump: float = np.pi / 2,
-                     contact_scale: float = 1.0) -> list[JointPath]:
+                     contact_scale: float = 1.0, setup=None, kin=None) -> list[JointPath]:
     """The plan as joint paths, split where stage I ends: the arm comes to rest with the tip on the
     target before it starts rolling (streaming through that node would carry the descent on, press
-    the straight strip onto the tray and buckle it)."""
+    the straight strip onto the tray and buckle it). With ``setup`` and ``kin`` the paths are
+    densified along the planned gripper path (``densify_nodes``)."""
     stages = [int(n.stage) for n in nodes]
     cuts = [i + 1 for i in range(len(nodes) - 1) if stages[i] == 1 and stages[i + 1] != 1]
     out, lo = [], 0
     for hi in cuts + [len(nodes)]:
-        p = path_from_nodes(nodes[lo:hi], min_dt, max_jump)
+        p = None
+        if setup is not None and kin is not None:
+            # from the previous part's last node, so the step onto the first node is densified too
+            first = max(lo - 1, 0)
+            p = dense_path(nodes[first:hi], setup, kin, min_dt, max_jump)
+            if p is not None and first < lo:
+                p = JointPath(p.Q, np.maximum(p.node_index - 1, 0), p.times)
+        if p is None:
+            p = path_from_nodes(nodes[lo:hi], min_dt, max_jump)
         # with the tip on the tray (stages II, III) the strip follows the gripper's tracking error:
         # stream those parts slower than planned so the arm stays on the planned path
         scale = contact_scale if stages[lo] != 1 else 1.0
@@ -60,6 +69,28 @@ def path_from_nodes(nodes, min_dt: float = 1e-3, max_jump: float = np.pi / 2) ->
         i, j = np.unravel_index(int(np.argmax(jumps)), jumps.shape)
         raise ValueError(f"plan: joint {j} jumps {jumps[i, j]:.3f} rad between nodes {idx[i]} and {idx[i + 1]}")
     t = np.array([float(getattr(nodes[i], "t", 0.0) or 0.0) for i in idx])
+    times = np.diff(t) if len(t) > 1 and np.all(np.diff(t) > 0) else None
+    if times is not None:
+        times = np.maximum(times, min_dt)
+    return JointPath(Q, idx, times)
+
+
+def dense_path(nodes, setup, kin, min_dt: float = 1e-3, max_jump: float = np.pi / 2) -> JointPath | None:
+    """``densify_nodes`` as a JointPath (None if an IK fails or a joint jumps)."""
+    if any(n.q is None for n in nodes):
+        return None
+    try:
+        d = densify_nodes(nodes, setup, kin)
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    if d is None:
+        return None
+    Q, idx, t = d
+    if len(Q) > 1 and np.abs(np.diff(Q, axis=0)).max() > max_jump:
+        return None
+    keep = np.ones(len(Q), dtype=bool)
+    keep[1:] = np.any(np.abs(np.diff(Q, axis=0)) > 1e-9, axis=1)
+    Q, idx, t = Q[keep], idx[keep], t[keep]
     times = np.diff(t) if len(t) > 1 and np.all(np.diff(t) > 0) else None
     if times is not None:
         times = np.maximum(times, min_dt)
@@ -303,3 +334,75 @@ class PlanStreamer:
     def finished(self) -> bool:
         tr = self.track
         return tr is not None and tr.finished and not tr.stopped and not self._box
+
+
+def _node_params(node):
+    """The planner's configuration coordinates of a node (it interpolates linearly in these)."""
+    import math
+    if int(node.stage) == 1:
+        g = node.frame
+        gx = float(node.gripper[0])
+        return (g[0] + gx * math.cos(g[3]), g[1] + gx * math.sin(g[3]), g[2] + float(node.gripper[1]), g[3])
+    if int(node.stage) == 2:
+        return (float(node.base[2]), float(node.k), float(node.Ltilde))
+    return (float(node.l), float(node.k), float(node.Ltilde))
+
+
+def _edge_poses(setup, a, b, n: int) -> np.ndarray:
+    """n-1 UR TCP poses strictly between nodes a and b, on the planner's interpolated configurations
+    (same stage) or on the straight TCP line with a slerped orientation (a stage change)."""
+    from planning import stages as S
+    w = np.linspace(0.0, 1.0, n + 1)[1:-1]
+    if int(a.stage) == int(b.stage):
+        pa, pb = np.asarray(_node_params(a)), np.asarray(_node_params(b))
+        P = pa[None, :] + w[:, None] * (pb - pa)[None, :]
+        if int(a.stage) == 1:
+            batch = S.stage1(setup, P)
+        elif int(a.stage) == 2:
+            batch = S.stage2(setup, P[:, 0], P[:, 1], P[:, 2], fast=False)
+        else:
+            batch = S.stage3(setup, P[:, 0], P[:, 1], P[:, 2], fast=False)
+        return S.tcp_poses(setup, batch)
+    from scipy.spatial.transform import Rotation, Slerp
+    ta, tb = np.asarray(a.tcp, dtype=float), np.asarray(b.tcp, dtype=float)
+    sl = Slerp([0.0, 1.0], Rotation.from_rotvec([ta[3:], tb[3:]]))
+    return np.concatenate([ta[None, :3] + w[:, None] * (tb - ta)[None, :3], sl(w).as_rotvec()], axis=1)
+
+
+def densify_nodes(nodes, setup, kin, step: float = 0.001, rot_step: float = 0.01, tol: float = 1e-8):
+    """Joint waypoints that follow the planned gripper path, not joint-space lines between nodes.
+
+    Near the start of stage II the strip is almost neutrally stable: a gripper ~20 um off the
+    planned pose rolls the tip centimetres. Each edge is cut so no TCP step exceeds ``step`` (m) or
+    ``rot_step`` (rad); every point is a planned configuration (the planner's linear interpolation in
+    its stage coordinates), solved by IK from the previous point with a tight tolerance.
+    Returns (Q (M, 6), node_index (M,), t (M,)) or None when an IK fails (the caller keeps the nodes).
+    """
+    from planning.frames import pose_to_matrix
+    Q, idx, ts = [], [], []
+    q_prev = np.asarray(nodes[0].q, dtype=float)
+    for i, nd in enumerate(nodes):
+        if i > 0:
+            a = nodes[i - 1]
+            ta, tb = np.asarray(a.tcp, dtype=float), np.asarray(nd.tcp, dtype=float)
+            from scipy.spatial.transform import Rotation
+            dang = (Rotation.from_rotvec(tb[3:]) * Rotation.from_rotvec(ta[3:]).inv()).magnitude()
+            n = int(np.ceil(max(np.linalg.norm(tb[:3] - ta[:3]) / step, dang / rot_step, 1.0)))
+            if n > 1:
+                t0, t1 = float(getattr(a, "t", 0.0) or 0.0), float(getattr(nd, "t", 0.0) or 0.0)
+                for j, pose in enumerate(_edge_poses(setup, a, nd, n), start=1):
+                    q = kin.ik(pose_to_matrix(pose), q_prev, tol=tol, max_iter=200)
+                    if q is None:
+                        return None
+                    Q.append(q)
+                    idx.append(i)
+                    ts.append(t0 + (t1 - t0) * j / n)
+                    q_prev = q
+        q = kin.ik(pose_to_matrix(nd.tcp), q_prev if i else np.asarray(nd.q, dtype=float), tol=tol, max_iter=200)
+        if q is None:
+            return None
+        Q.append(q)
+        idx.append(i)
+        ts.append(float(getattr(nd, "t", 0.0) or 0.0))
+        q_prev = q
+    return np.array(Q), np.array(idx), np.array(ts)
