@@ -149,13 +149,24 @@ def _epoch_table(run_dir: Path) -> list[str]:
     rows = ["| " + " | ".join(head[i] for i in idx) + " |", "|" + "---|" * len(idx)]
     for ln in lines[1:]:
         v = [c.strip() for c in ln.split(",")]
+        if all(float(v[i]) == 0.0 for i in idx[1:3]) and len(idx) > 2:   # epochs not validated (val only at the end)
+            v = [("-" if i in idx[1:3] else c) for i, c in enumerate(v)]
         rows.append("| " + " | ".join(v[i] for i in idx) + " |")
     return rows
+
+
+def _epochs_run(run_dir: Path) -> int:
+    csv = run_dir / "results.csv"
+    return max(0, len(csv.read_text().strip().splitlines()) - 1) if csv.is_file() else 0
 
 
 def write_card(path: Path, weights: Path, metrics: dict, data: dict, args, command: str, wall_s: float,
                run_dir: Path) -> None:
     digest = sha256(weights)
+    ta = {}
+    if (run_dir / "args.yaml").is_file():   # the settings the weights were trained with (not this call's)
+        ta = yaml.safe_load((run_dir / "args.yaml").read_text()) or {}
+    g = lambda k, d: ta.get(k, d)  # noqa: E731
     lines = [
         "# segmenter.pt — YOLOv8n-seg strip segmenter",
         "",
@@ -167,10 +178,12 @@ def write_card(path: Path, weights: Path, metrics: dict, data: dict, args, comma
         f"- SHA-256: `{digest}`",
         f"- size: {weights.stat().st_size} bytes",
         f"- command: `{command}`",
-        (f"- seed: {args.seed} (deterministic=True), epochs: {args.epochs}, imgsz: {args.imgsz}, "
-         f"batch: {args.batch} (nbs {args.nbs or args.batch}), mask_ratio: {args.mask_ratio}, "
-         f"mosaic: {args.mosaic}, scale: {args.scale}, time budget: {args.time or '-'} h, "
-         f"device: {args.device}, amp: False"),
+        (f"- seed: {g('seed', args.seed)} (deterministic={g('deterministic', True)}), "
+         f"epochs run: {_epochs_run(run_dir)}, imgsz: {g('imgsz', args.imgsz)}, "
+         f"batch: {g('batch', args.batch)} (nbs {g('nbs', args.nbs or args.batch)}), "
+         f"mask_ratio: {g('mask_ratio', args.mask_ratio)}, mosaic: {g('mosaic', args.mosaic)}, "
+         f"scale: {g('scale', args.scale)}, time budget: {g('time', args.time) or '-'} h, "
+         f"device: {g('device', args.device)}, amp: {g('amp', False)}"),
         f"- training wall time: {wall_s / 60:.1f} min on this machine's CPU (2 cores, shared)",
         "",
         "## Data",
@@ -186,6 +199,8 @@ def write_card(path: Path, weights: Path, metrics: dict, data: dict, args, comma
         f"- box mAP50: {metrics['box_mAP50']:.4f}, box mAP50-95: {metrics['box_mAP50_95']:.4f}",
         "",
         "## Per epoch",
+        "",
+        "Validation ran only after the last epoch (`-`: not validated), to spend the CPU on training.",
         "",
         *_epoch_table(run_dir),
         "",
