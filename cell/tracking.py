@@ -13,6 +13,7 @@ supervisor can map the track's progress back to the plan's nodes and stages.
 from __future__ import annotations
 
 import collections
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +27,8 @@ class JointPath:
     node_index: np.ndarray   # (M,) plan node of each waypoint
     times: np.ndarray | None  # (M-1,) segment durations or None (derived from the limits)
     scale: float = 1.0       # speed scale of this segment (< 1: slower than planned)
+    knots: np.ndarray | None = None   # (M,) node parameter of each waypoint (integers at plan nodes;
+    #                                  times then has one entry per plan-node segment), None: 0..M-1
 
 
 def paths_from_nodes(nodes, min_dt: float = 1e-3, max_jump: float = np.pi / 2,
@@ -44,13 +47,13 @@ def paths_from_nodes(nodes, min_dt: float = 1e-3, max_jump: float = np.pi / 2,
             first = max(lo - 1, 0)
             p = dense_path(nodes[first:hi], setup, kin, min_dt, max_jump)
             if p is not None and first < lo:
-                p = JointPath(p.Q, np.maximum(p.node_index - 1, 0), p.times)
+                p = dataclasses.replace(p, node_index=np.maximum(p.node_index - 1, 0))
         if p is None:
             p = path_from_nodes(nodes[lo:hi], min_dt, max_jump)
         # with the tip on the tray (stages II, III) the strip follows the gripper's tracking error:
         # stream those parts slower than planned so the arm stays on the planned path
         scale = contact_scale if stages[lo] != 1 else 1.0
-        out.append(JointPath(p.Q, p.node_index + lo, p.times, scale))
+        out.append(dataclasses.replace(p, node_index=p.node_index + lo, scale=scale))
         lo = hi
     return out
 
@@ -85,16 +88,24 @@ def dense_path(nodes, setup, kin, min_dt: float = 1e-3, max_jump: float = np.pi 
         return None
     if d is None:
         return None
-    Q, idx, t = d
+    Q, idx, u = d
     if len(Q) > 1 and np.abs(np.diff(Q, axis=0)).max() > max_jump:
         return None
     keep = np.ones(len(Q), dtype=bool)
     keep[1:] = np.any(np.abs(np.diff(Q, axis=0)) > 1e-9, axis=1)
-    Q, idx, t = Q[keep], idx[keep], t[keep]
+    Q, idx, u = Q[keep], idx[keep], u[keep]
+    if len(Q) < 2:
+        return None
+    # the timing stays on the plan's nodes: a waypoint's knot is its node parameter, so the dense
+    # points only shape the path and never change its speed profile
+    t = np.array([float(getattr(n, "t", 0.0) or 0.0) for n in nodes])
     times = np.diff(t) if len(t) > 1 and np.all(np.diff(t) > 0) else None
     if times is not None:
         times = np.maximum(times, min_dt)
-    return JointPath(Q, idx, times)
+    lo, hi = int(np.floor(u[0])), int(np.ceil(u[-1]))
+    if lo != 0 or hi != len(nodes) - 1:
+        return None
+    return JointPath(Q, idx, times, knots=u)
 
 
 class SplineTrack:
@@ -108,21 +119,30 @@ class SplineTrack:
     """
 
     def __init__(self, streamer: JointStreamer, waypoints_q, times=None, *, kin=None,
-                 tcp_speed: float | None = None, scale: float = 1.0):
+                 tcp_speed: float | None = None, scale: float = 1.0, knots=None):
         from scipy.interpolate import CubicHermiteSpline, PchipInterpolator
 
         from planning.motion import segment_times
         Q = np.atleast_2d(np.asarray(waypoints_q, dtype=float))
+        # knots: node parameter of each waypoint; the timing runs over the integer knots (the plan's
+        # nodes), the geometry through every waypoint
+        U = np.arange(len(Q), dtype=float) if knots is None else np.asarray(knots, dtype=float)
         q0 = np.asarray(streamer.q, dtype=float)
         T = None if times is None else np.asarray(times, dtype=float) / scale
         if np.max(np.abs(Q[0] - q0)) > 1e-7:        # reach the first waypoint from where the arm is
             first = segment_times(np.vstack([q0, Q[0]]), streamer.v_max, streamer.a_max, kin, tcp_speed, scale)
             Q = np.vstack([q0, Q])
+            U = np.concatenate([[U[0] - 1.0], U])
             T = None if T is None else np.concatenate([first, T])
+        U = U - U[0]
+        n_seg = int(round(U[-1])) if len(U) else 0
         if T is None and len(Q) > 1:
-            T = segment_times(Q, streamer.v_max, streamer.a_max, kin, tcp_speed, scale)
+            Td = segment_times(Q, streamer.v_max, streamer.a_max, kin, tcp_speed, scale)
+            seg = np.minimum(np.floor(U[:-1] + 1e-9).astype(int), max(n_seg - 1, 0))
+            T = np.bincount(seg, weights=Td, minlength=n_seg)
         self.js = streamer
         self.Q = Q
+        self.knots = U
         self.dt = streamer.dt
         self.index = 0
         self.t = 0.0
@@ -133,26 +153,28 @@ class SplineTrack:
             self.q, self.dq, self.ddq = Q[0].copy(), np.zeros(Q.shape[1]), np.zeros(Q.shape[1])
             return
         T = np.maximum(T, 1e-3)
-        n = len(Q)
-        # geometry: a cubic through the nodes over a node parameter u (Catmull-Rom tangents, shared by
-        # every joint), so the arm stays on the planned polyline to second order between nodes;
+        n = n_seg + 1
+        # geometry: a cubic through the waypoints over the node parameter u (Catmull-Rom tangents,
+        # shared by every joint), so the arm stays on the planned path to second order between them;
         # timing: a monotone scalar profile u(t) through the node times, at rest at both ends.
         # Speeding up or slowing down then never bends the path.
         u_nodes = np.arange(n, dtype=float)
         M = np.empty_like(Q)
-        M[1:-1] = 0.5 * (Q[2:] - Q[:-2])
-        M[0] = Q[1] - Q[0]
-        M[-1] = Q[-1] - Q[-2]
-        self.geo = CubicHermiteSpline(u_nodes, Q, M, axis=0)
+        if len(Q) > 2:
+            M[1:-1] = (Q[2:] - Q[:-2]) / (U[2:] - U[:-2])[:, None]
+        M[0] = (Q[1] - Q[0]) / (U[1] - U[0])
+        M[-1] = (Q[-1] - Q[-2]) / (U[-1] - U[-2])
+        self.geo = CubicHermiteSpline(U, Q, M, axis=0)
         self.geo1 = self.geo.derivative()
         self.geo2 = self.geo1.derivative()
         v_lim, a_lim = np.asarray(streamer.v_max), np.asarray(streamer.a_max)
+        n_w = 33 if knots is None else 129
         for _ in range(12):   # stretch the segments whose speed or acceleration exceeds the limits
             tt = np.concatenate([[0.0], np.cumsum(T)])
             du = PchipInterpolator(tt, u_nodes).derivative()(tt) if n > 2 else np.zeros(n)
             du[0] = du[-1] = 0.0
             self.time = CubicHermiteSpline(tt, u_nodes, du)
-            w = np.linspace(0.0, 1.0, 33)
+            w = np.linspace(0.0, 1.0, n_w)
             ts = (tt[:-1, None] + w[None, :] * T[:, None]).ravel()
             _, dq, ddq = self._eval(ts)
             vr = (np.abs(dq) / v_lim).max(axis=1).reshape(len(T), -1).max(axis=1)
@@ -167,7 +189,7 @@ class SplineTrack:
         self.q, self.dq, self.ddq = Q[0].copy(), np.zeros(Q.shape[1]), np.zeros(Q.shape[1])
 
     def _eval(self, t):
-        u = np.clip(self.time(t), 0.0, len(self.Q) - 1.0)
+        u = np.clip(self.time(t), 0.0, float(self.knots[-1]))
         du, ddu = self.time.derivative()(t), self.time.derivative(2)(t)
         g1, g2 = self.geo1(u), self.geo2(u)
         dq = g1 * np.expand_dims(du, -1)
@@ -182,7 +204,8 @@ class SplineTrack:
             return self.q, np.zeros_like(self.q), np.zeros_like(self.q), True
         self.t = min(self.t + self.dt, self.duration)
         self.q, self.dq, self.ddq = self._eval(self.t)
-        self.index = int(min(np.searchsorted(self.node_t, self.t + 1e-12, side="left"), len(self.Q) - 1))
+        u = float(np.clip(self.time(self.t), 0.0, self.knots[-1]))
+        self.index = int(min(np.searchsorted(self.knots, u - 1e-9, side="left"), len(self.Q) - 1))
         if self.t >= self.duration:
             self.finished = True
             self.dq = np.zeros_like(self.q)
@@ -287,7 +310,7 @@ class PlanStreamer:
                 self.stopping = False
                 self.path = arg
                 self.track = SplineTrack(self.js, arg.Q, arg.times, kin=self.kin, tcp_speed=self.tcp_speed,
-                                         scale=self.scale * arg.scale)
+                                         scale=self.scale * arg.scale, knots=arg.knots)
                 self.generation += 1
 
     def step(self):
@@ -376,7 +399,7 @@ def densify_nodes(nodes, setup, kin, step: float = 0.001, rot_step: float = 0.01
     planned pose rolls the tip centimetres. Each edge is cut so no TCP step exceeds ``step`` (m) or
     ``rot_step`` (rad); every point is a planned configuration (the planner's linear interpolation in
     its stage coordinates), solved by IK from the previous point with a tight tolerance.
-    Returns (Q (M, 6), node_index (M,), t (M,)) or None when an IK fails (the caller keeps the nodes).
+    Returns (Q (M, 6), node_index (M,), knots (M,): i at node i) or None when an IK fails (the caller keeps the nodes).
     """
     from planning.frames import pose_to_matrix
     Q, idx, ts = [], [], []
@@ -389,20 +412,19 @@ def densify_nodes(nodes, setup, kin, step: float = 0.001, rot_step: float = 0.01
             dang = (Rotation.from_rotvec(tb[3:]) * Rotation.from_rotvec(ta[3:]).inv()).magnitude()
             n = int(np.ceil(max(np.linalg.norm(tb[:3] - ta[:3]) / step, dang / rot_step, 1.0)))
             if n > 1:
-                t0, t1 = float(getattr(a, "t", 0.0) or 0.0), float(getattr(nd, "t", 0.0) or 0.0)
                 for j, pose in enumerate(_edge_poses(setup, a, nd, n), start=1):
                     q = kin.ik(pose_to_matrix(pose), q_prev, tol=tol, max_iter=200)
                     if q is None:
                         return None
                     Q.append(q)
                     idx.append(i)
-                    ts.append(t0 + (t1 - t0) * j / n)
+                    ts.append(i - 1 + j / n)
                     q_prev = q
         q = kin.ik(pose_to_matrix(nd.tcp), q_prev if i else np.asarray(nd.q, dtype=float), tol=tol, max_iter=200)
         if q is None:
             return None
         Q.append(q)
         idx.append(i)
-        ts.append(float(getattr(nd, "t", 0.0) or 0.0))
+        ts.append(float(i))
         q_prev = q
     return np.array(Q), np.array(idx), np.array(ts)

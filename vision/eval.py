@@ -75,8 +75,12 @@ def run_dataset(folder: str | Path, perception, limit: int | None = None, progre
 def report(run: dict, model_sha: str, quantile: float = 0.95, n_frames: int = 3) -> dict:
     recs = run["records"]
     out = {"frames": len(recs), "model_sha256": model_sha}
+    conf = [r for r in recs if r["confidence"] >= 0.5]
     for mode in ("refined", "resnet"):
         out[mode] = {n: summary([r[mode][n] for r in recs]) for n in NAMES}
+        # what the cell acts on: frames at or above its default min_confidence
+        out[mode + "_confident"] = {n: summary([r[mode][n] for r in conf]) for n in NAMES}
+    out["confident_frames"] = len(conf)
     steps = sorted({k for r in recs for k in r["timings"]})
     lat = {}
     for k in steps:
@@ -161,6 +165,13 @@ def format_report(rep: dict) -> str:
             s = rep[mode][n]
             lines.append(f"  {n:8s} {s['mean'] * sc:8.4f} +- {s['std'] * sc:8.4f} {unit:3s} median "
                          f"{s['median'] * sc:8.4f}  p95 {s['p95'] * sc:8.4f}")
+    if rep.get("confident_frames", rep["frames"]) < rep["frames"]:
+        lines.append(f"frames with confidence >= 0.5 (what the cell acts on): {rep['confident_frames']}")
+        for mode, label in (("resnet_confident", "  ResNet only"), ("refined_confident", "  ResNet + refinement")):
+            s = rep[mode]
+            lines.append(f"{label}: shape {s['shape']['mean'] * 1000:.3f} +- {s['shape']['std'] * 1000:.3f} mm "
+                         f"(p95 {s['shape']['p95'] * 1000:.3f}), elastica {s['elastica']['mean']:.4f}, "
+                         f"tangent {s['tangent']['mean']:.4f} rad (p95 {s['tangent']['p95']:.4f})")
     lat = rep["latency"]
     lines.append("latency (ms, mean / p95): " + ", ".join(f"{k} {v['mean_ms']:.1f}/{v['p95_ms']:.1f}"
                                                           for k, v in lat.items()))

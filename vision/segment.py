@@ -119,6 +119,16 @@ def refine_mask(bgr: np.ndarray, mask: np.ndarray, band: int = 3, ring: int = 3)
     return out, True
 
 
+def dedupe_masks(masks: np.ndarray, confs: np.ndarray, candidates, max_overlap: float = 0.3) -> list[int]:
+    """Mask-level NMS: box NMS keeps a second box on part of a bent strip; drop masks mostly inside a kept one."""
+    kept: list[int] = []
+    areas = masks.reshape(len(masks), -1).sum(1)
+    for i in sorted(candidates, key=lambda j: -confs[j]):
+        if all((masks[i] & masks[k]).sum() < max_overlap * min(areas[i], areas[k]) for k in kept):
+            kept.append(i)
+    return kept
+
+
 def load_yolo(weights_path: str | Path):
     """Load trained YOLO weights offline, with a clear error when the file is missing or corrupt."""
     p = Path(weights_path)
@@ -139,7 +149,7 @@ def load_yolo(weights_path: str | Path):
 class YoloSegmenter:
     """One strip class; ``segment`` takes a BGR uint8 frame of any size."""
 
-    def __init__(self, weights_path: str | Path, imgsz: int = 320, conf: float = 0.35, iou: float = 0.5,
+    def __init__(self, weights_path: str | Path, imgsz: int = 320, conf: float = 0.25, iou: float = 0.5,
                  device: str = "cpu", min_area_px: int = 20, refine: bool = True):
         self.weights_path = Path(weights_path)
         self.imgsz = int(imgsz)
@@ -179,7 +189,7 @@ class YoloSegmenter:
         keep = [i for i in range(len(confs)) if masks[i].sum() >= self.min_area_px]
         if not keep:
             return empty_result(img.shape, "no strip in view (detections without a mask)")
-        order = sorted(keep, key=lambda i: -confs[i])
+        order = dedupe_masks(masks, confs, keep)
         best = order[0]
         mask = masks[best]
         if self.refine:

@@ -166,7 +166,7 @@ def write_card(path: Path, weights: Path, metrics: dict, data: dict, args, comma
     ta = {}
     if (run_dir / "args.yaml").is_file():   # the settings the weights were trained with (not this call's)
         ta = yaml.safe_load((run_dir / "args.yaml").read_text()) or {}
-    g = lambda k, d: ta.get(k, d)  # noqa: E731
+    g = lambda k, d: ta.get(k, d)
     lines = [
         "# segmenter.pt — YOLOv8n-seg strip segmenter",
         "",
