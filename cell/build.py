@@ -91,7 +91,7 @@ def loop_params(cfg: CellConfig, perception) -> tuple[LoopParams, dict]:
         src = str(path)
     p = cfg.perception
     params = LoopParams(weights=dict(t.weights), eps=p.eps or float(t.eps), n_frames=p.n_frames or int(t.n_frames),
-                        max_age=p.max_age, min_confidence=p.min_confidence)
+                        max_age=p.max_age, min_confidence=p.min_confidence, elastica_min_k=p.elastica_min_k)
     info = {"source": src, "model_sha256": t.model_sha256, "eps_file": float(t.eps), "n_frames_file": int(t.n_frames),
             "eps": params.eps, "n_frames": params.n_frames, "weights": params.weights}
     return params, info

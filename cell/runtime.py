@@ -495,7 +495,8 @@ class CellRun:
         dec = None
         if act and node is not None:
             errors, conf, reason = self._est_fields(est)
-            dec = self.closed.update(self.clock.now(), frame.t, errors, conf, reason)
+            dec = self.closed.update(self.clock.now(), frame.t, errors, conf, reason,
+                                     planned_k=float(node.k) if int(node.stage) in (2, 3) else None)
             self._last_decision = dec
             if dec.verdict in (Verdict.OK, Verdict.HIGH, Verdict.RECOVER):
                 self._last_good_estimate_t = frame.t
@@ -760,6 +761,10 @@ class CellRun:
         from planning.planner import PlanningError
         st = self.loop.last_state
         observed = observed_state(est, self._planned_node(None if st is None else st.q))
+        if st is not None:
+            # seed the re-plan's IK on the arm's current branch (not HOME_Q): the new plan's first
+            # node then lies within a joint step of where the arm rests
+            observed = dataclasses.replace(observed, q=tuple(float(v) for v in st.q))
         t0 = time.perf_counter()
         try:
             plan = self.planner.replan(observed)
@@ -769,6 +774,8 @@ class CellRun:
             # with the observed tip position, and say so
             from planning.plan import ObservedState
             near = ObservedState.from_node(self._planned_node(None if st is None else st.q))
+            if st is not None:
+                near = dataclasses.replace(near, q=tuple(float(v) for v in st.q))
             if near.stage in (2, 3) and observed.base is not None:
                 near = dataclasses.replace(near, base=(float(observed.base[0]),) + tuple(near.base[1:]))
             self._event("replan_fallback", reason=str(e), observed=dataclasses.asdict(observed),

@@ -30,6 +30,7 @@ class SimWorld:
         self.released = False
         self._plane_T_base = np.linalg.inv(frames.base_T_plane(geometry, job.plane))
         self.gripper_pose = None   # (x, y, phi) in the plane, for the renderer's gripper drawing
+        self._follow_t = -math.inf
 
     # -- the operator and the gripper ----------------------------------------------
     def insert(self) -> None:
@@ -74,9 +75,16 @@ class SimWorld:
             return
         g = self.gripper_in_plane()
         last = self.gripper_pose
-        if last is None or math.hypot(g[0] - last[0], g[1] - last[1]) > step or abs(g[2] - last[2]) > turn:
+        now = self.clock.now()
+        moved = None if last is None else max(math.hypot(g[0] - last[0], g[1] - last[1]), abs(g[2] - last[2]))
+        # small moves are applied too once 10 ms have passed: otherwise the last sub-threshold part of
+        # a motion (the arm settling onto the touch pose) would arrive only with the next large step,
+        # mixed with its rotation, and the simulated contact would depend on the camera's frame rate
+        if last is None or math.hypot(g[0] - last[0], g[1] - last[1]) > step or abs(g[2] - last[2]) > turn \
+                or (moved > 1e-9 and now - self._follow_t > 0.01):
             self.gripper_pose = g
-            self.strip.update(g, self.clock.now())
+            self._follow_t = now
+            self.strip.update(g, now)
 
     # -- what the mock camera reads ------------------------------------------------------
     def shape(self) -> np.ndarray:

@@ -40,11 +40,17 @@ control:
   speed_scale: 0.5
   home_speed: 0.5
   plan_speed: 0.05
+  # with the tip on the tray the strip follows the arm's servo lag off the planned path (the first
+  # stage II configurations are nearly neutrally stable): stages II/III at half the planned speed
+  contact_speed_scale: 0.5
 perception:
   models_dir: models
   thresholds: models/thresholds.yaml   # written by `dlo-cell eval-vision`, stamped with the model hash
   max_age: 0.2               # s: older estimates are never acted on
   min_confidence: 0.5
+  # nearly straight strips (start of stage II): L~ and s0 are not observable, compare shape and
+  # tangent only
+  elastica_min_k: 0.05
 recovery:
   max_recoveries: 3
   length_tolerance: 0.02

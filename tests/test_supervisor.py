@@ -124,3 +124,38 @@ def test_random_event_sequences_keep_a_consistent_history(events):
         assert a.dst is b.src
         if a.dst is State.FAULT:
             assert b.event is Event.RESET
+
+
+# -- the closed loop's decision (pure function of the estimates it is fed) ----------------------
+
+def _loop(**kw):
+    from cell.closed_loop import ClosedLoop, LoopParams
+    return ClosedLoop(LoopParams(weights={"shape": 1000.0, "elastica": 10.0, "tangent": 50.0}, eps=5.0,
+                                 n_frames=3, **kw))
+
+
+def test_closed_loop_needs_n_consecutive_usable_frames_above_eps():
+    import math
+
+    from cell.closed_loop import Verdict
+    loop = _loop()
+    high = {"shape": 0.004, "elastica": 0.2, "tangent": 0.05}    # 4 + 2 + 2.5 = 8.5 > 5
+    assert loop.update(1.0, 1.0, high, 0.9).verdict is Verdict.HIGH
+    # an unusable frame in between neither counts nor clears the run
+    assert loop.update(1.1, 1.1, {k: math.nan for k in high}, 0.9).verdict is Verdict.UNUSABLE
+    assert loop.update(1.2, 1.2, high, 0.1).verdict is Verdict.UNUSABLE
+    assert loop.update(1.3, 1.3, high, 0.9).verdict is Verdict.HIGH
+    assert loop.update(2.0, 1.0, high, 0.9).verdict is Verdict.STALE     # 1 s old frame
+    assert loop.update(1.5, 1.5, high, 0.9).verdict is Verdict.RECOVER
+
+
+def test_elastica_term_is_left_out_only_for_nearly_straight_planned_nodes():
+    from cell.closed_loop import Verdict
+    loop = _loop(elastica_min_k=0.05)
+    ill = {"shape": 0.001, "elastica": 0.9, "tangent": 0.01}        # 1 + 9 + 0.5: L~ unobservable
+    d = loop.update(1.0, 1.0, ill, 0.9, planned_k=0.01)
+    assert d.verdict is Verdict.OK and abs(d.error - 1.5) < 1e-9
+    d = loop.update(1.1, 1.1, ill, 0.9, planned_k=0.3)
+    assert d.verdict is Verdict.HIGH and abs(d.error - 10.5) < 1e-9
+    d = loop.update(1.2, 1.2, ill, 0.9)                             # no planned k (stage I): all terms
+    assert abs(d.error - 10.5) < 1e-9

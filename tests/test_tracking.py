@@ -74,3 +74,69 @@ def test_next_segment_waits_for_the_arm_to_settle():
     for _ in range(200):
         ps.step()
     assert ps.segments_left == 0 and ps.finished() and ps.node_index() == 2
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 10_000))
+def test_knotted_track_keeps_node_timing_and_limits_with_uneven_dense_points(seed):
+    """Dense waypoints (uneven counts per node segment) only shape the path: the speed profile stays
+    on the node times, so uneven spacing never produces acceleration spikes."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(3, 8))
+    nodes = np.cumsum(rng.uniform(-0.05, 0.05, (n, 6)), axis=0)
+    Q, U = [nodes[0]], [0.0]
+    for i in range(1, n):
+        m = int(rng.integers(1, 9))
+        for j in range(1, m + 1):
+            Q.append(nodes[i - 1] + (nodes[i] - nodes[i - 1]) * j / m)
+            U.append(i - 1 + j / m)
+    times = rng.uniform(0.05, 0.2, n - 1)
+    tr = SplineTrack(_js(nodes[0]), np.array(Q), times, knots=np.array(U))
+    qs = []
+    while not tr.finished:
+        q, dq, ddq, _ = tr.step()
+        qs.append(q)
+        assert np.all(np.abs(dq) <= V * 1.02) and np.all(np.abs(ddq) <= A * 1.1)
+    qs = np.array(qs)
+    assert np.allclose(qs[-1], nodes[-1])
+    acc = np.diff(qs, n=2, axis=0) / 0.002 ** 2
+    assert np.all(np.abs(acc) <= 2 * A)
+    # the straight node-to-node polyline is followed (all dense points are on it)
+    for node_q in nodes[1:-1]:
+        assert np.min(np.max(np.abs(qs - node_q), axis=1)) < 2 * 0.002 * V.max()
+
+
+def test_dense_plan_path_follows_the_planned_gripper_configurations():
+    """Independent check of the densified stage II/III path: FK of every dense waypoint puts the
+    gripper on the configuration the planner's stage model gives for the interpolated parameters,
+    to well under the ~20 um that rolled the tip with joint-space chords."""
+    import math
+
+    from cell.tracking import dense_path
+    from planning import frames
+    from planning import stages as S
+    from planning.job import load_job
+    from planning.planner import Planner
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    job = load_job(root / "config" / "jobs" / "default.yaml")
+    planner = Planner(job)
+    plan = planner.plan()
+    setup, kin = planner.setup, planner.kin
+    nodes = [n for n in plan.nodes if n.stage == 2][:12]
+    path = dense_path(nodes, setup, kin)
+    assert path is not None and path.knots is not None and len(path.Q) > len(nodes)
+    assert np.all(np.diff(path.knots) > 0) and path.knots[0] == 0 and path.knots[-1] == len(nodes) - 1
+    pTb = np.linalg.inv(frames.base_T_plane(setup.geometry, job.plane))
+    worst = 0.0
+    for q, u in zip(path.Q, path.knots):
+        i = min(int(math.floor(u)), len(nodes) - 2)
+        w = u - i
+        a, b = nodes[i], nodes[i + 1]
+        P = (1 - w) * np.array([a.base[2], a.k, a.Ltilde]) + w * np.array([b.base[2], b.k, b.Ltilde])
+        g_plan = S.stage2(setup, P[0], P[1], P[2], fast=False).gripper[0]
+        T = pTb @ kin.fk(q)
+        tangent = -T[:3, 2]
+        g = T[:3, 3] - setup.geometry.gripper.tcp_depth * tangent
+        worst = max(worst, float(np.hypot(g[0] - g_plan[0], g[1] - g_plan[1])))
+    assert worst < 2e-6
