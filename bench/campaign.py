@@ -48,6 +48,9 @@ def random_job(rng: np.random.Generator, i: int):
         "start": {"x": sx, "y": sy + float(rng.uniform(-0.04, 0.04)), "z": L_f + float(rng.uniform(0.06, 0.12)),
                   "yaw": yaw + float(rng.uniform(-0.3, 0.3))},
         "target": {"x": target, "direction": direction},
+        # release height as the bundled jobs set it: the strip cannot bend tighter than its
+        # thickness (minimum bend radius), so thicker strips are released higher
+        "clearance": round(max(0.01, 2.0 * float(dlo.thickness) + 0.001), 4),
     }
     return job_from_dict(doc, doc["name"])
 

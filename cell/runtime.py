@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cell.closed_loop import ClosedLoop, Decision, LoopParams, Verdict
+from cell.closed_loop import ClosedLoop, Decision, LoopParams, Verdict, accuracy_error
 from cell.supervisor import PLACING, STAGE_EVENT, STAGE_STATE, Event, State, Supervisor, Transition
 from cell.tracking import PlanStreamer, paths_from_nodes
 
@@ -714,8 +714,15 @@ class CellRun:
                     dec = None
             ref = max(self._last_good_estimate_t, self._placing_since, getattr(self, "_stage1_t", -math.inf))
             if now - ref > self.cfg.recovery.stale_limit:
-                raise CellFault(Event.LINK_LOST, f"no usable estimate for {self.cfg.recovery.stale_limit:.1f} s"
-                                + (f" (last: {self._last_decision.reason})" if self._last_decision else ""))
+                why = f"no usable estimate for {self.cfg.recovery.stale_limit:.1f} s" + (
+                    f" (last: {self._last_decision.reason})" if self._last_decision else "")
+                if self.recoveries < self.cfg.recovery.max_recoveries and self.sup.can(Event.DIVERGED):
+                    # a run of unusable frames: rest and look again (a still strip is easier to see);
+                    # RECOVER re-plans only from a fresh usable observation, else FAULT with this reason
+                    self._unusable_run = why
+                    self.sup.fire(Event.DIVERGED, why + ": rest and re-observe")
+                    return
+                raise CellFault(Event.LINK_LOST, why)
             self.status.stage, self.status.progress = stage, node_i / max(1, len(self.plan.nodes) - 1)
             self._push_status()
             if dec is not None and dec.verdict is Verdict.RECOVER:
@@ -750,13 +757,18 @@ class CellRun:
             node = self._planned_node(None if st is None else st.q)
             e, dt = self._perceive(frame, node)
             self._record_estimate(frame, node, e, None, dt)
+            errs = self._est_fields(e)[0]
             if e is not None and getattr(e, "observed", None) is not None and \
-                    getattr(e, "confidence", 0.0) >= self.closed.params.min_confidence:
+                    getattr(e, "confidence", 0.0) >= self.closed.params.min_confidence and \
+                    math.isfinite(accuracy_error(errs, self.closed.params.weights)):
                 est = e
                 break
-        est = est or self._last_estimate
+        unusable, self._unusable_run = getattr(self, "_unusable_run", ""), ""
+        if est is None and not unusable:
+            est = self._last_estimate     # the estimate that diverged (fresh: it triggered this recovery)
         if est is None or getattr(est, "observed", None) is None:
-            self.sup.fire(Event.PLAN_FAILED, "recovery: no usable observation of the strip to re-plan from")
+            self.sup.fire(Event.PLAN_FAILED, "recovery: no usable observation of the strip to re-plan from"
+                          + (f" ({unusable}, and none at rest)" if unusable else ""))
             return
         from planning.planner import PlanningError
         st = self.loop.last_state
