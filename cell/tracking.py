@@ -135,7 +135,7 @@ class SplineTrack:
             U = np.concatenate([[U[0] - 1.0], U])
             T = None if T is None else np.concatenate([first, T])
         U = U - U[0]
-        n_seg = int(round(U[-1])) if len(U) else 0
+        n_seg = round(float(U[-1])) if len(U) else 0
         if T is None and len(Q) > 1:
             Td = segment_times(Q, streamer.v_max, streamer.a_max, kin, tcp_speed, scale)
             seg = np.minimum(np.floor(U[:-1] + 1e-9).astype(int), max(n_seg - 1, 0))

@@ -61,7 +61,7 @@ def test_cell_frames_give_the_render_mask(seg):
             assert res.n_instances == 1 and res.ok, (name, stage, res.reason, res.all_confidences)
             assert res.box is not None and res.confidence >= seg.conf
             ious.append(iou(res.mask, truth))
-    # measured 10/12 above 0.8 (the pale bass fillet lying on the pale tray is the weak case)
+    # the pale bass fillet lying on the pale tray is the weak case
     assert np.mean(ious) > 0.8 and sum(v > 0.8 for v in ious) >= 9, np.round(ious, 3)
 
 
@@ -79,8 +79,8 @@ def test_random_dataset_like_frames(seg):
 
 
 @needs_model
-@pytest.mark.xfail(reason="the 8-epoch CPU model often merges two nearby strips into one detection "
-                          "(bench/segmenter.py: 2/15 two-strip frames counted 2); train longer", strict=False)
+@pytest.mark.xfail(reason="the CPU-trained model often merges two nearby strips into one detection "
+                          "(bench/segmenter.py: 6/15 two-strip frames counted 2); train longer", strict=False)
 def test_two_strips_are_counted(seg):
     found = [seg.segment(fr.image) for fr in _frames(2, range(3)) if len(fr.masks) == 2]
     assert found

@@ -111,13 +111,13 @@ def test_dense_plan_path_follows_the_planned_gripper_configurations():
     gripper on the configuration the planner's stage model gives for the interpolated parameters,
     to well under the ~20 um that rolled the tip with joint-space chords."""
     import math
+    from pathlib import Path
 
     from cell.tracking import dense_path
     from planning import frames
     from planning import stages as S
     from planning.job import load_job
     from planning.planner import Planner
-    from pathlib import Path
     root = Path(__file__).resolve().parents[1]
     job = load_job(root / "config" / "jobs" / "default.yaml")
     planner = Planner(job)
@@ -130,7 +130,7 @@ def test_dense_plan_path_follows_the_planned_gripper_configurations():
     pTb = np.linalg.inv(frames.base_T_plane(setup.geometry, job.plane))
     worst = 0.0
     for q, u in zip(path.Q, path.knots):
-        i = min(int(math.floor(u)), len(nodes) - 2)
+        i = min(math.floor(u), len(nodes) - 2)
         w = u - i
         a, b = nodes[i], nodes[i + 1]
         P = (1 - w) * np.array([a.base[2], a.k, a.Ltilde]) + w * np.array([b.base[2], b.k, b.Ltilde])
