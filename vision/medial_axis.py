@@ -209,7 +209,7 @@ def centreline(mask: np.ndarray, gripper_px=None, *, close_px: int | None = None
         # smoothing in arclength keeps the ends where they are (mode='nearest')
         pts = ndimage.gaussian_filter1d(pts, smooth_px / step_px, axis=0, mode="nearest")
     fit = max(16.0, 6.0 * radius)
-    reach = 3.0 * radius + 3.0
+    reach = 4.0 * radius + 8.0   # trim + smoothing + the skeleton's own shortfall; the walk stops at the end face
     pts = _extend_to_boundary(pts, m, reach, fit)
     pts = _extend_to_boundary(pts[::-1], m, reach, fit)[::-1]
     pts = _resample(pts, step_px)
