@@ -1,17 +1,17 @@
 # written by dlo-cell eval-vision; weights = 1/sigma of each error
 weights:
-  shape: 2041.3447503096777
-  elastica: 9.352641424241465
-  tangent: 62.27616758784111
-eps: 6.615112205153363
+  shape: 335.3275182930375
+  elastica: 1.0763027715982794
+  tangent: 17.5163562315656
+eps: 5.62842266847533
 n_frames: 3
 model_sha256: 5aeed87e9576c79fc169f4c943ed50e53f5e84c9a6e0b0d401cde03839856751
 stats:
   sigma:
-    shape: 0.0004898731582934716
-    elastica: 0.10692166572408754
-    tangent: 0.016057507048575056
+    shape: 0.0029821590697072333
+    elastica: 0.9291065919258278
+    tangent: 0.05708949891062022
   quantile: 0.95
-  frames: 1015
-  dataset: runs/datasets/protocol_clean
-  frames_total: 1015
+  frames: 232
+  dataset: runs/datasets/live_default
+  frames_total: 300

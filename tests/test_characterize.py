@@ -114,3 +114,16 @@ def test_gripper_anchor_restores_an_end_the_fingers_hide():
     with_anchor = ch.characterize(observe(seen, noise=1e-4), plan, CTX, regressor=None)
     assert er.shape_error(with_anchor.shape, true) < 1e-3
     assert np.hypot(*(with_anchor.shape[-1, :2] - true[-1, :2])) < 2e-3
+
+
+@pytest.mark.parametrize("cut", ["tip", "gripper"])
+def test_a_short_centreline_is_matched_at_the_end_it_really_has(cut):
+    # a segmenter may drop the tip's last centimetres or the end at the fingers; which one is
+    # missing is told by the gripper anchor, and the span seen is reported
+    plan = node_of(stages.stage2(SETUP, 0.6, 0.7, 0.23, fast=False))
+    true = np.asarray(plan.shape)
+    seen = true[12:] if cut == "tip" else true[:-12]          # 12 % of L_f missing
+    res = ch.characterize(observe(seen, noise=1e-4), plan, CTX, regressor=None)
+    assert er.shape_error(res.shape, true) < 1.5e-3
+    assert res.seen[1] - res.seen[0] == pytest.approx(0.88 * L_F, rel=0.03)
+    assert (res.seen[0] > 0.05 * L_F) == (cut == "tip")

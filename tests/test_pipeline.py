@@ -186,3 +186,50 @@ def test_a_segmenter_that_raises_gives_a_reason_not_a_crash():
 
     est = Perception(None, CAM, Broken(), regressor=None).process(frame(NODE2), NODE2, JOB)
     bad(est, "segmenter failed")
+
+
+def hide(img, node, s_from, s_to):
+    """Paint the strip between two arclength fractions over with the background (a segmenter
+    that misses that part)."""
+    import cv2
+
+    out = img.copy()
+    sh = np.asarray(node.shape, float)
+    px = CAM.project(sh[int(s_from * 100):int(s_to * 100) + 1, :2])
+    r = math.ceil(1.5 * JOB.dlo.thickness / CAM.metres_per_pixel(sh[50, :2])) + 2
+    for u, v in px:
+        cv2.circle(out, (round(u), round(v)), r, CLEAN.background_bgr, -1)
+    return out
+
+
+@pytest.mark.parametrize("cut", [(0.0, 0.1), (0.9, 1.0)], ids=["tip", "fingers"])
+def test_a_centreline_short_at_one_end_is_still_confident(perc, cut):
+    # live frames: the mask stops short of the tip or of the fingers; the fit is still good
+    est = perc.process(hide(frame(NODE2), NODE2, *cut), NODE2, JOB)
+    assert est.reason == "" and est.confidence >= 0.5
+    assert est.errors["shape"] < 1.5e-3
+
+
+def test_half_a_strip_is_not_confident(perc):
+    est = perc.process(hide(frame(NODE2), NODE2, 0.0, 0.5), NODE2, JOB)
+    assert est.confidence < 0.5 and est.reason
+
+
+class BlindSegmenter:
+    """A model segmenter that sees nothing."""
+
+    def segment(self, image):
+        from vision.pipeline import SegResult
+
+        return SegResult(np.zeros(np.asarray(image).shape[:2], bool), None, 0.0, 0, "no strip in view")
+
+
+def test_a_model_that_misses_the_strip_gets_a_colour_second_opinion():
+    img = frame(NODE2)
+    est = Perception(None, CAM, BlindSegmenter(), regressor=None).process(img, NODE2, JOB)
+    assert est.confidence >= 0.5 and est.errors["shape"] < 1.5e-3
+    bad(Perception(None, CAM, BlindSegmenter(), regressor=None, color_fallback=False).process(img, NODE2, JOB),
+        "no strip")
+    away = LabelNode(2, NODE2.k, NODE2.s0, NODE2.Ltilde, 0.0, NODE2.base, NODE2.gripper,
+                     NODE2.shape + np.array([5.0, 0.0, 0.0]))
+    bad(Perception(None, CAM, BlindSegmenter(), regressor=None).process(frame(away), NODE2, JOB), "no strip")

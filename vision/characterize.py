@@ -61,6 +61,7 @@ class Result:
     resnet_shape: np.ndarray | None
     start: str                 # candidate the winning fit started from
     candidates: dict = field(default_factory=dict)
+    seen: tuple = (0.0, 0.0)   # arclength span [s_a, s_b] of the strip the centreline covers
 
     def params(self, L_f: float, x: np.ndarray | None = None) -> dict:
         """k, s0, Ltilde, l, base (tip pose), lift_off (elastica base) of a 7-vector."""
@@ -187,21 +188,32 @@ def characterize(obs_xy: np.ndarray, node, ctx: Context, regressor: Regressor | 
     if stage == 3:
         prior[2] = ctx.phi_flat
     grip = np.asarray(node.gripper, float)[:2] if gripper_known else None
-    if grip is not None:
-        # next to the fingers the mask is cut by them: those points say little; the anchor says more
-        keep = np.hypot(*(pts - grip).T) > ctx.thickness + 0.003
-        if keep.sum() >= N_FIT // 2:
-            pts, s_fit = pts[keep], s_fit[keep]
-    pb = refine.Problem(obs=pts, s=s_fit, L_f=ctx.L_f, base_prior=prior, sigma_y=sig_y, sigma_phi=sig_phi,
-                        free_l=(stage == 3), l_prior=l0, sigma_l=0.5 * ctx.L_f, gripper=grip)
-    # a fit within a fraction of the strip's thickness needs no second opinion
-    best = refine.best_fit(pb, cands, n_polish=n_polish, max_nfev=max_nfev,
-                           good_rms=max(0.0006, 0.06 * ctx.thickness))
+    good = max(0.0006, 0.06 * ctx.thickness)
+
+    def solve(s_obs: np.ndarray, tag: str):
+        p_, s_ = pts, s_obs
+        if grip is not None:
+            # next to the fingers the mask is cut by them: those points say little; the anchor says more
+            keep = np.hypot(*(pts - grip).T) > ctx.thickness + 0.003
+            if keep.sum() >= N_FIT // 2:
+                p_, s_ = pts[keep], s_obs[keep]
+        pb = refine.Problem(obs=p_, s=s_, L_f=ctx.L_f, base_prior=prior, sigma_y=sig_y, sigma_phi=sig_phi,
+                            free_l=(stage == 3), l_prior=l0, sigma_l=0.5 * ctx.L_f, gripper=grip)
+        # a fit within a fraction of the strip's thickness needs no second opinion
+        f = refine.best_fit(pb, cands, n_polish=n_polish, max_nfev=max_nfev, good_rms=good)
+        return f, (float(s_obs[0]), float(s_obs[-1])), tag
+
+    fits = [solve(s_fit, "tip")]
+    if grip is not None and stage != 3 and L_obs < 0.97 * ctx.L_f and fits[0][0].rms > good:
+        # a short centreline may miss the tip (a segmenter that drops the last centimetres)
+        # instead of the end at the fingers: the anchored gripper end lets the fit tell which
+        fits.append(solve(np.linspace(ctx.L_f - L_obs, ctx.L_f, N_FIT), "gripper"))
+    best, seen, _ = min(fits, key=lambda f: f[0].cost)
     s_out = np.linspace(0.0, ctx.L_f, N_SHAPE)
     shape = refine.model_points(best.x[None], s_out, ctx.L_f)[0]
     rshape = refine.model_points(resnet_x[None], s_out, ctx.L_f)[0] if resnet_x is not None else None
     return Result(stage=stage, x=best.x, shape=shape, rms=best.rms, resnet_x=resnet_x,
-                  resnet_shape=rshape, start=best.start, candidates=cands)
+                  resnet_shape=rshape, start=best.start, candidates=cands, seen=seen)
 
 
 def _cut(xy: np.ndarray, length: float) -> np.ndarray:

@@ -24,6 +24,7 @@ from vision import regressor as rg
 from vision import thresholds as th
 
 CONF_OK = 0.5   # the cell ignores frames below this (cell.config min_confidence default)
+SEG_FOUND = 0.25  # detection score at which a strip counts as found (vision.segment.YoloSegmenter conf)
 
 
 @dataclass
@@ -212,7 +213,7 @@ class Perception:
 
     def __init__(self, models_dir, camera, segmenter=None, *, regressor=None, thresholds=None,
                  use_refine: bool = True, threads: int | None = None, crop_pad: int = 12,
-                 gripper_anchor: bool = True):
+                 gripper_anchor: bool = True, color_fallback: bool = True):
         self.models_dir = Path(models_dir) if models_dir is not None else None
         self.camera = camera
         if threads:
@@ -237,6 +238,7 @@ class Perception:
         self._color_cache: dict = {}
         self.use_refine = use_refine
         self.crop_pad = int(crop_pad)
+        self.color_fallback = bool(color_fallback)   # a model that sees no strip: try its colour
         self.gripper_anchor = bool(gripper_anchor)   # the planned gripper is where the robot holds the strip
 
     def segmenter_for(self, job):
@@ -246,6 +248,13 @@ class Perception:
         if key not in self._color_cache:
             self._color_cache[key] = ColorSegmenter(key)
         return self._color_cache[key]
+
+    def _hinted_color(self, segm: ColorSegmenter, image, node, job) -> SegResult:
+        """The colour segmenter cannot tell the strip from food-coloured clutter: look near the plan."""
+        shp = np.asarray(node.shape, float)
+        hint = self.camera.project(shp[:, :2])
+        r = (0.25 * job.dlo.free_length + job.dlo.thickness) / self.camera.metres_per_pixel(shp[50, :2])
+        return segm.segment(np.asarray(image), hint_px=hint, hint_radius=r)
 
     def process(self, frame, planned_node, job) -> Estimate:
         image = getattr(frame, "image", frame)
@@ -268,17 +277,19 @@ class Perception:
             return failed("empty frame", node, tm, ft, fi)
         segm = self.segmenter_for(job)
         if isinstance(segm, ColorSegmenter) and self._segmenter is None:
-            # the colour fallback cannot tell the strip from food-coloured clutter: look near the plan
-            hint = self.camera.project(np.asarray(node.shape, float)[:, :2])
-            r = (0.25 * job.dlo.free_length + job.dlo.thickness) / self.camera.metres_per_pixel(
-                np.asarray(node.shape, float)[50, :2])
-            seg = segm.segment(np.asarray(image), hint_px=hint, hint_radius=r)
+            seg = self._hinted_color(segm, image, node, job)
         else:
             try:
                 seg = segm.segment(np.asarray(image))
             except Exception as e:  # noqa: BLE001 - a model failing on one frame must not stop the cell
                 tm["segment"] = time.perf_counter() - t
                 return failed(f"segmenter failed: {type(e).__name__}: {str(e)[:60]}", node, tm, ft, fi)
+            if seg.n_instances == 0 and self.color_fallback and not isinstance(segm, ColorSegmenter):
+                # the model missed the strip (a flat strip on the tray, unusual light): the strip's
+                # colour near the plan is a second opinion; the fit and coverage still judge it
+                alt = self._hinted_color(ColorSegmenter(tuple(job.dlo.color_bgr)), image, node, job)
+                if alt.n_instances == 1 and not alt.reason:
+                    seg = alt
         tm["segment"] = time.perf_counter() - t
         if seg.n_instances == 0 or seg.box is None or not np.any(seg.mask):
             return failed(seg.reason or "no strip in view", node, tm, ft, fi)
@@ -335,12 +346,18 @@ class Perception:
         if self.regressor is not None and res.resnet_x is None:
             reasons.append("regressor output not finite (refined from the plan)")
         # confidence: the fit must explain the centreline to a fraction of the strip thickness,
-        # and the measured length must match the strip's free length
+        # the centreline must cover the strip (less what the fingers and the tip's rounding may
+        # hide) and must not be longer than it (two strips, clutter); a detection above the
+        # segmenter's own threshold counts as found (its score is no shape quality)
         rms_ok = max(0.002, 0.3 * ctx.thickness)
         c_fit = math.exp(-((res.rms / rms_ok) ** 2))
+        hide = 1.5 * ctx.thickness + 0.003      # the points next to the fingers (characterize) + tip
+        unseen = max(0.0, L_f - (res.seen[1] - res.seen[0]) - hide) / L_f
+        over = max(0.0, L_obs - L_f) / L_f
         len_err = abs(L_obs - L_f) / L_f
-        c_len = math.exp(-((len_err / 0.15) ** 2))
-        conf = float(seg.confidence) * c_fit * c_len
+        c_len = math.exp(-((max(unseen, over) / 0.15) ** 2))
+        c_seg = min(1.0, max(0.0, float(seg.confidence)) / SEG_FOUND)
+        conf = c_seg * c_fit * c_len
         if len_err > 0.3:
             reasons.append(f"centreline {L_obs:.3f} m long, the strip's free length is {L_f:.3f} m")
         if res.rms > 3 * rms_ok:
