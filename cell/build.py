@@ -97,8 +97,35 @@ def loop_params(cfg: CellConfig, perception) -> tuple[LoopParams, dict]:
     return params, info
 
 
+# m, the farthest the TCP gets from each joint axis (UR5e with the gripper), for the joint speed caps
+WIRE_LEVER = np.array([1.0, 1.0, 0.6, 0.35, 0.3, 0.25])
+
+# cycles without a new state before the child stops the arm: the loopback simulator is a Python
+# process sharing the host's cores with perception, and stalls for tens of ms under load (the real
+# controller's stream does not; the lab cell keeps the driver's default of 25 = 50 ms)
+WIRE_STALE_CYCLES = 150
+
+
+def wire_robot(cfg: CellConfig, kin, src: str = ""):
+    """The real driver in a ``ControlProcess`` child (its own GIL, the driver built there), and the
+    owner's views of it: (ControlProcess, WireRobot, WireGate)."""
+    from cell.runtime import WireGate, WireRobot
+    from drivers.control_process import ControlProcess
+    c = cfg.control
+    # ruckig in the child caps joint speeds only (no TCP-speed timing as PlanStreamer does): cap each
+    # joint so that its share of the TCP speed stays at half the gate's limit (the joints' shares add)
+    tcp = float((cfg.limits or {}).get("tcp_speed", 0.25))
+    v = np.minimum(np.asarray(kin.v_max) * c.speed_scale, 0.5 * tcp / WIRE_LEVER)
+    acc = np.minimum(np.asarray(kin.a_max) * c.speed_scale, 4.0 * v)    # full speed within 0.25 s
+    cp = ControlProcess(dict(cfg.robot), dict(cfg.limits or {}), period=1.0 / c.rate_hz, v_max=v, a_max=acc,
+                        lookahead=c.lookahead, gain=c.gain, priority=None, lock_memory=False,
+                        stale_limit=WIRE_STALE_CYCLES)
+    return cp, WireRobot(cp), WireGate()
+
+
 def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None, render=None,
-                loop: LoopParams | None = None) -> CellParts:
+                loop: LoopParams | None = None, wire: bool = False) -> CellParts:
+    """``wire``: the 500 Hz loop and the driver run in a ``ControlProcess`` (needs ``realtime``)."""
     from drivers.clock import SimClock, WallClock
     from drivers.factory import make_camera, make_gripper, make_robot
     from planning.planner import Planner
@@ -120,10 +147,22 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
         geometry, camera_model, c = _real_geometry_and_camera(job, cfg)
         checks.update(c)
     kin = UR5e(flange_T_tcp_for(geometry.gripper))
-    robot = make_robot(cfg.robot, clock, kin, src)
     limits = limits_from_config(cfg.limits, geometry, kin, src)
-    gated = GatedRobot(robot, SafetyGate(limits, kin))
+    control_process = None
+    if wire:
+        if not realtime:
+            raise ConfigError("--wire: runs on the wall clock only (programming error: pass realtime=True)")
+        control_process, robot, gated = wire_robot(cfg, kin, src)
+    else:
+        robot = make_robot(cfg.robot, clock, kin, src)
+        gated = GatedRobot(robot, SafetyGate(limits, kin))
     monitors = MonitorSet.from_limits(limits, camera=False)
+    if wire:
+        # the child watches the state stream at 500 Hz (its stale-cycle limit stops the arm) and the
+        # owner watches the child's heartbeat (WireLoop.fault); the owner's view of the timestamps
+        # has its own scheduling delay on top, so its freshness and deadline monitors stay out
+        from safety.monitors import SafetyModeMonitor
+        monitors = MonitorSet([m for m in monitors.monitors if isinstance(m, SafetyModeMonitor)])
     if simulated:
         from cell.world import SimWorld
         from drivers.sim.model_error import ModelError
@@ -181,5 +220,5 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
                       perception=vision_proc or perception, planner_factory=lambda j: Planner(j, geometry, kin),
                       loop_params=loop, monitors=monitors, world=world, camera_model=camera_model,
                       geometry=geometry, camera_monitor=CameraStalenessMonitor(limits.camera_timeout),
-                      provenance=provenance, checks=checks, close=close)
+                      provenance=provenance, checks=checks, close=close, wire=control_process)
     return parts

@@ -13,6 +13,11 @@ supervisor in the caller's thread reads the latest estimate with its frame
 timestamp from a shared slot; an estimate older than ``perception.max_age`` is
 never acted on.
 
+``parts.wire`` (``--wire``, real time only): the 500 Hz loop and the driver run in a
+``drivers.control_process.ControlProcess`` child; ``WireLoop``/``WireStreamer``/``WireRobot``
+give the supervisor, the vision thread and the simulated world the same view of it through the
+shared-memory mailbox (plans go down as joint waypoint lists, streamed rest to rest by ruckig).
+
 Logging goes through ``SessionWriter`` (its own thread); the control loop never
 logs.
 """
@@ -68,6 +73,7 @@ class CellParts:
     camera_monitor: object | None = None   # safety.monitors.CameraStalenessMonitor, while placing
     provenance: dict = field(default_factory=dict)
     checks: dict = field(default_factory=dict)   # connect-check results (name -> "ok" | reason)
+    wire: object | None = None       # drivers.control_process.ControlProcess: the 500 Hz loop in a child
     close: Callable[[], None] = lambda: None
 
 
@@ -182,6 +188,11 @@ class CellRun:
         # controller stops the arm by itself
         self.loop = ControlLoop(parts.gated, self.streamer, self.clock, period=1.0 / c.rate_hz,
                                 lookahead=c.lookahead, gain=c.gain, kick_watchdog=True)
+        self.wire = parts.wire is not None
+        if self.wire:
+            # the loop runs in the ControlProcess child (its own GIL); read and command it there
+            self.streamer = WireStreamer(parts.wire)
+            self.loop = WireLoop(parts.wire, parts.robot, 1.0 / c.rate_hz)
         self.closed = ClosedLoop(parts.loop_params)
         self.status = Status(eps=parts.loop_params.eps)
         self.shared = LatestEstimate()
@@ -575,10 +586,12 @@ class CellRun:
         self.loop.sync_from_robot()
         self._start = self._start_q()   # warm the stage tables and IK before the loop thread runs
         if self.realtime:
-            # threads share the GIL: switch often so the 500 Hz loop gets its turns while the
-            # supervisor plans and the vision thread runs perception (the lab cell uses processes)
+            # threads share the GIL: switch often so the 500 Hz loop (or, with the loop in its own
+            # process, the vision thread) gets its turns while the supervisor plans
             sys.setswitchinterval(0.0005)
+        if self.realtime and not self.wire:
             self._control_thread = self.loop.start_thread(self._stop_event, priority=None, lock_memory=False)
+        if self.realtime:
             self._vision_thread = threading.Thread(target=self._vision_worker, name="vision", daemon=True)
             self._vision_thread.start()
         try:
@@ -880,3 +893,219 @@ class CellRun:
                         frames=self.frames, session=str(self.session.path) if self.session is not None else "")
         self._event("result", **{k: v for k, v in res.to_json().items() if k != "transitions"})
         return res
+
+
+# ---------------------------------------------------------------------- wire mode
+class WireRobot:
+    """The arm as the owner sees it when the 500 Hz loop runs in a ``ControlProcess``: ``connect``
+    starts the child (which builds and connects the real driver), ``state`` reads the mailbox."""
+
+    def __init__(self, cp):
+        self.cp = cp
+
+    @property
+    def connected(self) -> bool:
+        return self.cp.alive
+
+    def connect(self) -> None:
+        from drivers.control_process import ControlProcessError
+        if not self.cp.alive:
+            try:
+                self.cp.start()
+            except ControlProcessError as e:
+                raise ConnectionError(str(e)) from None
+
+    def state(self):
+        from drivers.robot import RobotState
+        if not self.cp.alive:
+            raise ConnectionError(f"control process not running ({self.cp.fault() or 'not started'})")
+        s = self.cp.state()
+        z = np.zeros(6)
+        return RobotState(t=s.t, q=s.q, dq=s.dq, tcp_pose=s.tcp_pose, tcp_speed=z, tcp_force=z,
+                          robot_mode=s.robot_mode, safety_mode=s.safety_mode,
+                          safety_status_bits=s.safety_status_bits, runtime_state=s.runtime_state,
+                          connected=s.connected)
+
+    def disconnect(self) -> None:
+        self.cp.close()
+
+
+class WireGate:
+    """The owner's handle on the gate: the child wraps its driver in the real ``GatedRobot``."""
+
+    def set_watchdog(self, hz) -> None:
+        pass   # the child's loop streams every cycle; its own stale-state limit stops the arm
+
+
+class _WireStats:
+    def __init__(self, cp):
+        self.cp = cp
+
+    def _s(self, key):
+        try:
+            return getattr(self.cp.state(), key)
+        except (ConnectionError, RuntimeError):   # not started, gone, or mid-write
+            return 0
+
+    @property
+    def n(self) -> int:
+        return int(self._s("cycles")) if self.cp.alive else 0
+
+    @property
+    def missed(self) -> int:
+        return 0   # the child's loop reacts to its own overruns (stale_limit); counts are in summary()
+
+    over_2x = missed
+
+    def summary(self):
+        return self.cp.stats()
+
+
+class WireLoop:
+    """What ``CellRun`` reads of its control loop, backed by the ``ControlProcess`` mailbox."""
+
+    def __init__(self, cp, robot: WireRobot, period: float):
+        self.cp, self.robot, self.period = cp, robot, float(period)
+        self.stats = _WireStats(cp)
+        self.streamer = None
+
+    @property
+    def last_state(self):
+        try:
+            return self.robot.state()
+        except (ConnectionError, RuntimeError):   # not started, gone, or mid-write
+            return None
+
+    @property
+    def last_command(self):
+        return None   # the commands live in the child
+
+    heartbeat_limit = 1.0   # s without a published cycle: the child is stuck (it stops the arm itself)
+
+    @property
+    def fault(self) -> str:
+        if self.cp.pid is None:
+            return ""
+        f = self.cp.fault()
+        if f or not self.cp.alive:
+            return f
+        age = self.cp.state().age
+        return f"link lost: control process published no cycle for {age:.2f} s" \
+            if age > self.heartbeat_limit else ""
+
+    def tick(self) -> bool:
+        return True
+
+    def sync_from_robot(self) -> None:
+        pass
+
+    def start_thread(self, *a, **k):
+        return None
+
+
+class _WireTarget:
+    def __init__(self, owner):
+        self.owner = owner
+
+    @property
+    def q(self):
+        return self.owner.target_q()
+
+
+class WireStreamer:
+    """``PlanStreamer``'s interface over ``ControlProcess.set_targets``: a plan's joint paths become
+    one waypoint list (thinned to joint steps of ``min_step``, rest to rest at each), streamed by
+    ruckig in the child through its safety gate."""
+
+    def __init__(self, cp, max_waypoints: int = 1024, min_step: float = 0.02):
+        self.cp = cp
+        self.max_waypoints, self.min_step = int(max_waypoints), float(min_step)
+        self.js = _WireTarget(self)
+        self.generation = 0
+        self._gen = 0                  # the ControlProcess generation of the last list
+        self._W = None
+        self._nodes = None
+        self._stopped = False
+        self._stops = 0                # stops requested (the child counts the ones it applied)
+
+    def _send(self, W, nodes) -> None:
+        W = np.asarray(W, dtype=float)
+        if len(W) > self.max_waypoints:
+            keep = np.unique(np.linspace(0, len(W) - 1, self.max_waypoints).round().astype(int))
+            W, nodes = W[keep], np.asarray(nodes)[keep]
+        self._gen = self.cp.set_targets(W)
+        self._W, self._nodes = W, np.asarray(nodes, dtype=int)
+        self._stopped = False
+        self.generation += 1
+
+    def _thin(self, Q, nodes):
+        """Keep the ends and every waypoint a joint step of ``min_step`` from the last one kept."""
+        keep = [0]
+        for i in range(1, len(Q) - 1):
+            if np.max(np.abs(Q[i] - Q[keep[-1]])) >= self.min_step:
+                keep.append(i)
+        if len(Q) > 1:
+            keep.append(len(Q) - 1)
+        return Q[keep], np.asarray(nodes)[keep]
+
+    def load(self, path) -> None:
+        paths = list(path) if isinstance(path, (list, tuple)) else [path]
+        Qs, Ns = [], []
+        for p in paths:
+            Q, N = self._thin(np.asarray(p.Q, dtype=float), np.asarray(p.node_index))
+            Qs.append(Q)
+            Ns.append(N)
+        self._send(np.concatenate(Qs), np.concatenate(Ns))
+
+    def goto(self, q, q_from, pieces: int = 24) -> None:
+        # one rest-to-rest ruckig move (the child's gate enforces the TCP speed cap)
+        self._send(np.asarray(q, dtype=float).reshape(1, 6), [0])
+
+    def stop(self) -> None:
+        if self.cp.alive:
+            self.cp.request_stop()
+            self._stops += 1
+        self._stopped = True
+
+    def _st(self):
+        try:
+            return self.cp.state()
+        except (ConnectionError, RuntimeError):   # not started, gone, or mid-write
+            return None
+
+    @property
+    def pending(self) -> bool:
+        st = self._st()
+        return st is not None and self._gen > 0 and st.targets_applied < self._gen and not self._stopped
+
+    @property
+    def segments_left(self) -> int:
+        return 0
+
+    def node_index(self) -> int:
+        st = self._st()
+        if st is None or self._nodes is None or st.targets_applied < self._gen:
+            return 0
+        return int(self._nodes[min(max(st.waypoint_index, 0), len(self._nodes) - 1)])
+
+    def fraction(self) -> float:
+        st = self._st()
+        if st is None or self._W is None:
+            return 0.0
+        return float(min(st.waypoint_index + (1 if st.done else 0), len(self._W))) / len(self._W)
+
+    def idle(self) -> bool:
+        st = self._st()
+        return st is None or (st.targets_applied >= self._gen and st.stops_applied >= self._stops and st.done)
+
+    def finished(self) -> bool:
+        st = self._st()
+        return (st is not None and not self._stopped and self._W is not None and st.targets_applied == self._gen
+                and st.done and st.waypoint_index >= len(self._W) - 1)
+
+    def target_q(self):
+        """Where the arm should rest: the last waypoint, or (after a stop) where it stopped."""
+        st = self._st()
+        if self._stopped or self._W is None:
+            return None if st is None else st.q
+        return self._W[-1] if self.finished() or st is None else st.q

@@ -92,11 +92,15 @@ def run(args) -> int:
     sim = None
     realtime = bool(args.realtime or args.wire)
     if args.wire:
-        # the real ur_rtde driver against the loopback controller simulator (wall clock only)
+        # the real ur_rtde driver against the loopback controller simulator (wall clock only); the
+        # simulator's TCP is the planner's (planning.ur5e.flange_T_tcp_for(gripper))
         import dataclasses
 
         from drivers.ursim.process import start_simulator
-        sim = start_simulator(None)
+        from planning.ur5e import ROBOTIQ_2F85_TCP_Z
+        depth = float(getattr(cfg.geometry.gripper, "tcp_depth", 0.0))
+        sim = start_simulator(None, tcp_offset=[0.0, 0.0, ROBOTIQ_2F85_TCP_Z - depth, 0.0, 0.0, 0.0],
+                              noisy=False, unlock_delay_s=0.5)
         cfg = dataclasses.replace(cfg, robot={"type": "ur_rtde", "host": sim.host})
         print(f"dlo-cell run: UR simulator on {sim.host} (log {sim.log_path})", file=sys.stderr)
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -107,9 +111,10 @@ def run(args) -> int:
     parts = None
     session = None
     try:
-        parts = build_parts(job, cfg, realtime=realtime)
+        parts = build_parts(job, cfg, realtime=realtime, wire=bool(args.wire))
         if cfg.robot.get("type") == "ur_rtde":
-            # ur_rtde's constructors hold the GIL: connect before any thread of ours starts
+            # ur_rtde's constructors hold the GIL: connect before any thread of ours starts (with
+            # --wire this starts the control process, which builds and connects the driver)
             try:
                 parts.robot.connect()
             except ConnectionError as e:
