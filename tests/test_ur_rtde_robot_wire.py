@@ -16,30 +16,10 @@ pytest.importorskip("rtde_receive")
 from drivers.clock import WallClock
 from drivers.control_loop import ControlLoop
 from drivers.robot import RobotError
-from drivers.ur_rtde_robot import URRTDERobot
 from drivers.ursim.process import start_simulator
 from planning.motion import JointStreamer
 
-SIM_KW = {"unlock_delay_s": 0.2, "max_lifetime_s": 90.0}
-
-
-def wait_until(pred, timeout=3.0, period=0.005):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(period)
-    return bool(pred())
-
-
-@pytest.fixture
-def rig():
-    sim = start_simulator(None, **SIM_KW)
-    robot = URRTDERobot(sim.host)
-    robot.connect()
-    yield sim, robot
-    robot.disconnect()
-    sim.stop()
+from _wire_util import SIM_KW, wait_until
 
 
 def start_loop(robot, target, refusal_grace=0.03):

@@ -296,16 +296,7 @@ dashboard_client = pytest.importorskip("dashboard_client")
 
 from drivers.ursim.process import start_simulator
 
-SIM_KW = {"unlock_delay_s": 0.2, "max_lifetime_s": 120.0}
-
-
-def wait_until(pred, timeout=3.0, period=0.005):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(period)
-    return bool(pred())
+from _wire_util import SIM_KW, wait_until
 
 
 class Client:

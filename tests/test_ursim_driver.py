@@ -15,31 +15,10 @@ dashboard_client = pytest.importorskip("dashboard_client")
 
 from drivers.clock import WallClock
 from drivers.control_loop import ControlLoop
-from drivers.ur_rtde_robot import URRTDERobot
-from drivers.ursim.process import start_simulator
 from planning.motion import JointStreamer
 from planning.ur5e import UR5e
 
-SIM_KW = {"unlock_delay_s": 0.2, "max_lifetime_s": 120.0}
-
-
-def wait_until(pred, timeout=3.0, period=0.005):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(period)
-    return bool(pred())
-
-
-@pytest.fixture
-def rig():
-    sim = start_simulator(None, **SIM_KW)
-    robot = URRTDERobot(sim.host)
-    robot.connect()
-    yield sim, robot
-    robot.disconnect()
-    sim.stop()
+from _wire_util import wait_until
 
 
 def start_loop(robot, target):
