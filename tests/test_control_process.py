@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import os
 import signal
-import time
 
 import numpy as np
 import pytest
+from _wire_util import wait_until as _wait_until
 
 from drivers.control_process import ControlProcess, ControlProcessError, WaypointStreamer, _seq_read
 from planning.motion import JointStreamer
@@ -19,12 +19,7 @@ SLOW = {"v_max": np.full(6, 0.3), "a_max": np.full(6, 1.0), "priority": None, "l
 
 
 def wait_until(pred, timeout=10.0, period=0.01):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(period)
-    return bool(pred())
+    return _wait_until(pred, timeout, period)
 
 
 @pytest.fixture(scope="module")

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import logging
 import socket
-import threading
 
 from drivers.robot import RuntimeState
 from drivers.ursim.controller import ROBOT_MODE_NAMES, SAFETY_NAMES
+from drivers.ursim.net import ConnectionServer
 
 log = logging.getLogger("ursim.dashboard")
 
@@ -117,49 +117,22 @@ def handle_line(ctl, line: str) -> tuple[str, bool]:
     return f"could not understand: '{cmd}'", False
 
 
-class DashboardServer:
-    def __init__(self, ctl, listener):
-        self.ctl = ctl
-        self.listener = listener
-        self.conns: set[socket.socket] = set()
-        self.lock = threading.Lock()
-        listener.on_accept = self._accept
+class DashboardServer(ConnectionServer):
+    thread_name = "dashboard-conn"
+    nodelay = True
 
-    def _accept(self, sock: socket.socket) -> None:
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        with self.lock:
-            self.conns.add(sock)
-        threading.Thread(target=self._serve, args=(sock,), name="dashboard-conn", daemon=True).start()
-
-    def _serve(self, sock: socket.socket) -> None:
-        try:
-            sock.sendall((BANNER + "\n").encode())
-            buf = b""
-            while True:
-                data = sock.recv(4096)
-                if not data:
-                    break
-                buf += data
-                while b"\n" in buf:
-                    raw, buf = buf.split(b"\n", 1)
-                    reply, close = handle_line(self.ctl, raw.decode("utf-8", "replace"))
-                    sock.sendall((reply + "\n").encode())
-                    if close:
-                        return
-        except OSError:
-            pass
-        finally:
-            with self.lock:
-                self.conns.discard(sock)
-            sock.close()
-
-    def drop_all(self) -> int:
-        with self.lock:
-            conns = list(self.conns)
-        for s in conns:
-            try:
-                s.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-        return len(conns)
+    def handle(self, sock: socket.socket) -> None:
+        sock.sendall((BANNER + "\n").encode())
+        buf = b""
+        while True:
+            data = sock.recv(4096)
+            if not data:
+                return
+            buf += data
+            while b"\n" in buf:
+                raw, buf = buf.split(b"\n", 1)
+                reply, close = handle_line(self.ctl, raw.decode("utf-8", "replace"))
+                sock.sendall((reply + "\n").encode())
+                if close:
+                    return
 

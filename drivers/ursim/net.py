@@ -89,3 +89,51 @@ class Listener:
             self._drop_socket()
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout=1.0)
+
+
+class ConnectionServer:
+    """Per-connection threads over a Listener, tracked so a fault can drop them all at once.
+
+    Subclasses implement ``handle(sock)``; a socket error ends the connection quietly, the
+    way a controller port does when its client goes away.
+    """
+
+    thread_name = "conn"
+    nodelay = False
+
+    def __init__(self, ctl, listener):
+        self.ctl = ctl
+        self.listener = listener
+        self.conns: set[socket.socket] = set()
+        self.lock = threading.Lock()
+        listener.on_accept = self._accept
+
+    def _accept(self, sock: socket.socket) -> None:
+        if self.nodelay:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        with self.lock:
+            self.conns.add(sock)
+        threading.Thread(target=self._serve, args=(sock,), name=self.thread_name, daemon=True).start()
+
+    def _serve(self, sock: socket.socket) -> None:
+        try:
+            self.handle(sock)
+        except OSError:
+            pass
+        finally:
+            with self.lock:
+                self.conns.discard(sock)
+            sock.close()
+
+    def handle(self, sock: socket.socket) -> None:
+        raise NotImplementedError
+
+    def drop_all(self) -> int:
+        with self.lock:
+            conns = list(self.conns)
+        for s in conns:
+            try:
+                s.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+        return len(conns)

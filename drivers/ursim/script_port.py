@@ -10,9 +10,9 @@ from __future__ import annotations
 import logging
 import re
 import socket
-import threading
 
 from drivers.ursim.control_script import RT_CMDS, STOP_SCRIPT, ControlScript
+from drivers.ursim.net import ConnectionServer
 from drivers.ursim.programs import (
     _NUM,
     GenericProgram,
@@ -41,38 +41,21 @@ def make_program(text: str):
 
 
 # -- the port ------------------------------------------------------------------------------
-class ScriptServer:
+class ScriptServer(ConnectionServer):
     """Accepts script clients; each connection's text is split into programs and statements."""
 
-    def __init__(self, ctl, listener):
-        self.ctl = ctl
-        self.listener = listener
-        self.conns: set[socket.socket] = set()
-        self.lock = threading.Lock()
-        listener.on_accept = self._accept
+    thread_name = "script-conn"
 
-    def _accept(self, sock: socket.socket) -> None:
-        with self.lock:
-            self.conns.add(sock)
-        threading.Thread(target=self._serve, args=(sock,), name="script-conn", daemon=True).start()
-
-    def _serve(self, sock: socket.socket) -> None:
+    def handle(self, sock: socket.socket) -> None:
         buf = ""
-        try:
-            while True:
-                data = sock.recv(65536)
-                if not data:
-                    break
-                buf += data.decode("utf-8", "replace")
-                items, buf = split_programs(buf)
-                for kind, text in items:
-                    self._run(kind, text)
-        except OSError:
-            pass
-        finally:
-            with self.lock:
-                self.conns.discard(sock)
-            sock.close()
+        while True:
+            data = sock.recv(65536)
+            if not data:
+                return
+            buf += data.decode("utf-8", "replace")
+            items, buf = split_programs(buf)
+            for kind, text in items:
+                self._run(kind, text)
 
     def _run(self, kind: str, text: str) -> None:
         ctl = self.ctl
@@ -90,14 +73,4 @@ class ScriptServer:
             ctl.log_event(f"textmsg {text[8:-1]}")
         else:
             ctl.log_event(f"script port statement not simulated: {text[:80]}")
-
-    def drop_all(self) -> int:
-        with self.lock:
-            conns = list(self.conns)
-        for s in conns:
-            try:
-                s.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
-        return len(conns)
 
