@@ -98,13 +98,22 @@ class SimWorld:
         return self.strip.events
 
     def placement_report(self, job) -> dict:
-        """Success as the simulated strip reports it: tip within 5 mm, flat, slip <= 1 mm, no fold."""
+        """Success as the simulated strip reports it: tip within 5 mm, flat, slip <= 1 mm while
+        rolling, no fold.
+
+        ``slip`` is the paper's non-slip condition: how far a contact slid on the tray while the
+        gripper held the strip (stages II and III). What the strip does after the fingers open
+        (it springs back and lays itself down) is ``release_slip``, reported beside it; where it
+        moves the strip, the tip error (measured on the strip at rest) counts it.
+        """
         s = self.strip
         tip_err = float(s.final_placement_error(job.target.x))
         flat = bool(s.is_flat())
-        slip = float(s.slip_total)
+        release_slip = float(s.release_slip)
+        slip = float(s.slip_total) - release_slip if self.released else float(s.slip_total)
         folded = bool(s.folded())
         return {"tip_error": abs(tip_err), "tip_error_signed": tip_err, "flat": flat, "slip": slip,
+                "release_slip": release_slip, "slip_total": float(s.slip_total),
                 "folded": folded, "released": self.released,
                 "events": [f"{e.kind}@{e.t:.2f}s" for e in s.events][-20:],
                 "success": bool(self.released and abs(tip_err) <= 0.005 and flat and slip <= 0.001

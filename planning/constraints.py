@@ -19,8 +19,10 @@ from planning.stages import Batch, Setup, tcp_positions_axes
 
 OK = 0
 CODES = ("ok", "stability", "self-intersection", "penetration", "friction", "finger clearance",
-         "workspace", "reachability", "tray footprint", "tool tilt", "bend radius")
-STABILITY, SELF_INTERSECTION, PENETRATION, FRICTION, FINGERS, WORKSPACE, REACH, FOOTPRINT, TILT, BEND = range(1, 11)
+         "workspace", "reachability", "tray footprint", "tool tilt", "bend radius", "anchoring",
+         "contact force")
+(STABILITY, SELF_INTERSECTION, PENETRATION, FRICTION, FINGERS, WORKSPACE, REACH, FOOTPRINT, TILT, BEND,
+ ANCHOR, FORCE) = range(1, 13)
 
 PEN_TOL = 1e-5        # m: table interpolation error is ~2e-6 L~
 SEARCH_MARGIN = 1e-5  # m: the batched checks are this much stricter than the per-node ones
@@ -41,6 +43,16 @@ class Tolerances:
     # (drivers/sim/strip.py, fold_kink) creases food bent tighter than thickness / 2; twice the
     # thickness keeps a factor 4 on that, which covers its discrete curvature and model error.
     bend_radius_factor: float = 1.0
+    # Anchoring (stages II/III): the contact holds the strip only while it pushes on the tray. A
+    # straight strip hanging from the gripper at its clamp angle must reach at least this far
+    # below the tray, so the strip cannot escape the plan by swinging its tip off the contact
+    # with its bending released (the hanging strip touches with no force: rotating the gripper
+    # before it is pressed down swings the tip away instead of bending the strip about it).
+    anchor_depth: float = 0.5e-3   # m
+    # The contact force stays this far inside the friction cone: the true strip's force differs
+    # from the model's (gravity, stiffness error, a discrete contact patch) by a few degrees.
+    friction_margin: float = math.radians(5.0)
+    anchor_k_free: float = 0.0125  # k at or below this (the touch itself) is exempt
 
 
 # ---------------------------------------------------------------- single-node checks
@@ -79,6 +91,39 @@ def min_bend_radius(stage: int, k: float, s0: float, Lt: float, suspended: float
     if kap * r_min > 1.0 + 1e-9:
         return (f"bend radius: the strip bends to a radius of {1e3 / kap:.1f} mm, "
                 f"tighter than the minimum {1e3 * r_min:.1f} mm")
+    return None
+
+
+def swing_depth(gripper, suspended: float, height: float) -> float:
+    """How far (m) a straight strip of the suspended length, hanging from the gripper at its
+    clamp angle, would reach below the tray (negative: it would hang clear of it)."""
+    g = np.asarray(gripper, dtype=float)
+    return float(height - (g[..., 1] - suspended * np.sin(g[..., 2])))
+
+
+def anchoring(stage: int, k: float, gripper, suspended: float, height: float,
+              tol: Tolerances = Tolerances()) -> str | None:
+    """The contact pushes: the straight, unbent strip could not hang clear of the tray."""
+    if stage == 1 or k <= tol.anchor_k_free:
+        return None
+    d = swing_depth(gripper, suspended, height)
+    if d < tol.anchor_depth - 1e-9:
+        return (f"anchoring: the unbent strip would hang {-d * 1e3:.1f} mm clear of the tray below the "
+                f"gripper (needs {tol.anchor_depth * 1e3:.1f} mm into it): the tip would swing off the "
+                f"contact instead of bending about it")
+    return None
+
+
+def contact_force(stage: int, EI: float, k: float, Lt: float, limit: float) -> str | None:
+    """The end force lambda_r = EI sigma^2 (the tip or lift-off contact and the fingers take it)
+    stays below the food's limit: a short arc of a strongly bent elastica presses with
+    hundreds of newtons, which crushes food and lets any instability release a jump."""
+    if stage == 1:
+        return None
+    from planning import elastica
+    f = float(elastica.force_magnitude(EI, k, Lt))
+    if not f <= limit * (1.0 + 1e-9):
+        return f"contact force: the strip would press with {f:.1f} N, more than its limit {limit:.1f} N"
     return None
 
 
@@ -144,19 +189,21 @@ def approach(shape, height: float, dist_to_target: float, margin: float, radius:
     return None
 
 
-def friction(stage: int, psi: float, mu: float, normal_angle: float = math.pi / 2) -> str | None:
+def friction(stage: int, psi: float, mu: float, normal_angle: float = math.pi / 2,
+             margin: float = 0.0) -> str | None:
     """Non-slip: the tip (II) or lift-off (III) force +lambda_r (cos psi, sin psi) inside the cone.
 
-    |psi - alpha(n)| <= atan mu with mu = min(mu1, mu2), and it must push (unilateral).
+    |psi - alpha(n)| <= atan mu - margin with mu = min(mu1, mu2), and it must push (unilateral).
     """
     if stage == 1:
         return None
     d = math.remainder(psi - normal_angle, 2 * math.pi)
     if math.cos(d) <= 0:
         return f"friction: the contact force would pull the strip off the tray (psi = {math.degrees(psi):.1f} deg)"
-    if abs(d) > math.atan(mu) + 1e-12:
+    if abs(d) > math.atan(mu) - margin + 1e-12:
         return (f"friction: the contact force is {math.degrees(abs(d)):.1f} deg off the normal, "
-                f"outside the cone atan({mu:g}) = {math.degrees(math.atan(mu)):.1f} deg")
+                f"outside the cone atan({mu:g}) = {math.degrees(math.atan(mu)):.1f} deg less the "
+                f"{math.degrees(margin):.0f} deg margin")
     return None
 
 
@@ -321,7 +368,7 @@ def batch_codes(setup: Setup, batch: Batch, tol: Tolerances = Tolerances(),
 
     if batch.stage != 1:
         d = np.remainder(batch.psi - job.surface.normal_angle + np.pi, 2 * np.pi) - np.pi
-        mark((np.abs(d) > math.atan(job.surface.mu) + 1e-12) | (np.cos(d) <= 0), FRICTION)
+        mark((np.abs(d) > math.atan(job.surface.mu) - tol.friction_margin + 1e-12) | (np.cos(d) <= 0), FRICTION)
         tab = fasteval.table(setup.direction)
         rows = tab.row(batch.k)
         off = np.abs(batch.k - tab.ks[rows]) > 1e-9   # off the grid: conservative c_PC
@@ -335,6 +382,12 @@ def batch_codes(setup: Setup, batch: Batch, tol: Tolerances = Tolerances(),
         kap = tab.max_curvature(batch.k, batch.suspended / batch.Lt) / batch.Lt
         mark(kap * r_min * (1.0 + 1e-4) > 1.0, BEND)   # a hair stricter than the per-node check
         mark(batch.shape[:, :, 1].min(axis=1) < setup.h - 0.5 * PEN_TOL, PENETRATION)
+        g = batch.gripper
+        depth = setup.h - (g[:, 1] - batch.suspended * np.sin(g[:, 2]))
+        mark((batch.k > tol.anchor_k_free) & (depth < tol.anchor_depth + SEARCH_MARGIN), ANCHOR)
+        from planning import elastica
+        lam = elastica.force_magnitude(job.dlo.EI, batch.k, batch.Lt)
+        mark(~(lam <= job.dlo.contact_force_limit * (1.0 - 1e-6)), FORCE)
     else:
         tip_y = batch.shape[:, 0, 1]
         if target_tray_xy is None:

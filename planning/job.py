@@ -14,6 +14,7 @@ from pathlib import Path
 
 from planning.validate import ConfigError, Fields, load_yaml
 
+FORCE_FACTOR = 200.0   # default contact force limit in EI / L_f^2 (see DLO.max_contact_force)
 DLO_DIR = Path(__file__).resolve().parent.parent / "config" / "dlo"
 
 
@@ -27,6 +28,17 @@ class DLO:
     grasp_length: float    # m, held between the fingers
     color_bgr: tuple[int, int, int] = (60, 60, 200)
     density: float = 1050.0  # kg/m^3, for the simulated strip's gravity
+    # N: the largest contact force the strip may take (the elastica's end force lambda_r, which the
+    # fingers and the tray share). None: FORCE_FACTOR EI / L_f^2, about 5 times the tip load when
+    # stage II starts (~36 EI / L_f^2). Unbounded, the end of stage III pressed the default steak
+    # with 1.6 kN and the simulated strip snapped; the bound trades the rolled length for force.
+    max_contact_force: float | None = None
+
+    @property
+    def contact_force_limit(self) -> float:
+        if self.max_contact_force is not None:
+            return float(self.max_contact_force)
+        return FORCE_FACTOR * self.EI / self.free_length ** 2
 
     @property
     def free_length(self) -> float:
@@ -96,7 +108,8 @@ class Job:
 
 
 def _dlo_from(f: Fields) -> DLO:
-    f.unknown({"name", "length", "EI", "width", "thickness", "grasp_length", "color_bgr", "density"})
+    f.unknown({"name", "length", "EI", "width", "thickness", "grasp_length", "color_bgr", "density",
+               "max_contact_force"})
     length = f.num("length", gt=0.0, le=2.0)
     grasp = f.num("grasp_length", gt=0.0)
     if grasp >= 0.5 * length:
@@ -111,6 +124,7 @@ def _dlo_from(f: Fields) -> DLO:
         grasp_length=grasp,
         color_bgr=tuple(int(max(0, min(255, c))) for c in color),
         density=f.num("density", 1050.0, gt=0.0),
+        max_contact_force=f.num("max_contact_force", gt=0.0) if f.has("max_contact_force") else None,
     )
 
 

@@ -863,6 +863,7 @@ class Planner:
         """Every constraint but reachability on one node (the exact, per-node functions)."""
         job, st = self.job, self.setup
         r = C.stability_check(n.stage, n.k, n.Ltilde, st.L_f - n.l if n.stage == 3 else st.L_f)
+        r = r or C.contact_force(n.stage, job.dlo.EI, n.k, n.Ltilde, job.dlo.contact_force_limit)
         r = r or C.self_intersection(n.shape)
         r = r or C.curl(n.shape, self.settings.tol.max_turn)
         r = r or C.min_bend_radius(n.stage, n.k, n.s0, n.Ltilde, st.L_f - n.l if n.stage == 3 else st.L_f,
@@ -875,7 +876,9 @@ class Planner:
                                 self.settings.tol.stage1_approach, self.settings.tol.approach_radius)
         else:
             r = r or C.penetration(n.shape, st.h)
-        r = r or C.friction(n.stage, n.psi, job.surface.mu, job.surface.normal_angle)
+            r = r or C.anchoring(n.stage, n.k, n.gripper, st.L_f - n.l if n.stage == 3 else st.L_f, st.h,
+                                 self.settings.tol)
+        r = r or C.friction(n.stage, n.psi, job.surface.mu, job.surface.normal_angle, self.settings.tol.friction_margin)
         r = r or C.finger_clearance(n.gripper, n.shape, self.geometry.gripper, job.dlo.thickness, st.h,
                                     job.clearance)
         r = r or C.gripper_tilt(n.gripper[2], job.direction, self.settings.tol.back_tilt)
@@ -885,7 +888,7 @@ class Planner:
     def margins(self, nodes: list) -> dict:
         """Smallest margin of each constraint over the plan (SI units; positive = satisfied)."""
         job, st = self.job, self.setup
-        mu = math.atan(job.surface.mu)
+        mu = math.atan(job.surface.mu) - self.settings.tol.friction_margin
         stab, fric, fing, pen = [], [], [], []
         from planning.stability import c_pc_conservative
         for n in nodes:

@@ -142,8 +142,10 @@ def test_batch_codes_agree_with_single_checks(setup):
     tol = C.Tolerances()
     seen = set()
     for i, nd in enumerate(nodes):
-        r = (C.friction(2, nd.psi, job.surface.mu)
+        r = (C.friction(2, nd.psi, job.surface.mu, margin=tol.friction_margin)
              or C.stability_check(2, nd.k, nd.Ltilde, setup.L_f)
+             or C.contact_force(2, job.dlo.EI, nd.k, nd.Ltilde, job.dlo.contact_force_limit)
+             or C.anchoring(2, nd.k, nd.gripper, setup.L_f, setup.h, tol)
              or C.self_intersection(nd.shape) or C.curl(nd.shape, tol.max_turn)
              or C.penetration(nd.shape, setup.h)
              or C.finger_clearance(nd.gripper, nd.shape, setup.geometry.gripper, job.dlo.thickness, setup.h,
@@ -155,8 +157,42 @@ def test_batch_codes_agree_with_single_checks(setup):
             assert r is None, r
         if r is None and codes[i] not in (C.OK, C.WORKSPACE, C.REACH):
             # the batch may only be stricter by its tiny search margin / its conservative table bound
-            assert codes[i] in (C.FINGERS, C.BEND)
+            assert codes[i] in (C.FINGERS, C.BEND, C.ANCHOR, C.FORCE)
     assert {"ok", "friction", "stability"} <= seen
+
+
+def test_anchoring_needs_the_strip_pressed_onto_the_tray(setup):
+    """The straight strip touching the tray is the swing limit: turned at the same height it hangs
+    clear (its tip would swing off the contact), pressed lower it would reach into the tray."""
+    L_f, h, tol = setup.L_f, setup.h, C.Tolerances()
+    touch = (0.0, h + L_f, math.pi / 2)
+    assert C.swing_depth(touch, L_f, h) == pytest.approx(0.0, abs=1e-12)
+    turned = (0.0, h + L_f, math.pi / 2 + 0.2)
+    assert C.swing_depth(turned, L_f, h) < 0
+    assert "anchoring" in C.anchoring(2, 0.2, turned, L_f, h, tol)
+    pressed = (0.0, h + L_f - 0.002, math.pi / 2 + 0.02)
+    assert C.anchoring(2, 0.2, pressed, L_f, h, tol) is None
+    assert C.anchoring(2, tol.anchor_k_free, turned, L_f, h, tol) is None   # the touch itself
+
+
+def test_contact_force_limit_scales_with_the_period(setup):
+    from planning import elastica
+    dlo = setup.job.dlo
+    lim = dlo.contact_force_limit
+    assert lim == pytest.approx(200.0 * dlo.EI / dlo.free_length ** 2)
+    # lambda_r = EI (4 K(k) / L~)^2: halving the period quadruples the force
+    f1 = float(elastica.force_magnitude(dlo.EI, 0.6, 0.2))
+    assert float(elastica.force_magnitude(dlo.EI, 0.6, 0.1)) == pytest.approx(4 * f1)
+    Lt_min = 4 * float(__import__("scipy.special", fromlist=["ellipk"]).ellipk(0.36)) * math.sqrt(dlo.EI / lim)
+    assert C.contact_force(3, dlo.EI, 0.6, Lt_min * 1.01, lim) is None
+    assert "contact force" in C.contact_force(3, dlo.EI, 0.6, Lt_min * 0.99, lim)
+
+
+def test_friction_margin_shrinks_the_cone():
+    mu = 0.6
+    edge = math.pi / 2 + math.atan(mu) - math.radians(3.0)
+    assert C.friction(2, edge, mu) is None
+    assert "margin" in C.friction(2, edge, mu, margin=math.radians(5.0))
 
 
 @pytest.mark.parametrize("k", [0.5, 0.85, 0.92, 0.96])
