@@ -51,9 +51,18 @@ class PerceptionConfig:
 @dataclass(frozen=True)
 class RecoveryConfig:
     max_recoveries: int = 3
-    length_tolerance: float = 0.02  # LOAD: re-plan when the measured hanging length is > 2 % off
+    # LOAD: re-plan when the measured hanging length is this far off (vision measures it to ~0.5 mm;
+    # the planner presses the strip by this margin before it turns the gripper, see
+    # planning.constraints.Tolerances.anchor_length_frac, so a strip shorter by less still touches)
+    length_tolerance: float = 0.005
     rest_timeout: float = 3.0       # s: the arm must reach rest within this after a stop request
     stale_limit: float = 1.0        # s without a usable estimate while placing -> FAULT (camera lost)
+    # RECOVER looks at the strip at rest for up to observe_s and keeps up to observe_frames usable
+    # estimates: the median one is the observed state; if its error is within eps the divergence
+    # was the camera's (a glitch while moving), and the cell resumes the plan instead of re-planning
+    # from a wrong observation
+    observe_frames: int = 5
+    observe_s: float = 1.5
 
 
 @dataclass(frozen=True)
@@ -226,6 +235,8 @@ def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
         length_tolerance=r.num("length_tolerance", dr.length_tolerance, gt=0.0, lt=0.5),
         rest_timeout=r.num("rest_timeout", dr.rest_timeout, gt=0.0),
         stale_limit=r.num("stale_limit", dr.stale_limit, gt=0.0),
+        observe_frames=r.integer("observe_frames", dr.observe_frames, ge=1, le=100),
+        observe_s=r.num("observe_s", dr.observe_s, gt=0.0, le=30.0),
     )
     se = f.sub("session", {})
     se.unknown(set(SessionConfig.__dataclass_fields__))

@@ -758,30 +758,24 @@ class CellRun:
                           f"{self.recoveries - 1} recoveries used (max {self.cfg.recovery.max_recoveries}); "
                           f"last: {self._last_decision.reason if self._last_decision else '?'}")
             return
-        # observe the strip at rest: that is the state to re-plan from
-        est = None
-        t_end = self.clock.now() + 1.0
-        while self.clock.now() < t_end:
-            self._tick()
-            frame = self._new_frame() if not self.realtime else self._latest_frame_rt()
-            if frame is None:
-                continue
-            st = self.loop.last_state
-            node = self._planned_node(None if st is None else st.q)
-            e, dt = self._perceive(frame, node)
-            self._record_estimate(frame, node, e, None, dt)
-            errs = self._est_fields(e)[0]
-            if e is not None and getattr(e, "observed", None) is not None and \
-                    getattr(e, "confidence", 0.0) >= self.closed.params.min_confidence and \
-                    math.isfinite(accuracy_error(errs, self.closed.params.weights)):
-                est = e
-                break
+        est, err, n_seen = self._observe_at_rest()
         unusable, self._unusable_run = getattr(self, "_unusable_run", ""), ""
         if est is None and not unusable:
             est = self._last_estimate     # the estimate that diverged (fresh: it triggered this recovery)
         if est is None or getattr(est, "observed", None) is None:
             self.sup.fire(Event.PLAN_FAILED, "recovery: no usable observation of the strip to re-plan from"
                           + (f" ({unusable}, and none at rest)" if unusable else ""))
+            return
+        st = self.loop.last_state
+        if n_seen and math.isfinite(err) and err <= self.closed.params.eps:
+            # at rest the strip matches the plan: what diverged was the view of a moving strip
+            # (motion blur, a glitch), not the strip. Re-planning from that view would steer the
+            # strip to a wrong state; resume from the planned state nearest the arm instead.
+            self._event("recovery_false_alarm", recovery=self.recoveries, error_at_rest=err, frames=n_seen,
+                        eps=self.closed.params.eps)
+            self._replan_nearest(st, f"recovery {self.recoveries}: at rest the strip matches the plan "
+                                     f"(error {err:.2f} <= eps {self.closed.params.eps:.2f} over {n_seen} "
+                                     f"frames): resumed")
             return
         from planning.planner import PlanningError
         st = self.loop.last_state
@@ -817,6 +811,49 @@ class CellRun:
         self._start_plan(plan, f"recovery {self.recoveries}: re-planned {len(plan.nodes)} nodes from stage "
                                f"{observed.stage} in "
                                f"{time.perf_counter() - t0:.2f} s")
+
+    def _observe_at_rest(self):
+        """Up to ``observe_frames`` usable estimates of the resting strip within ``observe_s``:
+        (the median one by accuracy error, its error, how many), or (None, nan, 0)."""
+        rc = self.cfg.recovery
+        seen = []
+        t_end = self.clock.now() + rc.observe_s
+        while self.clock.now() < t_end and len(seen) < rc.observe_frames:
+            self._tick()
+            frame = self._new_frame() if not self.realtime else self._latest_frame_rt()
+            if frame is None:
+                continue
+            st = self.loop.last_state
+            node = self._planned_node(None if st is None else st.q)
+            e, dt = self._perceive(frame, node)
+            self._record_estimate(frame, node, e, None, dt)
+            errs = self._est_fields(e)[0]
+            err = accuracy_error(errs, self.closed.weights_for(getattr(node, "k", None)))
+            if e is not None and getattr(e, "observed", None) is not None and \
+                    getattr(e, "confidence", 0.0) >= self.closed.params.min_confidence and math.isfinite(err):
+                seen.append((err, e))
+        if not seen:
+            return None, math.nan, 0
+        seen.sort(key=lambda x: x[0])
+        err, est = seen[(len(seen) - 1) // 2]
+        return est, err, len(seen)
+
+    def _replan_nearest(self, st, cause: str) -> None:
+        """Re-plan from the planned configuration nearest the arm (the plan's own state)."""
+        from planning.plan import ObservedState
+        from planning.planner import PlanningError
+        near = ObservedState.from_node(self._planned_node(None if st is None else st.q))
+        if st is not None:
+            near = dataclasses.replace(near, q=tuple(float(v) for v in st.q))
+        t0 = time.perf_counter()
+        try:
+            plan = self.planner.replan(near)
+        except PlanningError as e:
+            self.sup.fire(Event.PLAN_FAILED, f"re-plan from the planned state failed ({e})")
+            return
+        self._event("replanned", recovery=self.recoveries, observed=dataclasses.asdict(near),
+                    seconds=time.perf_counter() - t0, nodes=len(plan.nodes), source="plan")
+        self._start_plan(plan, cause)
 
     def _release(self) -> None:
         g = self.p.gripper
@@ -920,8 +957,7 @@ class WireRobot:
         if not self.cp.alive:
             raise ConnectionError(f"control process not running ({self.cp.fault() or 'not started'})")
         s = self.cp.state()
-        z = np.zeros(6)
-        return RobotState(t=s.t, q=s.q, dq=s.dq, tcp_pose=s.tcp_pose, tcp_speed=z, tcp_force=z,
+        return RobotState(t=s.t, q=s.q, dq=s.dq, tcp_pose=s.tcp_pose, tcp_speed=s.tcp_speed, tcp_force=s.tcp_force,
                           robot_mode=s.robot_mode, safety_mode=s.safety_mode,
                           safety_status_bits=s.safety_status_bits, runtime_state=s.runtime_state,
                           connected=s.connected)

@@ -5,10 +5,17 @@ time, which is enough to make the 500 Hz loop thread miss its state deadlines. T
 builds its own ``vision.pipeline.Perception`` from the models folder and the camera model;
 the parent's vision thread sends the frame (the logged bytes' decoded image) with the
 planned node and blocks on the reply, which releases the GIL.
+
+One request is on the pipe at a time (a lock): a ``close()`` from the main thread while the
+vision thread waits for a reply must not interleave its bytes with a frame's, or the child
+reads a torn message (the UnpicklingError once seen at shutdown).
 """
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
+import pickle
+import threading
 
 
 def _child(conn, models_dir, camera_doc, threads):
@@ -22,19 +29,25 @@ def _child(conn, models_dir, camera_doc, threads):
     while True:
         try:
             msg = conn.recv()
-        except EOFError:
+        except (EOFError, OSError, pickle.UnpicklingError):   # the parent went away mid-message
             return
         if msg is None:
-            return
+            # nothing to flush: skip the interpreter's teardown (torch's takes over a second)
+            conn.close()
+            os._exit(0)
         image, t, index, node_doc, job_doc = msg
         key = repr(job_doc)
         if key not in jobs:
             jobs[key] = job_from_dict(job_doc, "job")
         try:
-            est = perception.process(Frame(image=image, t=t, index=index), PlanNode.from_json(node_doc), jobs[key])
-            conn.send(("ok", est))
-        except Exception as e:   # never kill the child on one frame
-            conn.send(("error", f"{type(e).__name__}: {e}"))
+            reply = ("ok", perception.process(Frame(image=image, t=t, index=index), PlanNode.from_json(node_doc),
+                                              jobs[key]))
+        except Exception as e:  # noqa: BLE001 -- never kill the child on one frame
+            reply = ("error", f"{type(e).__name__}: {e}")
+        try:
+            conn.send(reply)
+        except (OSError, BrokenPipeError):                    # the parent closed its end: done
+            return
 
 
 class VisionProcess:
@@ -47,22 +60,44 @@ class VisionProcess:
                                                       camera_model.to_dict(), threads), daemon=True)
         self._proc.start()
         child.close()
+        self._lock = threading.Lock()
+        self._closed = False
 
     def process(self, frame, node, job):
         from planning.job import job_to_dict
         d = job_to_dict(job)
         doc = {k: v for k, v in d.items() if k in ("name", "dlo", "surface", "plane", "start", "target", "clearance")}
-        self._conn.send((frame.image, float(frame.t), int(frame.index), node.to_json(), doc))
-        kind, out = self._conn.recv()
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("vision process closed")
+            try:
+                self._conn.send((frame.image, float(frame.t), int(frame.index), node.to_json(), doc))
+                kind, out = self._conn.recv()
+            except (EOFError, OSError) as e:
+                raise RuntimeError(f"vision process gone ({type(e).__name__})") from None
         if kind == "error":
             raise RuntimeError(out)
         return out
 
-    def close(self) -> None:
+    def close(self, timeout: float = 5.0) -> None:
+        """Ask the child to exit after the request in flight (if any) has its reply; kill it if it
+        does not. Safe to call twice."""
+        got = self._lock.acquire(timeout=timeout)
         try:
-            self._conn.send(None)
-        except (OSError, BrokenPipeError):
-            pass
-        self._proc.join(timeout=5)
+            if not self._closed and got:
+                try:
+                    self._conn.send(None)
+                except (OSError, BrokenPipeError):
+                    pass
+            self._closed = True
+        finally:
+            if got:
+                self._lock.release()
+        self._proc.join(timeout=timeout if got else 0.5)
         if self._proc.is_alive():
             self._proc.kill()
+            self._proc.join(1.0)
+        try:
+            self._conn.close()
+        except OSError:
+            pass

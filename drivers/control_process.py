@@ -18,7 +18,7 @@ wrapped in ``safety.gate.GatedRobot``: nothing reaches the arm without passing t
 Shared memory, two blocks, each with a single writer and a seqlock (an even/odd
 sequence number around each write; readers retry until it is even and unchanged):
 
-- state (child writes once per cycle): robot state, the waypoint index, done, the
+- state (child writes once per cycle): robot state (TCP speed and force included), the waypoint index, done, the
   loop's counters, a heartbeat, the fault text, and the LoopStats rings themselves
   (the child records into shared memory; the owner computes the percentiles, so the
   loop never sorts 65536 numbers);
@@ -28,6 +28,7 @@ sequence number around each write; readers retry until it is even and unchanged)
 """
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing as mp
 import os
 import signal
@@ -47,7 +48,8 @@ Q, DQ, POSE = slice(3, 9), slice(9, 15), slice(15, 21)
 ROBOT_MODE, SAFETY_MODE, SAFETY_BITS, RUNTIME, CONNECTED = 21, 22, 23, 24, 25
 WP_INDEX, WP_COUNT, DONE, GEN_APPLIED, STOPS_APPLIED, RESETS_APPLIED = 26, 27, 28, 29, 30, 39
 CYCLES, OVER_2X, MISSED, MAX_ERR, MAX_COMPUTE, HEARTBEAT, FAULT_LEN, FIFO = 31, 32, 33, 34, 35, 36, 37, 38
-HDR = 40
+TCP_SPEED, TCP_FORCE = slice(40, 46), slice(46, 52)
+HDR = 56
 FAULT_BYTES = 512
 STARTING, RUNNING, FAILED, EXITED = 0.0, 1.0, 2.0, 3.0
 # -- command block layout ---------------------------------------------------------------------
@@ -210,6 +212,8 @@ class _MailboxLoop(ControlLoop):
                 self._halt(f"link lost: {e}")
 
     def _halt(self, reason: str) -> None:
+        if reason.startswith("ConnectionError: "):          # one wording for every lost-link path
+            reason = "link lost: " + reason[len("ConnectionError: "):]
         super()._halt(reason)
         # Publish the reason before the loop stops the arm: ur_rtde's servoStop waits for the
         # controller's answer, which a frozen stream delays by seconds.
@@ -217,9 +221,29 @@ class _MailboxLoop(ControlLoop):
 
     def tick(self) -> bool:
         self._poll_commands()
+        before = self.last_state
         ok = super().tick()
+        if self.fault and self.last_state is before:
+            self._observe_after_link_loss()
         self.publish()
         return ok
+
+    def _observe_after_link_loss(self) -> None:
+        """The state read failed after a fault (the link is down): watch the arm through the
+        driver's read-only path, so the owner can confirm it came to rest. Nothing is commanded."""
+        inner = getattr(self.robot, "robot", self.robot)       # GatedRobot -> the driver
+        observe = getattr(inner, "observed_state", None)
+        st = None
+        if observe is not None:
+            try:
+                st = observe()
+            except ConnectionError:
+                st = None
+        if st is not None:
+            self.last_state = st                  # connected=False: the control link is still down
+        elif self.last_state is not None and self.last_state.connected:
+            # the last good state is all there is: say it is not live
+            self.last_state = dataclasses.replace(self.last_state, connected=False)
 
     def publish(self) -> None:
         s = self.box.state
@@ -231,6 +255,8 @@ class _MailboxLoop(ControlLoop):
             s[Q] = st.q
             s[DQ] = st.dq
             s[POSE] = st.tcp_pose
+            s[TCP_SPEED] = st.tcp_speed
+            s[TCP_FORCE] = st.tcp_force
             s[ROBOT_MODE] = st.robot_mode
             s[SAFETY_MODE] = st.safety_mode
             s[SAFETY_BITS] = st.safety_status_bits
@@ -258,6 +284,31 @@ class _MailboxLoop(ControlLoop):
         s[SEQ] += 1.0                               # even: done
 
 
+def _tcp_kinematics(robot, robot_cfg, kin, given: bool, tolerance: float):
+    """The kinematics the child's gate checks limits with: at the TCP the controller reports.
+
+    A real controller applies its own TCP offset (set on the pendant) to every pose it
+    reports and to its safety limits. With a TCP from the owner (the planner's) the two must
+    agree, or the gate would check a point the arm is not at: startup fails with the
+    difference. Without one, the controller's TCP is taken. The mock arm is built on ``kin``."""
+    if robot_cfg.get("type") != "ur_rtde":
+        return kin
+    from planning.frames import pose_to_matrix
+    from planning.ur5e import UR5e
+    st = robot.state()
+    q = np.asarray(st.q, dtype=float)
+    base_T_tcp = pose_to_matrix(st.tcp_pose)
+    if given:
+        off = float(np.linalg.norm(kin.fk(q)[:3, 3] - base_T_tcp[:3, 3]))
+        if off > tolerance:
+            raise ValueError(f"the controller's TCP is {off * 1000:.1f} mm from the planner's (flange_T_tcp z "
+                             f"{kin.flange_T_tcp[2, 3]:.4f} m) (fix: set the TCP offset on the pendant to the "
+                             f"gripper's, or geometry.gripper.tcp_depth)")
+        return kin
+    base_T_flange = UR5e(np.eye(4)).fk(q)
+    return UR5e(np.linalg.inv(base_T_flange) @ base_T_tcp)
+
+
 def _child_main(names, robot_cfg, limits_cfg, opts) -> None:
     box = _Mailbox(opts["max_waypoints"], opts["stats_size"], names)
     robot = None
@@ -279,10 +330,11 @@ def _child_main(names, robot_cfg, limits_cfg, opts) -> None:
         from safety.limits import limits_from_config
 
         clock = WallClock()
-        kin = UR5e()
+        kin = UR5e(opts["flange_T_tcp"])
         robot = make_robot(robot_cfg, clock=clock, kin=kin)
         robot.connect()                             # before any thread of ours starts
-        gated = GatedRobot(robot, SafetyGate(limits_from_config(limits_cfg, kin=kin), kin),
+        kin = _tcp_kinematics(robot, robot_cfg, kin, opts["flange_T_tcp"] is not None, opts["tcp_tolerance"])
+        gated = GatedRobot(robot, SafetyGate(limits_from_config(limits_cfg, opts["geometry"], kin), kin),
                            stop_decel=opts["stop_decel"])
         period = opts["period"]
         streamer = WaypointStreamer(JointStreamer(dt=period, v_max=opts["v_max"], a_max=opts["a_max"]))
@@ -325,6 +377,8 @@ class ControlState:
     q: np.ndarray
     dq: np.ndarray
     tcp_pose: np.ndarray
+    tcp_speed: np.ndarray
+    tcp_force: np.ndarray       # [F (N), M (N m)] at the TCP, as the driver reports it
     robot_mode: int
     safety_mode: int
     safety_status_bits: int
@@ -349,7 +403,8 @@ class ControlProcess:
                  v_max=None, a_max=None, lookahead: float = 0.1, gain: float = 300.0, stop_decel: float = 10.0,
                  stale_limit: int = 25, priority: int | None = 80, cpu: int | None = None,
                  lock_memory: bool = True, max_waypoints: int = 1024, stats_size: int = 1 << 16,
-                 start_method: str = "spawn", start_timeout: float = 60.0):
+                 start_method: str = "spawn", start_timeout: float = 60.0, flange_T_tcp=None, geometry=None,
+                 tcp_tolerance: float = 0.003):
         from drivers.clock import WallClock
         from drivers.factory import make_robot
         from planning.ur5e import UR5e
@@ -359,10 +414,13 @@ class ControlProcess:
             raise ValueError(f"start_method: 'spawn' or 'forkserver', got {start_method!r}")
         if not period > 0:
             raise ValueError(f"period: must be > 0, got {period}")
-        kin = UR5e()
+        # flange_T_tcp: the planner's TCP (the gate checks limits there; a real controller's must
+        # match it); None: the controller's own (ur_rtde) or the model's default (mock).
+        # geometry: the cell's, for the limits' defaults (workspace box, tray keep-out plane).
+        kin = UR5e(flange_T_tcp)
         # Validate the configs here, so bad YAML is a ConfigError in the owner, not a dead child.
         make_robot(dict(robot_cfg), clock=WallClock(), kin=kin)
-        limits_from_config(limits_cfg, kin=kin)
+        limits_from_config(limits_cfg, geometry, kin)
         self.robot_cfg, self.limits_cfg = dict(robot_cfg), limits_cfg
         self.period = float(period)
         self.opts = {
@@ -372,6 +430,8 @@ class ControlProcess:
             "v_max": np.asarray(kin.v_max if v_max is None else v_max, dtype=float) * np.ones(6),
             "a_max": np.asarray(kin.a_max if a_max is None else a_max, dtype=float) * np.ones(6),
             "parent_pid": os.getpid(),
+            "flange_T_tcp": None if flange_T_tcp is None else kin.flange_T_tcp.copy(), "geometry": geometry,
+            "tcp_tolerance": float(tcp_tolerance),
         }
         self.start_method = start_method
         self.start_timeout = float(start_timeout)
@@ -496,6 +556,7 @@ class ControlProcess:
             raise ControlProcessError("state: the control process kept writing (no consistent read)")
         return ControlState(
             t=float(s[T]), q=s[Q].copy(), dq=s[DQ].copy(), tcp_pose=s[POSE].copy(),
+            tcp_speed=s[TCP_SPEED].copy(), tcp_force=s[TCP_FORCE].copy(),
             robot_mode=int(s[ROBOT_MODE]), safety_mode=int(s[SAFETY_MODE]), safety_status_bits=int(s[SAFETY_BITS]),
             runtime_state=int(s[RUNTIME]), connected=bool(s[CONNECTED]), waypoint_index=int(s[WP_INDEX]),
             waypoint_count=int(s[WP_COUNT]), done=bool(s[DONE]), targets_applied=int(s[GEN_APPLIED]),

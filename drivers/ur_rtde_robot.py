@@ -92,6 +92,14 @@ def flags_from_names(names, field: str = "robot.flags") -> int:
     return value
 
 
+def _disconnect_quietly(iface) -> None:
+    if iface is not None:
+        try:
+            iface.disconnect()
+        except RuntimeError:
+            pass
+
+
 class URRTDERobot:
     def __init__(self, host: str, frequency: float = 500.0, flags: int = FLAGS["upload_script"],
                  ur_cap_port: int = 50002, rt_priority: int = 0, clock: Clock | None = None,
@@ -118,6 +126,8 @@ class URRTDERobot:
         # disconnect(): the link must look the same for settle_s (at most settle_timeout_s).
         self.settle_s, self.settle_timeout_s = float(settle_s), float(settle_timeout_s)
         self.fresh_age_s = float(fresh_age_s)   # a state older than this (host clock) is not fresh
+        self.observe_retry_s = 0.5              # observed_state(): receive reconnect attempts at most this often
+        self._next_observe_retry = 0.0
         self._conn_lock = threading.Lock()
         if self.host not in LOCAL_HOSTS and not self.flags & FLAGS["disable_remote_control_check"]:
             log.info("ur_rtde will ask the dashboard 'is in remote control' for %s: put the pendant "
@@ -213,12 +223,12 @@ class URRTDERobot:
                         c.stopScript()
                 except RuntimeError:
                     pass
-            for iface in (c, r):
-                if iface is not None:
-                    try:
-                        iface.disconnect()
-                    except RuntimeError:
-                        pass
+            # each interface's disconnect joins its receive thread (about 0.5 s in ur_rtde 1.6.5, with the
+            # GIL released): close both at once
+            helper = threading.Thread(target=_disconnect_quietly, args=(r,), name="rtde-receive-disconnect")
+            helper.start()
+            _disconnect_quietly(c)
+            helper.join()
 
     @property
     def connected(self) -> bool:
@@ -272,7 +282,35 @@ class URRTDERobot:
     # -- state -----------------------------------------------------------------------------
     def state(self) -> RobotState:
         self._require("state")
+        return self._read_state(self._r, connected=True)
+
+    def observed_state(self) -> RobotState:
+        """The state through the receive interface alone, after the control link was lost: to
+        watch the arm come to rest (the controller stops it) while nothing can be commanded.
+        A receive interface that is down is reconnected, at most every ``observe_retry_s``
+        (read-only: no script is uploaded). ``connected`` says whether both links are up.
+        ConnectionError while nothing can be read."""
         r = self._r
+        if r is None:
+            raise ConnectionError("observed_state: robot not connected")
+        try:
+            up = bool(r.isConnected())
+        except RuntimeError:
+            up = False
+        if not up:
+            now = time.monotonic()
+            if now < self._next_observe_retry:
+                raise ConnectionError(f"observed_state: RTDE receive link to {self.host} down")
+            self._next_observe_retry = now + self.observe_retry_s
+            try:
+                up = bool(r.reconnect())
+            except RuntimeError:
+                up = False
+            if not up:
+                raise ConnectionError(f"observed_state: RTDE receive link to {self.host} down")
+        return self._read_state(r, connected=self.connected)
+
+    def _read_state(self, r, connected: bool) -> RobotState:
         try:
             ts = float(r.getTimestamp())
             q = np.asarray(r.getActualQ(), dtype=float)
@@ -287,10 +325,13 @@ class URRTDERobot:
         except RuntimeError as e:
             raise ConnectionError(f"state: RTDE receive from {self.host} failed ({e})") from None
         reason = describe_stop(safety, bits, runtime)
+        if reason.startswith("control script not running"):
+            # normal safety, no program: the operator pressed stop (or a runtime error ended it)
+            reason = f"program stopped on the controller: {reason}"
         return RobotState(t=ts + self._t_offset, q=q, dq=dq, tcp_pose=pose, tcp_speed=speed, tcp_force=force,
                           robot_mode=mode,
                           safety_mode=safety, safety_status_bits=bits, runtime_state=runtime,
-                          connected=True, reason=reason, extra={"controller_time": ts})
+                          connected=connected, reason=reason, extra={"controller_time": ts})
 
     # -- motion ----------------------------------------------------------------------------
     def servo_j(self, q, dt: float = 0.002, lookahead: float = 0.1, gain: float = 300.0) -> None:

@@ -43,16 +43,26 @@ class Tolerances:
     # (drivers/sim/strip.py, fold_kink) creases food bent tighter than thickness / 2; twice the
     # thickness keeps a factor 4 on that, which covers its discrete curvature and model error.
     bend_radius_factor: float = 1.0
-    # Anchoring (stages II/III): the contact holds the strip only while it pushes on the tray. A
-    # straight strip hanging from the gripper at its clamp angle must reach at least this far
-    # below the tray, so the strip cannot escape the plan by swinging its tip off the contact
-    # with its bending released (the hanging strip touches with no force: rotating the gripper
-    # before it is pressed down swings the tip away instead of bending the strip about it).
+    # Anchoring (stages II/III): the contact holds the strip only while it pushes on the tray; a
+    # strip touching with no force swings its tip off the contact when the gripper moves. The
+    # straight, unbent strip hanging from the gripper at its clamp angle would put its tip
+    # ``offset`` from the planned tip: that is where an unpressed tip goes. Within
+    # anchor_free_offset, with the gripper within anchor_free_turn of vertical, that is harmless
+    # (the touch, the straight-down press after it). Elsewhere the straight strip must reach
+    # anchor_depth + anchor_length_frac L_f into the tray, so that even a strip shorter than
+    # planned by the LOAD check's tolerance (cell recovery.length_tolerance) must bend about its
+    # contact. With anchor_ramp_offset > 0 the depth is instead required in proportion to the
+    # offset beyond anchor_free_offset (full at + anchor_ramp_offset): the planner's fallback
+    # when the grid has no straight-down press for a strip (Planner.plan, meta.touch).
     anchor_depth: float = 0.5e-3   # m
+    anchor_length_frac: float = 0.005
+    anchor_free_offset: float = 0.6e-3   # m
+    anchor_free_turn: float = math.radians(0.6)
+    anchor_ramp_offset: float = 0.0      # m
+    anchor_fallback_ramp: float = 2.0e-3  # m
     # The contact force stays this far inside the friction cone: the true strip's force differs
     # from the model's (gravity, stiffness error, a discrete contact patch) by a few degrees.
     friction_margin: float = math.radians(5.0)
-    anchor_k_free: float = 0.0125  # k at or below this (the touch itself) is exempt
 
 
 # ---------------------------------------------------------------- single-node checks
@@ -101,19 +111,6 @@ def swing_depth(gripper, suspended: float, height: float) -> float:
     return float(height - (g[..., 1] - suspended * np.sin(g[..., 2])))
 
 
-def anchoring(stage: int, k: float, gripper, suspended: float, height: float,
-              tol: Tolerances = Tolerances()) -> str | None:
-    """The contact pushes: the straight, unbent strip could not hang clear of the tray."""
-    if stage == 1 or k <= tol.anchor_k_free:
-        return None
-    d = swing_depth(gripper, suspended, height)
-    if d < tol.anchor_depth - 1e-9:
-        return (f"anchoring: the unbent strip would hang {-d * 1e3:.1f} mm clear of the tray below the "
-                f"gripper (needs {tol.anchor_depth * 1e3:.1f} mm into it): the tip would swing off the "
-                f"contact instead of bending about it")
-    return None
-
-
 def contact_force(stage: int, EI: float, k: float, Lt: float, limit: float) -> str | None:
     """The end force lambda_r = EI sigma^2 (the tip or lift-off contact and the fingers take it)
     stays below the food's limit: a short arc of a strongly bent elastica presses with
@@ -124,6 +121,39 @@ def contact_force(stage: int, EI: float, k: float, Lt: float, limit: float) -> s
     f = float(elastica.force_magnitude(EI, k, Lt))
     if not f <= limit * (1.0 + 1e-9):
         return f"contact force: the strip would press with {f:.1f} N, more than its limit {limit:.1f} N"
+    return None
+
+
+def straight_offset(gripper, tip_x, suspended):
+    """Where (m, along the tray, from the planned tip) the straight strip hanging from the
+    gripper at its clamp angle would put its tip."""
+    g = np.asarray(gripper, dtype=float)
+    return g[..., 0] - np.asarray(suspended) * np.cos(g[..., 2]) - np.asarray(tip_x)
+
+
+def anchor_need(L_f: float, offset, gripper_phi, tol: Tolerances):
+    """How far (m) the unbent strip must reach into the tray when an unpressed tip would go
+    ``offset`` from the planned one with the gripper at ``gripper_phi``."""
+    off = np.abs(np.asarray(offset, dtype=float)) - tol.anchor_free_offset
+    full = tol.anchor_depth + tol.anchor_length_frac * L_f
+    if tol.anchor_ramp_offset > 0.0:
+        return full * np.clip(off / tol.anchor_ramp_offset, 0.0, 1.0)
+    turned = np.abs(np.asarray(gripper_phi, dtype=float) - math.pi / 2) > tol.anchor_free_turn
+    return np.where((off > 0.0) | turned, full, 0.0)
+
+
+def anchoring(stage: int, gripper, suspended: float, height: float, L_f: float, tip_x: float,
+              tol: Tolerances = Tolerances()) -> str | None:
+    """The contact pushes, or an unpressed strip would hang where the plan puts it anyway."""
+    if stage == 1:
+        return None
+    off = float(straight_offset(gripper, tip_x, suspended))
+    d = swing_depth(gripper, suspended, height)
+    need = float(anchor_need(L_f, off, float(np.asarray(gripper, dtype=float)[2]), tol))
+    if need > 0.0 and d < need - 1e-9:
+        return (f"anchoring: the unbent strip would reach only {d * 1e3:.1f} mm into the tray below the "
+                f"gripper (needs {need * 1e3:.1f} mm): unpressed, its tip would swing {off * 1e3:+.1f} mm "
+                f"off the contact instead of bending about it")
     return None
 
 
@@ -384,7 +414,8 @@ def batch_codes(setup: Setup, batch: Batch, tol: Tolerances = Tolerances(),
         mark(batch.shape[:, :, 1].min(axis=1) < setup.h - 0.5 * PEN_TOL, PENETRATION)
         g = batch.gripper
         depth = setup.h - (g[:, 1] - batch.suspended * np.sin(g[:, 2]))
-        mark((batch.k > tol.anchor_k_free) & (depth < tol.anchor_depth + SEARCH_MARGIN), ANCHOR)
+        need = anchor_need(setup.L_f, straight_offset(g, batch.shape[:, 0, 0], batch.suspended), g[:, 2], tol)
+        mark((need > 0.0) & (depth < need + SEARCH_MARGIN), ANCHOR)
         from planning import elastica
         lam = elastica.force_magnitude(job.dlo.EI, batch.k, batch.Lt)
         mark(~(lam <= job.dlo.contact_force_limit * (1.0 - 1e-6)), FORCE)

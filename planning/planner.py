@@ -434,10 +434,29 @@ class Planner:
     # ------------------------------------------------------------------ public
     def plan(self) -> Plan:
         s = self.job.start
-        return self._plan(ObservedState(stage=1, gripper=(s.x, s.y, s.z, s.yaw)), replan=False)
+        return self._plan_anchored(ObservedState(stage=1, gripper=(s.x, s.y, s.z, s.yaw)), replan=False)
 
     def replan(self, observed: ObservedState) -> Plan:
-        return self._plan(observed, replan=True)
+        return self._plan_anchored(observed, replan=True)
+
+    def _plan_anchored(self, obs: ObservedState, replan: bool) -> Plan:
+        """Plan with the straight-down press after the touch; when the grid has no such press
+        for this strip, once more with the proportional anchoring (tolerances), and say so."""
+        try:
+            return self._plan(obs, replan)
+        except PlanningError as e:
+            tol = self.settings.tol
+            if "anchoring" not in str(e) or obs.stage != 1 or tol.anchor_ramp_offset > 0.0:
+                raise
+            # from here on (re-plans too) this planner uses the proportional anchoring; the grid
+            # cache holds codes evaluated under the strict one
+            self.settings = dataclasses.replace(
+                self.settings, tol=dataclasses.replace(tol, anchor_ramp_offset=tol.anchor_fallback_ramp))
+            self._s23_cache = None
+            plan = self._plan(obs, replan)
+            plan.meta["touch"] = (f"proportional anchoring: no straight-down press after the touch ({e}); "
+                                  f"the press grows over {tol.anchor_fallback_ramp * 1e3:.1f} mm of tip offset")
+            return plan
 
     # ------------------------------------------------------------------ internals
     def _plan(self, obs: ObservedState, replan: bool) -> Plan:
@@ -876,8 +895,8 @@ class Planner:
                                 self.settings.tol.stage1_approach, self.settings.tol.approach_radius)
         else:
             r = r or C.penetration(n.shape, st.h)
-            r = r or C.anchoring(n.stage, n.k, n.gripper, st.L_f - n.l if n.stage == 3 else st.L_f, st.h,
-                                 self.settings.tol)
+            r = r or C.anchoring(n.stage, n.gripper, st.L_f - n.l if n.stage == 3 else st.L_f, st.h, st.L_f,
+                                 float(n.shape[0][0]), self.settings.tol)
         r = r or C.friction(n.stage, n.psi, job.surface.mu, job.surface.normal_angle, self.settings.tol.friction_margin)
         r = r or C.finger_clearance(n.gripper, n.shape, self.geometry.gripper, job.dlo.thickness, st.h,
                                     job.clearance)

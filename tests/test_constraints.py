@@ -1,4 +1,5 @@
 """Each constraint alone (fault injection: a configuration built to violate it), and the batch codes."""
+import dataclasses
 import math
 
 import numpy as np
@@ -145,7 +146,7 @@ def test_batch_codes_agree_with_single_checks(setup):
         r = (C.friction(2, nd.psi, job.surface.mu, margin=tol.friction_margin)
              or C.stability_check(2, nd.k, nd.Ltilde, setup.L_f)
              or C.contact_force(2, job.dlo.EI, nd.k, nd.Ltilde, job.dlo.contact_force_limit)
-             or C.anchoring(2, nd.k, nd.gripper, setup.L_f, setup.h, tol)
+             or C.anchoring(2, nd.gripper, setup.L_f, setup.h, setup.L_f, float(nd.shape[0][0]), tol)
              or C.self_intersection(nd.shape) or C.curl(nd.shape, tol.max_turn)
              or C.penetration(nd.shape, setup.h)
              or C.finger_clearance(nd.gripper, nd.shape, setup.geometry.gripper, job.dlo.thickness, setup.h,
@@ -163,16 +164,28 @@ def test_batch_codes_agree_with_single_checks(setup):
 
 def test_anchoring_needs_the_strip_pressed_onto_the_tray(setup):
     """The straight strip touching the tray is the swing limit: turned at the same height it hangs
-    clear (its tip would swing off the contact), pressed lower it would reach into the tray."""
+    clear and its tip would swing off the contact; pressed lower it would reach into the tray."""
     L_f, h, tol = setup.L_f, setup.h, C.Tolerances()
     touch = (0.0, h + L_f, math.pi / 2)
     assert C.swing_depth(touch, L_f, h) == pytest.approx(0.0, abs=1e-12)
+    assert C.anchoring(2, touch, L_f, h, L_f, 0.0, tol) is None              # the touch itself
+    press = (0.0, h + L_f - 0.0003, math.pi / 2)                             # straight down: no swing
+    assert C.anchoring(2, press, L_f, h, L_f, 0.0, tol) is None
     turned = (0.0, h + L_f, math.pi / 2 + 0.2)
     assert C.swing_depth(turned, L_f, h) < 0
-    assert "anchoring" in C.anchoring(2, 0.2, turned, L_f, h, tol)
-    pressed = (0.0, h + L_f - 0.002, math.pi / 2 + 0.02)
-    assert C.anchoring(2, 0.2, pressed, L_f, h, tol) is None
-    assert C.anchoring(2, tol.anchor_k_free, turned, L_f, h, tol) is None   # the touch itself
+    assert "anchoring" in C.anchoring(2, turned, L_f, h, L_f, 0.0, tol)
+    aside = (0.002, h + L_f, math.pi / 2)                                    # the tip would follow 2 mm
+    assert "anchoring" in C.anchoring(2, aside, L_f, h, L_f, 0.0, tol)
+    need = tol.anchor_depth + tol.anchor_length_frac * L_f   # a strip shorter by the LOAD tolerance
+    deep = (0.0, h + L_f - need - 0.001, math.pi / 2 + 0.02)
+    assert C.anchoring(2, deep, L_f, h, L_f, 0.0, tol) is None
+    shallow = (0.0, h + L_f - 0.5 * need, math.pi / 2 + math.radians(3.0))
+    assert "anchoring" in C.anchoring(2, shallow, L_f, h, L_f, 0.0, tol)
+    # the planner's fallback: the depth needed grows with the offset an unpressed tip would take
+    ramp = dataclasses.replace(tol, anchor_ramp_offset=0.002)
+    offs = np.array([0.0, tol.anchor_free_offset, tol.anchor_free_offset + 0.001, 0.01])
+    got = C.anchor_need(L_f, offs, np.full(4, math.pi / 2), ramp)
+    assert got[0] == got[1] == 0.0 and 0.0 < got[2] < got[3] == pytest.approx(need)
 
 
 def test_contact_force_limit_scales_with_the_period(setup):

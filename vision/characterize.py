@@ -6,7 +6,9 @@ stage III the planned lift-off point): the arc beyond the base is rotated by
 s0/L~); the inverse is multi-valued, so several candidates are formed (the
 regression, its phase snapped to the inflection the contact forces, its
 mirror, the planned node itself) and a least-squares elastica fit to the
-centreline (vision.refine) picks and polishes the best. The ResNet-only
+centreline (vision.refine) picks and polishes the best. A centreline that reaches the
+fingers but is short lacks its tip end (tip_gap): it is matched from where it starts on the
+strip, and the stage is read at the extrapolated tip. The ResNet-only
 estimate (the paper's method) is kept beside the refined one.
 """
 from __future__ import annotations
@@ -43,6 +45,18 @@ class Context:
     @property
     def p_inflection(self) -> float:
         return 0.25 if self.direction == "right" else 0.75
+
+    @property
+    def tip_tol(self) -> float:
+        """Strip length that may be missing at the tip of a centreline that is still read as whole:
+        the tip's rounding, the mask's blur, the measured length's noise."""
+        return 0.5 * self.thickness + 0.003
+
+    @property
+    def finger_reach(self) -> float:
+        """Distance from the gripper point within which a centreline's end counts as reaching the
+        fingers (the points next to them are cut by the fingers; see characterize.solve)."""
+        return self.thickness + 0.003
 
     @property
     def contact_tol(self) -> float:
@@ -96,22 +110,54 @@ def elastica_base(node, ctx: Context) -> np.ndarray:
     return tip.copy()
 
 
-def flat_length(obs: np.ndarray, ctx: Context) -> float:
-    """Arclength from the tip over which the centreline lies on the tray."""
+def flat_length(obs: np.ndarray, ctx: Context, gap: float = 0.0) -> float:
+    """Arclength from the tip over which the centreline lies on the tray; ``gap``: strip length
+    missing before the centreline's first point (it lies on the tray too when that point does)."""
     pts, L = resample_arclength(obs, 200)
     on = np.abs(pts[:, 1] - ctx.surface_h) <= ctx.contact_tol
     if not on[0]:
         return 0.0
     n_on = int(np.argmin(on)) if not on.all() else len(on)
-    return L * max(0, n_on - 1) / (len(pts) - 1)
+    return L * max(0, n_on - 1) / (len(pts) - 1) + gap
 
 
-def observed_stage(obs: np.ndarray, planned_stage: int, ctx: Context) -> tuple[int, float]:
+def tip_gap(obs: np.ndarray, L_f: float, gripper, reach: float) -> float:
+    """Strip length (m) missing at the tip end of a centreline (tip first) that reaches the fingers.
+
+    When the centreline's last point is within ``reach`` of the gripper, what it lacks of L_f
+    beyond that short straight stretch is missing at the tip: a mask cut short there must not
+    be read as a tip further up the strip (a lifted tip, a shorter flat part). A centreline
+    ending farther from the fingers may lack either end (the hidden stretch there is no
+    chord); then 0, as without a gripper."""
+    if gripper is None:
+        return 0.0
+    g = np.asarray(gripper, float)[:2]
+    obs = np.asarray(obs, float)
+    if not np.all(np.isfinite(g)) or len(obs) < 2:
+        return 0.0
+    d_g = float(np.hypot(*(obs[-1] - g)))
+    if d_g > reach:
+        return 0.0
+    L_obs = float(np.hypot(*np.diff(obs, axis=0).T).sum())
+    return float(max(0.0, L_f - L_obs - d_g))
+
+
+def _tip_point(obs: np.ndarray, gap: float) -> np.ndarray:
+    """The centreline's first point moved back by ``gap`` along its tangent (the unseen tip)."""
+    if gap <= 0:
+        return obs[0]
+    pts, L = resample_arclength(obs, 200)
+    j = max(1, min(199, round(0.01 / max(L, 1e-9) * 199)))   # tangent over the first ~1 cm
+    d = pts[j] - pts[0]
+    return pts[0] - gap * d / max(np.hypot(*d), 1e-12)
+
+
+def observed_stage(obs: np.ndarray, planned_stage: int, ctx: Context, gap: float = 0.0) -> tuple[int, float]:
     """(stage, flat length) the observation shows: tip off the tray -> I, a flat tail -> III."""
-    tip_h = float(obs[0, 1]) - ctx.surface_h
+    tip_h = float(_tip_point(obs, gap)[1]) - ctx.surface_h
     if tip_h > ctx.contact_tol + 0.002:
         return 1, 0.0
-    lf = flat_length(obs, ctx)
+    lf = flat_length(obs, ctx, gap)
     if planned_stage == 3 or lf > 0.1 * ctx.L_f:
         return 3, lf
     return 2, 0.0
@@ -141,13 +187,22 @@ def characterize(obs_xy: np.ndarray, node, ctx: Context, regressor: Regressor | 
     ``gripper_known``: the node's gripper pose is where the robot holds the strip (it tracks the
     plan), an anchor for the end the fingers hide."""
     obs = np.asarray(obs_xy, float)
-    stage, l_obs = observed_stage(obs, int(node.stage), ctx)
+    grip = np.asarray(node.gripper, float)[:2] if gripper_known else None
+    # a short centreline that still reaches the fingers lacks its tip end: the correspondence
+    # starts that much up the strip. A gap within the tip tolerance is the length's own noise
+    # (the gap's estimate is itself a few mm off: the hidden end near the fingers is no chord)
+    gap = tip_gap(obs, ctx.L_f, grip, ctx.finger_reach)
+    gap = gap if gap > ctx.tip_tol else 0.0
+    stage, l_obs = observed_stage(obs, int(node.stage), ctx, gap)
     # correspondence by arclength from the tip (seen whole); the gripper end may be hidden by the
     # fingers, so the observed length is not stretched onto L_f
     # (a whole centreline is matched by normalised arclength: noise and a slightly long or short
     # measurement then cost nothing; one shorter than 97 % is taken as cut at the gripper end)
     pts, L_obs = resample_arclength(obs, N_FIT)
-    s_fit = np.linspace(0.0, ctx.L_f if L_obs >= 0.97 * ctx.L_f else L_obs, N_FIT)
+    if gap > 0:
+        s_fit = np.linspace(gap, min(ctx.L_f, gap + L_obs), N_FIT)
+    else:
+        s_fit = np.linspace(0.0, ctx.L_f if L_obs >= 0.97 * ctx.L_f else L_obs, N_FIT)
     planned = node_vector(node, ctx)
     base_plan = planned[[refine.IBX, refine.IBY, refine.IBF]]
     l_plan = float(planned[refine.IL])
@@ -160,10 +215,11 @@ def characterize(obs_xy: np.ndarray, node, ctx: Context, regressor: Regressor | 
     if regressor is not None:
         # Algorithm 1: the arc beyond the planned base, rotated by phi(0), as a skeleton image
         sp = spec or ImageSpec(regressor.img_size, regressor.line_px)
-        frac = l0 / ctx.L_f
+        # the arc beyond the base; the centreline starts ``gap`` up the strip and spans L_obs
+        frac = np.clip((l0 - gap) / max(L_obs if gap > 0 else ctx.L_f, 1e-9), 0.0, 1.0)
         arc_pts, _ = resample_arclength(obs, 200)
-        arc = arc_pts[int(round(frac * 199)):]
-        base_img = base_plan if int(node.stage) == stage else _observed_base(obs, stage, l0, ctx)
+        arc = arc_pts[round(frac * 199):]
+        base_img = base_plan if int(node.stage) == stage else _observed_base(obs, stage, l0, ctx, gap)
         img = skeleton_image(arc, base_img, ctx.L_f - l0, sp)
         y = regressor.predict(img[None])[0]
         if np.all(np.isfinite(y)):
@@ -174,11 +230,11 @@ def characterize(obs_xy: np.ndarray, node, ctx: Context, regressor: Regressor | 
             cands["resnet_mirror"] = _vec(pr.k, (pr.p + 0.5) % 1.0, pr.q, base_img, l0)
     cands["plan"] = planned.copy()
     if stage != int(node.stage):
-        ob = _observed_base(obs, stage, l0, ctx)
+        ob = _observed_base(obs, stage, l0, ctx, gap)
         cands["plan_observed_base"] = _vec(planned[refine.IK], ctx.p_inflection, planned[refine.IQ], ob, l0)
         if stage == 1:
             cands["straight"] = _vec(0.01, ctx.p_inflection, 0.5, ob, 0.0)
-    prior = base_plan.copy() if stage == int(node.stage) else _observed_base(obs, stage, l0, ctx)
+    prior = base_plan.copy() if stage == int(node.stage) else _observed_base(obs, stage, l0, ctx, gap)
     # contact: a stage II tip and a stage III lift-off point lie on the tray; the lift-off
     # tangent is the tray's. Stage I's tip is free.
     sig_y = None if stage == 1 else 0.001
@@ -187,7 +243,6 @@ def characterize(obs_xy: np.ndarray, node, ctx: Context, regressor: Regressor | 
         prior[1] = ctx.surface_h
     if stage == 3:
         prior[2] = ctx.phi_flat
-    grip = np.asarray(node.gripper, float)[:2] if gripper_known else None
     good = max(0.0006, 0.06 * ctx.thickness)
 
     def solve(s_obs: np.ndarray, tag: str):
@@ -204,7 +259,7 @@ def characterize(obs_xy: np.ndarray, node, ctx: Context, regressor: Regressor | 
         return f, (float(s_obs[0]), float(s_obs[-1])), tag
 
     fits = [solve(s_fit, "tip")]
-    if grip is not None and stage != 3 and L_obs < 0.97 * ctx.L_f and fits[0][0].rms > good:
+    if grip is not None and gap == 0 and stage != 3 and L_obs < 0.97 * ctx.L_f and fits[0][0].rms > good:
         # a short centreline may miss the tip (a segmenter that drops the last centimetres)
         # instead of the end at the fingers: the anchored gripper end lets the fit tell which
         fits.append(solve(np.linspace(ctx.L_f - L_obs, ctx.L_f, N_FIT), "gripper"))
@@ -227,11 +282,13 @@ def _cut(xy: np.ndarray, length: float) -> np.ndarray:
     return np.vstack([xy[:i], xy[i - 1] + t * (xy[i] - xy[i - 1])])
 
 
-def _observed_base(obs: np.ndarray, stage: int, l: float, ctx: Context) -> np.ndarray:
-    """A base frame read off the centreline: the tip (or the lift-off point) and its tangent."""
+def _observed_base(obs: np.ndarray, stage: int, l: float, ctx: Context, gap: float = 0.0) -> np.ndarray:
+    """A base frame read off the centreline: the tip (or the lift-off point) and its tangent.
+    ``gap``: strip length missing before the centreline's first point."""
     pts, L = resample_arclength(obs, 200)
     if stage == 3:
-        i = int(round(l / max(L, 1e-9) * 199))
+        i = int(np.clip(round((l - gap) / max(L, 1e-9) * 199), 0, 199))
         return np.array([pts[i, 0], ctx.surface_h, ctx.phi_flat])
     d = pts[8] - pts[0]
-    return np.array([pts[0, 0], pts[0, 1], np.arctan2(d[1], d[0])])
+    tip = _tip_point(obs, gap)
+    return np.array([tip[0], tip[1], np.arctan2(d[1], d[0])])

@@ -1,8 +1,9 @@
 """Algorithm 1, one call per frame: ``Perception(models_dir, camera).process(frame, node, job)``.
 
-crop (the segmenter) -> medial axis -> pixels to plane metres (the camera
-model) -> rotate by phi(0) and draw the skeleton image -> characterize (ResNet
-candidates + least-squares refinement) -> S^ -> shape, elastica and tangent
+crop (the segmenter; ends its detection box cut off are regrown, complete_cut_mask)
+-> medial axis -> pixels to plane metres (the camera model) -> rotate by phi(0)
+and draw the skeleton image -> characterize (ResNet candidates + least-squares
+refinement) -> S^ -> shape, elastica and tangent
 errors against the planned S -> weighted accuracy error vs eps -> continue /
 recover. Every step is timed. Bad input (an empty frame, no strip, two strips,
 a mask cut by the image edge, a non-finite network output) gives an Estimate
@@ -110,6 +111,74 @@ class ColorSegmenter:
         if mask[:e].any() or mask[-e:].any() or mask[:, :e].any() or mask[:, -e:].any():
             reasons.append("mask touches the image edge")
         return SegResult(mask, box, 1.0, len(strips), "; ".join(reasons))
+
+
+def complete_cut_mask(image: np.ndarray, mask: np.ndarray, reach_px: float, band: int = 3,
+                      ring: int = 4) -> tuple[np.ndarray, int]:
+    """Regrow the strip's ends that an instance mask lost at its box; returns (mask, pixels added).
+
+    YOLOv8-seg crops each instance mask to its predicted box (ultralytics crop_mask), so
+    a box a little short of the strip cuts the tip or the gripper end off straight; the
+    centreline then starts centimetres up the strip and the fit reads a short strip as a
+    lifted tip or a shorter flat part. Outside the mask's box, within ``reach_px``, pixels
+    closer to the mask's own colour (a Gaussian in CIELAB from its core) than to the ring
+    around it are strip; only pieces joined to the mask are added. Inside the box the
+    network's mask stays as it is (a look-alike there is clutter, not a cut).
+    """
+    import cv2
+
+    ys, xs = np.nonzero(mask)
+    if xs.size < 30:
+        return mask, 0
+    H, W = mask.shape
+    bx0, by0, bx1, by1 = int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+    r = int(max(4, reach_px))
+    x0, y0, x1, y1 = max(0, bx0 - r), max(0, by0 - r), min(W, bx1 + r), min(H, by1 + r)
+    m = np.ascontiguousarray(mask[y0:y1, x0:x1]).astype(np.uint8)
+    k3 = np.ones((3, 3), np.uint8)
+    core = cv2.erode(m, k3, iterations=1).astype(bool)
+    if core.sum() < 12:
+        core = m.astype(bool)
+    bg = cv2.dilate(m, k3, iterations=band + ring).astype(bool) & ~cv2.dilate(m, k3, iterations=band).astype(bool)
+    if core.sum() < 12 or bg.sum() < 12:
+        return mask, 0
+    win = np.ascontiguousarray(image[y0:y1, x0:x1])
+    # a cheap BGR box around the core's colour first: only those few pixels get the Gaussian test
+    cb = win[core].astype(np.float32)
+    lo, hi = cb.mean(0) - (3 * cb.std(0) + 30), cb.mean(0) + (3 * cb.std(0) + 30)
+    cand = cv2.inRange(win, np.clip(lo, 0, 255), np.clip(hi, 0, 255)) > 0
+    cand[by0 - y0:by1 - y0, bx0 - x0:bx1 - x0] = False       # outside the box only
+    qy, qx = np.nonzero(cand)
+    if qy.size == 0:
+        return mask, 0
+    def lab(px):   # CIELAB of the listed pixels only (the window itself is mostly background)
+        return cv2.cvtColor(np.ascontiguousarray(px).reshape(-1, 1, 3), cv2.COLOR_BGR2LAB).reshape(-1, 3) \
+            .astype(np.float32)
+
+    def model(v):
+        C = np.cov(v.T) + np.eye(3) * 4.0
+        return v.mean(0), np.linalg.inv(C), float(np.log(np.linalg.det(C)))
+
+    (mf, inv_f, ld_f), (mb, inv_b, ld_b) = model(lab(win[core])), model(lab(win[bg]))
+    v = lab(win[qy, qx])
+    df = np.einsum("ni,ij,nj->n", v - mf, inv_f, v - mf) + ld_f
+    db = np.einsum("ni,ij,nj->n", v - mb, inv_b, v - mb) + ld_b
+    # strip colour, and not far from the core's own spread (a different red is not the strip)
+    sel = (df < db) & (df - ld_f < 25.0)
+    new = np.zeros(m.shape, np.uint8)
+    new[qy[sel], qx[sel]] = 1
+    new = cv2.morphologyEx(new, cv2.MORPH_OPEN, k3)
+    if not new.any():
+        return mask, 0
+    _, cc = cv2.connectedComponents(np.maximum(new, m), connectivity=8)
+    keep = np.unique(cc[m > 0])
+    grown = np.isin(cc, keep[keep > 0]) & (new > 0) & ~m.astype(bool)
+    added = int(grown.sum())
+    if added == 0:
+        return mask, 0
+    out = mask.copy()
+    out[y0:y1, x0:x1] |= grown
+    return out, added
 
 
 def _observed_state(stage: int, k: float, Ltilde: float, l: float, base, gripper, frame=None):
@@ -298,12 +367,28 @@ class Perception:
         if seg.reason:
             return failed(seg.reason, node, tm, ft, fi)
 
+        mask, box = seg.mask, seg.box
+        if not isinstance(segm, ColorSegmenter):
+            # the instance mask is cropped to the detection box: regrow ends the box cut off
+            t = time.perf_counter()
+            shp = np.asarray(node.shape, float)
+            reach = 0.2 * job.dlo.free_length / self.camera.metres_per_pixel(shp[50, :2])
+            mask, added = complete_cut_mask(np.asarray(image), np.asarray(seg.mask, bool), reach)
+            if added:
+                ys, xs = np.nonzero(mask)
+                box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
+                e_ = 1
+                if mask[:e_].any() or mask[-e_:].any() or mask[:, :e_].any() or mask[:, -e_:].any():
+                    tm["mask_complete"] = time.perf_counter() - t
+                    return failed("mask touches the image edge (strip cut by the frame)", node, tm, ft, fi)
+            tm["mask_complete"] = time.perf_counter() - t
+
         t = time.perf_counter()
-        H, W = seg.mask.shape[:2]
-        x0, y0, x1, y1 = seg.box
+        H, W = mask.shape[:2]
+        x0, y0, x1, y1 = box
         p = self.crop_pad
         x0, y0, x1, y1 = max(0, x0 - p), max(0, y0 - p), min(W, x1 + p), min(H, y1 + p)
-        crop = seg.mask[y0:y1, x0:x1]
+        crop = mask[y0:y1, x0:x1]
         g_px = self.camera.project(np.asarray(node.gripper, float)[None, :2])[0] - (x0, y0)
         cl = medial_axis.centreline(crop, gripper_px=g_px)
         tm["medial_axis"] = time.perf_counter() - t

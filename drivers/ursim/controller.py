@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.robot import RobotMode, RuntimeState, SafetyMode
+from drivers.robot import RobotMode, RuntimeState, SafetyBit, SafetyMode
 from drivers.ursim.arm_adapter import ArmAdapter
 
 log = logging.getLogger("ursim.controller")
@@ -404,6 +404,40 @@ class Controller:
             self.arm.unlock_protective_stop()
             self.log_event("protective stop unlocked")
             return True, "Protective stop releasing"
+
+    def reset(self, q=None) -> None:
+        """A freshly booted controller (tests sharing one simulator): every stop released, arm
+        powered with brakes off, no program, no link fault; the arm at rest at ``q`` if given
+        (else where it is). Not a UR function: the simulator's own test hook."""
+        with self.lock:
+            self.clear_link_faults()
+            self._pending_inputs.clear()
+            self.pending = None
+            if self.program is not None:
+                self.program.kill()
+                self.program = None
+            sim = self.arm.sim
+            sim.release_emergency_stop()
+            if sim.safety_mode == SafetyMode.PROTECTIVE_STOP:
+                sim.unlock_protective_stop()
+            sim.safety_mode, sim.bits = SafetyMode.NORMAL, SafetyBit.NORMAL_MODE
+            if q is not None:
+                q = np.asarray(q, dtype=float)
+                if q.shape != (6,) or not np.all(np.isfinite(q)):
+                    raise ValueError(f"reset: q must be 6 finite joint angles, got {np.shape(q)}")
+                sim.q = q.copy()
+            sim.dq = np.zeros(6)
+            sim.target, sim.q_filt, sim.dq_filt = sim.q.copy(), sim.q.copy(), np.zeros(6)
+            sim.mode = "idle"
+            sim.watchdog_period = None
+            sim.robot_mode = RobotMode.RUNNING
+            sim.runtime_state = RuntimeState.STOPPED
+            sim.reason = "no program running"
+            self.speed_fraction = 1.0
+            self.pstop_at = None
+            self.popup = ""
+            self._prev_dq = np.zeros(6)
+            self.log_event("controller reset (test hook)" + ("" if q is None else " with the arm moved"))
 
     # -- power ---------------------------------------------------------------------------
     def power_on(self) -> None:

@@ -46,6 +46,11 @@ class Listener:
             self._refuse_until = time.monotonic() + float(seconds)
             self._drop_socket()
 
+    def accept_again(self) -> None:
+        """End a refusal early (the listening socket reopens within one loop pass)."""
+        with self._lock:
+            self._refuse_until = 0.0
+
     def _drop_socket(self) -> None:
         # shutdown first: it wakes an accept() blocked in the loop thread and stops listening at once
         # (a bare close() would leave the blocked call accepting on the old socket).

@@ -14,6 +14,8 @@ Faults (``inject(name, **kw)``; the drivers' ``Fault`` names are accepted too):
   ``safeguard_release``,
   ``program_stop`` (the operator presses stop on the pendant), ``watchdog`` / ``ik_failure``
   (a runtime error halts the control script), ``clear`` (ends link faults).
+- ``reset`` (``q`` optional): not a fault but the test hook of tests that share one simulator:
+  every client dropped, every stop and link fault cleared, the arm powered and at rest (at ``q``).
 """
 from __future__ import annotations
 
@@ -34,7 +36,7 @@ FAULT_ALIASES = {
     "operator_stop": "program_stop", "stop_program": "program_stop",
 }
 FAULTS = ("drop_connection", "delay", "freeze", "protective_stop", "emergency_stop", "estop_release",
-          "safeguard_stop", "safeguard_release", "program_stop", "watchdog", "ik_failure", "clear")
+          "safeguard_stop", "safeguard_release", "program_stop", "watchdog", "ik_failure", "clear", "reset")
 
 
 def is_loopback(host: str) -> bool:
@@ -117,6 +119,12 @@ class Simulator:
             ctl.stop_program(kw.get("reason", "program stopped by the operator"))
         elif name == "clear":
             ctl.clear_link_faults()
+        elif name == "reset":
+            n = self.rtde.drop_all() + self.dashboard.drop_all() + self.script.drop_all()
+            for lst in self.listeners:
+                lst.accept_again()
+            ctl.reset(kw.get("q"))
+            return {"fault": name, "dropped": n}
         else:
             raise ValueError(f"unknown fault {fault!r} (fix: one of {', '.join(FAULTS)})")
         return {"fault": name}

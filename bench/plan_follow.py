@@ -1,0 +1,114 @@
+"""Open-loop ceiling of the placement: the planner's path driven straight into the simulated strip.
+
+    .venv/bin/python bench/plan_follow.py [--n 50] [--seed 0] [--config config/mock.yaml]
+
+The same randomised jobs and model errors as ``bench/campaign.py`` (four food profiles, random
+targets, directions and start poses, model errors drawn within ``sim.bounds``), but no arm, camera
+or perception: LOAD's length check (with a measurement error), then the gripper poses of the planned stage II/III nodes move the simulated strip's
+clamp directly (4 sub-steps per node), then the fingers open. What fails here fails because of
+the plan and the physics, not the closed loop; the campaign's success rate cannot exceed this.
+Printed figures only; nothing is asserted.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def load_check(job, model_error, tolerance: float, measure_error: float):
+    """The cell's LOAD step: the hanging length as vision measures it (the true one plus
+    ``measure_error``); the job is re-planned with it when it is more than ``tolerance`` off."""
+    import dataclasses
+
+    from drivers.sim.strip import SimStrip
+    true_Lf = SimStrip(job.dlo, job.surface, model_error).Lf
+    measured = true_Lf + measure_error
+    if abs(measured - job.dlo.free_length) > tolerance * job.dlo.free_length:
+        return dataclasses.replace(job, dlo=dataclasses.replace(job.dlo, length=measured + job.dlo.grasp_length))
+    return job
+
+
+def follow(job, model_error, substeps: int = 4, true_job=None):
+    """(plan, strip after release, slip while held, planning seconds). ``true_job``: the job the
+    true strip is made from (model error on its DLO), when ``job`` was corrected by LOAD."""
+    from drivers.sim.strip import SimStrip
+    from planning.planner import Planner
+    t0 = time.perf_counter()
+    plan = Planner(job).plan()
+    t_plan = time.perf_counter() - t0
+    nodes = [n for n in plan.nodes if n.stage >= 2]
+    true_job = job if true_job is None else true_job
+    s = SimStrip(true_job.dlo, true_job.surface, model_error)
+    g0 = np.asarray(nodes[0].gripper, dtype=float)
+    s.reset(g0 + np.array([0.0, 0.01, 0.0]))
+    s.update(g0)
+    prev = g0
+    for n in nodes:
+        g = np.asarray(n.gripper, dtype=float)
+        for f in np.linspace(0.0, 1.0, substeps + 1)[1:]:
+            s.update(prev + f * (g - prev))
+        prev = g
+    held_slip = s.slip_total
+    s.release()
+    return plan, s, held_slip, t_plan
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--config", default=str(ROOT / "config" / "mock.yaml"))
+    ap.add_argument("--length-error", type=float, default=0.0007,
+                    help="m, LOAD's vision error on the hanging length (+/- uniform; the dry run measures ~0.7 mm)")
+    args = ap.parse_args(argv)
+
+    from bench.campaign import random_job
+    from cell.config import load_config
+    from drivers.sim.model_error import ModelErrorBounds
+    from planning.planner import PlanningError
+    cfg = load_config(Path(args.config), dry_run=True)
+    bounds = ModelErrorBounds.from_config(cfg.sim.bounds, "sim.bounds")
+    rng = np.random.default_rng(args.seed)     # same draw order as bench/campaign.py
+    print(f"{'job':34s} {'ok':3s} {'tip_mm':>7s} {'slip_mm':>7s} {'rel_mm':>7s} {'flat':>4s} {'fold':>4s} "
+          f"{'goal':>5s} {'plan_s':>6s}")
+    rows = []
+    for i in range(args.n):
+        job = random_job(rng, i)
+        me = bounds.sample(rng)
+        err = float(np.random.default_rng([args.seed, i]).uniform(-args.length_error, args.length_error))
+        try:
+            plan, s, held, t_plan = follow(load_check(job, me, cfg.recovery.length_tolerance, err), me,
+                                           true_job=job)
+        except PlanningError as e:
+            rows.append(dict(ok=False, tip=math.nan, why=str(e)))
+            print(f"{job.name:34s} no  planning failed: {str(e)[:80]}")
+            continue
+        tip = abs(s.final_placement_error(job.target.x))
+        ok = tip <= 0.005 and held <= 0.001 and s.is_flat() and not s.folded()
+        goal = bool(plan.meta.get("end", {}).get("goal_reached", False))
+        rows.append(dict(ok=ok, tip=tip, slip=held, rel=s.release_slip, goal=goal))
+        print(f"{job.name:34s} {'yes' if ok else 'no':3s} {tip * 1e3:7.2f} {held * 1e3:7.2f} "
+              f"{s.release_slip * 1e3:7.2f} {'y' if s.is_flat() else 'n':>4s} {'y' if s.folded() else 'n':>4s} "
+              f"{'y' if goal else 'n':>5s} {t_plan:6.2f}")
+        sys.stdout.flush()
+    ok = sum(r["ok"] for r in rows)
+    tips = np.array([r["tip"] for r in rows if math.isfinite(r["tip"])])
+    print()
+    print(f"open loop: {ok}/{len(rows)} = {100 * ok / max(1, len(rows)):.0f} % within 5 mm, slip <= 1 mm, flat, "
+          f"no fold")
+    if tips.size:
+        print(f"tip error: median {np.median(tips) * 1e3:.2f} mm, p95 {np.percentile(tips, 95) * 1e3:.2f} mm, "
+              f"max {tips.max() * 1e3:.2f} mm")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,148 @@
+"""Perception against the simulator's truth: frames from a dry run where the segmenter's box
+cut an end off the strip, and rendered frames with the same defect.
+
+YOLOv8-seg crops every instance mask to its predicted box, so a box a little short of the strip
+cuts the tip (or the gripper end) off straight; the fit then read the strip as starting
+centimetres up: a lifted tip in stage II, a tip 8-10 mm along the tray in stage III (8-16 mm
+shape error at high confidence, false recoveries). The pipeline regrows cut ends with the
+mask's own colour (vision.pipeline.complete_cut_mask); a centreline that reaches the fingers
+but is short is matched from its true place on the strip (vision.characterize.tip_gap).
+"""
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from drivers.camera import Frame
+from drivers.camera_model import PinholeCamera
+from planning import stages
+from planning.frames import CellGeometry
+from planning.job import job_from_dict, load_job
+from planning.stages import PlanNode
+from vision import characterize as ch
+from vision import errors as er
+from vision import shape_dataset as sd
+from vision.pipeline import CONF_OK, ColorSegmenter, Perception, SegResult, complete_cut_mask
+from vision.shape_dataset import LabelNode
+
+DATA = Path(__file__).parent / "data" / "pipeline_truth"
+MODELS = Path(__file__).resolve().parents[1] / "models"
+TOL = 2.5e-3   # m, mean point distance to the true strip
+
+
+def measured_or_doubtful(est, truth, tol=TOL):
+    """The contract: a confident estimate is right; a wrong one is not confident and says why."""
+    err = er.shape_error(est.shape, truth)
+    if est.confidence >= CONF_OK:
+        assert err < tol, f"confident ({est.confidence:.2f}) but {err * 1e3:.1f} mm from the truth"
+    else:
+        assert est.reason, "a low-confidence estimate must give its reason"
+    return err
+
+
+# ------------------------------------------------------------------ logged frames (real models)
+@pytest.fixture(scope="module")
+def session():
+    if not (MODELS / "segmenter.pt").is_file() or not (MODELS / "regressor.pt").is_file():
+        pytest.skip("models/segmenter.pt or regressor.pt absent")
+    meta = json.loads((DATA / "frames.json").read_text())
+    cam = PinholeCamera.from_dict(meta["camera_model"], "camera_model")
+    job = job_from_dict(meta["job"], "session job")
+    return Perception(MODELS, cam, threads=1), job, meta["frames"]
+
+
+def _frames():
+    return [f["frame"] for f in json.loads((DATA / "frames.json").read_text())["frames"]]
+
+
+@pytest.mark.parametrize("fi", _frames())
+def test_logged_frame_matches_the_truth(session, fi):
+    perc, job, frames = session
+    f = next(x for x in frames if x["frame"] == fi)
+    img = cv2.imread(str(DATA / f["image"]), cv2.IMREAD_COLOR)
+    node = PlanNode.from_json(f["node"])
+    truth = np.asarray(f["truth"], float)
+    est = perc.process(Frame(image=img, t=0.0, index=fi), node, job)
+    err = measured_or_doubtful(est, truth)
+    # these frames can be measured: the fix must measure them, not only doubt them
+    assert est.confidence >= CONF_OK and err < TOL, (f["note"], err, est.reason)
+    assert abs(est.shape[0, 0] - truth[0, 0]) < 3e-3          # the tip where it lies
+    assert est.stage == node.stage
+
+
+# ------------------------------------------------------------------ rendered frames (mock renderer)
+JOB = load_job("config/jobs/default.yaml")
+SETUP = stages.Setup(JOB, CellGeometry())
+
+
+def lnode(batch):
+    n = stages.nodes_from_batch(SETUP, batch)[0]
+    return LabelNode(n.stage, n.k, n.s0, n.Ltilde, n.l, n.base, n.gripper, n.shape)
+
+
+NODE2 = lnode(stages.stage2(SETUP, 0.9, 0.5, 0.26, fast=False))
+NODE3 = lnode(stages.stage3(SETUP, 0.05, 0.7, 0.2, fast=False))
+CAM = sd.dataset_camera([(JOB, NODE2), (JOB, NODE3)])
+
+
+class BoxCutSegmenter:
+    """A model-like segmenter whose mask is cropped to a box short of one end (ultralytics' crop_mask)."""
+
+    def __init__(self, node, end: str, cut_m: float):
+        self.node, self.end, self.cut_m = node, end, cut_m
+        self.colour = ColorSegmenter(tuple(JOB.dlo.color_bgr))
+
+    def segment(self, image):
+        seg = self.colour.segment(image)
+        sh = np.asarray(self.node.shape, float)
+        i = round(self.cut_m / JOB.dlo.free_length * 100)
+        keep_pts = sh[i:] if self.end == "tip" else sh[:101 - i]
+        px = CAM.project(keep_pts[:, :2])
+        x0, y0 = np.floor(px.min(0)).astype(int)
+        x1, y1 = np.ceil(px.max(0)).astype(int) + 1
+        m = np.zeros_like(seg.mask)
+        m[y0:y1, x0:x1] = seg.mask[y0:y1, x0:x1]
+        ys, xs = np.nonzero(m)
+        return SegResult(m, (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1), 0.9, 1)
+
+
+@pytest.mark.parametrize("node,end", [(NODE2, "tip"), (NODE3, "tip"), (NODE3, "gripper")],
+                         ids=["stage2-tip", "stage3-tip", "stage3-gripper"])
+def test_an_end_cut_off_by_the_detection_box_is_regrown(node, end):
+    img = sd.render(CAM, JOB, node, np.random.default_rng(3))[0]
+    seg = BoxCutSegmenter(node, end, 0.015)
+    cut = seg.segment(img).mask
+    grown, added = complete_cut_mask(img, cut, 0.2 * JOB.dlo.free_length / CAM.metres_per_pixel(node.shape[50, :2]))
+    full = ColorSegmenter(tuple(JOB.dlo.color_bgr)).segment(img).mask
+    assert added > 0 and grown.sum() > 0.9 * full.sum()
+    assert (grown & ~cv2.dilate(full.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)).sum() == 0
+    est = Perception(None, CAM, seg, regressor=None).process(img, node, JOB)
+    assert est.confidence >= CONF_OK and not est.reason
+    assert er.shape_error(est.shape, node.shape) < 1.5e-3
+    assert est.stage == node.stage
+
+
+def test_look_alike_clutter_inside_the_box_is_not_added():
+    img = sd.render(CAM, JOB, NODE3, np.random.default_rng(4))[0]
+    seg = BoxCutSegmenter(NODE3, "tip", 0.0)
+    m = seg.segment(img).mask
+    ys, xs = np.nonzero(m)
+    # a disc of the strip's colour away from the strip, inside and outside the mask's box
+    c_in = (int(xs.min()) + 4, int(ys.min()) + 4)
+    out = img.copy()
+    cv2.circle(out, c_in, 3, tuple(int(v) for v in JOB.dlo.color_bgr), -1)
+    grown, _ = complete_cut_mask(out, m, 40)
+    assert not grown[c_in[1], c_in[0]] or m[c_in[1], c_in[0]]
+
+
+def test_a_short_centreline_at_the_fingers_lacks_its_tip():
+    ctx = ch.Context(L_f=JOB.dlo.free_length, thickness=JOB.dlo.thickness)
+    sh = np.asarray(NODE2.shape, float)
+    seen = sh[10:, :2]                       # 18 mm missing at the tip, the end at the fingers
+    gap = ch.tip_gap(seen, ctx.L_f, NODE2.gripper, ctx.finger_reach)
+    assert abs(gap - 0.1 * ctx.L_f) < 2e-3
+    assert ch.tip_gap(sh[:85, :2], ctx.L_f, NODE2.gripper, ctx.finger_reach) == 0.0   # fingers hide it
+    res = ch.characterize(seen, NODE2, ctx, regressor=None)
+    assert res.stage == 2 and er.shape_error(res.shape, sh) < 1.5e-3
