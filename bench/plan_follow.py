@@ -23,17 +23,12 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
-def load_check(job, model_error, tolerance: float, measure_error: float):
-    """The cell's LOAD step: the hanging length as vision measures it (the true one plus
-    ``measure_error``); the job is re-planned with it when it is more than ``tolerance`` off."""
-    import dataclasses
-
+def load_check(job, model_error, recovery, measure_error: float):
+    """The cell's LOAD step (cell.runtime.planned_job_for_length) with vision's length error."""
+    from cell.runtime import planned_job_for_length
     from drivers.sim.strip import SimStrip
     true_Lf = SimStrip(job.dlo, job.surface, model_error).Lf
-    measured = true_Lf + measure_error
-    if abs(measured - job.dlo.free_length) > tolerance * job.dlo.free_length:
-        return dataclasses.replace(job, dlo=dataclasses.replace(job.dlo, length=measured + job.dlo.grasp_length))
-    return job
+    return planned_job_for_length(job, true_Lf + measure_error, recovery)[0]
 
 
 def follow(job, model_error, substeps: int = 4, true_job=None):
@@ -85,7 +80,7 @@ def main(argv=None) -> int:
         me = bounds.sample(rng)
         err = float(np.random.default_rng([args.seed, i]).uniform(-args.length_error, args.length_error))
         try:
-            plan, s, held, t_plan = follow(load_check(job, me, cfg.recovery.length_tolerance, err), me,
+            plan, s, held, t_plan = follow(load_check(job, me, cfg.recovery, err), me,
                                            true_job=job)
         except PlanningError as e:
             rows.append(dict(ok=False, tip=math.nan, why=str(e)))

@@ -106,7 +106,7 @@ WIRE_LEVER = np.array([1.0, 1.0, 0.6, 0.35, 0.3, 0.25])
 WIRE_STALE_CYCLES = 150
 
 
-def wire_robot(cfg: CellConfig, kin, src: str = ""):
+def wire_robot(cfg: CellConfig, kin, src: str = "", geometry=None):
     """The real driver in a ``ControlProcess`` child (its own GIL, the driver built there), and the
     owner's views of it: (ControlProcess, WireRobot, WireGate)."""
     from cell.runtime import WireGate, WireRobot
@@ -119,7 +119,7 @@ def wire_robot(cfg: CellConfig, kin, src: str = ""):
     acc = np.minimum(np.asarray(kin.a_max) * c.speed_scale, 4.0 * v)    # full speed within 0.25 s
     cp = ControlProcess(dict(cfg.robot), dict(cfg.limits or {}), period=1.0 / c.rate_hz, v_max=v, a_max=acc,
                         lookahead=c.lookahead, gain=c.gain, priority=None, lock_memory=False,
-                        stale_limit=WIRE_STALE_CYCLES)
+                        stale_limit=WIRE_STALE_CYCLES, flange_T_tcp=kin.flange_T_tcp, geometry=geometry)
     return cp, WireRobot(cp), WireGate()
 
 
@@ -152,7 +152,7 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
     if wire:
         if not realtime:
             raise ConfigError("--wire: runs on the wall clock only (programming error: pass realtime=True)")
-        control_process, robot, gated = wire_robot(cfg, kin, src)
+        control_process, robot, gated = wire_robot(cfg, kin, src, geometry)
     else:
         robot = make_robot(cfg.robot, clock, kin, src)
         gated = GatedRobot(robot, SafetyGate(limits, kin))
@@ -161,8 +161,8 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
         # the child watches the state stream at 500 Hz (its stale-cycle limit stops the arm) and the
         # owner watches the child's heartbeat (WireLoop.fault); the owner's view of the timestamps
         # has its own scheduling delay on top, so its freshness and deadline monitors stay out
-        from safety.monitors import SafetyModeMonitor
-        monitors = MonitorSet([m for m in monitors.monitors if isinstance(m, SafetyModeMonitor)])
+        from safety.monitors import ForceMonitor, SafetyModeMonitor
+        monitors = MonitorSet([m for m in monitors.monitors if isinstance(m, (SafetyModeMonitor, ForceMonitor))])
     if simulated:
         from cell.world import SimWorld
         from drivers.sim.model_error import ModelError

@@ -51,10 +51,13 @@ class PerceptionConfig:
 @dataclass(frozen=True)
 class RecoveryConfig:
     max_recoveries: int = 3
-    # LOAD: re-plan when the measured hanging length is this far off (vision measures it to ~0.5 mm;
-    # the planner presses the strip by this margin before it turns the gripper, see
-    # planning.constraints.Tolerances.anchor_length_frac, so a strip shorter by less still touches)
-    length_tolerance: float = 0.005
+    # LOAD: a measured hanging length this far off the job's is reported as a correction
+    length_tolerance: float = 0.02
+    # LOAD plans with the measured hanging length less this fraction of it: vision measures the
+    # length to ~0.5 mm, and a strip hanging above the tray at the touch swings its tip off it
+    # when the gripper turns (the plan's anchoring), so the true strip is pressed by up to this
+    # margin at the touch instead (bench/plan_follow.py: 50/50 open-loop placements with it)
+    press_margin: float = 0.005
     rest_timeout: float = 3.0       # s: the arm must reach rest within this after a stop request
     stale_limit: float = 1.0        # s without a usable estimate while placing -> FAULT (camera lost)
     # RECOVER looks at the strip at rest for up to observe_s and keeps up to observe_frames usable
@@ -233,6 +236,7 @@ def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
     recovery = RecoveryConfig(
         max_recoveries=r.integer("max_recoveries", dr.max_recoveries, ge=0, le=20),
         length_tolerance=r.num("length_tolerance", dr.length_tolerance, gt=0.0, lt=0.5),
+        press_margin=r.num("press_margin", dr.press_margin, ge=0.0, lt=0.05),
         rest_timeout=r.num("rest_timeout", dr.rest_timeout, gt=0.0),
         stale_limit=r.num("stale_limit", dr.stale_limit, gt=0.0),
         observe_frames=r.integer("observe_frames", dr.observe_frames, ge=1, le=100),

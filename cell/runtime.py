@@ -159,6 +159,21 @@ def observed_state(est, node):
     return ObservedState.from_node(node)
 
 
+def planned_job_for_length(job, measured: float | None, rc) -> tuple:
+    """LOAD's job: planned with the measured hanging length (the job's when not measured) less
+    ``rc.press_margin`` of it, so that at the touch the true strip is pressed onto the tray by up
+    to that margin rather than hanging above it; (job, cause for the log)."""
+    L_f = job.dlo.free_length
+    base = L_f if measured is None else float(measured)
+    planned = base * (1.0 - rc.press_margin)
+    new = dataclasses.replace(job, dlo=dataclasses.replace(job.dlo, length=planned + job.dlo.grasp_length))
+    seen = "not measured" if measured is None else f"{measured:.4f} m"
+    off = measured is not None and abs(measured - L_f) > rc.length_tolerance * L_f
+    cause = (f"hanging length {seen} (job {L_f:.4f} m{', corrected' if off else ''}); planned "
+             f"{planned:.4f} m ({rc.press_margin * 100:.1f} % press margin)")
+    return new, cause
+
+
 class CellRun:
     """One job on one cell; ``run()`` returns a RunResult and always leaves the arm at rest."""
 
@@ -644,14 +659,10 @@ class CellRun:
         # hanging length from vision: the strip seen against the straight stage-I node
         measured = self._measure_length()
         L_f = self.job.dlo.free_length
-        if measured is not None and abs(measured - L_f) > self.cfg.recovery.length_tolerance * L_f:
-            new_len = measured + self.job.dlo.grasp_length
-            self._event("length_corrected", planned=L_f, measured=measured)
-            self.job = dataclasses.replace(self.job, dlo=dataclasses.replace(self.job.dlo, length=new_len))
-            cause = f"hanging length {measured:.4f} m vs {L_f:.4f} m: job re-planned with L = {new_len:.4f} m"
-        else:
-            cause = ("hanging length " + (f"{measured:.4f} m" if measured is not None else "not measured")
-                     + f" (planned {L_f:.4f} m)")
+        self.job, cause = planned_job_for_length(self.job, measured, self.cfg.recovery)
+        if measured is not None:
+            self._event("length_measured", planned=L_f, measured=measured, planned_now=self.job.dlo.free_length,
+                        corrected=abs(measured - L_f) > self.cfg.recovery.length_tolerance * L_f)
         self.sup.fire(Event.LOADED, cause)
 
     def _measure_length(self) -> float | None:
@@ -689,7 +700,28 @@ class CellRun:
         except PlanningError as e:
             self.sup.fire(Event.PLAN_FAILED, f"no plan: {e}")
             return
+        if not self._force_ok(plan):
+            return
         self._start_plan(plan, f"planned {len(plan.nodes)} nodes in {time.perf_counter() - t0:.2f} s")
+
+    def _force_ok(self, plan) -> bool:
+        """The plan's largest contact force against the force monitor's limit: the F/T sensor
+        feels what the strip presses on the tray. On the real cell a plan above it would trip
+        the monitor mid-placement, so it is refused here with the fix; the dry run's mock arm
+        has no F/T model of the strip, so there it is a warning in the session."""
+        f = float((plan.meta.get("end") or {}).get("max_contact_force_N", 0.0))
+        lim = float((self.cfg.limits or {}).get("tcp_force", 40.0))
+        if f <= lim:
+            return True
+        msg = (f"the plan presses the strip with up to {f:.0f} N, above limits.tcp_force {lim:.0f} N "
+               f"(fix: set dlo.max_contact_force below {lim:.0f} N, or raise limits.tcp_force)")
+        if self.p.world is None:
+            self.sup.fire(Event.PLAN_FAILED, msg)
+            return False
+        self._event("force_above_limit", max_contact_force=f, tcp_force=lim, note="dry run: warning only")
+        if self.session is not None:
+            self.session.log(self.clock.now(), "warning", msg + " -- dry run: the mock arm does not feel it")
+        return True
 
     def _start_plan(self, plan, cause: str) -> None:
         if not plan.nodes:

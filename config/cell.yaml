@@ -53,7 +53,8 @@ perception:
   elastica_min_k: 0.05
 recovery:
   max_recoveries: 3
-  length_tolerance: 0.005
+  length_tolerance: 0.02
+  press_margin: 0.005
   rest_timeout: 3.0
   stale_limit: 1.0
 session:

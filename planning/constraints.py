@@ -49,13 +49,15 @@ class Tolerances:
     # ``offset`` from the planned tip: that is where an unpressed tip goes. Within
     # anchor_free_offset, with the gripper within anchor_free_turn of vertical, that is harmless
     # (the touch, the straight-down press after it). Elsewhere the straight strip must reach
-    # anchor_depth + anchor_length_frac L_f into the tray, so that even a strip shorter than
-    # planned by the LOAD check's tolerance (cell recovery.length_tolerance) must bend about its
-    # contact. With anchor_ramp_offset > 0 the depth is instead required in proportion to the
-    # offset beyond anchor_free_offset (full at + anchor_ramp_offset): the planner's fallback
-    # when the grid has no straight-down press for a strip (Planner.plan, meta.touch).
+    # anchor_depth + anchor_length_frac L_f into the tray, so that the real one must bend about
+    # its contact. (The hanging length's own uncertainty is not in anchor_length_frac: the cell
+    # plans with the measured length less recovery.press_margin, so the true strip is pressed by
+    # that margin at the touch, cell.runtime.planned_job_for_length.) With anchor_ramp_offset > 0
+    # the depth is instead required in proportion to the offset beyond anchor_free_offset (full at
+    # + anchor_ramp_offset): the planner's fallback when the grid has no straight-down press for a
+    # strip (Planner.plan, meta.touch).
     anchor_depth: float = 0.5e-3   # m
-    anchor_length_frac: float = 0.005
+    anchor_length_frac: float = 0.0
     anchor_free_offset: float = 0.6e-3   # m
     anchor_free_turn: float = math.radians(0.6)
     anchor_ramp_offset: float = 0.0      # m

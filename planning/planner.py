@@ -542,6 +542,12 @@ class Planner:
                "min_bend_radius_m": self.settings.tol.bend_radius_factor * self.job.dlo.thickness}
         if "blocked_by" in getattr(self, "goal_end", {}):
             out["blocked_by"] = self.goal_end["blocked_by"]
+        from planning import elastica
+        forces = [float(elastica.force_magnitude(self.job.dlo.EI, n.k, n.Ltilde)) for n in nodes if n.stage != 1]
+        # what the contact and the fingers take (the F/T sensor sees it too): the cell compares
+        # it with its force monitor's limit before it moves
+        out["max_contact_force_N"] = max(forces) if forces else 0.0
+        out["contact_force_limit_N"] = float(self.job.dlo.contact_force_limit)
         return out
 
     def _ik_seed(self, obs: ObservedState, replan: bool):

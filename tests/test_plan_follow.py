@@ -15,13 +15,19 @@ import pytest
 from drivers.sim.model_error import ModelError
 from drivers.sim.strip import SimStrip
 from planning.job import load_job
+from cell.config import RecoveryConfig
+from cell.runtime import planned_job_for_length
 from planning.planner import Planner
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _roll(job, stiffness: float):
-    plan = Planner(job).plan()
+def _roll(job, stiffness: float, length_error: float = 0.0):
+    """Plan as the cell's LOAD does (the measured hanging length, off by ``length_error``, less the
+    press margin), roll the true strip (the job's, with the stiffness error) along it."""
+    true_Lf = SimStrip(job.dlo, job.surface, ModelError(stiffness_scale=stiffness)).Lf
+    planned = planned_job_for_length(job, true_Lf + length_error, RecoveryConfig())[0]
+    plan = Planner(planned).plan()
     nodes = [n for n in plan.nodes if n.stage >= 2]
     s = SimStrip(job.dlo, job.surface, ModelError(stiffness_scale=stiffness))
     g0 = np.asarray(nodes[0].gripper, dtype=float)
@@ -36,14 +42,29 @@ def _roll(job, stiffness: float):
     return plan, s
 
 
-@pytest.mark.parametrize("name,stiffness", [("default", 1.6), ("salmon_left", 0.7)])
-def test_planned_roll_does_not_slip_in_the_simulated_strip(name, stiffness):
+@pytest.mark.parametrize("name,stiffness,length_error", [("default", 1.6, 0.0), ("salmon_left", 0.7, 0.0006),
+                                                         ("bass_fillet", 1.0, -0.0006)])
+def test_planned_roll_does_not_slip_in_the_simulated_strip(name, stiffness, length_error):
     job = load_job(ROOT / "config" / "jobs" / f"{name}.yaml")
-    plan, s = _roll(job, stiffness)
+    plan, s = _roll(job, stiffness, length_error)
     assert s.slip_total <= 1e-3, [(e.kind, e.t, e.value) for e in s.events]
     assert not s.folded()
-    assert not any(e.kind == "snap" for e in s.events)
+    # pressing the straight strip by the LOAD margin buckles it (a snap to the bowed column, before
+    # the tip is down); after the touchdown nothing may jump
+    kinds = [e.kind for e in s.events]
+    assert "touchdown" in kinds and "snap" not in kinds[kinds.index("touchdown"):], s.events
     assert abs(float(s.tip_position()[0]) - job.target.x) <= 3e-3
     s.release()
     assert abs(s.final_placement_error(job.target.x)) <= 5e-3
     assert s.is_flat()
+
+
+def test_load_plans_the_measured_length_less_the_press_margin():
+    job = load_job(ROOT / "config" / "jobs" / "default.yaml")
+    rc = RecoveryConfig()
+    j, cause = planned_job_for_length(job, 0.17, rc)
+    assert j.dlo.free_length == pytest.approx(0.17 * (1 - rc.press_margin))
+    assert "corrected" in cause                      # 0.17 vs 0.18: more than 2 % off
+    j, cause = planned_job_for_length(job, None, rc)
+    assert j.dlo.free_length == pytest.approx(job.dlo.free_length * (1 - rc.press_margin))
+    assert "not measured" in cause and j.dlo.grasp_length == job.dlo.grasp_length

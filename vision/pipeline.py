@@ -113,17 +113,42 @@ class ColorSegmenter:
         return SegResult(mask, box, 1.0, len(strips), "; ".join(reasons))
 
 
+def _robust_colour(v: np.ndarray, frac: float = 0.5, chi2: float = 16.0, iters: int = 6):
+    """Gaussian colour model (mean, inverse covariance, log det) of the main mode of ``v`` (N, 3).
+
+    A mask that also holds a look-alike (a food-coloured line next to the strip) or that misses
+    part of the strip (its ring then holds strip pixels) is a mixture: start from the half of the
+    pixels nearest the median (inside the majority's mode), then widen to its chi2 shell."""
+    med = np.median(v, axis=0)
+    d = ((v - med) ** 2).sum(1)
+    sel = d <= np.quantile(d, frac)
+    for _ in range(iters + 1):
+        mu = v[sel].mean(0)
+        C = np.cov(v[sel].T) + np.eye(3) * 4.0      # regularised: flat renders have near-zero variance
+        inv = np.linalg.inv(C)
+        if _ == iters:
+            break
+        dm = np.einsum("ni,ij,nj->n", v - mu, inv, v - mu)
+        if (dm < chi2).sum() < 12:
+            break
+        sel = dm < chi2
+    return mu, inv, float(np.log(np.linalg.det(C)))
+
+
 def complete_cut_mask(image: np.ndarray, mask: np.ndarray, reach_px: float, band: int = 3,
                       ring: int = 4) -> tuple[np.ndarray, int]:
-    """Regrow the strip's ends that an instance mask lost at its box; returns (mask, pixels added).
+    """Redraw the instance mask with the strip's own colour; returns (mask, pixels added).
 
-    YOLOv8-seg crops each instance mask to its predicted box (ultralytics crop_mask), so
-    a box a little short of the strip cuts the tip or the gripper end off straight; the
-    centreline then starts centimetres up the strip and the fit reads a short strip as a
-    lifted tip or a shorter flat part. Outside the mask's box, within ``reach_px``, pixels
-    closer to the mask's own colour (a Gaussian in CIELAB from its core) than to the ring
-    around it are strip; only pieces joined to the mask are added. Inside the box the
-    network's mask stays as it is (a look-alike there is clutter, not a cut).
+    The network's mask is a seed, not the answer: YOLOv8-seg crops each instance mask to its
+    predicted box (ultralytics crop_mask), so a box a little short cuts an end off straight;
+    a strip curled into a tight hook loses the hook's return arm inside the box; and a
+    food-coloured look-alike next to the strip (a clutter line by the hook) joins the instance,
+    where the medial axis then runs through it. Within ``reach_px`` of the mask's box, pixels
+    closer to the mask's colour (a Gaussian in CIELAB from the main mode of its core) than to the
+    ring around it, and not far from the core's spread, are strip; the strip is the pieces of
+    those that hold the mask's own strip-coloured pixels. Mask pixels of another colour (the
+    look-alike) drop out; a look-alike of the strip's colour not joined to it stays out.
+    A result under half the mask (the colour model does not describe it) keeps the mask.
     """
     import cv2
 
@@ -142,42 +167,26 @@ def complete_cut_mask(image: np.ndarray, mask: np.ndarray, reach_px: float, band
     bg = cv2.dilate(m, k3, iterations=band + ring).astype(bool) & ~cv2.dilate(m, k3, iterations=band).astype(bool)
     if core.sum() < 12 or bg.sum() < 12:
         return mask, 0
-    win = np.ascontiguousarray(image[y0:y1, x0:x1])
-    # a cheap BGR box around the core's colour first: only those few pixels get the Gaussian test
-    cb = win[core].astype(np.float32)
-    lo, hi = cb.mean(0) - (3 * cb.std(0) + 30), cb.mean(0) + (3 * cb.std(0) + 30)
-    cand = cv2.inRange(win, np.clip(lo, 0, 255), np.clip(hi, 0, 255)) > 0
-    cand[by0 - y0:by1 - y0, bx0 - x0:bx1 - x0] = False       # outside the box only
-    qy, qx = np.nonzero(cand)
-    if qy.size == 0:
-        return mask, 0
-    def lab(px):   # CIELAB of the listed pixels only (the window itself is mostly background)
-        return cv2.cvtColor(np.ascontiguousarray(px).reshape(-1, 1, 3), cv2.COLOR_BGR2LAB).reshape(-1, 3) \
-            .astype(np.float32)
-
-    def model(v):
-        C = np.cov(v.T) + np.eye(3) * 4.0
-        return v.mean(0), np.linalg.inv(C), float(np.log(np.linalg.det(C)))
-
-    (mf, inv_f, ld_f), (mb, inv_b, ld_b) = model(lab(win[core])), model(lab(win[bg]))
-    v = lab(win[qy, qx])
-    df = np.einsum("ni,ij,nj->n", v - mf, inv_f, v - mf) + ld_f
+    lab = cv2.cvtColor(np.ascontiguousarray(image[y0:y1, x0:x1]), cv2.COLOR_BGR2LAB).astype(np.float32)
+    (mf, inv_f, ld_f), (mb, inv_b, ld_b) = _robust_colour(lab[core]), _robust_colour(lab[bg])
+    v = lab.reshape(-1, 3)
+    df = np.einsum("ni,ij,nj->n", v - mf, inv_f, v - mf)
     db = np.einsum("ni,ij,nj->n", v - mb, inv_b, v - mb) + ld_b
     # strip colour, and not far from the core's own spread (a different red is not the strip)
-    sel = (df < db) & (df - ld_f < 25.0)
-    new = np.zeros(m.shape, np.uint8)
-    new[qy[sel], qx[sel]] = 1
-    new = cv2.morphologyEx(new, cv2.MORPH_OPEN, k3)
-    if not new.any():
+    strip = ((df + ld_f < db) & (df < 25.0)).reshape(m.shape).astype(np.uint8)
+    strip = cv2.morphologyEx(strip, cv2.MORPH_OPEN, k3)   # speckle and one-pixel necks
+    n, cc = cv2.connectedComponents(strip, connectivity=8)
+    if n <= 1:
         return mask, 0
-    _, cc = cv2.connectedComponents(np.maximum(new, m), connectivity=8)
-    keep = np.unique(cc[m > 0])
-    grown = np.isin(cc, keep[keep > 0]) & (new > 0) & ~m.astype(bool)
-    added = int(grown.sum())
-    if added == 0:
+    seed = np.bincount(cc[(m > 0) & (strip > 0)], minlength=n)
+    seed[0] = 0
+    keep = seed >= max(12, 0.05 * seed.max())
+    new = keep[cc]
+    if new.sum() < 0.5 * m.sum():
         return mask, 0
-    out = mask.copy()
-    out[y0:y1, x0:x1] |= grown
+    added = int((new & (m == 0)).sum())
+    out = np.zeros_like(mask, dtype=bool)
+    out[y0:y1, x0:x1] = new
     return out, added
 
 
@@ -373,8 +382,9 @@ class Perception:
             t = time.perf_counter()
             shp = np.asarray(node.shape, float)
             reach = 0.2 * job.dlo.free_length / self.camera.metres_per_pixel(shp[50, :2])
-            mask, added = complete_cut_mask(np.asarray(image), np.asarray(seg.mask, bool), reach)
-            if added:
+            seed = np.asarray(seg.mask, bool)
+            mask, added = complete_cut_mask(np.asarray(image), seed, reach)
+            if mask is not seed:      # grown and/or a look-alike dropped: a new box
                 ys, xs = np.nonzero(mask)
                 box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
                 e_ = 1
