@@ -1,7 +1,7 @@
 """Campaign of randomised dry-run jobs: success rate, recoveries, job time, placement error.
 
     .venv/bin/python bench/campaign.py [--n 50] [--seed 0] [--fps 10] [--config config/mock.yaml]
-                                       [--no-models] [--out runs/campaign.json]
+                                       [--no-models] [--out runs/campaign.json] [--log-dir DIR] [--only I ...]
 
 Each job: one of the four food profiles, a random placement plane on the tray (position, yaw),
 a random target along it, a random rolling direction and start pose, and a random model error
@@ -55,17 +55,25 @@ def random_job(rng: np.random.Generator, i: int):
     return job_from_dict(doc, doc["name"])
 
 
-def run_one(job, cfg, model_error_doc: dict, perception_none: bool):
+def run_one(job, cfg, model_error_doc: dict, perception_none: bool, log: Path | None = None):
     from cell.build import build_parts
     from cell.runtime import CellRun
     sim = dataclasses.replace(cfg.sim, model_error=model_error_doc)
     c = dataclasses.replace(cfg, sim=sim)
     parts = build_parts(job, c)
-    run = CellRun(job, c, parts, None)
+    session = None
+    if log is not None:
+        from cell.session import SessionWriter
+        from planning.job import job_to_dict
+        session = SessionWriter(log, {"job": job_to_dict(job), "config": c.raw, "model_error": model_error_doc,
+                                      **parts.provenance}, flush_s=c.session.flush_s)
+    run = CellRun(job, c, parts, session)
     t0 = time.perf_counter()
     try:
         res = run.run()
     finally:
+        if session is not None:
+            session.close()
         parts.close()
     return res, time.perf_counter() - t0
 
@@ -80,6 +88,8 @@ def main(argv=None) -> int:
                     help="perception without learned models (colour segmenter + refinement), eps from --eps")
     ap.add_argument("--eps", type=float, default=8.0, help="with --no-models: accuracy threshold")
     ap.add_argument("--out", default=str(ROOT / "runs" / "campaign.json"))
+    ap.add_argument("--log-dir", help="write each job's session MCAP here (replay or open in Foxglove)")
+    ap.add_argument("--only", type=int, nargs="*", help="run only these job indices (same draws as the full run)")
     args = ap.parse_args(argv)
 
     import yaml
@@ -111,8 +121,14 @@ def main(argv=None) -> int:
         job = random_job(rng, i)
         me = bounds.sample(rng)
         me_doc = dataclasses.asdict(me)
+        if args.only and i not in args.only:
+            continue
+        log = None
+        if args.log_dir:
+            Path(args.log_dir).mkdir(parents=True, exist_ok=True)
+            log = Path(args.log_dir) / f"{job.name}.mcap"
         try:
-            res, wall = run_one(job, cfg, me_doc, args.no_models)
+            res, wall = run_one(job, cfg, me_doc, args.no_models, log)
         except Exception as e:  # a crash is a failed job, reported with its reason
             rows.append({"job": job.name, "state": "CRASH", "success": False, "reason": f"{type(e).__name__}: {e}",
                          "recoveries": 0, "elapsed": math.nan, "tip_error": math.nan, "model_error": me_doc})

@@ -2,7 +2,8 @@
 
     .venv/bin/python bench/plan_follow.py [--n 50] [--seed 0] [--config config/mock.yaml]
 
-The same randomised jobs and model errors as ``bench/campaign.py`` (four food profiles, random
+The same randomised jobs and model errors as ``bench/campaign.py``, planned as the cell plans
+(LOAD's length with its press margin, the release compensation) (four food profiles, random
 targets, directions and start poses, model errors drawn within ``sim.bounds``), but no arm, camera
 or perception: LOAD's length check (with a measurement error), then the gripper poses of the planned stage II/III nodes move the simulated strip's
 clamp directly (4 sub-steps per node), then the fingers open. What fails here fails because of
@@ -31,29 +32,21 @@ def load_check(job, model_error, recovery, measure_error: float):
     return planned_job_for_length(job, true_Lf + measure_error, recovery)[0]
 
 
-def follow(job, model_error, substeps: int = 4, true_job=None):
-    """(plan, strip after release, slip while held, planning seconds). ``true_job``: the job the
-    true strip is made from (model error on its DLO), when ``job`` was corrected by LOAD."""
-    from drivers.sim.strip import SimStrip
+def follow(job, model_error, substeps: int = 4, true_job=None, compensate: bool = True):
+    """(plan, strip after release, slip while held, planning seconds), as the cell plans: with the
+    release compensation (cell/release_model.py) unless ``compensate`` is off."""
+    from cell.release_model import compensated_job
+    from cell.release_model import follow as drive
     from planning.planner import Planner
     t0 = time.perf_counter()
     plan = Planner(job).plan()
+    if compensate:
+        moved, comp = compensated_job(job, plan)
+        if comp.applied:
+            plan = Planner(moved).plan()
     t_plan = time.perf_counter() - t0
-    nodes = [n for n in plan.nodes if n.stage >= 2]
-    true_job = job if true_job is None else true_job
-    s = SimStrip(true_job.dlo, true_job.surface, model_error)
-    g0 = np.asarray(nodes[0].gripper, dtype=float)
-    s.reset(g0 + np.array([0.0, 0.01, 0.0]))
-    s.update(g0)
-    prev = g0
-    for n in nodes:
-        g = np.asarray(n.gripper, dtype=float)
-        for f in np.linspace(0.0, 1.0, substeps + 1)[1:]:
-            s.update(prev + f * (g - prev))
-        prev = g
-    held_slip = s.slip_total
-    s.release()
-    return plan, s, held_slip, t_plan
+    s, held = drive(job, plan, model_error, substeps, true_job=true_job)
+    return plan, s, held, t_plan
 
 
 def main(argv=None) -> int:
@@ -61,6 +54,7 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--config", default=str(ROOT / "config" / "mock.yaml"))
+    ap.add_argument("--no-compensation", action="store_true", help="without the release compensation")
     ap.add_argument("--length-error", type=float, default=0.0007,
                     help="m, LOAD's vision error on the hanging length (+/- uniform; the dry run measures ~0.7 mm)")
     args = ap.parse_args(argv)
@@ -81,7 +75,7 @@ def main(argv=None) -> int:
         err = float(np.random.default_rng([args.seed, i]).uniform(-args.length_error, args.length_error))
         try:
             plan, s, held, t_plan = follow(load_check(job, me, cfg.recovery, err), me,
-                                           true_job=job)
+                                           true_job=job, compensate=not args.no_compensation)
         except PlanningError as e:
             rows.append(dict(ok=False, tip=math.nan, why=str(e)))
             print(f"{job.name:34s} no  planning failed: {str(e)[:80]}")

@@ -58,6 +58,9 @@ class RecoveryConfig:
     # when the gripper turns (the plan's anchoring), so the true strip is pressed by up to this
     # margin at the touch instead (bench/plan_follow.py: 50/50 open-loop placements with it)
     press_margin: float = 0.005
+    # PLAN predicts where the strip comes to rest after the fingers open (the rod model with the
+    # job's nominal strip) and re-plans with the target moved against it (cell/release_model.py)
+    release_compensation: bool = True
     rest_timeout: float = 3.0       # s: the arm must reach rest within this after a stop request
     stale_limit: float = 1.0        # s without a usable estimate while placing -> FAULT (camera lost)
     # RECOVER looks at the strip at rest for up to observe_s and keeps up to observe_frames usable
@@ -237,6 +240,7 @@ def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
         max_recoveries=r.integer("max_recoveries", dr.max_recoveries, ge=0, le=20),
         length_tolerance=r.num("length_tolerance", dr.length_tolerance, gt=0.0, lt=0.5),
         press_margin=r.num("press_margin", dr.press_margin, ge=0.0, lt=0.05),
+        release_compensation=r.boolean("release_compensation", dr.release_compensation),
         rest_timeout=r.num("rest_timeout", dr.rest_timeout, gt=0.0),
         stale_limit=r.num("stale_limit", dr.stale_limit, gt=0.0),
         observe_frames=r.integer("observe_frames", dr.observe_frames, ge=1, le=100),

@@ -700,9 +700,35 @@ class CellRun:
         except PlanningError as e:
             self.sup.fire(Event.PLAN_FAILED, f"no plan: {e}")
             return
+        cause = f"planned {len(plan.nodes)} nodes in {time.perf_counter() - t0:.2f} s"
+        if self.cfg.recovery.release_compensation:
+            plan, note = self._compensate_release(plan)
+            cause += note
         if not self._force_ok(plan):
             return
-        self._start_plan(plan, f"planned {len(plan.nodes)} nodes in {time.perf_counter() - t0:.2f} s")
+        self._start_plan(plan, cause)
+
+    def _compensate_release(self, plan):
+        """Re-plan with the target moved against the predicted release shift (cell/release_model.py);
+        the placement is still judged against the job's own target."""
+        from cell.release_model import compensated_job
+        from planning.planner import PlanningError
+        try:
+            job, comp = compensated_job(self.job, plan)
+        except (ValueError, ArithmeticError) as e:
+            self._event("release_compensation", error=f"{type(e).__name__}: {e}")
+            return plan, "; release not predicted"
+        self._event("release_compensation", predicted_offset=comp.offset, seconds=comp.seconds, applied=comp.applied)
+        if not comp.applied:
+            return plan, f"; release shift {comp.offset * 1e3:+.1f} mm (not compensated)"
+        planner = self.p.planner_factory(job)
+        try:
+            moved = planner.plan()
+        except PlanningError as e:
+            self._event("release_compensation", error=f"re-plan for the moved target failed: {e}")
+            return plan, f"; release shift {comp.offset * 1e3:+.1f} mm not compensated (no plan for the moved target)"
+        self.planner = planner       # re-plans keep aiming at the moved target
+        return moved, f"; target moved {-comp.offset * 1e3:+.1f} mm against the predicted release shift"
 
     def _force_ok(self, plan) -> bool:
         """The plan's largest contact force against the force monitor's limit: the F/T sensor

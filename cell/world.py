@@ -107,7 +107,7 @@ class SimWorld:
         moves the strip, the tip error (measured on the strip at rest) counts it.
         """
         s = self.strip
-        tip_err = float(s.final_placement_error(job.target.x))
+        tip_err = float(s.tip_offset(job.target.x))
         flat = bool(s.is_flat())
         release_slip = float(s.release_slip)
         slip = float(s.slip_total) - release_slip if self.released else float(s.slip_total)

@@ -7,6 +7,13 @@ centimetres up: a lifted tip in stage II, a tip 8-10 mm along the tray in stage 
 shape error at high confidence, false recoveries). The pipeline regrows cut ends with the
 mask's own colour (vision.pipeline.complete_cut_mask); a centreline that reaches the fingers
 but is short is matched from its true place on the strip (vision.characterize.tip_gap).
+
+Late in stage III (demo3.mcap, l >= 87 mm of 180 mm laid) the strip rises from the tray in a
+tight hook that curls back, next to a pink look-alike line of the scene's clutter: YOLO's mask
+lost the hook's return arm (inside its box) and took in the line, the medial axis ran through
+the line, and every frame to the release read 20-75 mm off (confidence 0) or, just before,
+3 mm off at confidence 0.82. The mask is now redrawn with the strip's own colour, seeded by
+the network's mask (complete_cut_mask): the look-alike drops out, the arm comes back.
 """
 import json
 from pathlib import Path
@@ -54,18 +61,22 @@ def session():
 
 
 def _frames():
-    return [f["frame"] for f in json.loads((DATA / "frames.json").read_text())["frames"]]
+    return [f["image"] for f in json.loads((DATA / "frames.json").read_text())["frames"]]
 
 
-@pytest.mark.parametrize("fi", _frames())
-def test_logged_frame_matches_the_truth(session, fi):
+@pytest.mark.parametrize("name", _frames())
+def test_logged_frame_matches_the_truth(session, name):
     perc, job, frames = session
-    f = next(x for x in frames if x["frame"] == fi)
+    f = next(x for x in frames if x["image"] == name)
     img = cv2.imread(str(DATA / f["image"]), cv2.IMREAD_COLOR)
     node = PlanNode.from_json(f["node"])
     truth = np.asarray(f["truth"], float)
-    est = perc.process(Frame(image=img, t=0.0, index=fi), node, job)
+    est = perc.process(Frame(image=img, t=0.0, index=f["frame"]), node, job)
     err = measured_or_doubtful(est, truth)
+    if not f.get("measurable", True):
+        # the network sees no strip and the colour fallback only the look-alike: doubted, with why
+        assert est.confidence < CONF_OK and est.reason, (f["note"], err, est.confidence)
+        return
     # these frames can be measured: the fix must measure them, not only doubt them
     assert est.confidence >= CONF_OK and err < TOL, (f["note"], err, est.reason)
     assert abs(est.shape[0, 0] - truth[0, 0]) < 3e-3          # the tip where it lies
@@ -146,3 +157,27 @@ def test_a_short_centreline_at_the_fingers_lacks_its_tip():
     assert ch.tip_gap(sh[:85, :2], ctx.L_f, NODE2.gripper, ctx.finger_reach) == 0.0   # fingers hide it
     res = ch.characterize(seen, NODE2, ctx, regressor=None)
     assert res.stage == 2 and er.shape_error(res.shape, sh) < 1.5e-3
+
+
+def test_a_look_alike_in_the_instance_drops_out_and_a_lost_arm_comes_back():
+    """The late stage III failure on a render: the instance holds a lighter look-alike line joined
+    by a neck, and misses a stretch of the lifted arm inside its box."""
+    img = sd.render(CAM, JOB, NODE3, np.random.default_rng(5))[0].copy()
+    full = ColorSegmenter(tuple(JOB.dlo.color_bgr)).segment(img).mask
+    sh = np.asarray(NODE3.shape, float)
+    px = CAM.project(sh[:, :2])
+    # a pink line (the strip's colour, lighter) beside the gripper end, drawn into the image
+    a = px[-1] + (25, 10)
+    b = a + (15, -45)
+    cv2.line(img, tuple(int(v) for v in a), tuple(int(v) for v in b), (110, 112, 185), 5)
+    line = np.zeros(full.shape, np.uint8)
+    cv2.line(line, tuple(int(v) for v in a), tuple(int(v) for v in b), 1, 5)
+    neck = np.zeros(full.shape, np.uint8)
+    cv2.line(neck, tuple(int(v) for v in px[-1]), tuple(int(v) for v in a), 1, 2)
+    lost = np.zeros(full.shape, np.uint8)
+    cv2.polylines(lost, [np.round(px[70:90]).astype(np.int32)], False, 1, 15)
+    seg = (full & ~lost.astype(bool)) | line.astype(bool) | neck.astype(bool)
+    grown, added = complete_cut_mask(img, seg, 0.2 * JOB.dlo.free_length / CAM.metres_per_pixel(sh[50, :2]))
+    assert added > 0.8 * (full & lost.astype(bool)).sum()          # the arm is back
+    assert (grown & line.astype(bool)).sum() == 0                    # the look-alike is out
+    assert grown.sum() > 0.9 * full.sum()

@@ -113,26 +113,60 @@ class ColorSegmenter:
         return SegResult(mask, box, 1.0, len(strips), "; ".join(reasons))
 
 
-def _robust_colour(v: np.ndarray, frac: float = 0.5, chi2: float = 16.0, iters: int = 6):
+def _maha(v: np.ndarray, mu: np.ndarray, inv: np.ndarray) -> np.ndarray:
+    """Squared Mahalanobis distances of the rows of ``v`` (N, 3) (matmul: einsum is ~5x slower here)."""
+    d = v - mu
+    return ((d @ inv) * d).sum(axis=1)
+
+
+def _maha_img(img: np.ndarray, mu: np.ndarray, inv: np.ndarray) -> np.ndarray:
+    """_maha of every pixel of an (H, W, 3) float32 image, with OpenCV's per-pixel transforms."""
+    import cv2
+
+    d = img - mu.astype(np.float32)
+    y = cv2.transform(d, inv.astype(np.float32))
+    return cv2.transform(y * d, np.ones((1, 3), np.float32))
+
+
+def _robust_colour(v: np.ndarray, frac: float = 0.5, chi2: float = 16.0, iters: int = 6, n_max: int = 800):
     """Gaussian colour model (mean, inverse covariance, log det) of the main mode of ``v`` (N, 3).
 
     A mask that also holds a look-alike (a food-coloured line next to the strip) or that misses
     part of the strip (its ring then holds strip pixels) is a mixture: start from the half of the
-    pixels nearest the median (inside the majority's mode), then widen to its chi2 shell."""
+    pixels nearest the median (inside the majority's mode), then widen to its chi2 shell.
+    At most ``n_max`` pixels (evenly strided) are used: a colour model needs no more."""
+    v = v[:: max(1, len(v) // n_max)]
     med = np.median(v, axis=0)
     d = ((v - med) ** 2).sum(1)
     sel = d <= np.quantile(d, frac)
-    for _ in range(iters + 1):
+    for it in range(iters + 1):
         mu = v[sel].mean(0)
         C = np.cov(v[sel].T) + np.eye(3) * 4.0      # regularised: flat renders have near-zero variance
         inv = np.linalg.inv(C)
-        if _ == iters:
+        if it == iters:
             break
-        dm = np.einsum("ni,ij,nj->n", v - mu, inv, v - mu)
-        if (dm < chi2).sum() < 12:
+        nxt = _maha(v, mu, inv) < chi2
+        if nxt.sum() < 12 or np.array_equal(nxt, sel):
             break
-        sel = dm < chi2
+        sel = nxt
     return mu, inv, float(np.log(np.linalg.det(C)))
+
+
+def _lookalike(lab: np.ndarray, m: np.ndarray, core: np.ndarray, gate: float = 25.0, frac: float = 0.8,
+               win: int = 5) -> np.ndarray:
+    """Mask pixels in a region of another colour than the mask's main mode (a look-alike the
+    instance took in). The strip's own second shade, its darker edges, runs as a band a pixel
+    or two wide along the whole mask; a look-alike is a region: most of its neighbours differ."""
+    import cv2
+
+    mu, inv, _ = _robust_colour(lab[core])
+    ys, xs = np.nonzero(m)
+    out = np.zeros(m.shape, bool)
+    out[ys, xs] = _maha(lab[ys, xs], mu, inv) > gate
+    k = np.ones((win, win), np.float32)
+    n_out = cv2.filter2D(out.astype(np.float32), -1, k, borderType=cv2.BORDER_CONSTANT)
+    n_in = cv2.filter2D(m.astype(np.float32), -1, k, borderType=cv2.BORDER_CONSTANT)
+    return out & (n_out >= frac * np.maximum(n_in, 1.0))
 
 
 def complete_cut_mask(image: np.ndarray, mask: np.ndarray, reach_px: float, band: int = 3,
@@ -143,20 +177,21 @@ def complete_cut_mask(image: np.ndarray, mask: np.ndarray, reach_px: float, band
     predicted box (ultralytics crop_mask), so a box a little short cuts an end off straight;
     a strip curled into a tight hook loses the hook's return arm inside the box; and a
     food-coloured look-alike next to the strip (a clutter line by the hook) joins the instance,
-    where the medial axis then runs through it. Within ``reach_px`` of the mask's box, pixels
-    closer to the mask's colour (a Gaussian in CIELAB from the main mode of its core) than to the
-    ring around it, and not far from the core's spread, are strip; the strip is the pieces of
-    those that hold the mask's own strip-coloured pixels. Mask pixels of another colour (the
-    look-alike) drop out; a look-alike of the strip's colour not joined to it stays out.
-    A result under half the mask (the colour model does not describe it) keeps the mask.
+    where the medial axis then runs through it. Regions of the mask in another colour than its
+    main mode are the look-alike (_lookalike). Within ``reach_px`` of the mask's box, pixels
+    closer to the rest's colour (a Gaussian in CIELAB from its core) than to the ring around
+    the mask, and not far from the core's spread, are strip; the strip is the pieces of those
+    that hold the mask's own strip-coloured pixels (a look-alike of the strip's colour not
+    joined to it stays out). A result under half the mask keeps the mask.
     """
     import cv2
 
-    ys, xs = np.nonzero(mask)
-    if xs.size < 30:
+    m8 = np.ascontiguousarray(mask).view(np.uint8) if mask.dtype == bool else (mask > 0).astype(np.uint8)
+    if cv2.countNonZero(m8) < 30:
         return mask, 0
     H, W = mask.shape
-    bx0, by0, bx1, by1 = int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+    bx0, by0, bw, bh = cv2.boundingRect(m8)      # the box of a frame-sized mask, ~20x cheaper than nonzero
+    bx1, by1 = bx0 + bw, by0 + bh
     r = int(max(4, reach_px))
     x0, y0, x1, y1 = max(0, bx0 - r), max(0, by0 - r), min(W, bx1 + r), min(H, by1 + r)
     m = np.ascontiguousarray(mask[y0:y1, x0:x1]).astype(np.uint8)
@@ -168,17 +203,26 @@ def complete_cut_mask(image: np.ndarray, mask: np.ndarray, reach_px: float, band
     if core.sum() < 12 or bg.sum() < 12:
         return mask, 0
     lab = cv2.cvtColor(np.ascontiguousarray(image[y0:y1, x0:x1]), cv2.COLOR_BGR2LAB).astype(np.float32)
-    (mf, inv_f, ld_f), (mb, inv_b, ld_b) = _robust_colour(lab[core]), _robust_colour(lab[bg])
-    v = lab.reshape(-1, 3)
-    df = np.einsum("ni,ij,nj->n", v - mf, inv_f, v - mf)
-    db = np.einsum("ni,ij,nj->n", v - mb, inv_b, v - mb) + ld_b
+    other = _lookalike(lab, m, core)
+    mine = (m > 0) & ~other
+    core &= ~other
+    if core.sum() < 12:
+        return mask, 0
+
+    def model(v):
+        C = np.cov(v.T) + np.eye(3) * 4.0      # regularised: flat renders have near-zero variance
+        return v.mean(0), np.linalg.inv(C), float(np.log(np.linalg.det(C)))
+
+    # the ring may hold strip (an arm the mask lost): the background is its main mode
+    (mf, inv_f, ld_f), (mb, inv_b, ld_b) = model(lab[core]), _robust_colour(lab[bg])
+    df, db = _maha_img(lab, mf, inv_f).ravel(), _maha_img(lab, mb, inv_b).ravel() + ld_b
     # strip colour, and not far from the core's own spread (a different red is not the strip)
     strip = ((df + ld_f < db) & (df < 25.0)).reshape(m.shape).astype(np.uint8)
     strip = cv2.morphologyEx(strip, cv2.MORPH_OPEN, k3)   # speckle and one-pixel necks
     n, cc = cv2.connectedComponents(strip, connectivity=8)
     if n <= 1:
         return mask, 0
-    seed = np.bincount(cc[(m > 0) & (strip > 0)], minlength=n)
+    seed = np.bincount(cc[mine & (strip > 0)], minlength=n)
     seed[0] = 0
     keep = seed >= max(12, 0.05 * seed.max())
     new = keep[cc]

@@ -239,7 +239,11 @@ class SimStrip:
 
     def final_placement_error(self, target_x: float) -> float:
         """|tip x - target x| in the placement plane (m)."""
-        return float(abs(self.tip_position()[0] - float(target_x)))
+        return float(abs(self.tip_offset(target_x)))
+
+    def tip_offset(self, target_x: float) -> float:
+        """tip x - target x in the placement plane (m, signed)."""
+        return float(self.tip_position()[0] - float(target_x))
 
     # -- energy ---------------------------------------------------------------------
     def _energy(self, theta, root, free_root, c, drag, order: int = 2):

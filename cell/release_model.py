@@ -1,0 +1,67 @@
+"""Feed-forward compensation of the release: where the strip comes to rest once the fingers open.
+
+A stiff strip stores bending energy in the arc the fingers hold at the end of stage III; when
+they open it springs back and lays itself down, and the laid part moves with it (2-5 mm for
+the bundled mock-up profiles, always the same way for a given job). Nothing can correct that
+afterwards -- the camera sees it only when it is over -- so the cell predicts it before it
+moves: the planned stage II/III gripper poses drive the rod model of ``drivers.sim.strip``
+with the job's nominal strip (the planner's EI, length and friction, with gravity), the fingers
+open, and the tip's offset from the target is the predicted release shift. The job is then
+re-planned with the target moved against it. On the dry run the true strip is that model with
+model error; on the lab cell it is food, for which the rod model is a prediction to be checked
+(``recovery.release_compensation: false`` turns it off).
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+
+def follow(job, plan, model_error=None, substeps: int = 4, true_job=None):
+    """The plan's stage II/III gripper poses driven into a simulated strip, then released:
+    (strip after release, slip while held). ``true_job``: the job the strip is made from (the
+    planned one otherwise), e.g. when LOAD changed the planned hanging length."""
+    from drivers.sim.model_error import ModelError
+    from drivers.sim.strip import SimStrip
+    true_job = job if true_job is None else true_job
+    s = SimStrip(true_job.dlo, true_job.surface, ModelError() if model_error is None else model_error)
+    nodes = [n for n in plan.nodes if n.stage >= 2]
+    if not nodes:
+        raise ValueError("the plan has no stage II/III node to follow")
+    g0 = np.asarray(nodes[0].gripper, dtype=float)
+    s.reset(g0 + np.array([0.0, 0.01, 0.0]))    # hanging 1 cm above the touch
+    s.update(g0)
+    prev = g0
+    for n in nodes:
+        g = np.asarray(n.gripper, dtype=float)
+        for f in np.linspace(0.0, 1.0, substeps + 1)[1:]:
+            s.update(prev + f * (g - prev))
+        prev = g
+    held = s.slip_total
+    s.release()
+    return s, held
+
+
+@dataclasses.dataclass(frozen=True)
+class Compensation:
+    offset: float       # m, predicted tip x - target x after the release, along the placement plane
+    seconds: float
+    applied: bool       # the target was moved (|offset| above the threshold)
+
+
+def release_offset(job, plan) -> tuple[float, float]:
+    """(predicted tip offset from job.target.x after the release, seconds it took)."""
+    t0 = time.perf_counter()
+    s, _ = follow(job, plan)
+    return s.tip_offset(job.target.x), time.perf_counter() - t0
+
+
+def compensated_job(job, plan, threshold: float = 3e-4):
+    """(the job with its target moved against the predicted release shift, Compensation)."""
+    off, dt = release_offset(job, plan)
+    if not abs(off) > threshold:
+        return job, Compensation(off, dt, False)
+    moved = dataclasses.replace(job, target=dataclasses.replace(job.target, x=job.target.x - off))
+    return moved, Compensation(off, dt, True)
