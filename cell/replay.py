@@ -101,7 +101,13 @@ def replay(data: SessionData, perception, *, realtime: bool = False, on_frame=No
     from drivers.camera import Frame
     from planning.stages import PlanNode
 
-    job = session_job(data)
+    import dataclasses
+    job0 = session_job(data)
+    job = job0
+    # LOAD re-plans with the measured hanging length (less its press margin): perception saw
+    # that job from then on, and so does the replay
+    lengths = sorted((t, float(m["planned_now"])) for t, m in data.topic("/cell/events")
+                     if m is not None and m.get("kind") == "length_measured" and m.get("planned_now") is not None)
     params = session_loop_params(data)
     loop = ClosedLoop(params)
     images = {}
@@ -130,6 +136,9 @@ def replay(data: SessionData, perception, *, realtime: bool = False, on_frame=No
             delay = (t - t0) - (time.monotonic() - wall0)
             if delay > 0:
                 time.sleep(delay)
+        while lengths and lengths[0][0] <= t:
+            Lf = lengths.pop(0)[1]
+            job = dataclasses.replace(job0, dlo=dataclasses.replace(job0.dlo, length=Lf + job0.dlo.grasp_length))
         node = PlanNode.from_json(est["planned_node"])
         frame = Frame(image=decode_image(img_msg), t=t, index=int(est.get("frame", -1)))
         e = perception.process(frame, node, job)

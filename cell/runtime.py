@@ -660,9 +660,9 @@ class CellRun:
         measured = self._measure_length()
         L_f = self.job.dlo.free_length
         self.job, cause = planned_job_for_length(self.job, measured, self.cfg.recovery)
-        if measured is not None:
-            self._event("length_measured", planned=L_f, measured=measured, planned_now=self.job.dlo.free_length,
-                        corrected=abs(measured - L_f) > self.cfg.recovery.length_tolerance * L_f)
+        # replay reads planned_now: perception sees this job from here on
+        self._event("length_measured", planned=L_f, measured=measured, planned_now=self.job.dlo.free_length,
+                    corrected=measured is not None and abs(measured - L_f) > self.cfg.recovery.length_tolerance * L_f)
         self.sup.fire(Event.LOADED, cause)
 
     def _measure_length(self) -> float | None:

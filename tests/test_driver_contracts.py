@@ -346,8 +346,9 @@ def test_ur_rtde_disconnect_is_idempotent():
     s.robot.connect()
     s.robot.disconnect()
     s.robot.disconnect()
-    assert [c[0] for c in s.ctrl.calls if c[0] in ("stopScript", "c.disconnect", "r.disconnect")] == \
-        ["stopScript", "c.disconnect", "r.disconnect"]
+    calls = [c[0] for c in s.ctrl.calls if c[0] in ("stopScript", "c.disconnect", "r.disconnect")]
+    # the script is stopped first; the two interfaces then disconnect in parallel, once each
+    assert calls[0] == "stopScript" and sorted(calls[1:]) == ["c.disconnect", "r.disconnect"]
     assert not s.robot.connected
 
 

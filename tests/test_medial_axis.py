@@ -101,3 +101,17 @@ def test_random_arcs(curv, ang, th):
     assert dist[ends:-ends].max() < 1.0
     assert dist.max() < 2.5
     assert np.hypot(*(cl.points[0] - c[0])) < 2.5 and np.hypot(*(cl.points[-1] - c[-1])) < 2.5
+
+
+def test_a_chipped_corner_at_the_tip_does_not_bend_the_tip_end():
+    """A lying tip whose mask lost a corner (demo3 frame 505): the skeleton runs into the other
+    corner; a quadratic extension carried that bend 2.5 px past the strip's edge. The free tip
+    carries no moment, so its end is extended straight."""
+    c = np.stack([np.linspace(260, 60, 300), np.full(300, 120.0)], 1)   # gripper end first
+    m = strip_mask(c, 7)
+    m[116:118, 60:72] = False          # the tip's upper corner and edge a pixel lower for 12 px
+    m[118, 60:63] = False
+    cl = centreline(m, gripper_px=c[0])
+    tip = cl.points[-1]
+    assert abs(tip[0] - 60) < 2.0
+    assert abs(tip[1] - 120.5) < 1.0, tip    # the middle of what is left of the end face

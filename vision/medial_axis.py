@@ -130,11 +130,13 @@ def _resample(pts: np.ndarray, step: float) -> np.ndarray:
     return np.stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])], axis=1)
 
 
-def _extend_to_boundary(pts: np.ndarray, mask: np.ndarray, max_px: float, fit_px: float) -> np.ndarray:
+def _extend_to_boundary(pts: np.ndarray, mask: np.ndarray, max_px: float, fit_px: float,
+                        max_deg: int = 2) -> np.ndarray:
     """Append points beyond the last one, following the curve, until the mask ends.
 
     The end is extrapolated with a quadratic in arclength fitted over the last
-    ``fit_px``: a straight tangent would miss a curved end by ~kappa d^2 / 2.
+    ``fit_px``: a straight tangent would miss a curved end by ~kappa d^2 / 2
+    (``max_deg=1``: a straight end, the free tip).
     """
     rev = pts[::-1]
     s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(rev, axis=0).T))])
@@ -142,7 +144,7 @@ def _extend_to_boundary(pts: np.ndarray, mask: np.ndarray, max_px: float, fit_px
     if len(rev) < 4:
         return pts
     sw, w = s[:n], rev[:n]
-    deg = 2 if n >= 8 else 1
+    deg = min(max_deg, 2 if n >= 8 else 1)
     cu, cv = np.polyfit(sw, w[:, 0], deg), np.polyfit(sw, w[:, 1], deg)
     H, W = mask.shape
     out, d = [], 0.5
@@ -210,7 +212,9 @@ def centreline(mask: np.ndarray, gripper_px=None, *, close_px: int | None = None
         pts = ndimage.gaussian_filter1d(pts, smooth_px / step_px, axis=0, mode="nearest")
     fit = max(16.0, 6.0 * radius)
     reach = 4.0 * radius + 8.0   # trim + smoothing + the skeleton's own shortfall; the walk stops at the end face
-    pts = _extend_to_boundary(pts, m, reach, fit)
+    # the free tip carries no moment (kappa = 0 there, lying, pinned or hanging): a straight
+    # extension; a quadratic would extrapolate the skeleton's bend into a corner of the end face
+    pts = _extend_to_boundary(pts, m, reach, fit, max_deg=1 if gripper_px is not None else 2)
     pts = _extend_to_boundary(pts[::-1], m, reach, fit)[::-1]
     pts = _resample(pts, step_px)
     length = float(np.hypot(*np.diff(pts, axis=0).T).sum())

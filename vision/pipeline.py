@@ -1,6 +1,7 @@
 """Algorithm 1, one call per frame: ``Perception(models_dir, camera).process(frame, node, job)``.
 
-crop (the segmenter; ends its detection box cut off are regrown, complete_cut_mask)
+crop (the segmenter; its mask redrawn with the strip's colour: ends the detection box cut
+off and a hook's lost arm regrown, a look-alike it took in dropped, complete_cut_mask)
 -> medial axis -> pixels to plane metres (the camera model) -> rotate by phi(0)
 and draw the skeleton image -> characterize (ResNet candidates + least-squares
 refinement) -> S^ -> shape, elastica and tangent
@@ -422,7 +423,7 @@ class Perception:
 
         mask, box = seg.mask, seg.box
         if not isinstance(segm, ColorSegmenter):
-            # the instance mask is cropped to the detection box: regrow ends the box cut off
+            # the instance mask is cropped to its box and may miss a hook's arm or hold a look-alike
             t = time.perf_counter()
             shp = np.asarray(node.shape, float)
             reach = 0.2 * job.dlo.free_length / self.camera.metres_per_pixel(shp[50, :2])
