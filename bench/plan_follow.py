@@ -2,12 +2,14 @@
 
     .venv/bin/python bench/plan_follow.py [--n 50] [--seed 0] [--config config/mock.yaml]
 
-The same randomised jobs and model errors as ``bench/campaign.py``, planned as the cell plans
-(LOAD's length with its press margin, the release compensation) (four food profiles, random
-targets, directions and start poses, model errors drawn within ``sim.bounds``), but no arm, camera
-or perception: LOAD's length check (with a measurement error), then the gripper poses of the planned stage II/III nodes move the simulated strip's
-clamp directly (4 sub-steps per node), then the fingers open. What fails here fails because of
-the plan and the physics, not the closed loop; the campaign's success rate cannot exceed this.
+The same randomised jobs and model errors as ``bench/campaign.py`` (four food profiles, random
+targets, directions and start poses, model errors drawn within ``sim.bounds``), planned as the
+cell plans (LOAD's measured length, with a measurement error, less its press margin; the
+release compensation), but no arm, camera or perception: the simulated strip hangs straight
+below the vertical gripper as the transport leaves it, is lowered onto the stage I touch, the
+gripper poses of the planned stage II/III nodes move its clamp (4 sub-steps per node), and the
+fingers open. What fails here fails because of the plan and the physics, not the closed loop:
+the campaign's success rate cannot exceed this.
 Printed figures only; nothing is asserted.
 """
 from __future__ import annotations
@@ -45,7 +47,7 @@ def follow(job, model_error, substeps: int = 4, true_job=None, compensate: bool 
         if comp.applied:
             plan = Planner(moved).plan()
     t_plan = time.perf_counter() - t0
-    s, held = drive(job, plan, model_error, substeps, true_job=true_job)
+    s, held = drive(job, plan, model_error, substeps, true_job=true_job, from_transport=True)
     return plan, s, held, t_plan
 
 
