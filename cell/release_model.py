@@ -45,6 +45,7 @@ def follow(job, plan, model_error=None, substeps: int = 4, true_job=None, from_t
             s.update(prev + f * (g - prev))
         prev = g
     held = s.slip_total
+    s.pre_release_tip = s.tip_position().copy()     # where the roll left the tip (the model's own check)
     s.release()
     return s, held
 
@@ -54,19 +55,30 @@ class Compensation:
     offset: float       # m, predicted tip x - target x after the release, along the placement plane
     seconds: float
     applied: bool       # the target was moved (|offset| above the threshold)
+    reason: str = ""    # why not, when not
 
 
-def release_offset(job, plan) -> tuple[float, float]:
-    """(predicted tip offset from job.target.x after the release, seconds it took)."""
+def compensated_job(job, plan, threshold: float = 3e-4, max_shift: float = 0.01, follow_tol: float = 0.002):
+    """(the job with its target moved against the predicted release shift, Compensation).
+
+    The prediction is trusted only when the model's strip followed the plan (no slip, the tip
+    within ``follow_tol`` of the planned one before the release: a strip that bowed the other
+    way at the press says nothing about the release) and the shift is below ``max_shift``.
+    """
     t0 = time.perf_counter()
-    s, _ = follow(job, plan)
-    return s.tip_offset(job.target.x), time.perf_counter() - t0
-
-
-def compensated_job(job, plan, threshold: float = 3e-4):
-    """(the job with its target moved against the predicted release shift, Compensation)."""
-    off, dt = release_offset(job, plan)
+    s, held = follow(job, plan)
+    off, dt = s.tip_offset(job.target.x), time.perf_counter() - t0
+    roll_err = abs(float(s.pre_release_tip[0]) - job.target.x)
+    why = ""
+    if held > 1e-3:
+        why = f"the model's strip slipped {held * 1e3:.1f} mm while rolling"
+    elif roll_err > follow_tol:
+        why = f"the model's strip left the plan (tip {roll_err * 1e3:.1f} mm off before the release)"
+    elif abs(off) > max_shift:
+        why = f"predicted shift {off * 1e3:+.1f} mm is implausible (> {max_shift * 1e3:.0f} mm)"
+    if why:
+        return job, Compensation(off, dt, False, why)
     if not abs(off) > threshold:
-        return job, Compensation(off, dt, False)
+        return job, Compensation(off, dt, False, "below the threshold")
     moved = dataclasses.replace(job, target=dataclasses.replace(job.target, x=job.target.x - off))
     return moved, Compensation(off, dt, True)

@@ -718,9 +718,10 @@ class CellRun:
         except (ValueError, ArithmeticError) as e:
             self._event("release_compensation", error=f"{type(e).__name__}: {e}")
             return plan, "; release not predicted"
-        self._event("release_compensation", predicted_offset=comp.offset, seconds=comp.seconds, applied=comp.applied)
+        self._event("release_compensation", predicted_offset=comp.offset, seconds=comp.seconds, applied=comp.applied,
+                    reason=comp.reason)
         if not comp.applied:
-            return plan, f"; release shift {comp.offset * 1e3:+.1f} mm (not compensated)"
+            return plan, f"; release shift {comp.offset * 1e3:+.1f} mm not compensated ({comp.reason})"
         planner = self.p.planner_factory(job)
         try:
             moved = planner.plan()

@@ -68,3 +68,15 @@ def test_load_plans_the_measured_length_less_the_press_margin():
     j, cause = planned_job_for_length(job, None, rc)
     assert j.dlo.free_length == pytest.approx(job.dlo.free_length * (1 - rc.press_margin))
     assert "not measured" in cause and j.dlo.grasp_length == job.dlo.grasp_length
+
+
+def test_release_compensation_moves_the_target_against_the_predicted_shift():
+    from cell.release_model import compensated_job
+    job = load_job(ROOT / "config" / "jobs" / "default.yaml")
+    plan = Planner(job).plan()
+    moved, comp = compensated_job(job, plan)
+    assert comp.applied and 1e-3 < abs(comp.offset) < 1e-2
+    assert moved.target.x == pytest.approx(job.target.x - comp.offset)
+    # a prediction outside the plausible range is not trusted
+    same, comp2 = compensated_job(job, plan, max_shift=1e-4)
+    assert same is job and not comp2.applied and "implausible" in comp2.reason
