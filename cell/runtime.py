@@ -850,10 +850,7 @@ class CellRun:
             # the observed configuration itself may violate a constraint (a strip stiffer than its
             # model sits outside the friction cone): re-plan from the nearest planned configuration
             # with the observed tip position, and say so
-            from planning.plan import ObservedState
-            near = ObservedState.from_node(self._planned_node(None if st is None else st.q))
-            if st is not None:
-                near = dataclasses.replace(near, q=tuple(float(v) for v in st.q))
+            near = self._nearest_state(st)
             if near.stage in (2, 3) and observed.base is not None:
                 near = dataclasses.replace(near, base=(float(observed.base[0]),) + tuple(near.base[1:]))
             self._event("replan_fallback", reason=str(e), observed=dataclasses.asdict(observed),
@@ -897,13 +894,18 @@ class CellRun:
         err, est = seen[(len(seen) - 1) // 2]
         return est, err, len(seen)
 
-    def _replan_nearest(self, st, cause: str) -> None:
-        """Re-plan from the planned configuration nearest the arm (the plan's own state)."""
+    def _nearest_state(self, st):
+        """The planned configuration nearest the arm, seeded with the arm's joints."""
         from planning.plan import ObservedState
-        from planning.planner import PlanningError
         near = ObservedState.from_node(self._planned_node(None if st is None else st.q))
         if st is not None:
             near = dataclasses.replace(near, q=tuple(float(v) for v in st.q))
+        return near
+
+    def _replan_nearest(self, st, cause: str) -> None:
+        """Re-plan from the planned configuration nearest the arm (the plan's own state)."""
+        from planning.planner import PlanningError
+        near = self._nearest_state(st)
         t0 = time.perf_counter()
         try:
             plan = self.planner.replan(near)
