@@ -41,11 +41,14 @@ def follow(job, model_error, substeps: int = 4, true_job=None, compensate: bool 
     from cell.release_model import follow as drive
     from planning.planner import Planner
     t0 = time.perf_counter()
-    plan = Planner(job).plan()
+    from cell.config import RecoveryConfig
+    from planning.planner import PlannerSettings
+    settings = PlannerSettings(touch_lift=RecoveryConfig().press_margin * job.dlo.free_length + 0.001)
+    plan = Planner(job, settings=settings).plan()
     if compensate:
         moved, comp = compensated_job(job, plan)
         if comp.applied:
-            plan = Planner(moved).plan()
+            plan = Planner(moved, settings=settings).plan()
     t_plan = time.perf_counter() - t0
     s, held = drive(job, plan, model_error, substeps, true_job=true_job, from_transport=True)
     return plan, s, held, t_plan

@@ -128,7 +128,7 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
     """``wire``: the 500 Hz loop and the driver run in a ``ControlProcess`` (needs ``realtime``)."""
     from drivers.clock import SimClock, WallClock
     from drivers.factory import make_camera, make_gripper, make_robot
-    from planning.planner import Planner
+    from planning.planner import Planner, PlannerSettings
     from planning.ur5e import UR5e, flange_T_tcp_for
     from safety.gate import GatedRobot, SafetyGate
     from safety.limits import limits_from_config
@@ -217,7 +217,9 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
                 pass
 
     parts = CellParts(clock=clock, robot=robot, gated=gated, gripper=gripper, camera=camera, kin=kin,
-                      perception=vision_proc or perception, planner_factory=lambda j: Planner(j, geometry, kin),
+                      perception=vision_proc or perception, planner_factory=lambda j: Planner(
+                          j, geometry, kin, settings=PlannerSettings(
+                              touch_lift=cfg.recovery.press_margin * j.dlo.free_length + 0.001)),
                       loop_params=loop, monitors=monitors, world=world, camera_model=camera_model,
                       geometry=geometry, camera_monitor=CameraStalenessMonitor(limits.camera_timeout),
                       provenance=provenance, checks=checks, close=close, wire=control_process)

@@ -24,7 +24,7 @@ def follow(job, plan, model_error=None, substeps: int = 4, true_job=None, from_t
     (strip after release, slip while held). ``true_job``: the job the strip is made from (the
     planned one otherwise), e.g. when LOAD changed the planned hanging length. The strip starts
     hanging 1 cm above the first stage II node, or with ``from_transport`` as the transport
-    leaves it: straight below the vertical gripper, lowered onto the stage I touch."""
+    leaves it: hanging straight from the transport's last pose (then on along the plan)."""
     from drivers.sim.model_error import ModelError
     from drivers.sim.strip import SimStrip
     true_job = job if true_job is None else true_job
@@ -35,7 +35,7 @@ def follow(job, plan, model_error=None, substeps: int = 4, true_job=None, from_t
     touch = [n for n in plan.nodes if n.stage == 1]
     g0 = np.asarray(nodes[0].gripper, dtype=float)
     if from_transport and touch:
-        g0 = np.array([nodes[0].base[0], touch[-1].gripper[1], np.pi / 2])
+        g0 = np.asarray(touch[-1].gripper, dtype=float)     # the transport's last pose
     s.reset(g0 + np.array([0.0, 0.01, 0.0]))    # hanging 1 cm above the touch
     s.update(g0)
     prev = g0

@@ -84,6 +84,13 @@ class PlannerSettings:
     edge_rounds: int = 40         # lazy edges: re-searches after blocking an edge that fails between nodes
     out_step: float = 0.005       # m: gripper travel between output nodes
     out_rot: float = math.radians(3.0)
+    # m: the transport runs this much higher and ends above the first stage II node, from which
+    # the gripper comes straight down onto it. The cell plans with the hanging length less LOAD's
+    # press margin (the true strip is that much longer) and sets this to the margin plus 1 mm, so
+    # the true strip touches only on that last descent, with the gripper already at the first
+    # node's small tilt: pressed straight down with the gripper vertical it would buckle to either
+    # side (open loop: 32/50 with the vertical press, 50/50 pressed at the first node's pose).
+    touch_lift: float = 0.0
     v_transport: float = 0.08     # m/s planned gripper speed in stage I
     v_place: float = 0.03         # m/s in stages II/III
     w_max: float = 0.5            # rad/s gripper rotation
@@ -482,6 +489,8 @@ class Planner:
                 if s1 is not None:
                     if s1_cache is None:
                         s1_cache = self._smooth1(s1, self._search1(s1))
+                        if self.settings.touch_lift > 0.0:
+                            s1_cache = [(c[0], c[1], c[2] + self.settings.touch_lift, c[3]) for c in s1_cache]
                     cfgs1 = s1_cache
                 raw23, first = self._search23(s23, obs)
                 cfgs23 = self._smooth23(s23, raw23, first)
@@ -493,7 +502,11 @@ class Planner:
             Lt_link = next((c[3] for c in cfgs23 if c[0] == 2), cfgs23[0][3])
             if cfgs1:
                 nodes1 = S.nodes_from_batch(self.setup, S.stage1(self.setup, np.array(cfgs1)), Lt_link)
-            nodes = nodes1 + self._nodes23(cfgs23, s23)
+            n23 = self._nodes23(cfgs23, s23)
+            if cfgs1 and self.settings.touch_lift > 0.0 and n23 and n23[0].stage == 2:
+                nodes1 = nodes1 + [self._above(n23[0], self.settings.touch_lift)]
+                cfgs1 = list(cfgs1) + [cfgs1[-1]]      # (the lazy IK repair indexes nodes by cfg)
+            nodes = nodes1 + n23
             bad = self._solve_ik(nodes, q_start, pinned)
             if bad is None:
                 break
@@ -627,6 +640,17 @@ class Planner:
         pts = _shortcut(raw, scale, valid)
         out_scale = np.array([self.settings.out_step] * 3 + [self.settings.out_rot])
         return [tuple(p) for p in _resample(pts, out_scale)]
+
+    def _above(self, node: S.PlanNode, lift: float) -> S.PlanNode:
+        """``node`` raised by ``lift`` (the strip hanging clear of the tray at its clamp angle), as
+        the transport's last node: the gripper then comes straight down onto ``node``."""
+        b = self._exact(2, [node.base[2]], [node.k], [node.Ltilde])
+        shape = b.shape.copy()
+        shape[:, :, 1] += lift
+        up = dataclasses.replace(b, shape=shape)
+        tcp = S.tcp_poses(self.setup, up)[0]
+        return dataclasses.replace(node, stage=1, base=shape[0, 0].tolist(), gripper=shape[0, -1].tolist(),
+                                   tcp=tcp.tolist(), q=None, shape=shape[0].copy())
 
     def _check_edges(self, srch: _Search, keys: list, raw: np.ndarray, scale, valid, cfg=None):
         """Lazy edge validation: densify each grid edge of the path. A bad multi-cell edge is first
