@@ -89,7 +89,7 @@ class PlannerSettings:
     # press margin (the true strip is that much longer) and sets this to the margin plus 1 mm, so
     # the true strip touches only on that last descent, with the gripper already at the first
     # node's small tilt: pressed straight down with the gripper vertical it would buckle to either
-    # side (open loop: 32/50 with the vertical press, 50/50 pressed at the first node's pose).
+    # side (bench/plan_follow.py: 32/50 placed with the vertical press, 49/50 with this).
     touch_lift: float = 0.0
     v_transport: float = 0.08     # m/s planned gripper speed in stage I
     v_place: float = 0.03         # m/s in stages II/III

@@ -80,3 +80,24 @@ def test_release_compensation_moves_the_target_against_the_predicted_shift():
     # a prediction outside the plausible range is not trusted
     same, comp2 = compensated_job(job, plan, max_shift=1e-4)
     assert same is job and not comp2.applied and "implausible" in comp2.reason
+
+
+def test_transport_ends_above_the_first_stage2_node_and_the_press_bows_the_planned_way():
+    """With ``touch_lift`` the last transport node is the first stage II node raised by it (same
+    x and tilt), and the strip hanging from there, lowered along the plan, rolls as planned."""
+    from cell.release_model import follow
+    from planning.planner import PlannerSettings
+    job = load_job(ROOT / "config" / "jobs" / "default.yaml")
+    true_Lf = SimStrip(job.dlo, job.surface, ModelError(stiffness_scale=1.6)).Lf
+    rc = RecoveryConfig()
+    planned = planned_job_for_length(job, true_Lf, rc)[0]
+    lift = rc.press_margin * planned.dlo.free_length + 0.001
+    plan = Planner(planned, settings=PlannerSettings(touch_lift=lift)).plan()
+    last1 = [n for n in plan.nodes if n.stage == 1][-1]
+    first2 = [n for n in plan.nodes if n.stage == 2][0]
+    assert last1.gripper[0] == pytest.approx(first2.gripper[0], abs=1e-9)
+    assert last1.gripper[2] == pytest.approx(first2.gripper[2], abs=1e-9)
+    assert last1.gripper[1] - first2.gripper[1] == pytest.approx(lift, abs=1e-9)
+    s, held = follow(planned, plan, ModelError(stiffness_scale=1.6), true_job=job, from_transport=True)
+    assert held <= 1e-3
+    assert abs(float(s.pre_release_tip[0]) - job.target.x) <= 3e-3
