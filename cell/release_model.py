@@ -45,7 +45,6 @@ def follow(job, plan, model_error=None, substeps: int = 4, true_job=None, from_t
             s.update(prev + f * (g - prev))
         prev = g
     held = s.slip_total
-    s.pre_release_tip = s.tip_position().copy()     # where the roll left the tip (the model's own check)
     s.release()
     return s, held
 

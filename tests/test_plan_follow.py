@@ -9,14 +9,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 
+from cell.config import RecoveryConfig
+from cell.runtime import planned_job_for_length
 from drivers.sim.model_error import ModelError
 from drivers.sim.strip import SimStrip
 from planning.job import load_job
-from cell.config import RecoveryConfig
-from cell.runtime import planned_job_for_length
 from planning.planner import Planner
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -24,37 +23,28 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def _roll(job, stiffness: float, length_error: float = 0.0):
     """Plan as the cell's LOAD does (the measured hanging length, off by ``length_error``, less the
-    press margin), roll the true strip (the job's, with the stiffness error) along it."""
-    true_Lf = SimStrip(job.dlo, job.surface, ModelError(stiffness_scale=stiffness)).Lf
+    press margin), roll the true strip (the job's, with the stiffness error) along it, release."""
+    from cell.release_model import follow
+    me = ModelError(stiffness_scale=stiffness)
+    true_Lf = SimStrip(job.dlo, job.surface, me).Lf
     planned = planned_job_for_length(job, true_Lf + length_error, RecoveryConfig())[0]
     plan = Planner(planned).plan()
-    nodes = [n for n in plan.nodes if n.stage >= 2]
-    s = SimStrip(job.dlo, job.surface, ModelError(stiffness_scale=stiffness))
-    g0 = np.asarray(nodes[0].gripper, dtype=float)
-    s.reset(g0 + np.array([0.0, 0.01, 0.0]))     # hanging 1 cm above the touch
-    s.update(g0)
-    prev = g0
-    for n in nodes:
-        g = np.asarray(n.gripper, dtype=float)
-        for f in np.linspace(0.0, 1.0, 5)[1:]:
-            s.update(prev + f * (g - prev))
-        prev = g
-    return plan, s
+    s, held = follow(planned, plan, me, true_job=job)
+    return plan, s, held
 
 
 @pytest.mark.parametrize("name,stiffness,length_error", [("default", 1.6, 0.0), ("salmon_left", 0.7, 0.0006),
                                                          ("bass_fillet", 1.0, -0.0006)])
 def test_planned_roll_does_not_slip_in_the_simulated_strip(name, stiffness, length_error):
     job = load_job(ROOT / "config" / "jobs" / f"{name}.yaml")
-    plan, s = _roll(job, stiffness, length_error)
-    assert s.slip_total <= 1e-3, [(e.kind, e.t, e.value) for e in s.events]
+    plan, s, held = _roll(job, stiffness, length_error)
+    assert held <= 1e-3, [(e.kind, e.t, e.value) for e in s.events]
     assert not s.folded()
     # pressing the straight strip by the LOAD margin buckles it (a snap to the bowed column, before
     # the tip is down); after the touchdown nothing may jump
     kinds = [e.kind for e in s.events]
     assert "touchdown" in kinds and "snap" not in kinds[kinds.index("touchdown"):], s.events
-    assert abs(float(s.tip_position()[0]) - job.target.x) <= 3e-3
-    s.release()
+    assert abs(float(s.pre_release_tip[0]) - job.target.x) <= 3e-3
     assert abs(s.final_placement_error(job.target.x)) <= 5e-3
     assert s.is_flat()
 

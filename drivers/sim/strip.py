@@ -123,6 +123,7 @@ class SimStrip:
         self.slip = np.zeros(M + 1)
         self.slip_total = 0.0
         self.release_slip = 0.0             # part of slip_total that happened while laying down
+        self.pre_release_tip = None         # tip position when the fingers opened (where the roll left it)
         self._slip_reported = 0.0
         self._latched: set[str] = set()
         self._touched = False
@@ -599,6 +600,7 @@ class SimStrip:
             return self.full_shape()
         self.held = False
         slip_held = self.slip_total
+        self.pre_release_tip = self.tip_position().copy()
         self.theta[self.N:] = self.gripper[2]
         self._event("release", float(self.Lf), 0.0, "gripper opened")
         # viscous drag per node: a free node moves ~``step`` per flow step under its load
