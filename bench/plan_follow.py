@@ -43,7 +43,7 @@ def follow(job, model_error, substeps: int = 4, true_job=None, compensate: bool 
     t0 = time.perf_counter()
     from cell.config import RecoveryConfig
     from planning.planner import PlannerSettings
-    settings = PlannerSettings(touch_lift=RecoveryConfig().press_margin * job.dlo.free_length + 0.001)
+    settings = PlannerSettings(touch_lift=RecoveryConfig().touch_lift(job.dlo.free_length))
     plan = Planner(job, settings=settings).plan()
     if compensate:
         moved, comp = compensated_job(job, plan)

@@ -219,7 +219,7 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
     parts = CellParts(clock=clock, robot=robot, gated=gated, gripper=gripper, camera=camera, kin=kin,
                       perception=vision_proc or perception, planner_factory=lambda j: Planner(
                           j, geometry, kin, settings=PlannerSettings(
-                              touch_lift=cfg.recovery.press_margin * j.dlo.free_length + 0.001)),
+                              touch_lift=cfg.recovery.touch_lift(j.dlo.free_length))),
                       loop_params=loop, monitors=monitors, world=world, camera_model=camera_model,
                       geometry=geometry, camera_monitor=CameraStalenessMonitor(limits.camera_timeout),
                       provenance=provenance, checks=checks, close=close, wire=control_process)

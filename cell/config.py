@@ -58,6 +58,12 @@ class RecoveryConfig:
     # when the gripper turns (the plan's anchoring), so the true strip is pressed by up to this
     # margin at the touch instead (bench/plan_follow.py: 50/50 open-loop placements with it)
     press_margin: float = 0.005
+    # m: the transport ends with the (planned) strip tip this far above the tray, above the first
+    # stage II node at its tilt, and comes straight down from there (PlannerSettings.touch_lift =
+    # the press margin + this). It covers LOAD's length error: a strip measured 1.2 mm short
+    # touched during the transport's last sideways move with 1 mm and was dragged into the wrong
+    # bow (campaign jobs 010, 014, 017, 021, 022).
+    touch_clearance: float = 0.004
     # PLAN predicts where the strip comes to rest after the fingers open (the rod model with the
     # job's nominal strip) and re-plans with the target moved against it (cell/release_model.py)
     release_compensation: bool = True
@@ -69,6 +75,10 @@ class RecoveryConfig:
     # from a wrong observation
     observe_frames: int = 5
     observe_s: float = 1.5
+
+    def touch_lift(self, free_length: float) -> float:
+        """m: how far above the first stage II node the transport ends (PlannerSettings.touch_lift)."""
+        return self.press_margin * free_length + self.touch_clearance
 
 
 @dataclass(frozen=True)
@@ -240,6 +250,7 @@ def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
         max_recoveries=r.integer("max_recoveries", dr.max_recoveries, ge=0, le=20),
         length_tolerance=r.num("length_tolerance", dr.length_tolerance, gt=0.0, lt=0.5),
         press_margin=r.num("press_margin", dr.press_margin, ge=0.0, lt=0.05),
+        touch_clearance=r.num("touch_clearance", dr.touch_clearance, ge=0.0, le=0.05),
         release_compensation=r.boolean("release_compensation", dr.release_compensation),
         rest_timeout=r.num("rest_timeout", dr.rest_timeout, gt=0.0),
         stale_limit=r.num("stale_limit", dr.stale_limit, gt=0.0),

@@ -372,24 +372,37 @@ def _node_params(node):
 
 
 def _edge_poses(setup, a, b, n: int) -> np.ndarray:
-    """n-1 UR TCP poses strictly between nodes a and b, on the planner's interpolated configurations
-    (same stage) or on the straight TCP line with a slerped orientation (a stage change)."""
+    """n-1 UR TCP poses strictly between nodes a and b: the in-plane gripper pose (x, y, tilt)
+    interpolated linearly (stages II, III), the planner's interpolated configurations (stage I),
+    or the straight TCP line with a slerped orientation (a stage change).
+
+    Not the planner's stage II/III coordinates (psi, k, L~ or l, k, L~): near the straight strip
+    the gripper pose is so sensitive to them that a linear step in them swings the tilt past the
+    nodes' range (0.7 deg the wrong way between the first two stage II nodes of a campaign job),
+    and a nearly straight strip pressed with the gripper tilted the wrong way buckles to the wrong
+    side. Between two nodes the gripper then moves straight and turns monotonically; the strip
+    takes its equilibrium for each pose, as the simulated strip checks (tests/test_plan_follow.py)."""
     from planning import stages as S
     w = np.linspace(0.0, 1.0, n + 1)[1:-1]
-    if int(a.stage) == int(b.stage):
+    if int(a.stage) == int(b.stage) == 1:
         pa, pb = np.asarray(_node_params(a)), np.asarray(_node_params(b))
-        P = pa[None, :] + w[:, None] * (pb - pa)[None, :]
-        if int(a.stage) == 1:
-            batch = S.stage1(setup, P)
-        elif int(a.stage) == 2:
-            batch = S.stage2(setup, P[:, 0], P[:, 1], P[:, 2], fast=False)
-        else:
-            batch = S.stage3(setup, P[:, 0], P[:, 1], P[:, 2], fast=False)
-        return S.tcp_poses(setup, batch)
+        return S.tcp_poses(setup, S.stage1(setup, pa[None, :] + w[:, None] * (pb - pa)[None, :]))
+    if int(a.stage) == int(b.stage) and np.allclose(a.frame, b.frame):
+        ga, gb = np.asarray(a.gripper, dtype=float), np.asarray(b.gripper, dtype=float)
+        G = ga[None, :] + w[:, None] * (gb - ga)[None, :]
+        frame = np.repeat(np.asarray(a.frame, dtype=float)[None, :], len(w), axis=0)
+        return S.tcp_poses(setup, _GripperPoses(G, frame))
     from scipy.spatial.transform import Rotation, Slerp
     ta, tb = np.asarray(a.tcp, dtype=float), np.asarray(b.tcp, dtype=float)
     sl = Slerp([0.0, 1.0], Rotation.from_rotvec([ta[3:], tb[3:]]))
     return np.concatenate([ta[None, :3] + w[:, None] * (tb - ta)[None, :3], sl(w).as_rotvec()], axis=1)
+
+
+@dataclass(frozen=True)
+class _GripperPoses:
+    """What ``stages.tcp_poses`` reads of a batch: in-plane gripper poses and their plane."""
+    gripper: np.ndarray   # (N, 3) x, y, tilt in the placement plane
+    frame: np.ndarray     # (N, 4) the plane in the tray frame
 
 
 def densify_nodes(nodes, setup, kin, step: float = 0.001, rot_step: float = 0.01, tol: float = 1e-8):
@@ -397,8 +410,9 @@ def densify_nodes(nodes, setup, kin, step: float = 0.001, rot_step: float = 0.01
 
     Near the start of stage II the strip is almost neutrally stable: a gripper ~20 um off the
     planned pose rolls the tip centimetres. Each edge is cut so no TCP step exceeds ``step`` (m) or
-    ``rot_step`` (rad); every point is a planned configuration (the planner's linear interpolation in
-    its stage coordinates), solved by IK from the previous point with a tight tolerance.
+    ``rot_step`` (rad); the points follow ``_edge_poses`` (in stages II and III the gripper moves
+    straight and turns monotonically between nodes) and are solved by IK from the previous point
+    with a tight tolerance.
     Returns (Q (M, 6), node_index (M,), knots (M,): i at node i) or None when an IK fails (the caller keeps the nodes).
     """
     from planning.frames import pose_to_matrix

@@ -55,6 +55,7 @@ recovery:
   max_recoveries: 3
   length_tolerance: 0.02
   press_margin: 0.005
+  touch_clearance: 0.004
   rest_timeout: 3.0
   stale_limit: 1.0
 session:

@@ -1,6 +1,8 @@
 """Fixtures shared by several test files (pytest finds them here without imports)."""
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from _wire_util import SIM_KW
@@ -18,3 +20,12 @@ def rig():
     yield sim, robot
     robot.disconnect()
     sim.stop()
+
+
+def pytest_runtest_logstart(nodeid, location):
+    """Name the test in progress in $DLO_TEST_TRACE: a hard crash (abort, segfault) of the
+    interpreter prints no pytest summary, and .ci/run then says which test it was."""
+    path = os.environ.get("DLO_TEST_TRACE")
+    if path:
+        with open(path, "w") as f:
+            f.write(nodeid + "\n")

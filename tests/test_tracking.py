@@ -106,16 +106,17 @@ def test_knotted_track_keeps_node_timing_and_limits_with_uneven_dense_points(see
         assert np.min(np.max(np.abs(qs - node_q), axis=1)) < 2 * 0.002 * V.max()
 
 
-def test_dense_plan_path_follows_the_planned_gripper_configurations():
+def test_dense_plan_path_moves_the_gripper_straight_between_stage_ii_nodes():
     """Independent check of the densified stage II/III path: FK of every dense waypoint puts the
-    gripper on the configuration the planner's stage model gives for the interpolated parameters,
-    to well under the ~20 um that rolled the tip with joint-space chords."""
+    gripper on the straight line between the two planned gripper poses (x, y and tilt in the
+    placement plane), to well under the ~20 um that rolled the tip with joint-space chords, and
+    the tilt turns monotonically. (Interpolating the planner's (psi, k, L~) instead swung the
+    tilt past both nodes near the straight strip, and the pressed strip buckled the wrong way.)"""
     import math
     from pathlib import Path
 
     from cell.tracking import dense_path
     from planning import frames
-    from planning import stages as S
     from planning.job import load_job
     from planning.planner import Planner
     root = Path(__file__).resolve().parents[1]
@@ -125,18 +126,21 @@ def test_dense_plan_path_follows_the_planned_gripper_configurations():
     setup, kin = planner.setup, planner.kin
     nodes = [n for n in plan.nodes if n.stage == 2][:12]
     path = dense_path(nodes, setup, kin)
-    assert path is not None and path.knots is not None and len(path.Q) > len(nodes)
+    assert path is not None and path.knots is not None and len(path.Q) > 2 * len(nodes)
     assert np.all(np.diff(path.knots) > 0) and path.knots[0] == 0 and path.knots[-1] == len(nodes) - 1
     pTb = np.linalg.inv(frames.base_T_plane(setup.geometry, job.plane))
-    worst = 0.0
+    worst_p = worst_phi = 0.0
     for q, u in zip(path.Q, path.knots):
         i = min(math.floor(u), len(nodes) - 2)
         w = u - i
-        a, b = nodes[i], nodes[i + 1]
-        P = (1 - w) * np.array([a.base[2], a.k, a.Ltilde]) + w * np.array([b.base[2], b.k, b.Ltilde])
-        g_plan = S.stage2(setup, P[0], P[1], P[2], fast=False).gripper[0]
+        ga, gb = np.asarray(nodes[i].gripper), np.asarray(nodes[i + 1].gripper)
+        g_line = (1 - w) * ga + w * gb
         T = pTb @ kin.fk(q)
         tangent = -T[:3, 2]
         g = T[:3, 3] - setup.geometry.gripper.tcp_depth * tangent
-        worst = max(worst, float(np.hypot(g[0] - g_plan[0], g[1] - g_plan[1])))
-    assert worst < 2e-6
+        phi = math.atan2(tangent[1], tangent[0])
+        worst_p = max(worst_p, float(np.hypot(g[0] - g_line[0], g[1] - g_line[1])))
+        worst_phi = max(worst_phi, abs(phi - g_line[2]))
+        lo, hi = sorted((ga[2], gb[2]))
+        assert lo - 1e-6 <= phi <= hi + 1e-6, (u, phi, ga[2], gb[2])
+    assert worst_p < 2e-6 and worst_phi < 1e-5
