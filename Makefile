@@ -19,7 +19,7 @@ demo: $(STAMP)
 	$(BIN)/dlo-cell run config/jobs/default.yaml --dry-run --log runs/demo.mcap
 
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python tests/run_suite.py
 
 bench: $(STAMP)
 	$(BIN)/python bench/planning.py

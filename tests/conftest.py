@@ -1,8 +1,6 @@
 """Fixtures shared by several test files (pytest finds them here without imports)."""
 from __future__ import annotations
 
-import os
-
 import pytest
 
 from _wire_util import SIM_KW
@@ -22,10 +20,3 @@ def rig():
     sim.stop()
 
 
-def pytest_runtest_logstart(nodeid, location):
-    """Name the test in progress in $DLO_TEST_TRACE: a hard crash (abort, segfault) of the
-    interpreter prints no pytest summary, and .ci/run then says which test it was."""
-    path = os.environ.get("DLO_TEST_TRACE")
-    if path:
-        with open(path, "w") as f:
-            f.write(nodeid + "\n")

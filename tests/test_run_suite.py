@@ -1,0 +1,57 @@
+"""tests/run_suite.py: a hard crash of the test interpreter is named and the rest still runs."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+RUNNER = Path(__file__).resolve().parent / "run_suite.py"
+
+CASES = '''
+import os, pathlib
+MARK = pathlib.Path(__file__).with_name("crashed-once")
+
+def test_before():
+    pass
+
+def test_aborts_once():
+    if os.environ.get("CRASH") == "always" or not MARK.exists():
+        MARK.write_text("x")
+        os.abort()              # a native abort: no pytest summary
+
+def test_after():
+    pass
+'''
+
+
+def _run(tmp_path, crash: str, body: str = CASES):
+    (tmp_path / "test_cases.py").write_text(body)
+    (tmp_path / "pytest.ini").write_text("[pytest]\n")     # not the project's settings
+    return subprocess.run([sys.executable, str(RUNNER), "test_cases.py", "-q", "-p", "no:cacheprovider"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                          env={**_env(), "CRASH": crash})
+
+
+def _env():
+    import os
+    return {k: v for k, v in os.environ.items() if k != "DLO_TEST_TRACE"}
+
+
+def test_a_crash_is_named_and_the_rest_runs_once_more(tmp_path):
+    r = _run(tmp_path, "once")
+    out = r.stdout + r.stderr
+    assert "died by SIGABRT while running" in out and "test_aborts_once" in out, out
+    assert "1 of 3 tests had finished" in out, out
+    assert "2 passed" in out and r.returncode == 0, out
+
+
+def test_a_crash_that_repeats_fails_the_suite(tmp_path):
+    r = _run(tmp_path, "always")
+    out = r.stdout + r.stderr
+    assert "died again by SIGABRT" in out and r.returncode == 1, out
+
+
+def test_a_plain_failure_is_not_run_again(tmp_path):
+    r = _run(tmp_path, "once", "def test_fails():\n    assert False\n")
+    out = r.stdout + r.stderr
+    assert r.returncode == 1 and "run_suite" not in out and "1 failed" in out, out
