@@ -14,6 +14,13 @@ lost the hook's return arm (inside its box) and took in the line, the medial axi
 the line, and every frame to the release read 20-75 mm off (confidence 0) or, just before,
 3 mm off at confidence 0.82. The mask is now redrawn with the strip's own colour, seeded by
 the network's mask (complete_cut_mask): the look-alike drops out, the arm comes back.
+
+In campaign 018 (s018.mcap, a white bass fillet, stage II from t = 13.9 s) the tip rolls up to a
+thin pink clutter line on the tray. YOLO's instance holds the line and only a thin band of the
+strip (its box cutting the gripper end off), so the line is most of the mask's eroded core: its
+colour was taken for the strip's, the strip itself dropped as the look-alike, the mask kept as
+it was and the medial axis bridged into the line (38-42 mm off, confidence 0, a recovery). Where
+the mask holds two colours the one nearer the job's strip colour is the strip (_strip_mode).
 """
 import json
 from pathlib import Path
@@ -81,6 +88,36 @@ def test_logged_frame_matches_the_truth(session, name):
     assert est.confidence >= CONF_OK and err < TOL, (f["note"], err, est.reason)
     assert abs(est.shape[0, 0] - truth[0, 0]) < 3e-3          # the tip where it lies
     assert est.stage == node.stage
+
+
+S018 = DATA / "s018.json"
+
+
+@pytest.fixture(scope="module")
+def s018_session():
+    if not (MODELS / "segmenter.pt").is_file() or not (MODELS / "regressor.pt").is_file():
+        pytest.skip("models/segmenter.pt or regressor.pt absent")
+    meta = json.loads(S018.read_text())
+    cam = PinholeCamera.from_dict(meta["camera_model"], "camera_model")
+    job = job_from_dict(meta["job"], "s018 job")
+    return Perception(MODELS, cam, threads=1), job, meta["frames"]
+
+
+@pytest.mark.parametrize("name", [f["image"] for f in json.loads(S018.read_text())["frames"]])
+def test_a_clutter_line_at_the_tip_is_not_taken_for_the_strip(s018_session, name):
+    """The mask holds more of the pink line than of the white strip: the strip's colour tells them apart."""
+    perc, job, frames = s018_session
+    f = next(x for x in frames if x["image"] == name)
+    img = cv2.imread(str(DATA / f["image"]), cv2.IMREAD_COLOR)
+    node = PlanNode.from_json(f["node"])
+    truth = np.asarray(f["truth"], float)
+    est = perc.process(Frame(image=img, t=f["t"], index=f["frame"]), node, job)
+    err = measured_or_doubtful(est, truth)
+    assert est.confidence >= CONF_OK and not est.reason and err < 1.5e-3, (f["note"], err, est.reason)
+    assert abs(est.shape[0, 0] - truth[0, 0]) < 3e-3 and abs(est.shape[0, 1] - truth[0, 1]) < 3e-3
+    # the tip has rolled down onto the tray: the end of stage II, read (as the clean frames before
+    # it were) as stage II or as stage III with nothing laid yet
+    assert est.stage == 2 or (est.stage == 3 and est.l < 2e-3), (est.stage, est.l)
 
 
 # ------------------------------------------------------------------ rendered frames (mock renderer)

@@ -153,14 +153,37 @@ def _robust_colour(v: np.ndarray, frac: float = 0.5, chi2: float = 16.0, iters: 
     return mu, inv, float(np.log(np.linalg.det(C)))
 
 
+def _strip_mode(v: np.ndarray, ref_lab=None, gate: float = 25.0, min_frac: float = 0.2):
+    """Colour model (as _robust_colour) of the strip's pixels among ``v`` (N, 3), CIELAB.
+
+    Without ``ref_lab`` the main mode. A mask can hold more look-alike than strip: a thin strip
+    whose eroded core is a narrow band next to a thicker clutter line taken into the same
+    instance. Where the pixels outside the main mode form a second mode (``min_frac`` of them
+    or more), the one nearer the strip's known colour ``ref_lab`` is the strip (lightness counts
+    half: the light changes it, not the hue)."""
+    mu, inv, ld = _robust_colour(v)
+    if ref_lab is None:
+        return mu, inv, ld
+    rest = v[_maha(v, mu, inv) > gate]
+    if len(rest) < max(12, min_frac * len(v)):
+        return mu, inv, ld
+    mu2, inv2, ld2 = _robust_colour(rest)
+    w = np.array([0.5, 1.0, 1.0])
+    ref = np.asarray(ref_lab, float)
+    if np.linalg.norm(w * (mu2 - ref)) < np.linalg.norm(w * (mu - ref)):
+        return mu2, inv2, ld2
+    return mu, inv, ld
+
+
 def _lookalike(lab: np.ndarray, m: np.ndarray, core: np.ndarray, gate: float = 25.0, frac: float = 0.8,
-               win: int = 5) -> np.ndarray:
-    """Mask pixels in a region of another colour than the mask's main mode (a look-alike the
-    instance took in). The strip's own second shade, its darker edges, runs as a band a pixel
-    or two wide along the whole mask; a look-alike is a region: most of its neighbours differ."""
+               win: int = 5, ref_lab=None) -> np.ndarray:
+    """Mask pixels in a region of another colour than the strip's mode (a look-alike the
+    instance took in; _strip_mode picks the strip's mode by ``ref_lab`` where the mask holds two).
+    The strip's own second shade, its darker edges, runs as a band a pixel or two wide along
+    the whole mask; a look-alike is a region: most of its neighbours differ."""
     import cv2
 
-    mu, inv, _ = _robust_colour(lab[core])
+    mu, inv, _ = _strip_mode(lab[core], ref_lab, gate)
     ys, xs = np.nonzero(m)
     out = np.zeros(m.shape, bool)
     out[ys, xs] = _maha(lab[ys, xs], mu, inv) > gate
@@ -171,7 +194,7 @@ def _lookalike(lab: np.ndarray, m: np.ndarray, core: np.ndarray, gate: float = 2
 
 
 def complete_cut_mask(image: np.ndarray, mask: np.ndarray, reach_px: float, band: int = 3,
-                      ring: int = 4) -> tuple[np.ndarray, int]:
+                      ring: int = 4, color_bgr=None) -> tuple[np.ndarray, int]:
     """Redraw the instance mask with the strip's own colour; returns (mask, pixels added).
 
     The network's mask is a seed, not the answer: YOLOv8-seg crops each instance mask to its
@@ -183,7 +206,9 @@ def complete_cut_mask(image: np.ndarray, mask: np.ndarray, reach_px: float, band
     closer to the rest's colour (a Gaussian in CIELAB from its core) than to the ring around
     the mask, and not far from the core's spread, are strip; the strip is the pieces of those
     that hold the mask's own strip-coloured pixels (a look-alike of the strip's colour not
-    joined to it stays out). A result under half the mask keeps the mask.
+    joined to it stays out). ``color_bgr``, the strip's known colour, tells the strip from the
+    look-alike where the mask holds more of the look-alike than of the strip. A result under
+    half of the mask's strip pixels keeps the mask.
     """
     import cv2
 
@@ -204,7 +229,10 @@ def complete_cut_mask(image: np.ndarray, mask: np.ndarray, reach_px: float, band
     if core.sum() < 12 or bg.sum() < 12:
         return mask, 0
     lab = cv2.cvtColor(np.ascontiguousarray(image[y0:y1, x0:x1]), cv2.COLOR_BGR2LAB).astype(np.float32)
-    other = _lookalike(lab, m, core)
+    ref = None
+    if color_bgr is not None:
+        ref = cv2.cvtColor(np.uint8([[np.clip(color_bgr, 0, 255)]]), cv2.COLOR_BGR2LAB)[0, 0].astype(float)
+    other = _lookalike(lab, m, core, ref_lab=ref)
     mine = (m > 0) & ~other
     core &= ~other
     if core.sum() < 12:
@@ -227,7 +255,7 @@ def complete_cut_mask(image: np.ndarray, mask: np.ndarray, reach_px: float, band
     seed[0] = 0
     keep = seed >= max(12, 0.05 * seed.max())
     new = keep[cc]
-    if new.sum() < 0.5 * m.sum():
+    if new.sum() < 0.5 * mine.sum():
         return mask, 0
     added = int((new & (m == 0)).sum())
     out = np.zeros_like(mask, dtype=bool)
@@ -428,7 +456,7 @@ class Perception:
             shp = np.asarray(node.shape, float)
             reach = 0.2 * job.dlo.free_length / self.camera.metres_per_pixel(shp[50, :2])
             seed = np.asarray(seg.mask, bool)
-            mask, added = complete_cut_mask(np.asarray(image), seed, reach)
+            mask, added = complete_cut_mask(np.asarray(image), seed, reach, color_bgr=tuple(job.dlo.color_bgr))
             if mask is not seed:      # grown and/or a look-alike dropped: a new box
                 ys, xs = np.nonzero(mask)
                 box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
