@@ -57,14 +57,27 @@ def measured_or_doubtful(est, truth, tol=TOL):
 
 
 # ------------------------------------------------------------------ logged frames (real models)
-@pytest.fixture(scope="module")
-def session():
+def _logged(meta_path: Path, what: str):
+    """(Perception, job, frames) of a logged-session case file."""
     if not (MODELS / "segmenter.pt").is_file() or not (MODELS / "regressor.pt").is_file():
         pytest.skip("models/segmenter.pt or regressor.pt absent")
-    meta = json.loads((DATA / "frames.json").read_text())
+    meta = json.loads(meta_path.read_text())
     cam = PinholeCamera.from_dict(meta["camera_model"], "camera_model")
-    job = job_from_dict(meta["job"], "session job")
-    return Perception(MODELS, cam, threads=1), job, meta["frames"]
+    return Perception(MODELS, cam, threads=1), job_from_dict(meta["job"], what), meta["frames"]
+
+
+def _perceive(perc, job, frames, name: str):
+    """(frame record, estimate, its shape error against the truth, truth) of one logged frame."""
+    f = next(x for x in frames if x["image"] == name)
+    img = cv2.imread(str(DATA / f["image"]), cv2.IMREAD_COLOR)
+    truth = np.asarray(f["truth"], float)
+    est = perc.process(Frame(image=img, t=f.get("t", 0.0), index=f["frame"]), PlanNode.from_json(f["node"]), job)
+    return f, est, measured_or_doubtful(est, truth), truth
+
+
+@pytest.fixture(scope="module")
+def session():
+    return _logged(DATA / "frames.json", "session job")
 
 
 def _frames():
@@ -73,13 +86,7 @@ def _frames():
 
 @pytest.mark.parametrize("name", _frames())
 def test_logged_frame_matches_the_truth(session, name):
-    perc, job, frames = session
-    f = next(x for x in frames if x["image"] == name)
-    img = cv2.imread(str(DATA / f["image"]), cv2.IMREAD_COLOR)
-    node = PlanNode.from_json(f["node"])
-    truth = np.asarray(f["truth"], float)
-    est = perc.process(Frame(image=img, t=0.0, index=f["frame"]), node, job)
-    err = measured_or_doubtful(est, truth)
+    f, est, err, truth = _perceive(*session, name)
     if not f.get("measurable", True):
         # the network sees no strip and the colour fallback only the look-alike: doubted, with why
         assert est.confidence < CONF_OK and est.reason, (f["note"], err, est.confidence)
@@ -87,7 +94,7 @@ def test_logged_frame_matches_the_truth(session, name):
     # these frames can be measured: the fix must measure them, not only doubt them
     assert est.confidence >= CONF_OK and err < TOL, (f["note"], err, est.reason)
     assert abs(est.shape[0, 0] - truth[0, 0]) < 3e-3          # the tip where it lies
-    assert est.stage == node.stage
+    assert est.stage == f["node"]["stage"]
 
 
 S018 = DATA / "s018.json"
@@ -95,24 +102,13 @@ S018 = DATA / "s018.json"
 
 @pytest.fixture(scope="module")
 def s018_session():
-    if not (MODELS / "segmenter.pt").is_file() or not (MODELS / "regressor.pt").is_file():
-        pytest.skip("models/segmenter.pt or regressor.pt absent")
-    meta = json.loads(S018.read_text())
-    cam = PinholeCamera.from_dict(meta["camera_model"], "camera_model")
-    job = job_from_dict(meta["job"], "s018 job")
-    return Perception(MODELS, cam, threads=1), job, meta["frames"]
+    return _logged(S018, "s018 job")
 
 
 @pytest.mark.parametrize("name", [f["image"] for f in json.loads(S018.read_text())["frames"]])
 def test_a_clutter_line_at_the_tip_is_not_taken_for_the_strip(s018_session, name):
     """The mask holds more of the pink line than of the white strip: the strip's colour tells them apart."""
-    perc, job, frames = s018_session
-    f = next(x for x in frames if x["image"] == name)
-    img = cv2.imread(str(DATA / f["image"]), cv2.IMREAD_COLOR)
-    node = PlanNode.from_json(f["node"])
-    truth = np.asarray(f["truth"], float)
-    est = perc.process(Frame(image=img, t=f["t"], index=f["frame"]), node, job)
-    err = measured_or_doubtful(est, truth)
+    f, est, err, truth = _perceive(*s018_session, name)
     assert est.confidence >= CONF_OK and not est.reason and err < 1.5e-3, (f["note"], err, est.reason)
     assert abs(est.shape[0, 0] - truth[0, 0]) < 3e-3 and abs(est.shape[0, 1] - truth[0, 1]) < 3e-3
     # the tip has rolled down onto the tray: the end of stage II, read (as the clean frames before
