@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/dlo-cell run config/jobs/default.yaml --dry-run --log runs/demo.mcap
+	$(BIN)/dlo-cell run config/jobs/default.yaml --dry-run --config config/demo.yaml --log runs/demo.mcap
 
 test: $(STAMP)
 	$(BIN)/python tests/run_suite.py

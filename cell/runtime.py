@@ -225,7 +225,13 @@ class CellRun:
         self._frozen_since = -math.inf
         self._last_good_estimate_t = -math.inf
         self._last_estimate = None
+        self._frame_estimate = None          # the latest frame's estimate, usable or not
         self._last_decision: Decision | None = None
+        # the hanging strip as LOAD measured it, and the transport's watch on it (_grasp_slip)
+        self._loaded_length: float | None = None
+        self._loaded_centreline: float | None = None
+        self._slip_run = 0
+        self._slid = ""                      # why RECOVER must re-measure the length ("" otherwise)
         self._t_start = 0.0
         self._next_state_log = -math.inf
         self._fps_window: list[float] = []
@@ -519,6 +525,7 @@ class CellRun:
 
     def _decide(self, frame, node, est, latency: float, act: bool) -> Decision | None:
         dec = None
+        self._frame_estimate = est
         if act and node is not None:
             errors, conf, reason = self._est_fields(est)
             dec = self.closed.update(self.clock.now(), frame.t, errors, conf, reason,
@@ -658,6 +665,7 @@ class CellRun:
             return
         # hanging length from vision: the strip seen against the straight stage-I node
         measured = self._measure_length()
+        self._loaded_length, self._slip_run = measured, 0
         L_f = self.job.dlo.free_length
         self.job, cause = planned_job_for_length(self.job, measured, self.cfg.recovery)
         # replay reads planned_now: perception sees this job from here on
@@ -666,22 +674,82 @@ class CellRun:
         self.sup.fire(Event.LOADED, cause)
 
     def _measure_length(self) -> float | None:
-        node = self._start_node
-        vals = []
+        """The hanging length vision sees with the arm at rest: the median of up to 3 usable frames of
+        the distance from the finger exit point (forward kinematics of the measured joints) to the
+        estimated tip; None if no frame within 1 s is usable. The same frames' median centreline
+        length is kept as the reference the transport's frames are compared with (_grasp_slip)."""
+        vals, lines = [], []
         t_end = self.clock.now() + 1.0
         while self.clock.now() < t_end and len(vals) < 3:
             self._tick()
             frame = self._new_frame() if not self.realtime else self._latest_frame_rt()
             if frame is None:
                 continue
-            est, dt = self._perceive(frame, node)
-            self._record_estimate(frame, node, est, None, dt)
+            est, dt = self._perceive(frame, self._start_node)
+            self._record_estimate(frame, self._start_node, est, None, dt)
             if est is None or getattr(est, "confidence", 0.0) < self.closed.params.min_confidence:
                 continue
-            shape = np.asarray(getattr(est, "shape", []), dtype=float)
-            if shape.ndim == 2 and len(shape) > 1 and _finite(shape):
-                grip = np.asarray(node.gripper[:2], dtype=float)
-                vals.append(float(np.linalg.norm(grip - shape[0, :2])))
+            L = self._hanging_length(est)
+            if L is not None:
+                vals.append(L)
+                lines.append(float(getattr(est, "centreline_length", math.nan)))
+        lines = [v for v in lines if math.isfinite(v)]
+        self._loaded_centreline = float(np.median(lines)) if lines else None
+        return float(np.median(vals)) if vals else None
+
+    def _gripper_in_plane(self) -> np.ndarray | None:
+        """(x, y) of the finger exit point in the job's placement plane, from the measured joints."""
+        st = self.loop.last_state
+        geo = self.p.geometry or self.cfg.geometry
+        if st is None or geo is None:
+            return None
+        from planning import frames
+        T = np.linalg.inv(frames.base_T_plane(geo, self.job.plane)) @ self.p.kin.fk(np.asarray(st.q, dtype=float))
+        return T[:2, 3] + geo.gripper.tcp_depth * T[:2, 2]      # the TCP z points from the fingers into the strip
+
+    def _hanging_length(self, est) -> float | None:
+        """Distance from the finger exit point to the estimated tip (the hanging strip is straight)."""
+        shape = np.asarray(getattr(est, "shape", []), dtype=float)
+        grip = self._gripper_in_plane()
+        if grip is None or shape.ndim != 2 or len(shape) < 2 or not _finite(shape):
+            return None
+        return float(np.linalg.norm(grip - shape[0, :2]))
+
+    def _grasp_slip(self, dec) -> str | None:
+        """Stage I: the observed centreline's length against the one LOAD saw, on every fresh frame
+        (a longer strip fits the planned elastica badly, so its estimates are doubted: the length
+        is read anyway); off by more than ``recovery.length_tolerance`` of the hanging length for N
+        frames in a row, the strip has slid in the fingers and the planned touch no longer fits."""
+        ref, base = self._loaded_centreline, self._loaded_length
+        if dec is None or ref is None or base is None or dec.verdict is Verdict.STALE:
+            return None
+        L = float(getattr(self._frame_estimate, "centreline_length", math.nan))
+        if not math.isfinite(L):
+            return None
+        self._slip_run = self._slip_run + 1 if abs(L - ref) > self.cfg.recovery.length_tolerance * base else 0
+        if self._slip_run < self.closed.params.n_frames:
+            return None
+        self._slip_run = 0
+        return (f"the hanging strip looks {(L - ref) * 1e3:+.1f} mm longer than at LOAD for "
+                f"{self.closed.params.n_frames} frame(s): it slid in the fingers")
+
+    def _centreline_at_rest(self) -> float | None:
+        """Median observed centreline length over up to ``observe_frames`` frames within ``observe_s``."""
+        rc = self.cfg.recovery
+        vals = []
+        t_end = self.clock.now() + rc.observe_s
+        while self.clock.now() < t_end and len(vals) < rc.observe_frames:
+            self._tick()
+            frame = self._new_frame() if not self.realtime else self._latest_frame_rt()
+            if frame is None:
+                continue
+            st = self.loop.last_state
+            node = self._planned_node(None if st is None else st.q)
+            est, dt = self._perceive(frame, node)
+            self._record_estimate(frame, node, est, None, dt)
+            L = float(getattr(est, "centreline_length", math.nan)) if est is not None else math.nan
+            if math.isfinite(L):
+                vals.append(L)
         return float(np.median(vals)) if vals else None
 
     def _latest_frame_rt(self):
@@ -779,8 +847,14 @@ class CellRun:
             stage = int(self.plan.nodes[node_i].stage)
             if stage == 1:
                 # the hanging strip is the gripper pose: transport goes on through unusable frames
-                # (none is acted on); from the tip contact on, a usable estimate is required
+                # (none is acted on); from the tip contact on, a usable estimate is required. What
+                # can change in the air is how much of the strip hangs: a grasp that gives way.
                 self._stage1_t = now
+                slid = self._grasp_slip(dec)
+                if slid and self.recoveries < self.cfg.recovery.max_recoveries:
+                    self._slid = slid
+                    self.sup.fire(Event.DIVERGED, slid + ": rest, measure it and re-plan")
+                    return
                 if dec is not None and dec.verdict in (Verdict.HIGH, Verdict.RECOVER):
                     self.closed.reset()
                     dec = None
@@ -816,6 +890,10 @@ class CellRun:
             self.sup.fire(Event.RECOVERY_EXHAUSTED,
                           f"{self.recoveries - 1} recoveries used (max {self.cfg.recovery.max_recoveries}); "
                           f"last: {self._last_decision.reason if self._last_decision else '?'}")
+            return
+        slid, self._slid = self._slid, ""
+        if slid:
+            self._replan_for_length(slid)
             return
         est, err, n_seen = self._observe_at_rest()
         unusable, self._unusable_run = getattr(self, "_unusable_run", ""), ""
@@ -867,6 +945,49 @@ class CellRun:
         self._start_plan(plan, f"recovery {self.recoveries}: re-planned {len(plan.nodes)} nodes from stage "
                                f"{observed.stage} in "
                                f"{time.perf_counter() - t0:.2f} s")
+
+    def _replan_for_length(self, why: str) -> None:
+        """The strip slid in the fingers during the transport. At rest its centreline is measured
+        again; the hanging length is LOAD's plus the change. Within ``length_tolerance`` it was a
+        misreading of the moving strip: resume the plan. Otherwise plan for the new length (less
+        the press margin) from where the arm rests, aiming where the current plan aims (its
+        release-compensated target)."""
+        from planning.planner import PlanningError
+        rc = self.cfg.recovery
+        line = self._centreline_at_rest()
+        if line is None:
+            self.sup.fire(Event.PLAN_FAILED, f"recovery: {why}, and at rest no frame shows its length")
+            return
+        change = line - self._loaded_centreline
+        st = self.loop.last_state
+        if abs(change) <= rc.length_tolerance * self._loaded_length:
+            self._event("recovery_false_alarm", recovery=self.recoveries, length_change=change)
+            self._replan_nearest(st, f"recovery {self.recoveries}: at rest the strip's length is LOAD's "
+                                     f"({change * 1e3:+.1f} mm): resumed")
+            return
+        measured = self._loaded_length + change
+        old_L = self.job.dlo.free_length
+        self.job, cause = planned_job_for_length(self.job, measured, rc)
+        self._loaded_length, self._loaded_centreline, self._slip_run = measured, line, 0
+        self._event("length_measured", planned=old_L, measured=measured, planned_now=self.job.dlo.free_length,
+                    corrected=True, recovery=self.recoveries)
+        aim = getattr(getattr(self, "planner", None), "job", self.job).target.x
+        planner = self.p.planner_factory(dataclasses.replace(
+            self.job, target=dataclasses.replace(self.job.target, x=aim)))
+        near = self._nearest_state(st)
+        t0 = time.perf_counter()
+        try:
+            plan = planner.replan(near)
+        except PlanningError as e:
+            self.sup.fire(Event.PLAN_FAILED, f"recovery: {why}; no plan for the measured length ({e})")
+            return
+        self.planner = planner
+        self._event("replanned", recovery=self.recoveries, observed=dataclasses.asdict(near),
+                    seconds=time.perf_counter() - t0, nodes=len(plan.nodes), source="length")
+        if not self._force_ok(plan):
+            return
+        self._start_plan(plan, f"recovery {self.recoveries}: {cause}; re-planned {len(plan.nodes)} nodes "
+                               f"from the transport in {time.perf_counter() - t0:.2f} s")
 
     def _observe_at_rest(self):
         """Up to ``observe_frames`` usable estimates of the resting strip within ``observe_s``:

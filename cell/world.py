@@ -6,7 +6,9 @@ finger exit point and the strip tangent in the job's placement plane (forward
 kinematics, the TCP mounting, the plane's pose) and moves the strip's clamp
 there, so the camera sees the strip the arm actually carries. The mock
 gripper's listener attaches the strip on grasp and lets it lie down on release.
-The "operator" of LOAD is ``insert()``.
+The "operator" of LOAD is ``insert()``. A model error's ``grasp_slip`` is applied here: once the
+fingers have carried the hanging strip ``GRASP_SLIP_TRAVEL`` through the air, that much more of
+it slides out of the grasp (the cell must notice the longer strip and re-plan for it).
 """
 from __future__ import annotations
 
@@ -15,6 +17,8 @@ import math
 import numpy as np
 
 from planning import frames
+
+GRASP_SLIP_TRAVEL = 0.05   # m of gripper travel with the strip in the air before a grasp slip
 
 
 class SimWorld:
@@ -31,6 +35,8 @@ class SimWorld:
         self._plane_T_base = np.linalg.inv(frames.base_T_plane(geometry, job.plane))
         self.gripper_pose = None   # (x, y, phi) in the plane, for the renderer's gripper drawing
         self._follow_t = -math.inf
+        self._travel = 0.0         # m the fingers carried the strip since the grasp
+        self.grasp_slipped_at = None   # clock time of the model error's grasp slip, once applied
 
     # -- the operator and the gripper ----------------------------------------------
     def insert(self) -> None:
@@ -43,6 +49,7 @@ class SimWorld:
     def on_gripper(self, event: str, t: float, width: float) -> None:
         if event == "grasp" and self.inserted:
             self.grasped = True
+            self._travel = 0.0
             self.strip.reset(self.gripper_in_plane())
             self.strip.t = t
         elif event == "release" and self.grasped and not self.released:
@@ -82,9 +89,29 @@ class SimWorld:
         # mixed with its rotation, and the simulated contact would depend on the camera's frame rate
         if last is None or math.hypot(g[0] - last[0], g[1] - last[1]) > step or abs(g[2] - last[2]) > turn \
                 or (moved > 1e-9 and now - self._follow_t > 0.01):
+            if last is not None:
+                self._travel += math.hypot(g[0] - last[0], g[1] - last[1])
             self.gripper_pose = g
             self._follow_t = now
             self.strip.update(g, now)
+            self._maybe_slip_in_grasp(g, now)
+
+    def _maybe_slip_in_grasp(self, g, now: float) -> None:
+        """The model error's grasp slip, once, while the strip hangs clear of the tray: the strip
+        is rebuilt with that much less of it held and hangs from the fingers again."""
+        from dataclasses import replace
+
+        from drivers.sim.strip import SimStrip
+        me = self.strip.model_error
+        if me.grasp_slip <= 0.0 or self.grasp_slipped_at is not None or self._travel < GRASP_SLIP_TRAVEL:
+            return
+        if np.any(self.strip.contact_mask):
+            return                                 # only in the air: the tray would hold it
+        slipped = replace(me, grasp_offset=me.grasp_offset - me.grasp_slip, grasp_slip=0.0)
+        self.strip = SimStrip(self.job.dlo, self.job.surface, slipped, n_segments=self.strip.N)
+        self.strip.reset(g)
+        self.strip.t = now
+        self.grasp_slipped_at = now
 
     # -- what the mock camera reads ------------------------------------------------------
     def shape(self) -> np.ndarray:

@@ -1,8 +1,8 @@
 # The lab cell on mocks: the same geometry, limits and perception, with the mock
 # UR5e, the mock gripper and the mock camera rendering the simulated strip.
 # `sim.model_error` makes the true strip differ from the planner's model the way
-# real food does (stiffer, longer, grasped off-centre), so the closed loop has
-# something to correct: the default job needs at least one recovery.
+# real food does (stiffer, heavier than the gravity-free elastica, grasped
+# off-centre); config/demo.yaml adds a grasp that gives way during the transport.
 base: cell.yaml
 name: mock
 robot: {type: mock, noise: 0.0}

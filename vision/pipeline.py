@@ -310,6 +310,9 @@ class Estimate:
     frame_t: float = math.nan
     frame_index: int = -1
     rms: float = math.nan      # m, refinement residual
+    # m, length of the observed centreline (fingers to tip) in the plane, measured on the mask
+    # whether or not the elastica fit explains it: the cell watches the hanging length with it
+    centreline_length: float = math.nan
 
     @property
     def ok(self) -> bool:
@@ -323,6 +326,7 @@ class Estimate:
                 "confidence": self.confidence, "reason": self.reason, "errors": self.errors,
                 "timings": self.timings, "exceeds": self.exceeds, "rms": self.rms,
                 "frame_t": self.frame_t, "frame_index": self.frame_index,
+                "centreline_length": self.centreline_length,
                 "resnet": {k: v for k, v in self.resnet.items() if k != "shape"}}
 
 
@@ -543,4 +547,5 @@ class Perception:
         return Estimate(stage=res.stage, k=prm["k"], s0=prm["s0"], Ltilde=prm["Ltilde"], l=prm["l"],
                         base=prm["base"], shape=main_shape, observed=obs, confidence=conf,
                         reason="; ".join(reasons), errors=e, timings=tm, gripper=main_shape[-1].tolist(),
-                        exceeds=exceeds, resnet=resnet, frame_t=ft, frame_index=fi, rms=res.rms)
+                        exceeds=exceeds, resnet=resnet, frame_t=ft, frame_index=fi, rms=res.rms,
+                        centreline_length=float(L_obs))

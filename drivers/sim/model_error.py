@@ -13,6 +13,8 @@ Config (``model_error:`` in mock.yaml; each key a number or a [min, max] range):
       gravity_scale: 1.0             # 0 = no gravity (the planner's model), 1 = 9.81 m/s^2
       grasp_offset: [-0.003, 0.003]  # m, more of the strip held (+) or less (-) than planned
       friction_scale: [0.8, 1.2]     # mu_true = mu * scale
+      grasp_slip: 0.006              # m of the strip that slides out of the fingers, once, while
+                                     # the transport carries it (cell.world.SimWorld; 0 = a firm grasp)
 """
 from __future__ import annotations
 
@@ -31,6 +33,7 @@ _RANGES = {  # key -> (allowed min, allowed max)
     "gravity_scale": (0.0, 5.0),
     "grasp_offset": (-0.05, 0.05),
     "friction_scale": (0.0, 20.0),
+    "grasp_slip": (0.0, 0.05),
 }
 
 
@@ -41,6 +44,9 @@ class ModelError:
     gravity_scale: float = 1.0     # the real world has gravity; the planner ignores it
     grasp_offset: float = 0.0      # m
     friction_scale: float = 1.0
+    # m: the grasp gives way once while the strip is carried through the air (a wet fillet in a
+    # parallel gripper): that much more of it hangs free (applied by cell.world.SimWorld)
+    grasp_slip: float = 0.0
 
     @classmethod
     def none(cls) -> ModelError:
@@ -85,6 +91,7 @@ class ModelErrorBounds:
     gravity_scale: tuple[float, float] = (1.0, 1.0)
     grasp_offset: tuple[float, float] = (0.0, 0.0)
     friction_scale: tuple[float, float] = (1.0, 1.0)
+    grasp_slip: tuple[float, float] = (0.0, 0.0)
     seed: int | None = None
 
     def sample(self, rng: np.random.Generator) -> ModelError:

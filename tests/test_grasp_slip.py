@@ -1,0 +1,76 @@
+"""A grasp that gives way during the transport (the model error ``grasp_slip``): the simulated world
+lets that much more of the strip hang, the cell sees the longer strip, rests, measures it and
+re-plans for it; a misread length at rest resumes the plan instead."""
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+from _cell_util import JOBS, make_run, write_config
+
+from cell.session import read_session
+from cell.supervisor import State
+
+SLIP = 0.006
+
+
+def _events(path, kind):
+    return [m for _, m in read_session(path).topic("/cell/events") if m.get("kind") == kind]
+
+
+@pytest.mark.slow
+def test_a_grasp_slip_in_the_transport_is_measured_and_replanned(tmp_path):
+    cfg = write_config(tmp_path, sim={"model_error": {"grasp_slip": SLIP}})
+    path = tmp_path / "run.mcap"
+    run, parts, session = make_run(JOBS / "default.yaml", cfg, path)
+    L0 = parts.world.strip.Lf
+    res = run.run()
+    session.close()
+    w = parts.world
+    # the world: the slip happened once, in the air, and the strip hangs 6 mm longer
+    assert w.grasp_slipped_at is not None
+    assert w.strip.Lf == pytest.approx(L0 + SLIP, abs=1e-9)
+    assert res.state is State.DONE, res.reason
+    assert res.recoveries == 1
+    rec = [t for t in res.transitions if t.dst is State.RECOVER]
+    assert "slid in the fingers" in rec[0].cause and rec[0].src is State.TRANSPORT
+    assert rec[0].t > w.grasp_slipped_at
+    again = [m for m in _events(path, "length_measured") if m.get("recovery") == 1]
+    assert len(again) == 1 and abs(again[0]["measured"] - w.strip.Lf) < 1.5e-3, again
+    plans = read_session(path).topic("/cell/plan")
+    assert len(plans) == 2 and plans[1][1]["plan"]["dlo"]["length"] > plans[0][1]["plan"]["dlo"]["length"] + 0.004
+    assert res.placement["success"], res.placement
+
+
+class _Misread:
+    """Perception that reads the hanging strip 10 mm too long on three transport frames."""
+
+    def __init__(self, inner, first: int = 10, n: int = 3):
+        self.inner, self.first, self.n, self.calls = inner, first, n, 0
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def process(self, frame, node, job):
+        est = self.inner.process(frame, node, job)
+        if int(getattr(node, "stage", 0)) == 1:
+            self.calls += 1
+            if self.first <= self.calls < self.first + self.n and est is not None:
+                est = dataclasses.replace(est, centreline_length=est.centreline_length + 0.010)
+        return est
+
+
+@pytest.mark.slow
+def test_a_length_misread_while_moving_resumes_the_plan(tmp_path):
+    cfg = write_config(tmp_path)
+    path = tmp_path / "run.mcap"
+    run, parts, session = make_run(JOBS / "default.yaml", cfg, path, perception_wrap=_Misread)
+    res = run.run()
+    session.close()
+    assert res.state is State.DONE, res.reason
+    assert parts.world.grasp_slipped_at is None
+    rec = [t for t in res.transitions if t.dst is State.RECOVER]
+    assert len(rec) == 1 and "slid in the fingers" in rec[0].cause
+    alarm = _events(path, "recovery_false_alarm")
+    assert len(alarm) == 1 and abs(alarm[0]["length_change"]) < 2e-3, alarm
+    assert len(_events(path, "length_measured")) == 1          # LOAD's only: nothing was re-planned for it
