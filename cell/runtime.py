@@ -453,16 +453,20 @@ class CellRun:
             raise CellFault(Event.LINK_LOST, f"camera frozen: {self._frozen_count + 1} identical frames over "
                                              f"{self._last_frame_t - self._frozen_since:.2f} s")
 
-    def _perceive(self, frame, node):
+    def _perceive(self, frame, node, job=None, record: bool = True):
+        """Perception of one frame against ``node`` (for ``job``, the cell's own by default); with
+        ``record`` the frame (and on the dry run the strip's truth) goes into the session."""
         data, img = self._encode(frame.image)
         f2 = dataclasses.replace(frame, image=img) if dataclasses.is_dataclass(frame) else frame
         t0 = time.perf_counter()
         try:
-            est = self.p.perception.process(f2, node, self.job)
+            est = self.p.perception.process(f2, node, self.job if job is None else job)
         except Exception as e:  # perception must not crash the cell: the frame is unusable
             est = None
             self._event("perception_error", frame=int(frame.index), error=f"{type(e).__name__}: {e}")
         dt = time.perf_counter() - t0
+        if not record:
+            return est, dt
         self.frames += 1
         w = time.monotonic()
         self._fps_window = [x for x in self._fps_window if w - x < 2.0] + [w]
@@ -497,6 +501,7 @@ class CellRun:
             "l": getattr(est, "l", None), "base": getattr(est, "base", None), "shape": shape,
             "observed": dataclasses.asdict(obs) if dataclasses.is_dataclass(obs) else obs,
             "confidence": conf, "reason": reason, "latency": latency,
+            "centreline_length": getattr(est, "centreline_length", None),
             "timings": getattr(est, "timings", None),
             "planned_node": None if node is None else node.to_json(),
             "plan_generation": self.streamer.generation})
@@ -687,6 +692,8 @@ class CellRun:
                 continue
             est, dt = self._perceive(frame, self._start_node)
             self._record_estimate(frame, self._start_node, est, None, dt)
+            if est is not None and getattr(est, "confidence", 0.0) < self.closed.params.min_confidence:
+                est = self._as_observed_length(frame, est)
             if est is None or getattr(est, "confidence", 0.0) < self.closed.params.min_confidence:
                 continue
             L = self._hanging_length(est)
@@ -696,6 +703,18 @@ class CellRun:
         lines = [v for v in lines if math.isfinite(v)]
         self._loaded_centreline = float(np.median(lines)) if lines else None
         return float(np.median(vals)) if vals else None
+
+    def _as_observed_length(self, frame, est):
+        """A hanging strip much longer or shorter than the job says fits the job's elastica badly, and
+        perception doubts it: perceive the frame once more as a strip of the length its centreline
+        shows. Returns that estimate (or ``est`` when the centreline says nothing new)."""
+        L = float(getattr(est, "centreline_length", math.nan))
+        dlo = self.job.dlo
+        if not math.isfinite(L) or abs(L - dlo.free_length) < 1e-3 or L <= 0.0:
+            return est
+        job = dataclasses.replace(self.job, dlo=dataclasses.replace(dlo, length=L + dlo.grasp_length))
+        again, _ = self._perceive(frame, self._start_node, job=job, record=False)
+        return est if again is None else again
 
     def _gripper_in_plane(self) -> np.ndarray | None:
         """(x, y) of the finger exit point in the job's placement plane, from the measured joints."""

@@ -1,6 +1,8 @@
-"""A grasp that gives way during the transport (the model error ``grasp_slip``): the simulated world
-lets that much more of the strip hang, the cell sees the longer strip, rests, measures it and
-re-plans for it; a misread length at rest resumes the plan instead."""
+"""The hanging length the cell plans with. LOAD measures a strip much longer than the job says
+(perception doubts it against the job's elastica, so it is perceived again as the length its
+centreline shows). A grasp that gives way during the transport (the model error ``grasp_slip``):
+the simulated world lets that much more of the strip hang, the cell sees the longer strip, rests,
+measures it and re-plans for it; a misread length at rest resumes the plan instead."""
 from __future__ import annotations
 
 import dataclasses
@@ -74,3 +76,18 @@ def test_a_length_misread_while_moving_resumes_the_plan(tmp_path):
     alarm = _events(path, "recovery_false_alarm")
     assert len(alarm) == 1 and abs(alarm[0]["length_change"]) < 2e-3, alarm
     assert len(_events(path, "length_measured")) == 1          # LOAD's only: nothing was re-planned for it
+
+
+@pytest.mark.slow
+def test_load_measures_a_strip_much_longer_than_the_job_says(tmp_path):
+    # 3 % longer (5 mm on the default job): the job's elastica no longer explains the centreline
+    cfg = write_config(tmp_path, sim={"model_error": {"length_scale": 1.03, "grasp_offset": -0.002}})
+    path = tmp_path / "run.mcap"
+    run, parts, session = make_run(JOBS / "default.yaml", cfg, path)
+    true_Lf = parts.world.strip.Lf
+    res = run.run()
+    session.close()
+    load = _events(path, "length_measured")[0]
+    assert load["measured"] is not None and abs(load["measured"] - true_Lf) < 1.5e-3, (load, true_Lf)
+    assert load["corrected"] is True
+    assert res.state is State.DONE and res.placement["success"], (res.reason, res.placement)
