@@ -225,7 +225,7 @@ class CellRun:
         self._frozen_since = -math.inf
         self._last_good_estimate_t = -math.inf
         self._last_estimate = None
-        self._frame_estimate = None          # the latest frame's estimate, usable or not
+        self._frame_seen = None              # (frame, planned node, estimate) of the latest decision
         self._last_decision: Decision | None = None
         # the hanging strip as LOAD measured it, and the transport's watch on it (_grasp_slip)
         self._loaded_length: float | None = None
@@ -530,7 +530,7 @@ class CellRun:
 
     def _decide(self, frame, node, est, latency: float, act: bool) -> Decision | None:
         dec = None
-        self._frame_estimate = est
+        self._frame_seen = (frame, node, est)
         if act and node is not None:
             errors, conf, reason = self._est_fields(est)
             dec = self.closed.update(self.clock.now(), frame.t, errors, conf, reason,
@@ -678,25 +678,27 @@ class CellRun:
                     corrected=measured is not None and abs(measured - L_f) > self.cfg.recovery.length_tolerance * L_f)
         self.sup.fire(Event.LOADED, cause)
 
-    def _measure_length(self) -> float | None:
-        """The hanging length vision sees with the arm at rest: the median of up to 3 usable frames of
-        the distance from the finger exit point (forward kinematics of the measured joints) to the
-        estimated tip; None if no frame within 1 s is usable. The same frames' median centreline
-        length is kept as the reference the transport's frames are compared with (_grasp_slip)."""
+    def _measure_length(self, at_load: bool = True, frames: int = 3, window: float = 1.0) -> float | None:
+        """The hanging length vision sees with the arm at rest: the median over up to ``frames``
+        usable frames within ``window`` s of the distance from the finger exit point (forward
+        kinematics of the measured joints) to the estimated tip; None if no frame is usable. A
+        frame doubted against the job's elastica is perceived again as the length its centreline
+        shows (a strip much longer than the job says). At LOAD the arm is at the start pose, else at
+        rest somewhere on the plan. The same frames' centreline length becomes the reference the
+        transport's frames are compared with (_grasp_slip)."""
         vals, lines = [], []
-        t_end = self.clock.now() + 1.0
-        while self.clock.now() < t_end and len(vals) < 3:
+        t_end = self.clock.now() + window
+        while self.clock.now() < t_end and len(vals) < frames:
             self._tick()
             frame = self._new_frame() if not self.realtime else self._latest_frame_rt()
             if frame is None:
                 continue
-            est, dt = self._perceive(frame, self._start_node)
-            self._record_estimate(frame, self._start_node, est, None, dt)
-            if est is not None and getattr(est, "confidence", 0.0) < self.closed.params.min_confidence:
-                est = self._as_observed_length(frame, est)
-            if est is None or getattr(est, "confidence", 0.0) < self.closed.params.min_confidence:
-                continue
-            L = self._hanging_length(est)
+            st = self.loop.last_state
+            at = self._start_node if at_load else self._planned_node(None if st is None else st.q)
+            est, dt = self._perceive(frame, at)
+            self._record_estimate(frame, at, est, None, dt)
+            used = est if self._usable(est) else self._as_observed_length(frame, at, est)
+            L = self._hanging_length(used) if self._usable(used) else None
             if L is not None:
                 vals.append(L)
                 lines.append(float(getattr(est, "centreline_length", math.nan)))
@@ -704,17 +706,23 @@ class CellRun:
         self._loaded_centreline = float(np.median(lines)) if lines else None
         return float(np.median(vals)) if vals else None
 
-    def _as_observed_length(self, frame, est):
-        """A hanging strip much longer or shorter than the job says fits the job's elastica badly, and
+    def _usable(self, est) -> bool:
+        return est is not None and getattr(est, "confidence", 0.0) >= self.closed.params.min_confidence
+
+    def _as_observed_length(self, frame, node, est):
+        """A hanging strip longer or shorter than the job says fits the job's elastica badly, and
         perception doubts it: perceive the frame once more as a strip of the length its centreline
-        shows. Returns that estimate (or ``est`` when the centreline says nothing new)."""
-        L = float(getattr(est, "centreline_length", math.nan))
+        shows (less the amount by which the centreline overshot the hanging length at LOAD, once
+        known). Returns that estimate (None when the centreline says nothing new)."""
+        L = float(getattr(est, "centreline_length", math.nan)) if est is not None else math.nan
+        if self._loaded_centreline is not None and self._loaded_length is not None:
+            L -= self._loaded_centreline - self._loaded_length     # how much longer LOAD saw the centreline
         dlo = self.job.dlo
-        if not math.isfinite(L) or abs(L - dlo.free_length) < 1e-3 or L <= 0.0:
-            return est
+        if not math.isfinite(L) or L <= 0.0 or abs(L - dlo.free_length) < 1e-3:
+            return None
         job = dataclasses.replace(self.job, dlo=dataclasses.replace(dlo, length=L + dlo.grasp_length))
-        again, _ = self._perceive(frame, self._start_node, job=job, record=False)
-        return est if again is None else again
+        again, _ = self._perceive(frame, node, job=job, record=False)
+        return again
 
     def _gripper_in_plane(self) -> np.ndarray | None:
         """(x, y) of the finger exit point in the job's placement plane, from the measured joints."""
@@ -735,41 +743,31 @@ class CellRun:
         return float(np.linalg.norm(grip - shape[0, :2]))
 
     def _grasp_slip(self, dec) -> str | None:
-        """Stage I: the observed centreline's length against the one LOAD saw, on every fresh frame
-        (a longer strip fits the planned elastica badly, so its estimates are doubted: the length
-        is read anyway); off by more than ``recovery.length_tolerance`` of the hanging length for N
-        frames in a row, the strip has slid in the fingers and the planned touch no longer fits."""
+        """Stage I: a grasp that gives way lets more of the strip hang. A frame whose centreline is
+        longer than at LOAD by more than ``recovery.length_tolerance`` of the hanging length (and by
+        no more than the grasped length: more could not have slid out) is perceived again as that
+        length; if that estimate is usable and its hanging length is longer than LOAD's by the same
+        margin, the frame counts. N such frames in a row: the strip slid in the fingers and the
+        planned touch no longer fits it."""
         ref, base = self._loaded_centreline, self._loaded_length
-        if dec is None or ref is None or base is None or dec.verdict is Verdict.STALE:
+        if dec is None or ref is None or base is None or dec.verdict is Verdict.STALE or self._frame_seen is None:
             return None
-        L = float(getattr(self._frame_estimate, "centreline_length", math.nan))
-        if not math.isfinite(L):
+        frame, node, est = self._frame_seen
+        if est is None:
             return None
-        self._slip_run = self._slip_run + 1 if abs(L - ref) > self.cfg.recovery.length_tolerance * base else 0
+        tol = self.cfg.recovery.length_tolerance * base
+        L = float(getattr(est, "centreline_length", math.nan))
+        longer = math.isfinite(L) and tol < L - ref <= self.job.dlo.grasp_length + tol
+        if longer:
+            again = self._as_observed_length(frame, node, est)
+            hang = self._hanging_length(again) if self._usable(again) else None
+            longer = hang is not None and hang - base > tol
+        self._slip_run = self._slip_run + 1 if longer else 0
         if self._slip_run < self.closed.params.n_frames:
             return None
         self._slip_run = 0
         return (f"the hanging strip looks {(L - ref) * 1e3:+.1f} mm longer than at LOAD for "
                 f"{self.closed.params.n_frames} frame(s): it slid in the fingers")
-
-    def _centreline_at_rest(self) -> float | None:
-        """Median observed centreline length over up to ``observe_frames`` frames within ``observe_s``."""
-        rc = self.cfg.recovery
-        vals = []
-        t_end = self.clock.now() + rc.observe_s
-        while self.clock.now() < t_end and len(vals) < rc.observe_frames:
-            self._tick()
-            frame = self._new_frame() if not self.realtime else self._latest_frame_rt()
-            if frame is None:
-                continue
-            st = self.loop.last_state
-            node = self._planned_node(None if st is None else st.q)
-            est, dt = self._perceive(frame, node)
-            self._record_estimate(frame, node, est, None, dt)
-            L = float(getattr(est, "centreline_length", math.nan)) if est is not None else math.nan
-            if math.isfinite(L):
-                vals.append(L)
-        return float(np.median(vals)) if vals else None
 
     def _latest_frame_rt(self):
         seq, item = self.shared.latest()
@@ -966,28 +964,30 @@ class CellRun:
                                f"{time.perf_counter() - t0:.2f} s")
 
     def _replan_for_length(self, why: str) -> None:
-        """The strip slid in the fingers during the transport. At rest its centreline is measured
-        again; the hanging length is LOAD's plus the change. Within ``length_tolerance`` it was a
-        misreading of the moving strip: resume the plan. Otherwise plan for the new length (less
-        the press margin) from where the arm rests, aiming where the current plan aims (its
-        release-compensated target)."""
+        """The strip slid in the fingers during the transport. At rest its hanging length is measured
+        again as LOAD measures it. Within ``length_tolerance`` of LOAD's (or longer by more than
+        the grasped part, which cannot have slid out), it was a misreading of the moving strip:
+        resume the plan. Otherwise plan for the new length (less the press margin) from where the
+        arm rests, aiming where the current plan aims (its release-compensated target)."""
         from planning.planner import PlanningError
         rc = self.cfg.recovery
-        line = self._centreline_at_rest()
-        if line is None:
+        ref = self._loaded_centreline
+        measured = self._measure_length(at_load=False, frames=rc.observe_frames, window=rc.observe_s)
+        if measured is None:
             self.sup.fire(Event.PLAN_FAILED, f"recovery: {why}, and at rest no frame shows its length")
             return
-        change = line - self._loaded_centreline
+        change = measured - self._loaded_length
         st = self.loop.last_state
-        if abs(change) <= rc.length_tolerance * self._loaded_length:
+        tol = rc.length_tolerance * self._loaded_length
+        if not tol < change <= self.job.dlo.grasp_length + tol:
+            self._loaded_centreline = ref            # LOAD's reference stands
             self._event("recovery_false_alarm", recovery=self.recoveries, length_change=change)
-            self._replan_nearest(st, f"recovery {self.recoveries}: at rest the strip's length is LOAD's "
-                                     f"({change * 1e3:+.1f} mm): resumed")
+            self._replan_nearest(st, f"recovery {self.recoveries}: at rest the strip hangs "
+                                     f"{change * 1e3:+.1f} mm from LOAD's length: resumed")
             return
-        measured = self._loaded_length + change
         old_L = self.job.dlo.free_length
         self.job, cause = planned_job_for_length(self.job, measured, rc)
-        self._loaded_length, self._loaded_centreline, self._slip_run = measured, line, 0
+        self._loaded_length, self._slip_run = measured, 0     # the frames just seen are the new reference
         self._event("length_measured", planned=old_L, measured=measured, planned_now=self.job.dlo.free_length,
                     corrected=True, recovery=self.recoveries)
         aim = getattr(getattr(self, "planner", None), "job", self.job).target.x

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 from _cell_util import JOBS, make_run, write_config
 
@@ -45,21 +46,43 @@ def test_a_grasp_slip_in_the_transport_is_measured_and_replanned(tmp_path):
 
 
 class _Misread:
-    """Perception that reads the hanging strip 10 mm too long on three transport frames."""
+    """Perception that reads the hanging strip 10 mm too long on three transport frames, the second
+    look at each (as a 10 mm longer strip) included; ``confirm=False``: the second look sees the
+    strip as it is."""
 
-    def __init__(self, inner, first: int = 10, n: int = 3):
-        self.inner, self.first, self.n, self.calls = inner, first, n, 0
+    def __init__(self, inner, first: int = 10, n: int = 3, confirm: bool = True):
+        self.inner, self.first, self.n, self.confirm = inner, first, n, confirm
+        self.calls, self._fooled = 0, None
 
     def __getattr__(self, name):
         return getattr(self.inner, name)
 
     def process(self, frame, node, job):
+        if self._fooled is not None and self.confirm:        # the cell's second look at that frame
+            est, self._fooled = self._fooled, None
+            return est
+        self._fooled = None
         est = self.inner.process(frame, node, job)
-        if int(getattr(node, "stage", 0)) == 1:
+        if int(getattr(node, "stage", 0)) == 1 and est is not None:
             self.calls += 1
-            if self.first <= self.calls < self.first + self.n and est is not None:
+            if self.first <= self.calls < self.first + self.n:
+                shape = np.array(est.shape, dtype=float)
+                shape[:, 1] -= 0.010                          # the tip 10 mm lower
+                self._fooled = dataclasses.replace(est, shape=shape, confidence=max(est.confidence, 0.9))
                 est = dataclasses.replace(est, centreline_length=est.centreline_length + 0.010)
         return est
+
+
+@pytest.mark.slow
+def test_a_longer_centreline_that_a_second_look_does_not_confirm_is_ignored(tmp_path):
+    cfg = write_config(tmp_path)
+    path = tmp_path / "run.mcap"
+    run, parts, session = make_run(JOBS / "default.yaml", cfg, path,
+                                   perception_wrap=lambda p: _Misread(p, confirm=False))
+    res = run.run()
+    session.close()
+    assert res.state is State.DONE, res.reason
+    assert not [t for t in res.transitions if "slid in the fingers" in t.cause]
 
 
 @pytest.mark.slow
