@@ -681,10 +681,10 @@ class CellRun:
     def _measure_length(self, at_load: bool = True, frames: int = 3, window: float = 1.0) -> float | None:
         """The hanging length vision sees with the arm at rest: the median over up to ``frames``
         usable frames within ``window`` s of the distance from the finger exit point (forward
-        kinematics of the measured joints) to the estimated tip; None if no frame is usable. A
-        frame doubted against the job's elastica is perceived again as the length its centreline
-        shows (a strip much longer than the job says). At LOAD the arm is at the start pose, else at
-        rest somewhere on the plan. The same frames' centreline length becomes the reference the
+        kinematics of the measured joints) to the estimated tip; None if no frame is usable. At LOAD
+        (the arm at the start pose) a frame doubted against the job's elastica is perceived again as
+        the length its centreline shows (a strip much longer than the job says); at rest on the plan
+        after a grasp slip every frame whose centreline is off the job's length is. The same frames' centreline length becomes the reference the
         transport's frames are compared with (_grasp_slip)."""
         vals, lines = [], []
         t_end = self.clock.now() + window
@@ -697,7 +697,10 @@ class CellRun:
             at = self._start_node if at_load else self._planned_node(None if st is None else st.q)
             est, dt = self._perceive(frame, at)
             self._record_estimate(frame, at, est, None, dt)
-            used = est if self._usable(est) else self._as_observed_length(frame, at, est)
+            # LOAD keeps a usable estimate; at rest after a slip the job's length is the one in
+            # doubt, and the fit to it pulls the tip toward it: look again as the centreline's length
+            again = None if at_load and self._usable(est) else self._as_observed_length(frame, at, est)
+            used = again if self._usable(again) else est
             L = self._hanging_length(used) if self._usable(used) else None
             if L is not None:
                 vals.append(L)
@@ -990,7 +993,7 @@ class CellRun:
         self._loaded_length, self._slip_run = measured, 0     # the frames just seen are the new reference
         self._event("length_measured", planned=old_L, measured=measured, planned_now=self.job.dlo.free_length,
                     corrected=True, recovery=self.recoveries)
-        aim = getattr(getattr(self, "planner", None), "job", self.job).target.x
+        aim = (self.planner.job if self.planner is not None else self.job).target.x
         planner = self.p.planner_factory(dataclasses.replace(
             self.job, target=dataclasses.replace(self.job.target, x=aim)))
         near = self._nearest_state(st)
