@@ -30,10 +30,16 @@ class FrameResult:
     logged_verdict: str | None
     replay_verdict: str | None
     components: dict = field(default_factory=dict)   # replayed shape / elastica / tangent errors
+    # m, the observed centreline the cell's hanging-length watch reads (nan where not logged)
+    logged_centreline: float = math.nan
+    replay_centreline: float = math.nan
 
     @property
     def differs(self) -> bool:
         if self.logged_verdict != self.replay_verdict:
+            return True
+        a, b = self.logged_centreline, self.replay_centreline
+        if math.isfinite(a) and not (math.isfinite(b) and abs(a - b) <= 1e-9):
             return True
         a, b = self.logged_error, self.replay_error
         if math.isnan(a) and math.isnan(b):
@@ -56,8 +62,15 @@ class ReplayResult:
         return [f for f in self.frames if f.differs]
 
     def recoveries(self, which: str = "logged") -> list[float]:
+        """Times of the closed loop's RECOVER verdicts, logged or replayed."""
         key = "logged_verdict" if which == "logged" else "replay_verdict"
         return [f.t for f in self.frames if getattr(f, key) == Verdict.RECOVER.value]
+
+    def recovery_causes(self) -> list[tuple[float, str]]:
+        """Every logged entry into RECOVER with its cause: the closed loop's accuracy verdicts, and
+        the cell's other watches (no usable estimate for too long, the hanging length in the
+        transport), which act on the estimates the replay compares but are not themselves re-run."""
+        return [(float(m["t"]), str(m.get("cause", ""))) for m in self.transitions if m.get("dst") == "RECOVER"]
 
 
 def _f(v) -> float:
@@ -156,7 +169,9 @@ def replay(data: SessionData, perception, *, realtime: bool = False, on_frame=No
         fr = FrameResult(t=t, frame=int(est.get("frame", -1)), stage=logged.get("stage"),
                          logged_error=_f(logged.get("weighted")), replay_error=_f(re), logged_verdict=verdict,
                          replay_verdict=rv, components={k: _f((e.errors or {}).get(k))
-                                                        for k in ("shape", "elastica", "tangent")})
+                                                        for k in ("shape", "elastica", "tangent")},
+                         logged_centreline=_f(est.get("centreline_length")),
+                         replay_centreline=_f(getattr(e, "centreline_length", None)))
         out.append(fr)
         if on_frame is not None:
             on_frame(fr)

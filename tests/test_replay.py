@@ -55,6 +55,29 @@ def test_replay_reports_a_changed_controller(session):
     assert out.differences     # the comparison can fail
 
 
+class LongerCentreline:
+    """Perception whose centreline reads 1 mm longer (what the hanging-length watch reads)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def process(self, frame, node, job):
+        est = self.inner.process(frame, node, job)
+        est.centreline_length += 0.001
+        return est
+
+
+def test_replay_compares_the_centreline_the_length_watch_reads(session):
+    path, res, _ = session
+    data = read_session(path)
+    logged = [m.get("centreline_length") for _, m in data.topic("/vision/estimate")]
+    assert any(v is not None and math.isfinite(v) for v in logged)
+    out = replay(data, LongerCentreline(Perception(None, session_camera(data))))
+    assert out.differences and all(f.logged_verdict == f.replay_verdict for f in out.differences)
+    # every entry into RECOVER is listed with its cause, whichever watch made it
+    assert len(out.recovery_causes()) == res.recoveries
+
+
 def test_replay_cli_writes_the_report(session, tmp_path, capsys):
     path, _, _ = session
     rc = main(["replay", str(path), "--report", str(tmp_path / "rep")])

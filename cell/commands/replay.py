@@ -77,7 +77,11 @@ def run(args) -> int:
     diffs = res.differences
     acted = sum(1 for f in res.frames if f.logged_verdict is not None)
     print(f"replayed {len(res.frames)} frames ({acted} decisions) of {p}")
-    print(f"recoveries: logged {len(res.recoveries('logged'))}, replayed {len(res.recoveries('replay'))}")
+    causes = res.recovery_causes()
+    print(f"recoveries: {len(causes)} logged; closed-loop verdicts: logged {len(res.recoveries('logged'))}, "
+          f"replayed {len(res.recoveries('replay'))}")
+    for t, cause in causes:
+        print(f"  t {t:8.3f} s: {cause}")
     if diffs:
         print(f"{len(diffs)} frame(s) differ; first ones:")
         for f in diffs[:10]:
