@@ -149,7 +149,7 @@ def replay(data: SessionData, perception, *, realtime: bool = False, on_frame=No
             delay = (t - t0) - (time.monotonic() - wall0)
             if delay > 0:
                 time.sleep(delay)
-        while lengths and lengths[0][0] <= t:
+        while lengths and lengths[0][0] < t:      # LOAD perceives its frames, then re-plans
             Lf = lengths.pop(0)[1]
             job = dataclasses.replace(job0, dlo=dataclasses.replace(job0.dlo, length=Lf + job0.dlo.grasp_length))
         node = PlanNode.from_json(est["planned_node"])

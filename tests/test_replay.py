@@ -117,3 +117,19 @@ def test_header_only_session_exits_2(session, tmp_path, capsys):
     rc = main(["replay", str(head)])
     assert rc == 2
     assert capsys.readouterr().err.strip()
+
+
+def test_perception_truth_bench_scores_logged_and_rerun_estimates_alike(session):
+    """bench/perception_truth.py on a dry-run session: every frame has its truth, and re-running the
+    same (model-free) perception gives the logged shape errors back."""
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from bench.perception_truth import frames_against_truth
+    path, _, _ = session
+    data = read_session(path)
+    rows = frames_against_truth(data, {1, 2, 3}, Perception(None, session_camera(data)))
+    assert len(rows) >= 5                     # the fixture stops early: stage I frames
+    for _f, _stage, logged, logged_ok, rerun, rerun_ok in rows:
+        assert math.isfinite(logged) and 0.0 <= logged < 0.05
+        assert rerun == pytest.approx(logged, abs=1e-9) and rerun_ok == logged_ok
