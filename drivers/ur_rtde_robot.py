@@ -142,9 +142,9 @@ class URRTDERobot:
             import rtde_receive as r
         return c, r
 
-    def connect(self) -> None:
+    def connect(self, warn_threads: bool = True) -> None:
         others = [t.name for t in threading.enumerate() if t is not threading.current_thread() and t.is_alive()]
-        if others:
+        if others and warn_threads:
             # The constructors hold the GIL while they wait on the socket.
             log.warning("URRTDERobot.connect with other threads running (%s): a silent controller "
                         "would freeze them; connect before starting threads", ", ".join(others[:5]))
@@ -239,21 +239,25 @@ class URRTDERobot:
             return False
 
     def reconnect(self) -> bool:
-        """Re-establish both interfaces after a link loss (blocking; never from the 500 Hz loop)."""
-        if self._r is None or self._c is None:
+        """Re-establish both interfaces after a link loss (blocking; never from the 500 Hz loop).
+
+        The dead interfaces are closed and new ones constructed, as ``connect`` does. Not
+        ur_rtde's own ``reconnect()``: RTDEControlInterface.reconnect() (1.6.5) aborted the whole
+        process now and then after a dropped connection (SIGABRT inside the call, seen in
+        tests/test_ursim_driver.py's link-loss test), where a fresh constructor never has."""
+        for attempt in range(max(1, self.reconnect_attempts)):
+            if self._r is not None or self._c is not None:
+                try:
+                    if self._r is not None and self._c is not None and self.connected:
+                        self._sync_time()
+                        return True
+                except RuntimeError:
+                    pass
+                self.disconnect()               # close the dead interfaces (joins their threads)
             try:
-                self.connect()
+                self.connect(warn_threads=False)     # the cell's threads run by now, by design
                 return True
-            except ConnectionError:
-                return False
-        for attempt in range(self.reconnect_attempts):
-            try:
-                ok_r = self._r.isConnected() or self._r.reconnect()
-                ok_c = self._c.isConnected() or self._c.reconnect()
-                if ok_r and ok_c:
-                    self._sync_time()
-                    return True
-            except RuntimeError as e:
+            except ConnectionError as e:
                 log.warning("ur_rtde reconnect attempt %d failed: %s", attempt + 1, e)
             time.sleep(self.reconnect_backoff * (attempt + 1))
         return False

@@ -3,6 +3,10 @@ loopback controller simulator: connect, a ruckig trajectory streamed by the 500 
 ``ControlLoop``, and each wire fault detected with its reason, the arm at rest."""
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
 import threading
 import time
 
@@ -94,6 +98,32 @@ def test_protective_stop_recovery_resumes_streaming(rig):
     assert loop.fault == ""
 
 
+ISOLATED = "DLO_TEST_ISOLATED"
+
+
+@pytest.mark.timeout(150)
+def test_link_loss_in_its_own_interpreter():
+    """The link-loss test below, in a fresh interpreter. ur_rtde 1.6.5 can take its process down
+    when the connection drops under it (seen here: SIGSEGV inside servoJ while the link went,
+    SIGABRT inside RTDEControlInterface.reconnect); the cell runs the driver in the ControlProcess
+    child for that reason (a dead child is a link fault, tests/test_wire_faults.py), and this test
+    does the same so that such a crash cannot kill the test run. A crash of ur_rtde is retried
+    once and reported; a failed assertion is a failure."""
+    node = f"{__file__}::test_link_loss_is_reported_and_reconnect_restores_the_driver"
+    env = {**os.environ, ISOLATED: "1"}
+    env.pop("DLO_TEST_TRACE", None)
+    for attempt in (1, 2):
+        r = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", node],
+                           env=env, capture_output=True, text=True, timeout=120)
+        if r.returncode >= 0:
+            break
+        print(f"attempt {attempt}: the interpreter died by {signal.Signals(-r.returncode).name} "
+              f"(ur_rtde under a dropped link)", file=sys.stderr)
+    assert r.returncode == 0 and "1 passed" in r.stdout, (r.stdout + r.stderr)[-4000:]
+
+
+@pytest.mark.skipif(os.environ.get(ISOLATED) != "1", reason="runs in its own interpreter "
+                    "(test_link_loss_in_its_own_interpreter)")
 @pytest.mark.timeout(60)
 def test_link_loss_is_reported_and_reconnect_restores_the_driver(rig):
     sim, robot = rig
