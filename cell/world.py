@@ -37,6 +37,11 @@ class SimWorld:
         self._follow_t = -math.inf
         self._travel = 0.0         # m the fingers carried the strip since the grasp
         self.grasp_slipped_at = None   # clock time of the model error's grasp slip, once applied
+        held = strip.dlo.grasp_length           # the true strip's held part
+        if strip.model_error.grasp_slip >= held:
+            from planning.validate import ConfigError
+            raise ConfigError(f"sim.model_error.grasp_slip: {strip.model_error.grasp_slip:g} m would slide the whole "
+                              f"held part ({held:g} m) out of the fingers (fix: a slip below {held:g} m)")
 
     # -- the operator and the gripper ----------------------------------------------
     def insert(self) -> None:

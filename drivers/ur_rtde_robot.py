@@ -244,7 +244,7 @@ class URRTDERobot:
         The dead interfaces are closed and new ones constructed, as ``connect`` does. Not
         ur_rtde's own ``reconnect()``: RTDEControlInterface.reconnect() (1.6.5) aborted the whole
         process now and then after a dropped connection (SIGABRT inside the call, seen in
-        tests/test_ursim_driver.py's link-loss test), where a fresh constructor never has."""
+        tests/test_ursim_driver.py's link-loss test); no test has seen the constructors crash."""
         for attempt in range(max(1, self.reconnect_attempts)):
             if self._r is not None or self._c is not None:
                 try:

@@ -74,6 +74,8 @@ def test_bad_job_exits_2_with_one_line(tmp_path, capsys):
     ("base: {mock}\ncontrol: {lookahead: 0.5}\n", "control.lookahead"),
     ("base: {mock}\nrecovery: {max_recoveries: -1}\n", "recovery.max_recoveries"),
     ("base: {mock}\nsim: {model_error: {stiffness_scale: 100}}\n", "stiffness_scale"),
+    ("base: {mock}\nsim: {model_error: {grasp_slip: -0.01}}\n", "grasp_slip"),
+    ("base: {mock}\nsim: {model_error: {grasp_slip: 0.03}}\n", "grasp_slip"),      # more than is held
     ("base: {mock}\ngeometry: {workspace: [1, 0, 0, 0, 1, 1]}\n", "geometry.workspace"),
     ("base: {mock}\nsession: {image_format: bmp}\n", "session.image_format"),
     ("base: {mock}\ntypo_section: {}\n", "typo_section"),
