@@ -114,3 +114,21 @@ def test_load_measures_a_strip_much_longer_than_the_job_says(tmp_path):
     assert load["measured"] is not None and abs(load["measured"] - true_Lf) < 1.5e-3, (load, true_Lf)
     assert load["corrected"] is True
     assert res.state is State.DONE and res.placement["success"], (res.reason, res.placement)
+
+
+@pytest.mark.slow
+def test_a_confirmed_misreading_in_motion_is_resumed_when_the_strip_at_rest_is_as_loaded(tmp_path):
+    # three transport frames read 10 mm long and their second looks agree; at rest the strip is seen
+    # as it is (LOAD's length): a false alarm, the plan resumes and nothing is re-planned for a length
+    cfg = write_config(tmp_path)
+    path = tmp_path / "run.mcap"
+    run, parts, session = make_run(JOBS / "default.yaml", cfg, path, perception_wrap=_Misread)
+    res = run.run()
+    session.close()
+    assert res.state is State.DONE, res.reason
+    rec = [t for t in res.transitions if t.dst is State.RECOVER]
+    assert len(rec) == 1 and "slid in the fingers" in rec[0].cause
+    alarm = _events(path, "recovery_false_alarm")
+    assert len(alarm) == 1 and abs(alarm[0]["length_change"]) < 2e-3, alarm
+    assert len(_events(path, "length_measured")) == 1          # LOAD's only
+    assert len(read_session(path).topic("/cell/plan")) == 2    # the plan resumed from the arm's state
