@@ -186,7 +186,10 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
             # the live estimates come from a child process (the GIL would starve the 500 Hz thread);
             # the in-process instance above only serves the checks (regressor hash, thresholds)
             from cell.vision_proc import VisionProcess
-            vision_proc = VisionProcess(cfg.perception.models_dir, camera_model, threads=1)
+            try:
+                vision_proc = VisionProcess(cfg.perception.models_dir, camera_model, threads=1)
+            except RuntimeError as e:
+                raise ConfigError(f"perception.models_dir: {e} (fix: rebuild the models, see models/*.md)") from None
     thr_info = {}
     if loop is None:
         loop, thr_info = loop_params(cfg, perception)

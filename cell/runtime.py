@@ -314,9 +314,10 @@ class CellRun:
         if fault:
             ev = Event.LINK_LOST if "link" in fault.lower() or "connection" in fault.lower() else Event.SAFETY_TRIP
             raise CellFault(ev, fault)
+        t_frame = self._camera_t()
         mon = self.p.monitors
         if mon is not None and self.loop.last_state is not None:
-            trip = mon.check(self.clock.now(), self.loop.last_state, self._last_frame_t, self.loop.stats)
+            trip = mon.check(self.clock.now(), self.loop.last_state, t_frame, self.loop.stats)
             if trip is not None:
                 reason = getattr(trip, "reason", str(trip))
                 kind = str(getattr(trip, "kind", "")).lower()
@@ -324,24 +325,39 @@ class CellRun:
                 raise CellFault(Event.LINK_LOST if link else Event.SAFETY_TRIP, reason)
         cam = self.p.camera_monitor
         if cam is not None and self.sup.state in PLACING | {State.RECOVER}:
-            t_cam = self._last_frame_t if math.isfinite(self._last_frame_t) else None
+            t_cam = t_frame if math.isfinite(t_frame) else None
             trip = cam.check(self.clock.now(), None, t_cam, None)
             if trip is not None:
                 raise CellFault(Event.LINK_LOST, f"camera: {trip.reason}")
+
+    def _camera_t(self) -> float:
+        """Capture time of the newest camera frame. Lock-step: the last frame perception took. Real
+        time: the camera's own newest frame where it tells one, so a slow perception step (the
+        vision thread busy with an older frame) is not taken for a camera that stopped; a stale
+        estimate is the closed loop's business (perception.max_age)."""
+        t = self._last_frame_t
+        newest = getattr(self.p.camera, "newest_t", None) if self.realtime else None
+        if newest is not None:
+            tn = newest()
+            if tn is not None and tn > t:
+                t = float(tn)
+        return t
 
     def _tick(self) -> None:
         """One control period (dry run) or a short wait (real time), then the safety checks."""
         self._check_stop()
         self._inject_due()
+        w = self.p.world
         if self.realtime:
             time.sleep(0.005)
         else:
             self.clock.sleep_until(self.clock.now() + self.loop.period)
             self.loop.tick()
             self._n_ticks += 1
-            w = self.p.world
-            if w is not None and self._n_ticks % 5 == 0 and hasattr(w, "follow"):
-                w.follow()          # the simulated strip follows the arm's actual path (dry run)
+        # the simulated strip follows the arm's actual path (dry run; every 10 ms as in lock-step):
+        # left to the camera's frames it would move along chords of the path and push on the strip
+        if w is not None and hasattr(w, "follow") and (self.realtime or self._n_ticks % 5 == 0):
+            w.follow()
         self._check_safety()
         self._log_state()
 
@@ -558,6 +574,11 @@ class CellRun:
                 continue
             st = self.loop.last_state
             node = self._planned_node(None if st is None else st.q)
+            if node is None:
+                # nothing planned to compare with (HOME, LOAD, PLAN): the frame is passed on
+                # unperceived; LOAD perceives it against the hanging node itself
+                self.shared.publish(frame.t, (frame, None, None, 0.0))
+                continue
             est, dt = self._perceive(frame, node)
             self.shared.publish(frame.t, (frame, node, est, dt))
 
@@ -570,6 +591,8 @@ class CellRun:
         if payload[0] == "fault":
             raise payload[1]
         frame, node, est, dt = payload
+        if node is None:
+            return None             # an unperceived frame (no plan yet): nothing to decide
         return self._decide(frame, node, est, dt, act)
 
     # ------------------------------------------------------------------ states
@@ -687,12 +710,14 @@ class CellRun:
         after a grasp slip every frame whose centreline is off the job's length is. The same frames' centreline length becomes the reference the
         transport's frames are compared with (_grasp_slip)."""
         vals, lines = [], []
-        t_end = self.clock.now() + window
+        t_start = self.clock.now()
+        # real time: each look costs a perception step of the wall clock (0.1-0.3 s on 2 busy cores)
+        t_end = t_start + (max(window, 3.0) if self.realtime else window)
         while self.clock.now() < t_end and len(vals) < frames:
             self._tick()
             frame = self._new_frame() if not self.realtime else self._latest_frame_rt()
-            if frame is None:
-                continue
+            if frame is None or (self.realtime and frame.t < t_start):
+                continue            # real time: the vision thread's frame may predate the grasp
             st = self.loop.last_state
             at = self._start_node if at_load else self._planned_node(None if st is None else st.q)
             est, dt = self._perceive(frame, at)

@@ -24,7 +24,13 @@ def _child(conn, models_dir, camera_doc, threads):
     from planning.job import job_from_dict
     from planning.stages import PlanNode
     from vision.pipeline import Perception
-    perception = Perception(models_dir, PinholeCamera.from_dict(camera_doc, "camera"), threads=threads)
+    try:
+        perception = Perception(models_dir, PinholeCamera.from_dict(camera_doc, "camera"), threads=threads)
+        perception.warm_up()
+    except Exception as e:  # noqa: BLE001 -- a bad model file: the parent reports it and stops
+        conn.send(("failed", f"{type(e).__name__}: {e}"))
+        return
+    conn.send(("ready", None))
     jobs = {}
     while True:
         try:
@@ -40,8 +46,8 @@ def _child(conn, models_dir, camera_doc, threads):
         if key not in jobs:
             jobs[key] = job_from_dict(job_doc, "job")
         try:
-            reply = ("ok", perception.process(Frame(image=image, t=t, index=index), PlanNode.from_json(node_doc),
-                                              jobs[key]))
+            node = None if node_doc is None else PlanNode.from_json(node_doc)   # LOAD perceives without a node
+            reply = ("ok", perception.process(Frame(image=image, t=t, index=index), node, jobs[key]))
         except Exception as e:  # noqa: BLE001 -- never kill the child on one frame
             reply = ("error", f"{type(e).__name__}: {e}")
         try:
@@ -53,7 +59,7 @@ def _child(conn, models_dir, camera_doc, threads):
 class VisionProcess:
     """``process(frame, node, job)`` like Perception, computed in a child process."""
 
-    def __init__(self, models_dir, camera_model, threads: int | None = 1):
+    def __init__(self, models_dir, camera_model, threads: int | None = 1, ready_timeout: float = 120.0):
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_child, args=(child, None if models_dir is None else str(models_dir),
@@ -62,6 +68,16 @@ class VisionProcess:
         child.close()
         self._lock = threading.Lock()
         self._closed = False
+        # wait until the child has loaded and warmed the networks: its imports and first inferences
+        # take seconds, which the first live frame (LOAD's length) must not wait for
+        ok = self._conn.poll(ready_timeout)
+        try:
+            kind, why = self._conn.recv() if ok else ("failed", f"not ready within {ready_timeout:.0f} s")
+        except (EOFError, OSError):
+            kind, why = "failed", f"exited with code {self._proc.exitcode}"
+        if kind != "ready":
+            self.close(timeout=1.0)
+            raise RuntimeError(f"vision process: {why}")
 
     def process(self, frame, node, job):
         from planning.job import job_to_dict
@@ -71,7 +87,8 @@ class VisionProcess:
             if self._closed:
                 raise RuntimeError("vision process closed")
             try:
-                self._conn.send((frame.image, float(frame.t), int(frame.index), node.to_json(), doc))
+                self._conn.send((frame.image, float(frame.t), int(frame.index),
+                                 None if node is None else node.to_json(), doc))
                 kind, out = self._conn.recv()
             except (EOFError, OSError) as e:
                 raise RuntimeError(f"vision process gone ({type(e).__name__})") from None

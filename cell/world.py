@@ -13,6 +13,7 @@ it slides out of the grasp (the cell must notice the longer strip and re-plan fo
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 
@@ -37,6 +38,9 @@ class SimWorld:
         self._follow_t = -math.inf
         self._travel = 0.0         # m the fingers carried the strip since the grasp
         self.grasp_slipped_at = None   # clock time of the model error's grasp slip, once applied
+        # real-time runs: the camera renders from the vision thread while the supervisor's thread
+        # moves the strip with the arm; one lock keeps the rod's state whole for both
+        self._lock = threading.RLock()
         held = strip.dlo.grasp_length           # the true strip's held part
         if strip.model_error.grasp_slip >= held:
             from planning.validate import ConfigError
@@ -52,6 +56,10 @@ class SimWorld:
         return self.job.dlo.thickness if self.inserted and not self.released else None
 
     def on_gripper(self, event: str, t: float, width: float) -> None:
+        with self._lock:
+            self._on_gripper(event, t, width)
+
+    def _on_gripper(self, event: str, t: float, width: float) -> None:
         if event == "grasp" and self.inserted:
             self.grasped = True
             self._travel = 0.0
@@ -73,16 +81,21 @@ class SimWorld:
         return np.array([p[0], p[1], phi])
 
     def sync(self) -> None:
-        if self.grasped and not self.released:
-            g = self.gripper_in_plane()
-            self.gripper_pose = g
-            self.strip.update(g, self.clock.now())
+        with self._lock:
+            if self.grasped and not self.released:
+                g = self.gripper_in_plane()
+                self.gripper_pose = g
+                self.strip.update(g, self.clock.now())
 
     def follow(self, step: float = 0.001, turn: float = math.radians(1.0)) -> None:
         """Keep the strip on the gripper's actual path: update it whenever the fingers moved more
         than ``step`` or turned more than ``turn`` since the last update. Updating only at camera
         frames would move the clamp along chords of the real (curved) path, which are shorter than
         the path and push on the strip."""
+        with self._lock:
+            self._follow(step, turn)
+
+    def _follow(self, step: float, turn: float) -> None:
         if not self.grasped or self.released:
             return
         g = self.gripper_in_plane()
@@ -120,10 +133,11 @@ class SimWorld:
 
     # -- what the mock camera reads ------------------------------------------------------
     def shape(self) -> np.ndarray:
-        if not self.grasped:
-            return np.zeros((0, 3))
-        self.sync()
-        return self.strip.full_shape() if self.released else self.strip.shape()
+        with self._lock:
+            if not self.grasped:
+                return np.zeros((0, 3))
+            self.sync()
+            return self.strip.full_shape() if self.released else self.strip.shape()
 
     @property
     def events(self):
@@ -138,6 +152,10 @@ class SimWorld:
         (it springs back and lays itself down) is ``release_slip``, reported beside it; where it
         moves the strip, the tip error (measured on the strip at rest) counts it.
         """
+        with self._lock:
+            return self._placement_report(job)
+
+    def _placement_report(self, job) -> dict:
         s = self.strip
         tip_err = float(s.tip_offset(job.target.x))
         flat = bool(s.is_flat())

@@ -89,6 +89,18 @@ class MockCamera:
         else:
             raise ValueError(f"MockCamera.inject: unknown fault {fault!r} (use dropout | frozen)")
 
+    def newest_t(self) -> float | None:
+        """Capture time of the newest frame the camera has delivered or has ready now, without
+        rendering it: what a staleness monitor asks while perception is busy with an older frame
+        (a real camera's reader thread keeps capturing meanwhile). In a dropout no new frame comes."""
+        if self._t0 is None:
+            return None
+        n = math.floor((self.clock.now() - self._t0) * self.fps + 1e-9)
+        t = self._t0 + n / self.fps
+        if t < self._dropout_until:
+            return None if self._last is None else self._last.t
+        return t
+
     def latest(self) -> Frame | None:
         if self._t0 is None:
             return None

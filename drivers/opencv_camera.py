@@ -138,6 +138,11 @@ class OpenCVCamera:
             index += 1
             self.frames_read += 1
 
+    def newest_t(self) -> float | None:
+        """Capture time of the newest frame the reader thread holds (None before the first)."""
+        f = self._latest
+        return None if f is None else f.t
+
     def latest(self) -> Frame | None:
         with self._lock:
             f = self._latest

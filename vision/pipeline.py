@@ -396,6 +396,20 @@ class Perception:
         self.color_fallback = bool(color_fallback)   # a model that sees no strip: try its colour
         self.gripper_anchor = bool(gripper_anchor)   # the planned gripper is where the robot holds the strip
 
+    def warm_up(self, n: int = 2) -> float:
+        """Run the networks ``n`` times on a noise frame of the camera's size, so the first live
+        frame does not pay for the lazy set-up (ultralytics' predictor, torch's first kernels: ~3 s
+        here, long enough to trip the camera-staleness monitor). Returns the seconds it took."""
+        t0 = time.perf_counter()
+        rng = np.random.default_rng(0)
+        img = rng.integers(0, 256, (self.camera.height, self.camera.width, 3), dtype=np.uint8)
+        for _ in range(max(1, int(n))):
+            if self._segmenter is not None:
+                self._segmenter.segment(img)
+            if self.regressor is not None:
+                self.regressor.predict(np.zeros((self.regressor.img_size, self.regressor.img_size), np.float32))
+        return time.perf_counter() - t0
+
     def segmenter_for(self, job):
         if self._segmenter is not None:
             return self._segmenter

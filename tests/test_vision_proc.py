@@ -1,0 +1,58 @@
+"""cell/vision_proc.py: perception in its own process (real-time runs) gives what the in-process
+call gives, is warm before the first frame, and reports a bad models folder at start."""
+import time
+
+import numpy as np
+import pytest
+
+from cell.vision_proc import VisionProcess
+from drivers.camera import Frame
+from planning import stages
+from planning.frames import CellGeometry
+from planning.job import load_job
+from vision import shape_dataset as sd
+from vision.pipeline import Perception
+
+JOB = load_job("config/jobs/default.yaml")
+SETUP = stages.Setup(JOB, CellGeometry())
+NODE = stages.nodes_from_batch(SETUP, stages.stage2(SETUP, 0.9, 0.5, 0.26, fast=False))[0]
+CAM = sd.dataset_camera([(JOB, NODE)])
+
+
+@pytest.fixture(scope="module")
+def proc():
+    vp = VisionProcess("models", CAM, threads=1)
+    yield vp
+    vp.close()
+
+
+def test_child_matches_the_in_process_call_and_is_warm(proc):
+    img = sd.render(CAM, JOB, NODE, np.random.default_rng(3))[0]
+    fr = Frame(image=img, t=1.0, index=7)
+    local = Perception("models", CAM, threads=1).process(fr, NODE, JOB)
+    t0 = time.perf_counter()
+    remote = proc.process(fr, NODE, JOB)
+    first = time.perf_counter() - t0
+    assert remote.confidence == pytest.approx(local.confidence)
+    assert remote.reason == local.reason
+    np.testing.assert_allclose(remote.shape, local.shape, atol=1e-9)
+    # the networks were warmed before the constructor returned: the first frame costs what the
+    # next ones do, not the seconds of the lazy set-up
+    t0 = time.perf_counter()
+    proc.process(fr, NODE, JOB)
+    second = time.perf_counter() - t0
+    assert first < 3 * second + 0.5, (first, second)
+
+
+def test_an_error_in_the_child_is_raised_in_the_parent_and_the_child_lives_on(proc):
+    fr = Frame(image=np.zeros((CAM.height, CAM.width, 3), np.uint8), t=1.0, index=1)
+    with pytest.raises(RuntimeError):
+        proc.process(fr, None, JOB)        # perception needs a planned node to compare with
+    img = sd.render(CAM, JOB, NODE, np.random.default_rng(4))[0]
+    assert proc.process(Frame(image=img, t=2.0, index=2), NODE, JOB).confidence > 0.5
+
+
+def test_a_bad_models_folder_fails_at_start_with_the_reason(tmp_path):
+    (tmp_path / "regressor.pt").write_bytes(b"\x00garbage" * 100)
+    with pytest.raises(RuntimeError, match="vision process: .*regressor"):
+        VisionProcess(tmp_path, CAM, threads=1, ready_timeout=120.0)
