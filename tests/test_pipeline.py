@@ -1,5 +1,6 @@
 """Algorithm 1 end to end on rendered frames, and every kind of bad input."""
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -107,6 +108,24 @@ def test_two_strips(perc):
     assert seg.segment(img).n_instances == 2
     p = Perception(None, CAM, seg, regressor=None)      # an injected segmenter gets no plan hint
     bad(p.process(img, NODE2, JOB), "strips")
+
+
+@pytest.mark.skipif(not (Path("models") / "segmenter.pt").is_file(), reason="models/segmenter.pt absent")
+@pytest.mark.parametrize("dx", [0.05, 0.07, 0.10, -0.07, -0.10])
+def test_two_strips_with_the_shipped_models_never_give_a_confident_wrong_shape(shipped, dx):
+    """A second strip of the job's colour beside the planned one: the network may take either, both
+    or neither; whatever it takes, a confident estimate is the planned strip's shape, and any other
+    outcome says why it is not confident."""
+    est = shipped.process(two_strip_frame(dx), NODE2, JOB)
+    if est.confidence >= 0.5:
+        assert est.errors["shape"] < 3e-3, (est.errors, est.reason)
+    else:
+        assert est.reason, est
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return Perception("models", CAM, threads=1)
 
 
 def test_mask_touching_the_edge(perc):
