@@ -158,6 +158,13 @@ def test_ultralytics_makes_no_network_call(tmp_path):
         m.train(data=str(root / "data.yaml"), epochs=1, imgsz=64, batch=2, workers=0, project=str(root / "runs"),
                 name="t", exist_ok=True, verbose=False, **OFFLINE_TRAIN_ARGS)
         m.predict(np.zeros((64, 64, 3), np.uint8), imgsz=64, verbose=False)
+        # the ONNX Runtime forward pass: export (ultralytics) and inference stay offline too
+        import os
+        os.environ["DLO_CELL_CACHE"] = str(root / "cache")
+        from vision.segment import YoloSegmenter
+        s = YoloSegmenter(root / "runs" / "t" / "weights" / "last.pt", imgsz=64, backend="onnxruntime")
+        s.segment(np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8))
+        assert s.backend == "onnxruntime" and list((root / "cache").glob("segmenter-*.onnx"))
         print("EVENTS " + json.dumps(sorted(set(events))))
     """)
     (tmp_path / "s.py").write_text(script)
@@ -173,6 +180,27 @@ def test_ultralytics_makes_no_network_call(tmp_path):
 
     assert events("offline", "a") == []
     assert "socket.getaddrinfo" in events("plain", "b")   # the check can fail: plain ultralytics looks online
+
+
+@needs_model
+def test_onnxruntime_forward_pass_gives_the_torch_masks(seg, tmp_path, monkeypatch):
+    """The ONNX Runtime backend swaps only the network's forward pass: detections, scores and masks
+    match the torch path's, and the export is cached under the weights' hash."""
+    pytest.importorskip("onnxruntime")
+    monkeypatch.setenv("DLO_CELL_CACHE", str(tmp_path))
+    ref = YoloSegmenter(WEIGHTS, backend="torch")
+    ort = YoloSegmenter(WEIGHTS, backend="onnxruntime")
+    assert ort.backend == "onnxruntime" and ref.backend == "torch"
+    assert len(list(tmp_path.glob("segmenter-*.onnx"))) == 1
+    frames = [_cell_frame(n, 2)[0] for n in ("steak", "salmon")] + [f.image for f in _frames(2, range(3))]
+    for img in frames:
+        a, b = ref.segment(img), ort.segment(img)
+        assert a.n_instances == b.n_instances
+        assert a.confidence == pytest.approx(b.confidence, abs=0.01)
+        if a.mask.any():
+            assert iou(a.mask, b.mask) > 0.98
+    with pytest.raises(ValueError, match="backend"):
+        YoloSegmenter(WEIGHTS, backend="tensorrt")
 
 
 def test_colour_refinement_sharpens_a_coarse_mask():

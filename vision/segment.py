@@ -150,7 +150,8 @@ class YoloSegmenter:
     """One strip class; ``segment`` takes a BGR uint8 frame of any size."""
 
     def __init__(self, weights_path: str | Path, imgsz: int = 320, conf: float = 0.25, iou: float = 0.5,
-                 device: str = "cpu", min_area_px: int = 20, refine: bool = True):
+                 device: str = "cpu", min_area_px: int = 20, refine: bool = True, backend: str = "auto",
+                 threads: int = 1):
         self.weights_path = Path(weights_path)
         self.imgsz = int(imgsz)
         self.conf = float(conf)
@@ -159,6 +160,21 @@ class YoloSegmenter:
         self.min_area_px = int(min_area_px)
         self.refine = bool(refine)
         self.model = load_yolo(self.weights_path)
+        self.backend = self._backend(backend, threads)
+
+    def _backend(self, backend: str, threads: int) -> str:
+        """``auto``: the forward pass on ONNX Runtime where it is installed and the device is the CPU
+        (vision.yolo_ort), else torch; ``torch`` / ``onnxruntime`` force one."""
+        if backend not in ("auto", "torch", "onnxruntime"):
+            raise ValueError(f"YoloSegmenter: backend {backend!r} (use auto | torch | onnxruntime)")
+        from vision import yolo_ort
+        if backend == "torch" or str(self.device) != "cpu" or (backend == "auto" and not yolo_ort.available()):
+            return "torch"
+        from vision.regressor import file_sha256
+        path = yolo_ort.onnx_for(self.model, self.weights_path, file_sha256(self.weights_path))
+        blank = np.full((240, 320, 3), 127, np.uint8)
+        yolo_ort.install(self.model, lambda: self._predict(blank), path, threads=threads)
+        return "onnxruntime"
 
     def _predict(self, bgr: np.ndarray):
         return self.model.predict(bgr, imgsz=self.imgsz, conf=self.conf, iou=self.iou, device=self.device,
