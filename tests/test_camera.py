@@ -159,6 +159,23 @@ def test_mock_dropout_and_frozen_frames():
         cam.inject("smoke")
 
 
+def test_mock_newest_frame_time_advances_without_a_render_and_stops_in_a_dropout():
+    """What a staleness monitor reads while perception is busy: the newest frame the camera has,
+    whether or not anyone took it, and nothing new while the camera drops out."""
+    clock, _world, calls, cam = mock_cam()
+    assert cam.newest_t() is None
+    cam.start()
+    cam.latest()
+    clock.advance(0.25)
+    assert cam.newest_t() == pytest.approx(7 / 30) and len(calls) == 1    # no render to know it
+    f = cam.latest()
+    cam.inject("dropout", duration=0.5)
+    clock.advance(0.3)
+    assert cam.newest_t() == f.t                                           # the last one before it
+    clock.advance(0.3)
+    assert cam.newest_t() > f.t + 0.5
+
+
 def test_world_scene_tolerates_no_world():
     strip, extras = world_scene(None)
     assert strip.shape == (0, 3) and extras == {}
