@@ -60,6 +60,8 @@ def main() -> int:
     ap.add_argument("--with-loop", action="store_true")
     ap.add_argument("--no-refine", action="store_true")
     ap.add_argument("--yolo", action="store_true")
+    ap.add_argument("--backend", choices=("auto", "torch", "onnxruntime"), default="auto",
+                    help="with --yolo: the segmenter's forward pass (auto: ONNX Runtime where installed)")
     ap.add_argument("--models", default=str(Path(__file__).resolve().parents[1] / "models"))
     a = ap.parse_args()
     from drivers.sim.render import RenderStyle
@@ -74,7 +76,7 @@ def main() -> int:
     if a.yolo:
         from vision.segment import YoloSegmenter
 
-        seg = YoloSegmenter(Path(a.models) / "segmenter.pt")
+        seg = YoloSegmenter(Path(a.models) / "segmenter.pt", backend=a.backend, threads=a.threads)
     p = Perception(None, cam, seg, regressor=reg, use_refine=not a.no_refine, threads=a.threads)
     for i in range(3):   # warm-up
         p.process(frames[i], nodes[i][1], nodes[i][0])
@@ -99,7 +101,7 @@ def main() -> int:
         stats = queue.get(timeout=10)
         th.join()
     print(f"perception on {len(frames)} frames ({a.threads} threads, refine={not a.no_refine}, "
-          f"segmenter={'yolo' if a.yolo else 'color'}{', beside a 500 Hz loop' if a.with_loop else ''})")
+          f"segmenter={('yolo/' + seg.backend) if a.yolo else 'color'}{', beside a 500 Hz loop' if a.with_loop else ''})")
     for k, v in T.items():
         v = np.asarray(v)
         print(f"  {k:14s} mean {v.mean():6.2f} ms   p95 {np.quantile(v, 0.95):6.2f} ms")

@@ -1,7 +1,8 @@
 """Segmenter figures on freshly rendered frames (not the training set): mask IoU per food and stage,
-instance counting on two-strip and empty frames, and latency per frame.
+instance counting on two-strip and empty frames, and latency per frame with the forward pass on
+ONNX Runtime (the default where installed) beside torch's on the same frames (the baseline).
 
-    .venv/bin/python bench/segmenter.py [--n 120] [--weights models/segmenter.pt] [--threads 2]
+    .venv/bin/python bench/segmenter.py [--n 120] [--weights models/segmenter.pt] [--threads 1]
 """
 from __future__ import annotations
 
@@ -33,14 +34,14 @@ def main() -> int:
     p.add_argument("--n-two", type=int, default=20)
     p.add_argument("--n-empty", type=int, default=20)
     p.add_argument("--weights", default="models/segmenter.pt")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1, help="torch and ONNX Runtime threads (the cell uses 1)")
     p.add_argument("--seed", type=int, default=12345, help="differs from the training seeds")
     p.add_argument("--size", type=int, nargs=2, default=(320, 240))
     a = p.parse_args()
     import torch
 
     torch.set_num_threads(a.threads)
-    seg = YoloSegmenter(a.weights)
+    seg = YoloSegmenter(a.weights, threads=a.threads)
     profiles = fd.food_profiles()
     seg.segment(np.full((a.size[1], a.size[0], 3), 100, np.uint8))   # warm-up
 
@@ -79,8 +80,23 @@ def main() -> int:
         false_pos += seg.segment(fr.image).n_instances > 0
     print(f"  empty frames (gripper, no strip): detections in {false_pos}/{a.n_empty}")
     ms = np.array(lat) * 1e3
-    print(f"  latency per frame: mean {ms.mean():.1f} ms  p50 {pct(ms, 50):.1f}  p95 {pct(ms, 95):.1f}  "
-          f"({1e3 / ms.mean():.1f} fps)")
+    print(f"  latency per frame ({seg.backend}): mean {ms.mean():.1f} ms  p50 {pct(ms, 50):.1f}  "
+          f"p95 {pct(ms, 95):.1f}  ({1e3 / ms.mean():.1f} fps)")
+    if seg.backend != "torch":
+        # the baseline on the same frames in the same process, interleaved so load drifts hit both
+        ref = YoloSegmenter(a.weights, backend="torch", threads=a.threads)
+        imgs = [fd.render_frame(np.random.default_rng([a.seed, i]), profiles, size=tuple(a.size), n_strips=1).image
+                for i in range(min(a.n, 60))]
+        ref.segment(imgs[0])
+        t = {"torch": [], seg.backend: []}
+        for img in imgs:
+            for name, s in (("torch", ref), (seg.backend, seg)):
+                t0 = time.perf_counter()
+                s.segment(img)
+                t[name].append((time.perf_counter() - t0) * 1e3)
+        m_t, m_o = np.mean(t["torch"]), np.mean(t[seg.backend])
+        print(f"  same {len(imgs)} frames, interleaved: torch mean {m_t:.1f} ms p95 {pct(t['torch'], 95):.1f}; "
+              f"{seg.backend} mean {m_o:.1f} ms p95 {pct(t[seg.backend], 95):.1f}; speed-up x{m_t / m_o:.2f}")
     return 0
 
 
