@@ -63,6 +63,11 @@ def test_wire_dry_run_drives_the_simulator_through_transport_and_rests(tmp_path)
     d = read_session(log)
     assert d.complete, d.problem
     assert d.provenance["wire"] is True
+    # LOAD measured the hanging length through the vision process (real time: it once could not)
+    lengths = [m for _, m in d.topic("/cell/events") if m["kind"] == "length_measured"]
+    assert lengths and lengths[0]["measured"] is not None, lengths
+    assert abs(lengths[0]["measured"] - lengths[0]["planned"]) < 0.01, lengths
+    assert not [m for _, m in d.topic("/cell/events") if m["kind"] == "perception_error"]
     events = [m for _, m in d.topic("/cell/events") if m["kind"] == "transition"]
     seen = [m["dst"] for m in events]
     assert "TRANSPORT" in seen, seen
