@@ -1,7 +1,7 @@
 """`dlo-cell run --dry-run --wire`: the real ur_rtde driver, in its own control process, against the
-loopback controller simulator. The placement itself may fail (a separate, known problem); the run
-must get through TRANSPORT with the real driver, end with the arm at rest, and leave a readable
-session."""
+loopback controller simulator. A whole placement takes ~90 s (the README quotes one); this test
+stops it once stage II has begun: the run must get there with the real driver, having measured
+the hanging length at LOAD, end with the arm at rest, and leave a readable session."""
 from __future__ import annotations
 
 import re
