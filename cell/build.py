@@ -100,15 +100,21 @@ def loop_params(cfg: CellConfig, perception) -> tuple[LoopParams, dict]:
 # m, the farthest the TCP gets from each joint axis (UR5e with the gripper), for the joint speed caps
 WIRE_LEVER = np.array([1.0, 1.0, 0.6, 0.35, 0.3, 0.25])
 
-# cycles without a new state before the child stops the arm: the loopback simulator is a Python
-# process sharing the host's cores with perception, and stalls for tens of ms under load (the real
-# controller's stream does not; the lab cell keeps the driver's default of 25 = 50 ms)
+# cycles without a new state before the child stops the arm: the loopback simulator (and the mock
+# arm in the child) are Python sharing the host's cores with perception and the simulated strip, and
+# stall for tens of ms under load; the real controller's stream does not: the lab cell keeps the
+# driver's default of 25 cycles = 50 ms
 WIRE_STALE_CYCLES = 150
+REAL_STALE_CYCLES = 25
 
 
-def wire_robot(cfg: CellConfig, kin, src: str = "", geometry=None):
-    """The real driver in a ``ControlProcess`` child (its own GIL, the driver built there), and the
-    owner's views of it: (ControlProcess, WireRobot, WireGate)."""
+def wire_robot(cfg: CellConfig, kin, src: str = "", geometry=None, simulated: bool = True):
+    """The driver in a ``ControlProcess`` child (its own GIL, the driver built there), and the
+    owner's views of it: (ControlProcess, WireRobot, WireGate). Every wall-clock run uses it: the
+    lab cell's ur_rtde driver, ``--wire``'s against the loopback controller, ``--realtime``'s mock
+    arm (a 500 Hz thread beside the planner and perception misses its deadlines on the GIL).
+    ``simulated``: the arm behind the driver is Python on this host (the loopback controller or
+    the mock), so its state stream may stall for longer than a real controller's."""
     from cell.runtime import WireGate, WireRobot
     from drivers.control_process import ControlProcess
     c = cfg.control
@@ -119,13 +125,16 @@ def wire_robot(cfg: CellConfig, kin, src: str = "", geometry=None):
     acc = np.minimum(np.asarray(kin.a_max) * c.speed_scale, 4.0 * v)    # full speed within 0.25 s
     cp = ControlProcess(dict(cfg.robot), dict(cfg.limits or {}), period=1.0 / c.rate_hz, v_max=v, a_max=acc,
                         lookahead=c.lookahead, gain=c.gain, priority=None, lock_memory=False,
-                        stale_limit=WIRE_STALE_CYCLES, flange_T_tcp=kin.flange_T_tcp, geometry=geometry)
+                        stale_limit=WIRE_STALE_CYCLES if simulated else REAL_STALE_CYCLES,
+                        flange_T_tcp=kin.flange_T_tcp, geometry=geometry)
     return cp, WireRobot(cp), WireGate()
 
 
 def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None, render=None,
                 loop: LoopParams | None = None, wire: bool = False) -> CellParts:
-    """``wire``: the 500 Hz loop and the driver run in a ``ControlProcess`` (needs ``realtime``)."""
+    """``realtime``: on the wall clock, with the 500 Hz loop and the driver in a ``ControlProcess``
+    (always: the lab cell, ``--wire``, ``--realtime``); else the deterministic lock-step dry run.
+    ``wire``: the robot config names the loopback controller simulator (``--wire``)."""
     from drivers.clock import SimClock, WallClock
     from drivers.factory import make_camera, make_gripper, make_robot
     from planning.planner import Planner, PlannerSettings
@@ -134,6 +143,11 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
     from safety.limits import limits_from_config
     from safety.monitors import CameraStalenessMonitor, MonitorSet
 
+    if wire and not realtime:
+        raise ConfigError("--wire: runs on the wall clock only (programming error: pass realtime=True)")
+    if not realtime and cfg.robot.get("type") != "mock":
+        raise ConfigError("robot.type: a real robot runs on the wall clock only (programming error: pass "
+                          "realtime=True)")
     src = f"{Path(cfg.source).name}: " if cfg.source else ""
     clock = WallClock() if realtime else SimClock()
     checks: dict = {}
@@ -149,15 +163,14 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
     kin = UR5e(flange_T_tcp_for(geometry.gripper))
     limits = limits_from_config(cfg.limits, geometry, kin, src)
     control_process = None
-    if wire:
-        if not realtime:
-            raise ConfigError("--wire: runs on the wall clock only (programming error: pass realtime=True)")
-        control_process, robot, gated = wire_robot(cfg, kin, src, geometry)
+    if realtime:
+        control_process, robot, gated = wire_robot(cfg, kin, src, geometry,
+                                                   simulated=wire or cfg.robot.get("type") == "mock")
     else:
         robot = make_robot(cfg.robot, clock, kin, src)
         gated = GatedRobot(robot, SafetyGate(limits, kin))
     monitors = MonitorSet.from_limits(limits, camera=False)
-    if wire:
+    if realtime:
         # the child watches the state stream at 500 Hz (its stale-cycle limit stops the arm) and the
         # owner watches the child's heartbeat (WireLoop.fault); the owner's view of the timestamps
         # has its own scheduling delay on top, so its freshness and deadline monitors stay out

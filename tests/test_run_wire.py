@@ -22,11 +22,11 @@ ROOT = Path(__file__).resolve().parents[1]
 PAST_TRANSPORT = {"TRANSPORT", "TIP_ROLL", "LAY", "RECOVER", "RELEASE", "RETREAT", "DONE"}
 
 
-def _run_until_past_transport(log: Path, timeout: float = 90.0) -> tuple[int, str, bool]:
+def _run_until_past_transport(log: Path, timeout: float = 90.0, mode: str = "--wire") -> tuple[int, str, bool]:
     """Run the CLI; once a state after TRANSPORT shows on the status lines, press Ctrl-C (the run
     then brings the arm to rest and closes the session). Returns (exit code, output, interrupted)."""
     proc = subprocess.Popen([sys.executable, "-m", "cell.cli", "run", "config/jobs/default.yaml", "--dry-run",
-                             "--wire", "--yes", "--log", str(log)],
+                             mode, "--yes", "--log", str(log)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     chunks: list[bytes] = []
     reader = threading.Thread(target=lambda: chunks.extend(iter(lambda: proc.stdout.read1(4096), b"")),
@@ -90,3 +90,33 @@ def test_wire_dry_run_drives_the_simulator_through_transport_and_rests(tmp_path)
     T_kin = kin.fk(np.asarray(last["q"]))
     assert np.linalg.norm(T_sim[:3, 3] - T_kin[:3, 3]) < 2e-3
     assert any(s in PAST_TRANSPORT for s in seen)
+
+
+@pytest.mark.timeout(100)
+def test_realtime_dry_run_runs_the_mock_arm_in_the_control_process(tmp_path):
+    """--realtime: the wall clock, the mock arm and the 500 Hz loop in the control process (a loop
+    thread beside the planner and perception starved on the GIL: "robot state 50 ms old" at HOME)."""
+    log = tmp_path / "rt.mcap"
+    rc, out, interrupted = _run_until_past_transport(log, mode="--realtime")
+    assert interrupted and rc == 130, out
+    assert "Traceback" not in out and "UR simulator" not in out, out
+    d = read_session(log)
+    assert d.complete, d.problem
+    assert d.provenance["realtime"] is True and d.provenance["wire"] is False
+    ev = [m for _, m in d.topic("/cell/events")]
+    lengths = [m for m in ev if m["kind"] == "length_measured"]
+    assert lengths and lengths[0]["measured"] is not None, lengths
+    seen = [m["dst"] for m in ev if m["kind"] == "transition"]
+    assert "TIP_ROLL" in seen and seen[-1] == "ABORT", seen
+    states = d.topic("/robot/state")
+    assert max(abs(v) for v in states[-1][1]["dq"]) < 1e-2
+
+
+def test_a_real_robot_never_runs_on_the_lock_step_clock():
+    from cell.build import build_parts
+    from cell.config import load_config
+    from planning.job import load_job
+    from planning.validate import ConfigError
+    cfg = load_config("config/cell.yaml")
+    with pytest.raises(ConfigError, match="wall clock"):
+        build_parts(load_job("config/jobs/default.yaml"), cfg)

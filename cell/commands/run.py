@@ -68,7 +68,7 @@ def provenance(job, cfg, args, parts) -> dict:
         "config": cfg.raw, "config_path": cfg.source,
         "git_commit": git_commit(), "packages": package_versions(),
         "command": ["dlo-cell", "run", *sys.argv[2:]] if sys.argv[1:2] == ["run"] else sys.argv,
-        "dry_run": bool(args.dry_run), "realtime": bool(args.realtime or args.wire), "wire": bool(args.wire),
+        "dry_run": bool(args.dry_run), "realtime": parts.wire is not None, "wire": bool(args.wire),
         "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         **parts.provenance,
     }
@@ -90,7 +90,9 @@ def run(args) -> int:
         import dataclasses
         cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, seed=int(args.seed)))
     sim = None
-    realtime = bool(args.realtime or args.wire)
+    # the lab cell's arm moves on the wall clock (its driver in the control process); the mock cell
+    # runs lock-step unless --realtime / --wire ask for the wall clock
+    realtime = bool(args.realtime or args.wire or cfg.robot.get("type") != "mock")
     if args.wire:
         # the real ur_rtde driver against the loopback controller simulator (wall clock only); the
         # simulator's TCP is the planner's (planning.ur5e.flange_T_tcp_for(gripper))
