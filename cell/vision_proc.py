@@ -46,7 +46,7 @@ def _child(conn, models_dir, camera_doc, threads):
         if key not in jobs:
             jobs[key] = job_from_dict(job_doc, "job")
         try:
-            node = None if node_doc is None else PlanNode.from_json(node_doc)   # LOAD perceives without a node
+            node = None if node_doc is None else PlanNode.from_json(node_doc)   # None: perception says why
             reply = ("ok", perception.process(Frame(image=image, t=t, index=index), node, jobs[key]))
         except Exception as e:  # noqa: BLE001 -- never kill the child on one frame
             reply = ("error", f"{type(e).__name__}: {e}")
