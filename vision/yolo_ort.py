@@ -43,8 +43,8 @@ def cache_dir() -> Path:
     return d
 
 
-def onnx_for(model, weights_path: Path, sha256: str) -> Path:
-    """The cached ONNX export of ``model`` (an ultralytics YOLO loaded from ``weights_path``)."""
+def onnx_for(weights_path: Path, sha256: str) -> Path:
+    """The cached ONNX export of the YOLO weights at ``weights_path`` (their SHA-256 names it)."""
     out = cache_dir() / f"segmenter-{sha256[:16]}.onnx"
     if out.is_file() and out.stat().st_size > 1000:
         return out
@@ -85,13 +85,6 @@ class OrtNet:
 
         outs = self.session.run(self.output_names, {self.input_name: im.detach().cpu().float().numpy()})
         return tuple(torch.from_numpy(o) for o in outs)
-
-    # what the backend may ask of its model
-    def eval(self):
-        return self
-
-    def parameters(self):
-        return iter(())
 
 
 def install(yolo_model, predict_once, onnx_path: Path, threads: int = 1) -> OrtNet:
