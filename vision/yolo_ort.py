@@ -1,7 +1,8 @@
 """The segmenter's forward pass on ONNX Runtime, everything else ultralytics' own.
 
 On this 2-core CPU the YOLOv8n-seg forward pass is most of a frame's perception time
-(~40 of ~50 ms in torch at one thread); ONNX Runtime runs the same graph ~1.7x faster.
+(~40 of ~50 ms in torch at one thread); ONNX Runtime runs the same graph ~1.7x faster, the
+whole segment call ~1.4x (bench/segmenter.py prints the ratio).
 ultralytics can load an .onnx file itself, but then it picks ONNX Runtime's thread
 count (all cores, which would starve the 500 Hz control process) and loses the
 rectangular letterbox of the .pt path. So the network inside ultralytics' predictor is
@@ -78,7 +79,6 @@ class OrtNet:
         self.session = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
         self.input_name = self.session.get_inputs()[0].name
         self.output_names = [o.name for o in self.session.get_outputs()]
-        self.path = Path(onnx_path)
 
     def __call__(self, im, *args, **kwargs):
         import torch
