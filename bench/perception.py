@@ -1,6 +1,7 @@
 """Perception latency per step and fps on rendered frames, alone or beside a 500 Hz loop.
 
     .venv/bin/python bench/perception.py [--frames 200] [--with-loop] [--threads 2] [--no-refine]
+                                         [--yolo [--whole-frame]] [--baseline]
 
 Renders valid planner nodes with the mock camera's renderer (clean style, the
 colour segmenter; ``--yolo`` uses models/segmenter.pt), runs Perception.process
@@ -61,7 +62,12 @@ def main() -> int:
     ap.add_argument("--no-refine", action="store_true")
     ap.add_argument("--yolo", action="store_true")
     ap.add_argument("--backend", choices=("auto", "torch", "onnxruntime"), default="auto",
-                    help="with --yolo: the segmenter's forward pass (auto: ONNX Runtime where installed)")
+                    help="the networks' forward passes (auto: ONNX Runtime where installed)")
+    ap.add_argument("--whole-frame", action="store_true",
+                    help="with --yolo: the network sees the whole frame (no window around the plan)")
+    ap.add_argument("--baseline", action="store_true",
+                    help="also run the previous build's configuration (torch regressor; with --yolo the "
+                         "whole frame) on the same frames, interleaved, and print the ratio")
     ap.add_argument("--models", default=str(Path(__file__).resolve().parents[1] / "models"))
     a = ap.parse_args()
     from drivers.sim.render import RenderStyle
@@ -71,15 +77,22 @@ def main() -> int:
     cam = sd.dataset_camera(nodes)
     frames = [sd.render(cam, j, n, np.random.default_rng(i), style=RenderStyle.clean())[0]
               for i, (j, n) in enumerate(nodes)]
-    reg = rg.load(Path(a.models) / "regressor.pt", threads=a.threads)
     seg = None
     if a.yolo:
         from vision.segment import YoloSegmenter
 
         seg = YoloSegmenter(Path(a.models) / "segmenter.pt", backend=a.backend, threads=a.threads)
-    p = Perception(None, cam, seg, regressor=reg, use_refine=not a.no_refine, threads=a.threads)
-    for i in range(3):   # warm-up
-        p.process(frames[i], nodes[i][1], nodes[i][0])
+    reg = rg.load(Path(a.models) / "regressor.pt", threads=a.threads,
+                  backend="auto" if a.backend == "auto" else a.backend)
+    runs = {"this build": Perception(None, cam, seg, regressor=reg, use_refine=not a.no_refine, threads=a.threads,
+                                     segment_window=not a.whole_frame)}
+    if a.baseline:
+        reg0 = rg.load(Path(a.models) / "regressor.pt", threads=a.threads, backend="torch")
+        runs["baseline"] = Perception(None, cam, seg, regressor=reg0, use_refine=not a.no_refine,
+                                      threads=a.threads, segment_window=False)
+    for p in runs.values():
+        for i in range(3):   # warm-up
+            p.process(frames[i], nodes[i][1], nodes[i][0])
     import multiprocessing as mp
 
     # its own process, as on the cell (DESIGN §3): a thread would fight perception for the GIL
@@ -88,25 +101,35 @@ def main() -> int:
     if th:
         th.start()
         time.sleep(0.5)
-    T: dict = {}
-    err = []
+    T: dict = {name: {} for name in runs}
+    err: dict = {name: [] for name in runs}
     for img, (job, node) in zip(frames, nodes):
-        e = p.process(img, node, job)
-        for k, v in e.timings.items():
-            T.setdefault(k, []).append(v * 1000)
-        err.append(e.errors["shape"])
+        for name, p in runs.items():     # interleaved: both see the same machine load
+            e = p.process(img, node, job)
+            for k, v in e.timings.items():
+                T[name].setdefault(k, []).append(v * 1000)
+            err[name].append(e.errors["shape"])
     stats = {}
     if th:
         stop.set()
         stats = queue.get(timeout=10)
         th.join()
-    print(f"perception on {len(frames)} frames ({a.threads} threads, refine={not a.no_refine}, "
-          f"segmenter={('yolo/' + seg.backend) if a.yolo else 'color'}{', beside a 500 Hz loop' if a.with_loop else ''})")
-    for k, v in T.items():
-        v = np.asarray(v)
-        print(f"  {k:14s} mean {v.mean():6.2f} ms   p95 {np.quantile(v, 0.95):6.2f} ms")
-    tot = np.asarray(T["total"])
-    print(f"  fps {1000.0 / tot.mean():.1f}; shape error mean {np.nanmean(err) * 1000:.2f} mm")
+    seg_name = f"yolo/{seg.backend}{'' if a.whole_frame else ' in a window around the plan'}" if a.yolo else "color"
+    print(f"perception on {len(frames)} frames ({a.threads} threads, refine={not a.no_refine}, segmenter={seg_name}, "
+          f"regressor {reg.backend}{', beside a 500 Hz loop' if a.with_loop else ''})")
+    for name in runs:
+        if a.baseline:
+            print(f" {name}" + (f" (regressor torch{', whole frame' if a.yolo else ''})" if name == "baseline" else ""))
+        for k, v in T[name].items():
+            v = np.asarray(v)
+            print(f"  {k:14s} mean {v.mean():6.2f} ms   p95 {np.quantile(v, 0.95):6.2f} ms")
+        tot = np.asarray(T[name]["total"])
+        print(f"  fps {1000.0 / tot.mean():.1f}; shape error mean {np.nanmean(err[name]) * 1000:.2f} mm, "
+              f"unusable {int(np.sum(~np.isfinite(err[name])))}")
+    if a.baseline:
+        t1, t0 = np.asarray(T["this build"]["total"]), np.asarray(T["baseline"]["total"])
+        print(f"  baseline / this build: mean x{t0.mean() / t1.mean():.2f}, "
+              f"p95 x{np.quantile(t0, 0.95) / np.quantile(t1, 0.95):.2f}")
     if th:
         print(f"  500 Hz loop: {stats['cycles']} cycles, {stats['late']} late by > 1 period, "
               f"worst {stats['worst_ms']:.2f} ms")

@@ -368,7 +368,7 @@ class Perception:
 
     def __init__(self, models_dir, camera, segmenter=None, *, regressor=None, thresholds=None,
                  use_refine: bool = True, threads: int | None = None, crop_pad: int = 12,
-                 gripper_anchor: bool = True, color_fallback: bool = True):
+                 gripper_anchor: bool = True, color_fallback: bool = True, segment_window: bool = True):
         self.models_dir = Path(models_dir) if models_dir is not None else None
         self.camera = camera
         if threads:
@@ -376,7 +376,7 @@ class Perception:
 
             torch.set_num_threads(int(threads))
         if regressor is None and self.models_dir is not None:
-            regressor = rg.load(self.models_dir / "regressor.pt")
+            regressor = rg.load(self.models_dir / "regressor.pt", threads=threads, backend="auto")
         self.regressor = regressor
         if isinstance(thresholds, (str, Path)):
             thresholds = th.load(thresholds)
@@ -395,6 +395,8 @@ class Perception:
         self.crop_pad = int(crop_pad)
         self.color_fallback = bool(color_fallback)   # a model that sees no strip: try its colour
         self.gripper_anchor = bool(gripper_anchor)   # the planned gripper is where the robot holds the strip
+        # the segmenter looks at the corridor around the plan first (YoloSegmenter.segment's roi)
+        self.segment_window = bool(segment_window)
 
     def warm_up(self, n: int = 2) -> float:
         """Run the networks ``n`` times on a noise frame of the camera's size, so the first live
@@ -418,11 +420,27 @@ class Perception:
             self._color_cache[key] = ColorSegmenter(key)
         return self._color_cache[key]
 
-    def _hinted_color(self, segm: ColorSegmenter, image, node, job) -> SegResult:
-        """The colour segmenter cannot tell the strip from food-coloured clutter: look near the plan."""
+    def _corridor(self, node, job) -> tuple[np.ndarray, float]:
+        """The planned shape in pixels and the radius around it where the strip is looked for."""
         shp = np.asarray(node.shape, float)
         hint = self.camera.project(shp[:, :2])
         r = (0.25 * job.dlo.free_length + job.dlo.thickness) / self.camera.metres_per_pixel(shp[50, :2])
+        return hint, float(r)
+
+    def _window(self, node, job):
+        """The box (x0, y0, x1, y1) px around the corridor and the fingers. It holds the gripper, so
+        the strip, which hangs from it, either lies inside or crosses its border."""
+        hint, r = self._corridor(node, job)
+        g = self.camera.project(np.asarray(node.gripper, float)[None, :2])
+        pts = np.vstack([hint, g])
+        if not np.all(np.isfinite(pts)):
+            return None
+        (x0, y0), (x1, y1) = pts.min(0) - r, pts.max(0) + r
+        return float(x0), float(y0), float(x1), float(y1)
+
+    def _hinted_color(self, segm: ColorSegmenter, image, node, job) -> SegResult:
+        """The colour segmenter cannot tell the strip from food-coloured clutter: look near the plan."""
+        hint, r = self._corridor(node, job)
         return segm.segment(np.asarray(image), hint_px=hint, hint_radius=r)
 
     def process(self, frame, planned_node, job) -> Estimate:
@@ -448,8 +466,9 @@ class Perception:
         if isinstance(segm, ColorSegmenter) and self._segmenter is None:
             seg = self._hinted_color(segm, image, node, job)
         else:
+            win = self._window(node, job) if self.segment_window and getattr(segm, "takes_roi", False) else None
             try:
-                seg = segm.segment(np.asarray(image))
+                seg = segm.segment(np.asarray(image), roi=win) if win is not None else segm.segment(np.asarray(image))
             except Exception as e:  # noqa: BLE001 - a model failing on one frame must not stop the cell
                 tm["segment"] = time.perf_counter() - t
                 return failed(f"segmenter failed: {type(e).__name__}: {str(e)[:60]}", node, tm, ft, fi)

@@ -92,12 +92,41 @@ class Regressor:
     line_px: float = 1.5
     meta: dict = field(default_factory=dict)
     sha256: str = ""
+    backend: str = "torch"      # or "onnxruntime" (use_onnxruntime): the same graph, ~2-3x faster on a CPU
+    _ort: object = field(default=None, repr=False)
 
     def predict(self, images: np.ndarray) -> np.ndarray:
         """(N, S, S) or (S, S) float images in [0, 1] -> raw outputs (N, 4)."""
-        x = torch.from_numpy(np.asarray(images, np.float32).reshape(-1, 1, self.img_size, self.img_size))
+        x = np.ascontiguousarray(np.asarray(images, np.float32).reshape(-1, 1, self.img_size, self.img_size))
+        if self._ort is not None:
+            return self._ort.run(None, {"image": x})[0].astype(np.float64)
         with torch.inference_mode():
-            return self.net(x).double().numpy()
+            return self.net(torch.from_numpy(x)).double().numpy()
+
+    def use_onnxruntime(self, threads: int = 1) -> bool:
+        """Run ``predict`` on ONNX Runtime (the network exported once into vision.ort_runtime's cache,
+        named by this file's SHA-256); False, and torch kept, where ONNX Runtime is not installed.
+        The torch module stays: training and ``save`` use it."""
+        from vision import ort_runtime
+
+        if not ort_runtime.available() or not self.sha256:
+            return False
+
+        def export(tmp: Path) -> Path:
+            import warnings
+
+            out = tmp / "regressor.onnx"
+            x = torch.zeros(1, 1, self.img_size, self.img_size)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")     # the TorchScript exporter's deprecation notice
+                torch.onnx.export(self.net.eval(), x, str(out), input_names=["image"], output_names=["y"],
+                                  dynamic_axes={"image": {0: "n"}, "y": {0: "n"}}, opset_version=17,
+                                  dynamo=False)
+            return out
+
+        self._ort = ort_runtime.session(ort_runtime.cached(f"regressor-{self.sha256[:16]}.onnx", export), threads)
+        self.backend = "onnxruntime"
+        return True
 
     def save(self, path: str | Path, extra_meta: dict | None = None) -> str:
         state = {k: (v.half() if v.is_floating_point() else v) for k, v in self.net.state_dict().items()}
@@ -113,7 +142,11 @@ class Regressor:
         return self.sha256
 
 
-def load(path: str | Path, threads: int | None = None) -> Regressor:
+def load(path: str | Path, threads: int | None = None, backend: str = "torch") -> Regressor:
+    """``backend``: ``torch``; ``auto``: ONNX Runtime where installed (Regressor.use_onnxruntime),
+    else torch; ``onnxruntime``: that or a ConfigError."""
+    if backend not in ("torch", "auto", "onnxruntime"):
+        raise ConfigError(f"regressor backend: {backend!r} (fix: torch | auto | onnxruntime)")
     path = Path(path)
     if not path.is_file():
         raise ModelFileError(f"{path}: regressor model missing (fix: rebuild it with `{REBUILD}`)")
@@ -132,6 +165,10 @@ def load(path: str | Path, threads: int | None = None) -> Regressor:
     if threads:
         torch.set_num_threads(int(threads))
     net.eval()
-    return Regressor(net=net, arch=ckpt["arch"], img_size=int(ckpt["img_size"]),
-                     line_px=float(ckpt.get("line_px", 1.5)), meta=dict(ckpt.get("meta", {})),
-                     sha256=file_sha256(path))
+    reg = Regressor(net=net, arch=ckpt["arch"], img_size=int(ckpt["img_size"]),
+                    line_px=float(ckpt.get("line_px", 1.5)), meta=dict(ckpt.get("meta", {})),
+                    sha256=file_sha256(path))
+    if backend != "torch" and not reg.use_onnxruntime(threads or 1) and backend == "onnxruntime":
+        raise ConfigError("regressor backend onnxruntime: onnxruntime or onnx is not installed "
+                          "(fix: pip install onnxruntime onnx, or use backend torch)")
+    return reg

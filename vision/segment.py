@@ -6,6 +6,14 @@ found, and a reason whenever the result must not be trusted as it is (no
 strip, several strips, a mask cut by the image edge, a bad frame). It never
 raises on a bad frame; a missing or corrupt weights file raises
 :class:`ModelFileError` naming the command that rebuilds it.
+
+``segment(bgr, roi=...)`` runs the network on a window of the frame only, at the
+full frame's scale (the scale it was trained at), and looks at the whole frame when
+a strip crosses the window's border. The cell passes the corridor around the
+planned shape and the fingers: the held strip hangs from the fingers, so it lies in
+the window or crosses its border, and a strip wholly outside is not the one held
+(a strip already placed on the tray). bench/perception.py --yolo --baseline prints
+the saving.
 """
 from __future__ import annotations
 
@@ -32,6 +40,7 @@ class SegResult:
     n_instances: int                 # strips detected above the confidence threshold
     reason: str = ""                 # empty when the mask can be used as it is
     all_confidences: list[float] = field(default_factory=list)
+    roi: tuple[int, int, int, int] | None = None   # the window the network saw; None: the whole frame
 
     @property
     def ok(self) -> bool:
@@ -53,15 +62,48 @@ def empty_result(shape: tuple[int, int], reason: str) -> SegResult:
 
 
 def mask_box(mask: np.ndarray) -> tuple[int, int, int, int] | None:
-    ys, xs = np.nonzero(mask)
-    if xs.size == 0:
+    import cv2
+
+    m8 = np.ascontiguousarray(mask).view(np.uint8) if mask.dtype == bool else (np.asarray(mask) > 0).astype(np.uint8)
+    x, y, w, h = cv2.boundingRect(m8)      # ~20x cheaper than nonzero on a frame-sized mask
+    if w == 0 or h == 0:
         return None
-    return int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+    return int(x), int(y), int(x + w), int(y + h)
 
 
 def touches_edge(mask: np.ndarray, margin: int = EDGE_MARGIN_PX) -> bool:
     m = margin
     return bool(mask[:m].any() or mask[-m:].any() or mask[:, :m].any() or mask[:, -m:].any())
+
+
+def snap_roi(roi, frame_hw: tuple[int, int], scale: float, stride: int = 32) -> tuple[int, int, int, int] | None:
+    """``roi`` (x0, y0, x1, y1) grown about its centre to sides the network takes at ``scale``
+    without resampling (multiples of ``stride`` input pixels) and moved inside the frame;
+    None when it is not smaller than the frame (the whole frame is no dearer)."""
+    H, W = frame_hw
+    x0, y0, x1, y1 = (float(v) for v in roi)
+    if not all(np.isfinite([x0, y0, x1, y1])) or x1 <= x0 or y1 <= y0:
+        return None
+    step = stride / scale
+    out = []
+    for lo, hi, size in ((x0, x1, W), (y0, y1, H)):
+        side = min(size, int(np.ceil(np.ceil((hi - lo) / step) * step)))
+        c = 0.5 * (lo + hi)
+        a = int(np.clip(round(c - 0.5 * side), 0, size - side))
+        out += [a, a + side]
+    x0, x1, y0, y1 = out
+    if (x1 - x0) * (y1 - y0) >= 0.8 * W * H:
+        return None
+    return x0, y0, x1, y1
+
+
+def inner_edge_touched(mask: np.ndarray, roi, frame_hw: tuple[int, int], margin: int = EDGE_MARGIN_PX) -> bool:
+    """Whether a window's mask (window-sized) touches a side of the window that is not the frame's."""
+    H, W = frame_hw
+    x0, y0, x1, y1 = roi
+    m = margin
+    return bool((x0 > 0 and mask[:, :m].any()) or (x1 < W and mask[:, -m:].any())
+                or (y0 > 0 and mask[:m].any()) or (y1 < H and mask[-m:].any()))
 
 
 def refine_mask(bgr: np.ndarray, mask: np.ndarray, band: int = 3, ring: int = 3) -> tuple[np.ndarray, bool]:
@@ -149,6 +191,8 @@ def load_yolo(weights_path: str | Path):
 class YoloSegmenter:
     """One strip class; ``segment`` takes a BGR uint8 frame of any size."""
 
+    takes_roi = True     # segment(bgr, roi=...) (vision.pipeline passes the planned corridor)
+
     def __init__(self, weights_path: str | Path, imgsz: int = 320, conf: float = 0.25, iou: float = 0.5,
                  device: str = "cpu", min_area_px: int = 20, refine: bool = True, backend: str = "auto",
                  threads: int = 1):
@@ -176,11 +220,41 @@ class YoloSegmenter:
         yolo_ort.install(self.model, lambda: self._predict(blank), path, threads=threads)
         return "onnxruntime"
 
-    def _predict(self, bgr: np.ndarray):
-        return self.model.predict(bgr, imgsz=self.imgsz, conf=self.conf, iou=self.iou, device=self.device,
+    def _predict(self, bgr: np.ndarray, imgsz=None):
+        return self.model.predict(bgr, imgsz=imgsz or self.imgsz, conf=self.conf, iou=self.iou, device=self.device,
                                   retina_masks=True, verbose=False, max_det=10)[0]
 
-    def segment(self, bgr: np.ndarray) -> SegResult:
+    def _instances(self, img: np.ndarray, roi=None):
+        """(masks (N, h, w) bool, confidences (N,)) of the network on the window ``roi`` of the frame
+        (the whole frame when None), the masks at the window's size; None when a mask touches a side
+        of the window that is not the frame's (a strip the window cuts)."""
+        h, w = img.shape[:2]
+        if roi is not None:
+            scale = self.imgsz / max(h, w)
+            x0, y0, x1, y1 = roi
+            sub = np.ascontiguousarray(img[y0:y1, x0:x1])
+            # the sides snap_roi chose are whole strides at this scale (a side clipped to the frame is
+            # padded up by the letterbox, which keeps the other side's exact scale)
+            imgsz = tuple(max(32, int(np.ceil(v * scale / 32 - 1e-6)) * 32) for v in (y1 - y0, x1 - x0))
+            res = self._predict(sub, imgsz)
+        else:
+            sub = img
+            res = self._predict(np.ascontiguousarray(img))
+        sh, sw = sub.shape[:2]
+        if res.masks is None or len(res.boxes) == 0:
+            return np.zeros((0, sh, sw), bool), np.zeros(0)
+        masks = res.masks.data.cpu().numpy() > 0.5
+        confs = res.boxes.conf.cpu().numpy().astype(float)
+        if masks.shape[1:] != (sh, sw):  # retina masks come at the input's size; guard other versions
+            import cv2
+
+            masks = np.stack([cv2.resize(m.astype(np.uint8), (sw, sh), interpolation=cv2.INTER_NEAREST) > 0
+                              for m in masks])
+        if roi is not None and any(inner_edge_touched(m, roi, (h, w)) for m in masks):
+            return None
+        return masks, confs
+
+    def segment(self, bgr: np.ndarray, roi=None) -> SegResult:
         img = np.asarray(bgr) if bgr is not None else None
         if img is None or img.ndim != 3 or img.shape[2] != 3 or img.shape[0] < 8 or img.shape[1] < 8:
             shape = img.shape[:2] if img is not None and img.ndim >= 2 else (0, 0)
@@ -192,28 +266,31 @@ class YoloSegmenter:
         h, w = img.shape[:2]
         if int(img.max()) - int(img.min()) < 3:
             return empty_result(img.shape, "empty frame: no contrast")
-        res = self._predict(np.ascontiguousarray(img))
-        if res.masks is None or len(res.boxes) == 0:
+        win = snap_roi(roi, (h, w), self.imgsz / max(h, w)) if roi is not None else None
+        got = self._instances(img, win) if win is not None else None
+        if got is None:      # the whole frame, or a strip the window cuts: see the whole frame
+            win = None
+            got = self._instances(img)
+        masks, confs = got
+        if len(confs) == 0:
             return empty_result(img.shape, "no strip in view")
-        masks = res.masks.data.cpu().numpy() > 0.5
-        confs = res.boxes.conf.cpu().numpy().astype(float)
-        if masks.shape[1:] != (h, w):  # retina masks come at the frame size; guard other versions
-            import cv2
-
-            masks = np.stack([cv2.resize(m.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
-                              for m in masks])
         keep = [i for i in range(len(confs)) if masks[i].sum() >= self.min_area_px]
         if not keep:
             return empty_result(img.shape, "no strip in view (detections without a mask)")
         order = dedupe_masks(masks, confs, keep)
         best = order[0]
         mask = masks[best]
+        x0, y0 = (win[0], win[1]) if win is not None else (0, 0)
         if self.refine:
-            mask, _ = refine_mask(img, mask)
+            mask, _ = refine_mask(img[y0:y0 + mask.shape[0], x0:x0 + mask.shape[1]], mask)
+        if win is not None:
+            full = np.zeros((h, w), bool)
+            full[y0:y0 + mask.shape[0], x0:x0 + mask.shape[1]] = mask
+            mask = full
         reasons = []
         if len(order) > 1:
             reasons.append(f"{len(order)} strips in view")
         if touches_edge(mask):
             reasons.append("mask touches the image edge")
         return SegResult(mask=mask, box=mask_box(mask), confidence=float(confs[best]), n_instances=len(order),
-                         reason="; ".join(reasons), all_confidences=[float(confs[i]) for i in order])
+                         reason="; ".join(reasons), all_confidences=[float(confs[i]) for i in order], roi=win)

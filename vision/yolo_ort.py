@@ -10,59 +10,31 @@ swapped for :class:`OrtNet`: the letterbox, NMS, mask assembly and Results are
 unchanged, only the convolution graph runs in ONNX Runtime with our session options.
 
 The .onnx file is exported from the shipped .pt once (ultralytics export, offline, ~2 s)
-into a cache folder keyed by the weights' SHA-256, so it can never belong to other weights;
-the .pt stays the shipped artefact (fine-tuning starts from it).
+into the cache of vision.ort_runtime, keyed by the weights' SHA-256; the .pt stays the
+shipped artefact (fine-tuning starts from it).
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parent.parent
+from vision.ort_runtime import available, cached, session
 
-
-def available() -> bool:
-    try:
-        import onnx  # noqa: F401  (the export needs it)
-        import onnxruntime  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-def cache_dir() -> Path:
-    base = Path(os.environ.get("DLO_CELL_CACHE", REPO / "runs" / "cache"))
-    try:
-        base.mkdir(parents=True, exist_ok=True)
-        if os.access(base, os.W_OK):
-            return base
-    except OSError:
-        pass
-    d = Path(tempfile.gettempdir()) / f"dlo-cell-cache-{os.getuid()}"
-    d.mkdir(parents=True, exist_ok=True)
-    return d
+__all__ = ["available", "onnx_for", "OrtNet", "install"]
 
 
 def onnx_for(weights_path: Path, sha256: str) -> Path:
     """The cached ONNX export of the YOLO weights at ``weights_path`` (their SHA-256 names it)."""
-    out = cache_dir() / f"segmenter-{sha256[:16]}.onnx"
-    if out.is_file() and out.stat().st_size > 1000:
-        return out
-    # export from a private copy: ultralytics writes the .onnx beside its input
-    with tempfile.TemporaryDirectory() as tmp:
+    def export(tmp: Path) -> Path:
+        # from a private copy: ultralytics writes the .onnx beside its input
         import shutil
 
         from vision.yolo_offline import ultralytics_offline
-        ul = ultralytics_offline()
-        src = Path(tmp) / "segmenter.pt"
+        src = tmp / "segmenter.pt"
         shutil.copyfile(weights_path, src)
-        made = Path(ul.YOLO(str(src), task="segment").export(format="onnx", dynamic=True, simplify=False,
-                                                              opset=17, half=False, device="cpu", verbose=False))
-        part = out.with_suffix(".part")
-        shutil.copyfile(made, part)
-        part.replace(out)            # atomic: a parallel process never reads half a file
-    return out
+        return Path(ultralytics_offline().YOLO(str(src), task="segment").export(
+            format="onnx", dynamic=True, simplify=False, opset=17, half=False, device="cpu", verbose=False))
+
+    return cached(f"segmenter-{sha256[:16]}.onnx", export)
 
 
 class OrtNet:
@@ -70,13 +42,7 @@ class OrtNet:
     float tensor in [0, 1], same (predictions, prototypes) output, computed by ONNX Runtime."""
 
     def __init__(self, onnx_path: Path, threads: int = 1):
-        import onnxruntime as ort
-
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = max(1, int(threads))
-        so.inter_op_num_threads = 1
-        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        self.session = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
+        self.session = session(onnx_path, threads)
         self.input_name = self.session.get_inputs()[0].name
         self.output_names = [o.name for o in self.session.get_outputs()]
 

@@ -37,7 +37,7 @@ def run(args) -> int:
     if args.n_frames < 1:
         raise ConfigError(f"--n-frames: must be >= 1, got {args.n_frames}")
     models = Path(args.models)
-    reg = rg.load(args.regressor or models / "regressor.pt", threads=args.threads)
+    reg = rg.load(args.regressor or models / "regressor.pt", threads=args.threads, backend="auto")
     seg = None
     if args.segmenter == "yolo" or (args.segmenter == "auto" and (models / "segmenter.pt").is_file()):
         from vision.segment import YoloSegmenter
