@@ -165,6 +165,11 @@ def test_ultralytics_makes_no_network_call(tmp_path):
         s = YoloSegmenter(root / "runs" / "t" / "weights" / "last.pt", imgsz=64, backend="onnxruntime")
         s.segment(np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8))
         assert s.backend == "onnxruntime" and list((root / "cache").glob("segmenter-*.onnx"))
+        # and the regressor's export (torch.onnx) with its ONNX Runtime session
+        from vision import regressor as rg
+        r = rg.build("resnet18s")
+        reg = rg.Regressor(net=r.eval(), arch="resnet18s", img_size=64, sha256="0" * 64)
+        assert reg.use_onnxruntime(1) and reg.predict(np.zeros((64, 64), np.float32)).shape == (1, 4)
         print("EVENTS " + json.dumps(sorted(set(events))))
     """)
     (tmp_path / "s.py").write_text(script)
@@ -250,3 +255,67 @@ def test_train_command_rejects_bad_arguments(tmp_path, capsys):
         ts.run(p.parse_args(["--data", str(tmp_path), "--imgsz", "300"]))
     with pytest.raises(ConfigError, match="--resume: .* not found"):
         ts.run(p.parse_args(["--data", str(tmp_path), "--resume", "--runs", str(tmp_path / "runs")]))
+
+
+def test_window_snaps_to_whole_strides_inside_the_frame():
+    """snap_roi: the window holds the asked box (where the frame allows), lies in the frame, has
+    sides the network takes without resampling, and is None where it would be the frame."""
+    from vision.segment import snap_roi
+
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        H, W = int(rng.integers(200, 1100)), int(rng.integers(200, 1500))
+        scale = 320 / max(H, W)
+        x0, y0 = rng.uniform(-50, W), rng.uniform(-50, H)
+        box = (x0, y0, x0 + rng.uniform(1, W / 2), y0 + rng.uniform(1, H / 2))
+        win = snap_roi(box, (H, W), scale)
+        if win is None:
+            continue
+        a, b, c, d = win
+        assert 0 <= a < c <= W and 0 <= b < d <= H
+        assert (c - a) * (d - b) < 0.8 * W * H
+        for lo, hi, size, want_lo, want_hi in ((a, c, W, box[0], box[2]), (b, d, H, box[1], box[3])):
+            side = hi - lo
+            steps = side * scale / 32
+            assert side == size or abs(steps - round(steps)) < 0.05, (side, scale)
+            assert lo <= max(0, want_lo) + 1 and hi >= min(size, want_hi) - 1
+    assert snap_roi((0, 0, 640, 480), (480, 640), 0.5) is None
+    from vision.segment import inner_edge_touched
+
+    m = np.zeros((40, 60), bool)
+    m[10:20, 0:5] = True                       # on the window's left side
+    assert inner_edge_touched(m, (100, 50, 160, 90), (480, 640))
+    assert not inner_edge_touched(m, (0, 50, 60, 90), (480, 640))   # that side is the frame's
+    assert snap_roi((np.nan, 0, 10, 10), (480, 640), 0.5) is None
+
+
+@needs_model
+def test_a_window_around_the_strip_gives_its_mask_cheaper_and_a_cut_strip_the_whole_frame(seg):
+    """The cell passes the corridor around the plan: the strip inside it is segmented on the window;
+    a window that cuts the strip, or holds none, makes the network look at the whole frame."""
+    import time
+
+    for name, stage in (("steak", 2), ("salmon", 3), ("yellow_cheese", 1)):
+        img, truth = _cell_frame(name, stage)
+        x0, y0, x1, y1 = mask_box(truth)
+        whole = seg.segment(img)
+        win = seg.segment(img, roi=(x0 - 40, y0 - 40, x1 + 40, y1 + 40))
+        assert win.roi is not None and win.ok, (name, stage, win.reason)
+        assert iou(win.mask, truth) > 0.8 and iou(win.mask, whole.mask) > 0.8
+        cut = seg.segment(img, roi=(x0, y0, (x0 + x1) // 2, (y0 + y1) // 2))
+        assert cut.roi is None and iou(cut.mask, truth) > 0.8, (name, stage)
+    far = seg.segment(img, roi=(x1 + 70, y0, x1 + 200, y1)) if x1 + 200 < img.shape[1] else None
+    if far is not None:
+        assert far.roi is None and far.n_instances == 1 and iou(far.mask, truth) > 0.8
+    # the saving: the window is a fraction of the frame
+    img, truth = _cell_frame("steak", 2)
+    x0, y0, x1, y1 = mask_box(truth)
+    t_whole, t_win = [], []
+    for _ in range(5):
+        t = time.perf_counter()
+        seg.segment(img)
+        t_whole.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        seg.segment(img, roi=(x0 - 40, y0 - 40, x1 + 40, y1 + 40))
+        t_win.append(time.perf_counter() - t)
+    assert min(t_win) < min(t_whole), (t_win, t_whole)

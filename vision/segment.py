@@ -9,11 +9,10 @@ raises on a bad frame; a missing or corrupt weights file raises
 
 ``segment(bgr, roi=...)`` runs the network on a window of the frame only, at the
 full frame's scale (the scale it was trained at), and looks at the whole frame when
-a strip crosses the window's border. The cell passes the corridor around the
-planned shape and the fingers: the held strip hangs from the fingers, so it lies in
-the window or crosses its border, and a strip wholly outside is not the one held
-(a strip already placed on the tray). bench/perception.py --yolo --baseline prints
-the saving.
+a strip crosses the window's border or none is in it. The cell passes the corridor
+around the planned shape and the fingers: the held strip hangs from the fingers, so
+it lies in the window or crosses its border. bench/perception.py --yolo --baseline
+prints the saving.
 """
 from __future__ import annotations
 
@@ -268,7 +267,9 @@ class YoloSegmenter:
             return empty_result(img.shape, "empty frame: no contrast")
         win = snap_roi(roi, (h, w), self.imgsz / max(h, w)) if roi is not None else None
         got = self._instances(img, win) if win is not None else None
-        if got is None:      # the whole frame, or a strip the window cuts: see the whole frame
+        if got is None or len(got[1]) == 0:
+            # a strip the window cuts, or none in it: the network may miss a short stub of a strip
+            # that swung away from the plan, so the whole frame decides
             win = None
             got = self._instances(img)
         masks, confs = got
