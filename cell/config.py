@@ -46,6 +46,9 @@ class PerceptionConfig:
     max_age: float = 0.2          # s: an estimate older than this is stale and never acted on
     min_confidence: float = 0.5   # below: the frame does not count towards a recovery
     elastica_min_k: float = 0.0   # planned k below this: the elastica term is left out (not observable)
+    # the segmenter looks at the corridor around the plan first (the whole frame when a strip
+    # crosses its border or none is in it): ~1.6x cheaper per frame (bench/perception.py --baseline)
+    segment_window: bool = True
 
 
 @dataclass(frozen=True)
@@ -230,7 +233,8 @@ def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
         contact_speed_scale=c.num("contact_speed_scale", dc.contact_speed_scale, gt=0.0, le=1.0),
     )
     p = f.sub("perception", {})
-    p.unknown({"models_dir", "thresholds", "eps", "n_frames", "max_age", "min_confidence", "elastica_min_k"})
+    p.unknown({"models_dir", "thresholds", "eps", "n_frames", "max_age", "min_confidence", "elastica_min_k",
+               "segment_window"})
     # models_dir: null runs perception without learned models (the colour segmenter and the
     # plan-seeded refinement); thresholds then are not tied to a model hash
     no_models = "models_dir" in p.data and p.data["models_dir"] is None
@@ -242,6 +246,7 @@ def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
         max_age=p.num("max_age", 0.2, gt=0.0),
         min_confidence=p.num("min_confidence", 0.5, ge=0.0, le=1.0),
         elastica_min_k=p.num("elastica_min_k", 0.0, ge=0.0, lt=1.0),
+        segment_window=p.boolean("segment_window", True),
     )
     r = f.sub("recovery", {})
     r.unknown(set(RecoveryConfig.__dataclass_fields__))

@@ -51,6 +51,9 @@ perception:
   # nearly straight strips (start of stage II): L~ and s0 are not observable, compare shape and
   # tangent only
   elastica_min_k: 0.05
+  # the segmenter looks at the corridor around the planned shape first, the whole frame when a
+  # strip crosses the corridor's border or none is in it (false: always the whole frame)
+  segment_window: true
 recovery:
   max_recoveries: 3
   length_tolerance: 0.02

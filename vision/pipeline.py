@@ -495,8 +495,9 @@ class Perception:
             seed = np.asarray(seg.mask, bool)
             mask, added = complete_cut_mask(np.asarray(image), seed, reach, color_bgr=tuple(job.dlo.color_bgr))
             if mask is not seed:      # grown and/or a look-alike dropped: a new box
-                ys, xs = np.nonzero(mask)
-                box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
+                from vision.segment import mask_box
+
+                box = mask_box(mask)
                 e_ = 1
                 if mask[:e_].any() or mask[-e_:].any() or mask[:, :e_].any() or mask[:, -e_:].any():
                     tm["mask_complete"] = time.perf_counter() - t

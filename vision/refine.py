@@ -163,8 +163,9 @@ def fit(pb: Problem, x0: np.ndarray, start: str = "", max_nfev: int = 40) -> Fit
         R = _residuals_batch(pb, X)
         return ((R[1:] - R[0]) / steps[:, None]).T
 
+    # tolerances 1e-6: the same fits as 1e-8 to well under a micrometre (bench frames), ~15 % fewer evaluations
     res = least_squares(fun, full[idx], jac=jac, bounds=(lo[idx], hi[idx]), method="trf",
-                        x_scale="jac", max_nfev=max_nfev, xtol=1e-8, ftol=1e-8)
+                        x_scale="jac", max_nfev=max_nfev, xtol=1e-6, ftol=1e-6)
     X = full.copy()
     X[idx] = res.x
     pts = model_points(X[None], pb.s, pb.L_f)[0, :, :2]
