@@ -66,3 +66,16 @@ def test_an_unknown_or_missing_backend_is_a_config_error(monkeypatch):
         assert rg.load(MODEL, backend="auto").backend == "torch"
         with pytest.raises(ConfigError, match="onnxruntime"):
             rg.load(MODEL, backend="onnxruntime")
+
+
+@needs_model
+def test_a_damaged_cached_graph_is_exported_again(tmp_path, monkeypatch):
+    pytest.importorskip("onnxruntime")
+    monkeypatch.setenv("DLO_CELL_CACHE", str(tmp_path))
+    first = rg.load(MODEL, backend="onnxruntime")
+    (cached,) = tmp_path.glob("regressor-*.onnx")
+    cached.write_bytes(b"\x00not a graph" * 200)
+    again = rg.load(MODEL, backend="onnxruntime")
+    x = _images(2, first.img_size)
+    assert np.abs(again.predict(x) - first.predict(x)).max() < 1e-6
+    assert cached.stat().st_size > 10_000

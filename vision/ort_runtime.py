@@ -61,3 +61,14 @@ def session(onnx_path: Path, threads: int = 1):
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     return ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
+
+
+def cached_session(name: str, export, threads: int = 1):
+    """``session`` of the cached graph ``name``; a cached file ONNX Runtime cannot load (a disk
+    that filled up mid-copy, another version's file) is exported again once."""
+    path = cached(name, export)
+    try:
+        return session(path, threads)
+    except Exception:  # noqa: BLE001 - onnxruntime raises its own types for a bad graph
+        path.unlink(missing_ok=True)
+        return session(cached(name, export), threads)

@@ -124,7 +124,7 @@ class Regressor:
                                   dynamo=False)
             return out
 
-        self._ort = ort_runtime.session(ort_runtime.cached(f"regressor-{self.sha256[:16]}.onnx", export), threads)
+        self._ort = ort_runtime.cached_session(f"regressor-{self.sha256[:16]}.onnx", export, threads)
         self.backend = "onnxruntime"
         return True
 
