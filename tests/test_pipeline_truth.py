@@ -88,8 +88,10 @@ def _frames():
 def test_logged_frame_matches_the_truth(session, name):
     f, est, err, truth = _perceive(*session, name)
     if not f.get("measurable", True):
-        # the network sees no strip and the colour fallback only the look-alike: doubted, with why
-        assert est.confidence < CONF_OK and est.reason, (f["note"], err, est.confidence)
+        # the segmenter these frames were logged with saw no strip there and the colour fallback only
+        # the look-alike: doubted, with why. A better segmenter may measure the frame; it must never
+        # read it confidently wrong (the contract)
+        measured_or_doubtful(est, truth)
         return
     # these frames can be measured: the fix must measure them, not only doubt them
     assert est.confidence >= CONF_OK and err < TOL, (f["note"], err, est.reason)

@@ -80,7 +80,7 @@ def test_random_dataset_like_frames(seg):
 
 @needs_model
 @pytest.mark.xfail(reason="the CPU-trained model misses the second strip (small, pale or behind the other "
-                          "gripper) in most two-strip frames (bench/segmenter.py --seed 12345: 8/20 counted 2); "
+                          "gripper) in most two-strip frames (bench/segmenter.py --seed 12345: 7/20 counted 2); "
                           "a better-trained segmenter is needed", strict=False)
 def test_two_strips_are_counted(seg):
     found = [seg.segment(fr.image) for fr in _frames(2, range(3)) if len(fr.masks) == 2]
