@@ -47,7 +47,8 @@ class PerceptionConfig:
     min_confidence: float = 0.5   # below: the frame does not count towards a recovery
     elastica_min_k: float = 0.0   # planned k below this: the elastica term is left out (not observable)
     # the segmenter looks at the corridor around the plan first (the whole frame when a strip
-    # crosses its border or none is in it): ~1.6x cheaper per frame (bench/perception.py --baseline)
+    # crosses its border or none is in it): ~1.8x cheaper per frame with the ONNX Runtime regressor
+    # (bench/perception.py --yolo --baseline)
     segment_window: bool = True
 
 

@@ -25,14 +25,17 @@ def _perception(data, args):
     from cell.replay import session_camera
     from vision.pipeline import Perception
     cfg_doc = data.provenance.get("config") or {}
+    pdoc = cfg_doc.get("perception") or {}
     if args.config:
-        models = load_config(args.config).perception.models_dir
+        pc = load_config(args.config).perception
+        models, window = pc.models_dir, pc.segment_window
     else:
         from cell.config import ROOT, _path
-        pdoc = cfg_doc.get("perception") or {}
         models = None if ("models_dir" in pdoc and pdoc["models_dir"] is None) else _path(
             pdoc.get("models_dir", "models"), ROOT)
-    perception = Perception(models, session_camera(data), threads=1)
+        # a session recorded before perception.segment_window existed saw the whole frame
+        window = bool(pdoc.get("segment_window", False))
+    perception = Perception(models, session_camera(data), threads=1, segment_window=window)
     logged = ((data.provenance.get("hashes") or {}).get("regressor"))
     now = getattr(getattr(perception, "regressor", None), "sha256", None) or (
         file_sha256(Path(models) / "regressor.pt") if models is not None else "absent")
