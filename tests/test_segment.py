@@ -207,6 +207,13 @@ def test_onnxruntime_forward_pass_gives_the_torch_masks(seg, tmp_path, monkeypat
             assert iou(a.mask, b.mask) > 0.98
     with pytest.raises(ValueError, match="backend"):
         YoloSegmenter(WEIGHTS, backend="tensorrt")
+    # a damaged cached graph is exported again, not a start-up failure
+    (cached,) = tmp_path.glob("segmenter-*.onnx")
+    cached.write_bytes(b"\x00not a graph" * 200)
+    again = YoloSegmenter(WEIGHTS, backend="onnxruntime")
+    assert again.backend == "onnxruntime" and cached.stat().st_size > 100_000
+    b = again.segment(frames[0])
+    assert iou(b.mask, ref.segment(frames[0]).mask) > 0.98
 
 
 def test_colour_refinement_sharpens_a_coarse_mask():

@@ -214,9 +214,10 @@ class YoloSegmenter:
         if backend == "torch" or str(self.device) != "cpu" or (backend == "auto" and not yolo_ort.available()):
             return "torch"
         from vision.regressor import file_sha256
-        path = yolo_ort.onnx_for(self.weights_path, file_sha256(self.weights_path))
+        sha = file_sha256(self.weights_path)
         blank = np.full((240, 320, 3), 127, np.uint8)
-        yolo_ort.install(self.model, lambda: self._predict(blank), path, threads=threads)
+        yolo_ort.install(self.model, lambda: self._predict(blank), yolo_ort.onnx_for(self.weights_path, sha),
+                         threads=threads, export=lambda: yolo_ort.onnx_for(self.weights_path, sha))
         return "onnxruntime"
 
     def _predict(self, bgr: np.ndarray, imgsz=None):

@@ -53,12 +53,19 @@ class OrtNet:
         return tuple(torch.from_numpy(o) for o in outs)
 
 
-def install(yolo_model, predict_once, onnx_path: Path, threads: int = 1) -> OrtNet:
+def install(yolo_model, predict_once, onnx_path: Path, threads: int = 1, export=None) -> OrtNet:
     """Swap the forward pass of ``yolo_model``'s predictor for ONNX Runtime. ``predict_once``
-    runs one prediction so that ultralytics has built its predictor and backend."""
+    runs one prediction so that ultralytics has built its predictor and backend; ``export()``
+    makes the graph again when the cached one cannot be loaded (a damaged file)."""
     predict_once()
     backend = yolo_model.predictor.model.backend
-    net = OrtNet(onnx_path, threads=threads)
+    try:
+        net = OrtNet(onnx_path, threads=threads)
+    except Exception:  # noqa: BLE001 - a cached graph ONNX Runtime cannot load: export it again
+        if export is None:
+            raise
+        onnx_path.unlink(missing_ok=True)
+        net = OrtNet(export(), threads=threads)
     backend.model = net
     backend.base_model = False       # a foreign module: the backend calls it with the image only
     return net
