@@ -216,8 +216,7 @@ class YoloSegmenter:
         from vision.regressor import file_sha256
         sha = file_sha256(self.weights_path)
         blank = np.full((240, 320, 3), 127, np.uint8)
-        yolo_ort.install(self.model, lambda: self._predict(blank), yolo_ort.onnx_for(self.weights_path, sha),
-                         threads=threads, export=lambda: yolo_ort.onnx_for(self.weights_path, sha))
+        yolo_ort.install(self.model, lambda: self._predict(blank), yolo_ort.ort_session(self.weights_path, sha, threads))
         return "onnxruntime"
 
     def _predict(self, bgr: np.ndarray, imgsz=None):

@@ -17,13 +17,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from vision.ort_runtime import available, cached, session
+from vision.ort_runtime import available, cached_session
 
-__all__ = ["available", "onnx_for", "OrtNet", "install"]
+__all__ = ["available", "ort_session", "OrtNet", "install"]
 
 
-def onnx_for(weights_path: Path, sha256: str) -> Path:
-    """The cached ONNX export of the YOLO weights at ``weights_path`` (their SHA-256 names it)."""
+def ort_session(weights_path: Path, sha256: str, threads: int = 1):
+    """An ONNX Runtime session of the YOLO weights at ``weights_path``, from the cached export their
+    SHA-256 names (exported now when it is missing or damaged)."""
     def export(tmp: Path) -> Path:
         # from a private copy: ultralytics writes the .onnx beside its input
         import shutil
@@ -34,17 +35,17 @@ def onnx_for(weights_path: Path, sha256: str) -> Path:
         return Path(ultralytics_offline().YOLO(str(src), task="segment").export(
             format="onnx", dynamic=True, simplify=False, opset=17, half=False, device="cpu", verbose=False))
 
-    return cached(f"segmenter-{sha256[:16]}.onnx", export)
+    return cached_session(f"segmenter-{sha256[:16]}.onnx", export, threads)
 
 
 class OrtNet:
     """Stands in for the torch network inside ultralytics' PyTorch backend: same input (B, 3, H, W)
     float tensor in [0, 1], same (predictions, prototypes) output, computed by ONNX Runtime."""
 
-    def __init__(self, onnx_path: Path, threads: int = 1):
-        self.session = session(onnx_path, threads)
-        self.input_name = self.session.get_inputs()[0].name
-        self.output_names = [o.name for o in self.session.get_outputs()]
+    def __init__(self, session):
+        self.session = session
+        self.input_name = session.get_inputs()[0].name
+        self.output_names = [o.name for o in session.get_outputs()]
 
     def __call__(self, im, *args, **kwargs):
         import torch
@@ -53,19 +54,12 @@ class OrtNet:
         return tuple(torch.from_numpy(o) for o in outs)
 
 
-def install(yolo_model, predict_once, onnx_path: Path, threads: int = 1, export=None) -> OrtNet:
-    """Swap the forward pass of ``yolo_model``'s predictor for ONNX Runtime. ``predict_once``
-    runs one prediction so that ultralytics has built its predictor and backend; ``export()``
-    makes the graph again when the cached one cannot be loaded (a damaged file)."""
+def install(yolo_model, predict_once, session) -> OrtNet:
+    """Swap the forward pass of ``yolo_model``'s predictor for ONNX Runtime ``session``.
+    ``predict_once`` runs one prediction so that ultralytics has built its predictor and backend."""
     predict_once()
     backend = yolo_model.predictor.model.backend
-    try:
-        net = OrtNet(onnx_path, threads=threads)
-    except Exception:  # noqa: BLE001 - a cached graph ONNX Runtime cannot load: export it again
-        if export is None:
-            raise
-        onnx_path.unlink(missing_ok=True)
-        net = OrtNet(export(), threads=threads)
+    net = OrtNet(session)
     backend.model = net
     backend.base_model = False       # a foreign module: the backend calls it with the image only
     return net
