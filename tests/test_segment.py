@@ -312,9 +312,12 @@ def test_a_window_around_the_strip_gives_its_mask_cheaper_and_a_cut_strip_the_wh
         assert iou(win.mask, truth) > 0.8 and iou(win.mask, whole.mask) > 0.8
         cut = seg.segment(img, roi=(x0, y0, (x0 + x1) // 2, (y0 + y1) // 2))
         assert cut.roi is None and iou(cut.mask, truth) > 0.8, (name, stage)
-    far = seg.segment(img, roi=(x1 + 70, y0, x1 + 200, y1)) if x1 + 200 < img.shape[1] else None
-    if far is not None:
-        assert far.roi is None and far.n_instances == 1 and iou(far.mask, truth) > 0.8
+    # a window beside the strip (on whichever side has room): none in it, so the whole frame
+    W = img.shape[1]
+    far_box = (x1 + 70, y0, x1 + 200, y1) if x1 + 200 < W else (x0 - 200, y0, x0 - 70, y1)
+    assert far_box[0] >= 0 and far_box[2] <= W, (x0, x1, W)
+    far = seg.segment(img, roi=far_box)
+    assert far.roi is None and far.n_instances == 1 and iou(far.mask, truth) > 0.8
     # the saving: the window is a fraction of the frame
     img, truth = _cell_frame("steak", 2)
     x0, y0, x1, y1 = mask_box(truth)
