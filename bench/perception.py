@@ -1,17 +1,20 @@
 """Perception latency per step and fps on rendered frames, alone or beside a 500 Hz loop.
 
     .venv/bin/python bench/perception.py [--frames 200] [--with-loop] [--threads 2] [--no-refine]
-                                         [--yolo [--whole-frame]] [--baseline]
+                                         [--yolo [--whole-frame] [--precision int8|fp32]] [--baseline]
+                                         [--live DATASET_DIR]
 
 Renders valid planner nodes with the mock camera's renderer (clean style, the
-colour segmenter; ``--yolo`` uses models/segmenter.pt), runs Perception.process
-on each and prints mean / p95 per step. ``--with-loop`` runs a 500 Hz process
+colour segmenter; ``--yolo`` uses models/segmenter.pt, its int8 graph by default), runs
+Perception.process on each and prints mean / p95 per step. ``--live DIR`` takes the frames of a
+shapes dataset instead (e.g. bench/vision_live_set.py's: the mock camera's cluttered default style). ``--with-loop`` runs a 500 Hz process
 (sleep-until then spin, like the control loop) beside it and reports its
 missed deadlines.
 """
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -54,6 +57,19 @@ def _loop(stop, stats: dict) -> None:
     stats.update(cycles=n, late=late, worst_ms=worst * 1000)
 
 
+def live_frames(folder: Path, n: int):
+    """(images, [(job, node)], camera) of the first ``n`` frames of a shapes dataset."""
+    import cv2
+
+    from drivers.camera_model import PinholeCamera
+    from vision.eval import job_of
+
+    labels = sd.read_labels(folder)[:n]
+    images = [cv2.imread(str(folder / d["image"]), cv2.IMREAD_COLOR) for d in labels]
+    return images, [(job_of(d), sd.LabelNode.from_label(d)) for d in labels], \
+        PinholeCamera.from_yaml(folder / "camera.yaml")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=200)
@@ -65,30 +81,40 @@ def main() -> int:
                     help="the networks' forward passes (auto: ONNX Runtime where installed)")
     ap.add_argument("--whole-frame", action="store_true",
                     help="with --yolo: the network sees the whole frame (no window around the plan)")
+    ap.add_argument("--precision", choices=("int8", "fp32"), default="int8",
+                    help="with --yolo: the segmenter's ONNX Runtime graph (vision.yolo_int8)")
     ap.add_argument("--baseline", action="store_true",
-                    help="also run the previous build's configuration (torch regressor; with --yolo the "
-                         "whole frame) on the same frames, interleaved, and print the ratio")
+                    help="also run the configuration before the speed work (torch regressor; with --yolo "
+                         "the fp32 graph on the whole frame) on the same frames, interleaved, and print the ratio")
+    ap.add_argument("--live", metavar="DATASET_DIR",
+                    help="the frames, plans and camera of a shapes dataset instead of clean renders")
     ap.add_argument("--models", default=str(Path(__file__).resolve().parents[1] / "models"))
     a = ap.parse_args()
     from drivers.sim.render import RenderStyle
 
-    rng = np.random.default_rng(0)
-    nodes = sd.sample_nodes(sd.default_jobs(), a.frames, rng)
-    cam = sd.dataset_camera(nodes)
-    frames = [sd.render(cam, j, n, np.random.default_rng(i), style=RenderStyle.clean())[0]
-              for i, (j, n) in enumerate(nodes)]
-    seg = None
+    if a.live:
+        frames, nodes, cam = live_frames(Path(a.live), a.frames)
+    else:
+        rng = np.random.default_rng(0)
+        nodes = sd.sample_nodes(sd.default_jobs(), a.frames, rng)
+        cam = sd.dataset_camera(nodes)
+        frames = [sd.render(cam, j, n, np.random.default_rng(i), style=RenderStyle.clean())[0]
+                  for i, (j, n) in enumerate(nodes)]
+    seg = seg0 = None
     if a.yolo:
         from vision.segment import YoloSegmenter
 
-        seg = YoloSegmenter(Path(a.models) / "segmenter.pt", backend=a.backend, threads=a.threads)
+        seg = YoloSegmenter(Path(a.models) / "segmenter.pt", backend=a.backend, threads=a.threads,
+                            precision=a.precision if a.backend != "torch" else "fp32")
+        seg0 = YoloSegmenter(Path(a.models) / "segmenter.pt", backend=a.backend, threads=a.threads) \
+            if a.baseline and seg.precision != "fp32" else seg
     reg = rg.load(Path(a.models) / "regressor.pt", threads=a.threads,
                   backend="auto" if a.backend == "auto" else a.backend)
     runs = {"this build": Perception(None, cam, seg, regressor=reg, use_refine=not a.no_refine, threads=a.threads,
                                      segment_window=not a.whole_frame)}
     if a.baseline:
         reg0 = rg.load(Path(a.models) / "regressor.pt", threads=a.threads, backend="torch")
-        runs["baseline"] = Perception(None, cam, seg, regressor=reg0, use_refine=not a.no_refine,
+        runs["baseline"] = Perception(None, cam, seg0, regressor=reg0, use_refine=not a.no_refine,
                                       threads=a.threads, segment_window=False)
     for p in runs.values():
         for i in range(3):   # warm-up
@@ -108,24 +134,27 @@ def main() -> int:
             e = p.process(img, node, job)
             for k, v in e.timings.items():
                 T[name].setdefault(k, []).append(v * 1000)
-            err[name].append(e.errors["shape"])
+            err[name].append(e.errors["shape"] if e.ok else math.nan)
     stats = {}
     if th:
         stop.set()
         stats = queue.get(timeout=10)
         th.join()
-    seg_name = f"yolo/{seg.backend}{'' if a.whole_frame else ' in a window around the plan'}" if a.yolo else "color"
-    print(f"perception on {len(frames)} frames ({a.threads} threads, refine={not a.no_refine}, segmenter={seg_name}, "
+    seg_name = (f"yolo/{seg.backend} {seg.precision}{'' if a.whole_frame else ' in a window around the plan'}"
+                if a.yolo else "color")
+    print(f"perception on {len(frames)} {'frames of ' + a.live if a.live else 'clean renders'} ({a.threads} threads, refine={not a.no_refine}, segmenter={seg_name}, "
           f"regressor {reg.backend}{', beside a 500 Hz loop' if a.with_loop else ''})")
     for name in runs:
         if a.baseline:
-            print(f" {name}" + (f" (regressor torch{', whole frame' if a.yolo else ''})" if name == "baseline" else ""))
+            print(f" {name}" + (f" (regressor torch{', fp32 segmenter on the whole frame' if a.yolo else ''})"
+                                if name == "baseline" else ""))
         for k, v in T[name].items():
             v = np.asarray(v)
             print(f"  {k:14s} mean {v.mean():6.2f} ms   p95 {np.quantile(v, 0.95):6.2f} ms")
         tot = np.asarray(T[name]["total"])
-        print(f"  fps {1000.0 / tot.mean():.1f}; shape error mean {np.nanmean(err[name]) * 1000:.2f} mm, "
-              f"unusable {int(np.sum(~np.isfinite(err[name])))}")
+        e = np.asarray(err[name]) * 1000
+        print(f"  fps {1000.0 / tot.mean():.1f}; confident frames {int(np.isfinite(e).sum())}/{len(e)}, their shape "
+              f"error mean {np.nanmean(e):.2f} mm, max {np.nanmax(e):.2f} mm")
     if a.baseline:
         t1, t0 = np.asarray(T["this build"]["total"]), np.asarray(T["baseline"]["total"])
         print(f"  baseline / this build: mean x{t0.mean() / t1.mean():.2f}, "

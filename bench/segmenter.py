@@ -3,6 +3,10 @@ instance counting on two-strip and empty frames, and latency per frame with the 
 ONNX Runtime (the default where installed) beside torch's on the same frames (the baseline).
 
     .venv/bin/python bench/segmenter.py [--n 120] [--weights models/segmenter.pt] [--threads 1]
+                                        [--precision fp32|int8]
+
+``--precision int8`` measures the quantized graph (vision.yolo_int8) and also runs the fp32
+graph on the same frames: IoU of each against the render, their masks' agreement, latency.
 """
 from __future__ import annotations
 
@@ -37,11 +41,15 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=1, help="torch and ONNX Runtime threads (the cell uses 1)")
     p.add_argument("--seed", type=int, default=12345, help="differs from the training seeds")
     p.add_argument("--size", type=int, nargs=2, default=(320, 240))
+    p.add_argument("--precision", choices=("fp32", "int8"), default="fp32",
+                   help="the ONNX Runtime graph measured (int8: vision.yolo_int8, beside fp32)")
     a = p.parse_args()
     import torch
 
     torch.set_num_threads(a.threads)
-    seg = YoloSegmenter(a.weights, threads=a.threads)
+    seg = YoloSegmenter(a.weights, threads=a.threads, precision=a.precision)
+    fp32 = YoloSegmenter(a.weights, threads=a.threads) if seg.precision == "int8" else None
+    agree, iou32, missed32 = [], [], 0
     profiles = fd.food_profiles()
     seg.segment(np.full((a.size[1], a.size[0], 3), 100, np.uint8))   # warm-up
 
@@ -57,11 +65,20 @@ def main() -> int:
         missed += r.n_instances == 0
         by_food[fr.info["profile"]].append(v)
         by_stage[fr.info["stage"]].append(v)
+        if fp32 is not None:
+            r32 = fp32.segment(fr.image)
+            iou32.append(iou(r32.mask, fr.masks[0]) if r32.n_instances else 0.0)
+            missed32 += r32.n_instances == 0
+            agree.append(iou(r.mask, r32.mask) if r.n_instances or r32.n_instances else 1.0)
     allv = [v for vs in by_food.values() for v in vs]
-    print(f"segmenter {a.weights} on {len(allv)} rendered single-strip frames {a.size[0]}x{a.size[1]} "
-          f"(seed {a.seed}), torch threads {a.threads}")
+    print(f"segmenter {a.weights} ({seg.backend}, {seg.precision}) on {len(allv)} rendered single-strip frames "
+          f"{a.size[0]}x{a.size[1]} (seed {a.seed}), threads {a.threads}")
     print(f"  mask IoU vs render: mean {np.mean(allv):.3f}  median {np.median(allv):.3f}  p10 {pct(allv, 10):.3f}"
           f"  frames IoU>0.8: {np.mean(np.array(allv) > 0.8) * 100:.0f}%  missed: {missed}")
+    if fp32 is not None:
+        print(f"  fp32 graph on the same frames: IoU vs render mean {np.mean(iou32):.3f}  median {np.median(iou32):.3f}"
+              f"  missed: {missed32};  int8 vs fp32 masks: IoU mean {np.mean(agree):.3f}"
+              f"  p10 {pct(agree, 10):.3f}  min {np.min(agree):.3f}")
     for k in sorted(by_food):
         print(f"    {k:<14} IoU mean {np.mean(by_food[k]):.3f} (n={len(by_food[k])})")
     for k in sorted(by_stage):
@@ -88,15 +105,18 @@ def main() -> int:
         imgs = [fd.render_frame(np.random.default_rng([a.seed, i]), profiles, size=tuple(a.size), n_strips=1).image
                 for i in range(min(a.n, 60))]
         ref.segment(imgs[0])
-        t = {"torch": [], seg.backend: []}
+        runs = {"torch": ref, f"{seg.backend} {seg.precision}": seg}
+        if fp32 is not None:
+            runs = {"torch": ref, "onnxruntime fp32": fp32, "onnxruntime int8": seg}
+        t = {name: [] for name in runs}
         for img in imgs:
-            for name, s in (("torch", ref), (seg.backend, seg)):
+            for name, s in runs.items():
                 t0 = time.perf_counter()
                 s.segment(img)
                 t[name].append((time.perf_counter() - t0) * 1e3)
-        m_t, m_o = np.mean(t["torch"]), np.mean(t[seg.backend])
-        print(f"  same {len(imgs)} frames, interleaved: torch mean {m_t:.1f} ms p95 {pct(t['torch'], 95):.1f}; "
-              f"{seg.backend} mean {m_o:.1f} ms p95 {pct(t[seg.backend], 95):.1f}; speed-up x{m_t / m_o:.2f}")
+        m_t = np.mean(t["torch"])
+        print(f"  same {len(imgs)} frames, interleaved: " + "; ".join(
+            f"{name} mean {np.mean(v):.1f} ms p95 {pct(v, 95):.1f} (x{m_t / np.mean(v):.2f})" for name, v in t.items()))
     return 0
 
 

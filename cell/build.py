@@ -195,14 +195,16 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
     if perception is None:
         from vision.pipeline import Perception
         perception = Perception(cfg.perception.models_dir, camera_model, threads=1,
-                                segment_window=cfg.perception.segment_window)
+                                segment_window=cfg.perception.segment_window,
+                                segmenter_precision=cfg.perception.segmenter_precision)
         if realtime:
             # the live estimates come from a child process (the GIL would starve the 500 Hz thread);
             # the in-process instance above only serves the checks (regressor hash, thresholds)
             from cell.vision_proc import VisionProcess
             try:
                 vision_proc = VisionProcess(cfg.perception.models_dir, camera_model, threads=1,
-                                            segment_window=cfg.perception.segment_window)
+                                            segment_window=cfg.perception.segment_window,
+                                            segmenter_precision=cfg.perception.segmenter_precision)
             except RuntimeError as e:
                 raise ConfigError(f"perception.models_dir: {e} (fix: rebuild the models, see models/*.md)") from None
     thr_info = {}

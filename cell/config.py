@@ -50,6 +50,9 @@ class PerceptionConfig:
     # crosses its border or none is in it): ~1.8x cheaper per frame with the ONNX Runtime regressor
     # (bench/perception.py --yolo --baseline)
     segment_window: bool = True
+    # int8: the segmenter's forward pass on ONNX Runtime's quantized graph (vision.yolo_int8),
+    # ~1.7x cheaper than fp32 with the same masks to a few percent IoU (bench/segmenter.py --precision int8)
+    segmenter_precision: str = "int8"
 
 
 @dataclass(frozen=True)
@@ -235,7 +238,7 @@ def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
     )
     p = f.sub("perception", {})
     p.unknown({"models_dir", "thresholds", "eps", "n_frames", "max_age", "min_confidence", "elastica_min_k",
-               "segment_window"})
+               "segment_window", "segmenter_precision"})
     # models_dir: null runs perception without learned models (the colour segmenter and the
     # plan-seeded refinement); thresholds then are not tied to a model hash
     no_models = "models_dir" in p.data and p.data["models_dir"] is None
@@ -248,6 +251,7 @@ def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
         min_confidence=p.num("min_confidence", 0.5, ge=0.0, le=1.0),
         elastica_min_k=p.num("elastica_min_k", 0.0, ge=0.0, lt=1.0),
         segment_window=p.boolean("segment_window", True),
+        segmenter_precision=p.string("segmenter_precision", "int8", choices=("int8", "fp32")),
     )
     r = f.sub("recovery", {})
     r.unknown(set(RecoveryConfig.__dataclass_fields__))

@@ -54,6 +54,9 @@ perception:
   # the segmenter looks at the corridor around the planned shape first, the whole frame when a
   # strip crosses the corridor's border or none is in it (false: always the whole frame)
   segment_window: true
+  # the segmenter's graph on ONNX Runtime: int8 (quantized from the shipped fp32 weights, ~1.7x
+  # cheaper) or fp32
+  segmenter_precision: int8
 recovery:
   max_recoveries: 3
   length_tolerance: 0.02

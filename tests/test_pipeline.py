@@ -252,3 +252,66 @@ def test_a_model_that_misses_the_strip_gets_a_colour_second_opinion():
     away = LabelNode(2, NODE2.k, NODE2.s0, NODE2.Ltilde, 0.0, NODE2.base, NODE2.gripper,
                      NODE2.shape + np.array([5.0, 0.0, 0.0]))
     bad(Perception(None, CAM, BlindSegmenter(), regressor=None).process(frame(away), NODE2, JOB), "no strip")
+
+
+class WindowOnlySegmenter:
+    """A model segmenter that looks at the window it is given and sees nothing there; records
+    which passes it was asked for."""
+
+    takes_roi = True
+
+    def __init__(self):
+        self.calls = []
+
+    def segment(self, image, roi=None, whole_if_empty=True):
+        from vision.segment import empty_result
+
+        self.calls.append("window" if roi is not None else "whole")
+        r = empty_result(np.asarray(image).shape, "no strip in the window" if roi is not None else "no strip in view")
+        if roi is not None and not whole_if_empty:
+            r.roi = tuple(int(v) for v in roi)
+        elif roi is not None:
+            self.calls.append("whole")
+        return r
+
+
+def test_an_empty_window_asks_the_strips_colour_before_the_whole_frame():
+    seg = WindowOnlySegmenter()
+    est = Perception(None, CAM, seg, regressor=None).process(frame(NODE2), NODE2, JOB)
+    assert est.confidence >= 0.5 and est.errors["shape"] < 1.5e-3
+    assert seg.calls == ["window"]                  # the colour near the plan found it: no whole-frame pass
+    away = LabelNode(2, NODE2.k, NODE2.s0, NODE2.Ltilde, 0.0, NODE2.base, NODE2.gripper,
+                     NODE2.shape + np.array([5.0, 0.0, 0.0]))
+    seg.calls.clear()
+    bad(Perception(None, CAM, seg, regressor=None).process(frame(away), NODE2, JOB), "no strip")
+    assert seg.calls == ["window", "whole"]         # nothing of its colour near the plan: the model decides
+    seg.calls.clear()
+    Perception(None, CAM, seg, regressor=None, color_fallback=False).process(frame(NODE2), NODE2, JOB)
+    assert seg.calls == ["window", "whole"]
+
+
+def test_a_mask_far_thicker_than_the_strip_is_no_centreline(perc):
+    """A strip on a slab of its own colour: the mask is the slab, its medial axis no centreline."""
+    import cv2
+
+    img = frame(NODE2)
+    sh = np.asarray(NODE2.shape, float)
+    px = np.round(CAM.project(sh[:, :2])).astype(np.int32)
+    w = round(4 * JOB.dlo.thickness / CAM.metres_per_pixel(sh[50, :2]))
+    cv2.polylines(img, [px.reshape(-1, 1, 2)], False, tuple(int(c) for c in JOB.dlo.color_bgr), w)
+    est = perc.process(img, NODE2, JOB)
+    bad(est, "thick")
+    assert "characterize" not in est.timings
+
+
+def test_a_centreline_far_longer_than_the_strip_says_so_at_once_with_its_length(perc):
+    """The job says the strip is 40 % shorter than it is: no fit can make that centreline usable, so
+    none is tried (a fit there costs 2-3x a good frame), and the cell still reads the measured length."""
+    import dataclasses
+
+    short = dataclasses.replace(JOB, dlo=dataclasses.replace(JOB.dlo, length=JOB.dlo.grasp_length
+                                                             + 0.6 * JOB.dlo.free_length))
+    est = perc.process(frame(NODE2), NODE2, short)
+    bad(est, "centreline")
+    assert "characterize" not in est.timings
+    assert est.centreline_length == pytest.approx(JOB.dlo.free_length, rel=0.1)

@@ -136,23 +136,23 @@ def test_perception_truth_bench_scores_logged_and_rerun_estimates_alike(session)
 
 
 def test_replay_sees_the_frames_as_the_session_did(monkeypatch):
-    """perception.segment_window from the session's config; a session recorded before the key
-    existed saw the whole frame; --config's value wins."""
+    """perception.segment_window and segmenter_precision from the session's config; a session
+    recorded before the keys existed saw the whole frame with the fp32 graph; --config's value wins."""
     import types
 
     import vision.pipeline as vp
     from cell.commands import replay as cmd
 
     made = []
-    monkeypatch.setattr(vp, "Perception", lambda models, cam, threads=1, segment_window=True:
-                        made.append(segment_window) or types.SimpleNamespace(regressor=None))
+    monkeypatch.setattr(vp, "Perception", lambda models, cam, threads=1, segment_window=True, segmenter_precision="int8":
+                        made.append((segment_window, segmenter_precision)) or types.SimpleNamespace(regressor=None))
     monkeypatch.setattr("cell.replay.session_camera", lambda data: None)
 
     def data(pdoc):
         return types.SimpleNamespace(provenance={"config": {"perception": dict(pdoc, models_dir=None)}})
 
     no_cfg = types.SimpleNamespace(config=None)
-    cmd._perception(data({"segment_window": True}), no_cfg)
-    cmd._perception(data({"segment_window": False}), no_cfg)
+    cmd._perception(data({"segment_window": True, "segmenter_precision": "int8"}), no_cfg)
+    cmd._perception(data({"segment_window": False, "segmenter_precision": "fp32"}), no_cfg)
     cmd._perception(data({}), no_cfg)
-    assert made == [True, False, False]
+    assert made == [(True, "int8"), (False, "fp32"), (False, "fp32")]

@@ -80,6 +80,7 @@ def test_bad_job_exits_2_with_one_line(tmp_path, capsys):
     ("base: {mock}\nsession: {image_format: bmp}\n", "session.image_format"),
     ("base: {mock}\ntypo_section: {}\n", "typo_section"),
     ("base: {mock}\nperception: {segment_window: maybe}\n", "perception.segment_window"),
+    ("base: {mock}\nperception: {segmenter_precision: int4}\n", "perception.segmenter_precision"),
 ])
 def test_bad_config_exits_2_with_one_line(tmp_path, capsys, doc, field):
     from _cell_util import ROOT

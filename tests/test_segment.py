@@ -216,6 +216,55 @@ def test_onnxruntime_forward_pass_gives_the_torch_masks(seg, tmp_path, monkeypat
     assert iou(b.mask, ref.segment(frames[0]).mask) > 0.98
 
 
+@needs_model
+def test_int8_graph_gives_the_fp32_masks_and_is_cached_by_hash_and_recipe(seg, tmp_path, monkeypatch):
+    """The quantized graph (vision.yolo_int8) keeps the detections and masks of the fp32 one on
+    frames like the training set's and the cell's; it is made once, named by the weights' hash and
+    the recipe, and the head's last convolutions (scores beside pixel coordinates) stay in float."""
+    pytest.importorskip("onnxruntime")
+    import onnx
+
+    from vision import yolo_int8
+
+    monkeypatch.setenv("DLO_CELL_CACHE", str(tmp_path))
+    q = YoloSegmenter(WEIGHTS, precision="int8")
+    assert (q.backend, q.precision) == ("onnxruntime", "int8")
+    (made,) = tmp_path.glob(f"segmenter-*-{yolo_int8.RECIPE}.onnx")
+    from vision.regressor import file_sha256
+
+    assert made.name.startswith(f"segmenter-{file_sha256(WEIGHTS)[:16]}-")
+    assert len(list(tmp_path.glob("segmenter-*.onnx"))) == 2       # the fp32 export it was made from
+    fp32 = YoloSegmenter(WEIGHTS)
+    assert fp32.precision == "fp32"
+    frames = [fr for fr in _frames(1, range(12))]
+    agree, counts, truth = [], 0, []
+    for fr in frames:
+        a, b = fp32.segment(fr.image), q.segment(fr.image)
+        counts += a.n_instances == b.n_instances
+        if a.mask.any() or b.mask.any():
+            agree.append(iou(a.mask, b.mask))
+        if b.n_instances and fr.masks:
+            truth.append(iou(b.mask, fr.masks[0]))
+    for name in ("steak", "salmon"):
+        img, mask = _cell_frame(name, 2)
+        b = q.segment(img)
+        assert b.n_instances == 1 and b.ok and iou(b.mask, mask) > 0.8, (name, b.reason, b.all_confidences)
+    assert counts >= 11 and np.mean(agree) > 0.95 and np.median(truth) > 0.75, (counts, np.round(agree, 3))
+    nodes = onnx.load(str(made)).graph.node
+    names = {n.name for n in nodes}
+    head_out = [n for n in names if n.endswith("cv3.0.2/Conv")]
+    assert head_out, "the class tower's last convolution is in the graph, unquantized"
+    kept_float = set(yolo_int8.float_nodes(onnx.load(str(next(p for p in tmp_path.glob("segmenter-*.onnx")
+                                                                     if p != made))).graph.node))
+    assert any(n.endswith("cv3.0.2/Conv") for n in kept_float)
+    assert not any(n.endswith("cv3.0.0/conv/Conv") or "/proto/" in n for n in kept_float)
+    assert any(n.op_type == "QuantizeLinear" for n in nodes)
+    with pytest.raises(ValueError, match="int8 runs on ONNX Runtime"):
+        YoloSegmenter(WEIGHTS, backend="torch", precision="int8")
+    with pytest.raises(ValueError, match="precision"):
+        YoloSegmenter(WEIGHTS, precision="int4")
+
+
 def test_colour_refinement_sharpens_a_coarse_mask():
     """A mask as coarse as YOLO's 1/4-resolution prototypes, refined with the strip's colour."""
     import cv2

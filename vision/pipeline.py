@@ -27,6 +27,12 @@ from vision import thresholds as th
 
 CONF_OK = 0.5   # the cell ignores frames below this (cell.config min_confidence default)
 SEG_FOUND = 0.25  # detection score at which a strip counts as found (vision.segment.YoloSegmenter conf)
+# a mask this many times thicker than the strip holds something else too (clutter of its colour
+# joined to it): its medial axis is no centreline. Clean masks measure 0.7-1.05x (live renders)
+THICK_MAX = 2.5
+# the segmenter's window: the planned shape and the fingers grown by this fraction of the free length
+# (a strip farther off the plan crosses the window's border, and the whole frame is looked at)
+WINDOW_MARGIN = 0.15
 
 
 @dataclass
@@ -368,7 +374,8 @@ class Perception:
 
     def __init__(self, models_dir, camera, segmenter=None, *, regressor=None, thresholds=None,
                  use_refine: bool = True, threads: int | None = None, crop_pad: int = 12,
-                 gripper_anchor: bool = True, color_fallback: bool = True, segment_window: bool = True):
+                 gripper_anchor: bool = True, color_fallback: bool = True, segment_window: bool = True,
+                 segmenter_precision: str = "int8"):
         self.models_dir = Path(models_dir) if models_dir is not None else None
         self.camera = camera
         if threads:
@@ -388,7 +395,8 @@ class Perception:
         if segmenter is None and self.models_dir is not None and (self.models_dir / "segmenter.pt").is_file():
             from vision.segment import YoloSegmenter  # a bad weights file fails here, at start-up
 
-            segmenter = YoloSegmenter(self.models_dir / "segmenter.pt")
+            # int8: ONNX Runtime's quantized graph (vision.yolo_int8), ~1.7x cheaper; fp32 where it is missing
+            segmenter = YoloSegmenter(self.models_dir / "segmenter.pt", precision=segmenter_precision)
         self._segmenter = segmenter
         self._color_cache: dict = {}
         self.use_refine = use_refine
@@ -428,9 +436,11 @@ class Perception:
         return hint, float(r)
 
     def _window(self, node, job):
-        """The box (x0, y0, x1, y1) px around the corridor and the fingers. It holds the gripper, so
-        the strip, which hangs from it, either lies inside or crosses its border."""
-        hint, r = self._corridor(node, job)
+        """The box (x0, y0, x1, y1) px around the planned shape and the fingers. It holds the gripper,
+        so the strip, which hangs from it, either lies inside or crosses its border."""
+        shp = np.asarray(node.shape, float)
+        hint = self.camera.project(shp[:, :2])
+        r = (WINDOW_MARGIN * job.dlo.free_length + job.dlo.thickness) / self.camera.metres_per_pixel(shp[50, :2])
         g = self.camera.project(np.asarray(node.gripper, float)[None, :2])
         pts = np.vstack([hint, g])
         if not np.all(np.isfinite(pts)):
@@ -467,17 +477,23 @@ class Perception:
             seg = self._hinted_color(segm, image, node, job)
         else:
             win = self._window(node, job) if self.segment_window and getattr(segm, "takes_roi", False) else None
+            colour = self.color_fallback and not isinstance(segm, ColorSegmenter)
             try:
-                seg = segm.segment(np.asarray(image), roi=win) if win is not None else segm.segment(np.asarray(image))
+                img = np.asarray(image)
+                seg = segm.segment(img, roi=win, whole_if_empty=not colour) if win is not None else segm.segment(img)
+                alt = None
+                if seg.n_instances == 0 and colour:
+                    # the model missed the strip (a flat strip on the tray, unusual light): the strip's
+                    # colour near the plan is a second opinion; the fit and coverage still judge it.
+                    # Asked before the model's whole-frame pass, which costs ~4x its window's
+                    alt = self._hinted_color(ColorSegmenter(tuple(job.dlo.color_bgr)), image, node, job)
+                    if alt.n_instances == 1 and not alt.reason:
+                        seg = alt
+                    elif getattr(seg, "roi", None) is not None:   # the window only: now the whole frame
+                        seg = segm.segment(img)
             except Exception as e:  # noqa: BLE001 - a model failing on one frame must not stop the cell
                 tm["segment"] = time.perf_counter() - t
                 return failed(f"segmenter failed: {type(e).__name__}: {str(e)[:60]}", node, tm, ft, fi)
-            if seg.n_instances == 0 and self.color_fallback and not isinstance(segm, ColorSegmenter):
-                # the model missed the strip (a flat strip on the tray, unusual light): the strip's
-                # colour near the plan is a second opinion; the fit and coverage still judge it
-                alt = self._hinted_color(ColorSegmenter(tuple(job.dlo.color_bgr)), image, node, job)
-                if alt.n_instances == 1 and not alt.reason:
-                    seg = alt
         tm["segment"] = time.perf_counter() - t
         if seg.n_instances == 0 or seg.box is None or not np.any(seg.mask):
             return failed(seg.reason or "no strip in view", node, tm, ft, fi)
@@ -522,9 +538,20 @@ class Perception:
             return failed("centreline does not meet the placement plane (camera model)", node, tm, ft, fi)
         L_f = job.dlo.free_length
         mpp = self.camera.metres_per_pixel(xy[len(xy) // 2])
+        t_seen = cl.thickness_px * mpp
+        if t_seen > THICK_MAX * job.dlo.thickness:
+            return failed(f"mask {t_seen * 1000:.0f} mm thick, the strip {job.dlo.thickness * 1000:.0f} mm: it holds "
+                          f"more than the strip (clutter of its colour)", node, tm, ft, fi)
         ctx = ch.Context(L_f=L_f, surface_h=job.surface.height, direction=job.direction,
-                         thickness=max(job.dlo.thickness, cl.thickness_px * mpp))
+                         thickness=max(job.dlo.thickness, t_seen))
         L_obs = float(np.hypot(*np.diff(xy, axis=0).T).sum())
+        len_err = abs(L_obs - L_f) / L_f
+        if len_err > 0.3:
+            # no fit makes such a centreline usable (two strips, clutter, a strip of another length):
+            # say so at once (a fit here costs 2-3x a good frame's); the cell still reads the length
+            est = failed(f"centreline {L_obs:.3f} m long, the strip's free length is {L_f:.3f} m", node, tm, ft, fi)
+            est.centreline_length = L_obs
+            return est
 
         t = time.perf_counter()
         res = ch.characterize(xy, node, ctx, self.regressor, gripper_known=self.gripper_anchor)
@@ -560,12 +587,9 @@ class Perception:
         hide = 1.5 * ctx.thickness + 0.003      # the points next to the fingers (characterize) + tip
         unseen = max(0.0, L_f - (res.seen[1] - res.seen[0]) - hide) / L_f
         over = max(0.0, L_obs - L_f) / L_f
-        len_err = abs(L_obs - L_f) / L_f
         c_len = math.exp(-((max(unseen, over) / 0.15) ** 2))
         c_seg = min(1.0, max(0.0, float(seg.confidence)) / SEG_FOUND)
         conf = c_seg * c_fit * c_len
-        if len_err > 0.3:
-            reasons.append(f"centreline {L_obs:.3f} m long, the strip's free length is {L_f:.3f} m")
         if res.rms > 3 * rms_ok:
             reasons.append(f"elastica fit residual {res.rms * 1000:.1f} mm")
         if reasons:

@@ -194,7 +194,7 @@ class YoloSegmenter:
 
     def __init__(self, weights_path: str | Path, imgsz: int = 320, conf: float = 0.25, iou: float = 0.5,
                  device: str = "cpu", min_area_px: int = 20, refine: bool = True, backend: str = "auto",
-                 threads: int = 1):
+                 threads: int = 1, precision: str = "fp32"):
         self.weights_path = Path(weights_path)
         self.imgsz = int(imgsz)
         self.conf = float(conf)
@@ -203,20 +203,28 @@ class YoloSegmenter:
         self.min_area_px = int(min_area_px)
         self.refine = bool(refine)
         self.model = load_yolo(self.weights_path)
-        self.backend = self._backend(backend, threads)
+        self.precision = "fp32"
+        self.backend = self._backend(backend, threads, precision)
 
-    def _backend(self, backend: str, threads: int) -> str:
+    def _backend(self, backend: str, threads: int, precision: str) -> str:
         """``auto``: the forward pass on ONNX Runtime where it is installed and the device is the CPU
-        (vision.yolo_ort), else torch; ``torch`` / ``onnxruntime`` force one."""
+        (vision.yolo_ort), else torch; ``torch`` / ``onnxruntime`` force one. ``precision="int8"``:
+        ONNX Runtime runs the quantized graph (vision.yolo_int8); torch always runs fp32."""
         if backend not in ("auto", "torch", "onnxruntime"):
             raise ValueError(f"YoloSegmenter: backend {backend!r} (use auto | torch | onnxruntime)")
+        if precision not in ("fp32", "int8"):
+            raise ValueError(f"YoloSegmenter: precision {precision!r} (use fp32 | int8)")
+        if backend == "torch" and precision == "int8":
+            raise ValueError("YoloSegmenter: precision int8 runs on ONNX Runtime only (use backend auto | onnxruntime)")
         from vision import yolo_ort
         if backend == "torch" or str(self.device) != "cpu" or (backend == "auto" and not yolo_ort.available()):
             return "torch"
         from vision.regressor import file_sha256
         sha = file_sha256(self.weights_path)
         blank = np.full((240, 320, 3), 127, np.uint8)
-        yolo_ort.install(self.model, lambda: self._predict(blank), yolo_ort.ort_session(self.weights_path, sha, threads))
+        yolo_ort.install(self.model, lambda: self._predict(blank),
+                         yolo_ort.ort_session(self.weights_path, sha, threads, precision))
+        self.precision = precision
         return "onnxruntime"
 
     def _predict(self, bgr: np.ndarray, imgsz=None):
@@ -253,7 +261,10 @@ class YoloSegmenter:
             return None
         return masks, confs
 
-    def segment(self, bgr: np.ndarray, roi=None) -> SegResult:
+    def segment(self, bgr: np.ndarray, roi=None, whole_if_empty: bool = True) -> SegResult:
+        """The strip in ``bgr``; with ``roi``, the network looks at that window first (see the module
+        doc). ``whole_if_empty=False``: a window that shows no strip gives "no strip in the window"
+        (``roi`` set) instead of a whole-frame pass, for a caller with a cheaper second opinion."""
         img = np.asarray(bgr) if bgr is not None else None
         if img is None or img.ndim != 3 or img.shape[2] != 3 or img.shape[0] < 8 or img.shape[1] < 8:
             shape = img.shape[:2] if img is not None and img.ndim >= 2 else (0, 0)
@@ -267,6 +278,10 @@ class YoloSegmenter:
             return empty_result(img.shape, "empty frame: no contrast")
         win = snap_roi(roi, (h, w), self.imgsz / max(h, w)) if roi is not None else None
         got = self._instances(img, win) if win is not None else None
+        if got is not None and len(got[1]) == 0 and not whole_if_empty:
+            r = empty_result(img.shape, "no strip in the window")
+            r.roi = win
+            return r
         if got is None or len(got[1]) == 0:
             # a strip the window cuts, or none in it: the network may miss a short stub of a strip
             # that swung away from the plan, so the whole frame decides

@@ -17,14 +17,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from vision.ort_runtime import available, cached_session
+from vision.ort_runtime import available, cached, cached_session
 
 __all__ = ["available", "ort_session", "OrtNet", "install"]
 
 
-def ort_session(weights_path: Path, sha256: str, threads: int = 1):
+def ort_session(weights_path: Path, sha256: str, threads: int = 1, precision: str = "fp32"):
     """An ONNX Runtime session of the YOLO weights at ``weights_path``, from the cached export their
-    SHA-256 names (exported now when it is missing or damaged)."""
+    SHA-256 names (exported now when it is missing or damaged); ``precision="int8"``: the graph
+    quantized by vision.yolo_int8 (made from that export, cached beside it)."""
+    if precision not in ("fp32", "int8"):
+        raise ValueError(f"segmenter precision {precision!r} (use fp32 | int8)")
+
     def export(tmp: Path) -> Path:
         # from a private copy: ultralytics writes the .onnx beside its input
         import shutil
@@ -35,7 +39,15 @@ def ort_session(weights_path: Path, sha256: str, threads: int = 1):
         return Path(ultralytics_offline().YOLO(str(src), task="segment").export(
             format="onnx", dynamic=True, simplify=False, opset=17, half=False, device="cpu", verbose=False))
 
-    return cached_session(f"segmenter-{sha256[:16]}.onnx", export, threads)
+    name = f"segmenter-{sha256[:16]}.onnx"
+    if precision == "fp32":
+        return cached_session(name, export, threads)
+    from vision import yolo_int8
+
+    def export_int8(tmp: Path) -> Path:
+        return yolo_int8.quantize(cached(name, export), tmp)
+
+    return cached_session(f"segmenter-{sha256[:16]}-{yolo_int8.RECIPE}.onnx", export_int8, threads)
 
 
 class OrtNet:

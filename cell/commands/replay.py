@@ -28,14 +28,18 @@ def _perception(data, args):
     pdoc = cfg_doc.get("perception") or {}
     if args.config:
         pc = load_config(args.config).perception
-        models, window = pc.models_dir, pc.segment_window
+        models, window, precision = pc.models_dir, pc.segment_window, pc.segmenter_precision
     else:
         from cell.config import ROOT, _path
         models = None if ("models_dir" in pdoc and pdoc["models_dir"] is None) else _path(
             pdoc.get("models_dir", "models"), ROOT)
         # a session recorded before perception.segment_window existed saw the whole frame
         window = bool(pdoc.get("segment_window", False))
-    perception = Perception(models, session_camera(data), threads=1, segment_window=window)
+        # and one recorded before perception.segmenter_precision ran the fp32 graph
+        precision = pdoc.get("segmenter_precision", "fp32")
+        precision = precision if precision in ("int8", "fp32") else "fp32"
+    perception = Perception(models, session_camera(data), threads=1, segment_window=window,
+                            segmenter_precision=precision)
     logged = ((data.provenance.get("hashes") or {}).get("regressor"))
     now = getattr(getattr(perception, "regressor", None), "sha256", None) or (
         file_sha256(Path(models) / "regressor.pt") if models is not None else "absent")
