@@ -1,6 +1,7 @@
 """Training (1 tiny epoch) and the evaluation command end to end on tiny datasets."""
 import json
 import math
+from pathlib import Path
 
 import pytest
 import yaml
@@ -10,6 +11,8 @@ from vision import regressor as rg
 from vision import shape_dataset as sd
 from vision import thresholds as th
 from vision.eval import summary
+
+REPO = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")
@@ -63,6 +66,26 @@ def test_eval_vision_writes_report_plots_and_thresholds(tiny):
     assert t.model_sha256 == rg.file_sha256(tiny / "models" / "regressor.pt")
     assert t.eps > 0 and all(w > 0 for w in t.weights.values())
     assert yaml.safe_load((out / "thresholds.yaml").read_text())["n_frames"] == 3
+    assert t.stats["segmenter"] == {"kind": "color"}
+
+
+@pytest.mark.skipif(not (REPO / "models" / "segmenter.pt").is_file(), reason="models/segmenter.pt absent")
+@pytest.mark.parametrize("precision", ["int8", "fp32"])
+def test_eval_vision_with_the_yolo_segmenter_records_which_graph_made_the_masks(tiny, precision):
+    """thresholds.yaml says which segmenter weights, graph and window its frames' masks came from."""
+    if not (tiny / "models" / "regressor.pt").is_file():
+        test_train_one_epoch_writes_model_card_and_resumes(tiny)
+    out = tiny / f"eval_{precision}"
+    assert cli(["eval-vision", str(tiny / "shapes"), "--models", str(REPO / "models"), "--regressor",
+                str(tiny / "models" / "regressor.pt"), "--segmenter", "yolo", "--precision", precision,
+                "--out", str(out), "--threads", "1", "--quiet"]) == 0
+    seg = th.load(out / "thresholds.yaml").stats["segmenter"]
+    assert seg["kind"] == "yolo" and seg["sha256"] == rg.file_sha256(REPO / "models" / "segmenter.pt")
+    assert seg["window"] is True and seg["precision"] == (precision if seg["backend"] == "onnxruntime" else "fp32")
+    assert json.loads((out / "report.json").read_text())["segmenter"] == seg
+    with pytest.raises(SystemExit) as bad:       # argparse's one-line error (cell.cli.OneLineParser)
+        cli(["eval-vision", str(tiny / "shapes"), "--segmenter", "yolo", "--precision", "int4", "--quiet"])
+    assert bad.value.code == 2
 
 
 def test_eval_refuses_a_non_dataset(tmp_path):

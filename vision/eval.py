@@ -142,11 +142,13 @@ def evaluate(folder: str | Path, perception, out_dir: str | Path, limit: int | N
     sha = perception.regressor.sha256 if perception.regressor is not None else "0" * 64
     rep = report(run, sha, quantile, n_frames)
     rep["dataset"] = str(folder)
+    rep["segmenter"] = segmenter_provenance(perception)
     rep["wall_s"] = round(time.perf_counter() - t0, 1)
     good = [r for r in run["records"] if r["confidence"] >= 0.5]
     errs = {n: [r["refined"][n] for r in good] for n in NAMES}
     thr = th.derive(errs, sha, quantile=quantile, n_frames=n_frames,
-                    stats={"dataset": str(folder), "frames_total": len(run["records"])})
+                    stats={"dataset": str(folder), "frames_total": len(run["records"]),
+                           "segmenter": rep["segmenter"]})
     tpath = Path(thresholds_path) if thresholds_path else out_dir / "thresholds.yaml"
     thr.save(tpath)
     rep["thresholds"] = {"path": str(tpath), **thr.to_dict()}
@@ -155,6 +157,17 @@ def evaluate(folder: str | Path, perception, out_dir: str | Path, limit: int | N
     with open(out_dir / "frames.jsonl", "w") as f:
         f.writelines(json.dumps(r) + "\n" for r in run["records"])
     return rep
+
+
+def segmenter_provenance(perception) -> dict:
+    """Which segmenter made the frames' masks, as thresholds.yaml's stats record it."""
+    seg = getattr(perception, "_segmenter", None)
+    if seg is None or not hasattr(seg, "weights_path"):
+        return {"kind": "color"}
+    from vision.regressor import file_sha256
+
+    return {"kind": "yolo", "sha256": file_sha256(seg.weights_path), "backend": seg.backend,
+            "precision": getattr(seg, "precision", "fp32"), "window": bool(getattr(perception, "segment_window", False))}
 
 
 def format_report(rep: dict) -> str:

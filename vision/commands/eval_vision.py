@@ -14,6 +14,8 @@ def configure(parser) -> None:
     parser.add_argument("--regressor", default=None, help="regressor file (default MODELS/regressor.pt)")
     parser.add_argument("--segmenter", default="auto", choices=("auto", "yolo", "color"),
                         help="auto: MODELS/segmenter.pt when present, else the colour threshold")
+    parser.add_argument("--precision", default="int8", choices=("int8", "fp32"),
+                        help="the YOLO segmenter's ONNX Runtime graph (int8: as the cell runs it)")
     parser.add_argument("--out", default=None, help="report folder (default runs/eval/<dataset name>)")
     parser.add_argument("--thresholds", default=None,
                         help="where to write thresholds.yaml (default OUT/thresholds.yaml)")
@@ -42,13 +44,12 @@ def run(args) -> int:
     if args.segmenter == "yolo" or (args.segmenter == "auto" and (models / "segmenter.pt").is_file()):
         from vision.segment import YoloSegmenter
 
-        seg = YoloSegmenter(models / "segmenter.pt")
+        seg = YoloSegmenter(models / "segmenter.pt", precision=args.precision)
     cam = ev.load_camera(folder)
     perc = Perception(None, cam, seg, regressor=reg, thresholds=None, threads=args.threads)
     out = Path(args.out) if args.out else REPO / "runs" / "eval" / folder.name
     rep = ev.evaluate(folder, perc, out, limit=args.limit, quantile=args.quantile, n_frames=args.n_frames,
                       progress=not args.quiet, thresholds_path=args.thresholds)
-    rep["segmenter"] = "yolo" if seg is not None else "color"
     print(ev.format_report(rep))
-    print(f"segmenter: {rep['segmenter']}; report {out / 'report.json'}, box plots {out / 'errors_boxplot.png'}")
+    print(f"segmenter: {'yolo (' + seg.backend + ' ' + seg.precision + ')' if seg is not None else 'color'}; report {out / 'report.json'}, box plots {out / 'errors_boxplot.png'}")
     return 0
