@@ -72,23 +72,21 @@ def _real_geometry_and_camera(job, cfg: CellConfig):
 
 
 def loop_params(cfg: CellConfig, perception) -> tuple[LoopParams, dict]:
-    """Weights, eps and N from thresholds.yaml (checked against the loaded regressor), config overrides."""
+    """Weights, eps and N from the configured thresholds.yaml (``perception.thresholds``, checked
+    against the loaded regressor), config overrides."""
     from vision import thresholds as th
-    t = getattr(perception, "thresholds", None)
-    src = "perception"
-    if t is None:
-        path = cfg.perception.thresholds
-        if not Path(path).is_file():
-            raise ConfigError(f"perception.thresholds: no file {path} (fix: run 'dlo-cell eval-vision DATASET' "
-                              f"to write it for the shipped model)")
-        t = th.load(path)
-        reg = getattr(perception, "regressor", None)
-        if reg is not None:
-            t.check_model(reg.sha256, str(path))
-        elif cfg.perception.models_dir is not None:
-            raise ConfigError(f"perception.models_dir: no regressor loaded from {cfg.perception.models_dir} "
-                              f"(fix: run 'dlo-cell train regressor' or set models_dir: null)")
-        src = str(path)
+    path = cfg.perception.thresholds
+    if not Path(path).is_file():
+        raise ConfigError(f"perception.thresholds: no file {path} (fix: run 'dlo-cell eval-vision DATASET' "
+                          f"to write it for the shipped model)")
+    t = th.load(path)
+    reg = getattr(perception, "regressor", None)
+    if reg is not None:
+        t.check_model(reg.sha256, str(path))
+    elif cfg.perception.models_dir is not None:
+        raise ConfigError(f"perception.models_dir: no regressor loaded from {cfg.perception.models_dir} "
+                          f"(fix: run 'dlo-cell train regressor' or set models_dir: null)")
+    src = str(path)
     p = cfg.perception
     params = LoopParams(weights=dict(t.weights), eps=p.eps or float(t.eps), n_frames=p.n_frames or int(t.n_frames),
                         max_age=p.max_age, min_confidence=p.min_confidence, elastica_min_k=p.elastica_min_k)
@@ -194,7 +192,10 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
     vision_proc = None
     if perception is None:
         from vision.pipeline import Perception
-        perception = Perception(cfg.perception.models_dir, camera_model, threads=1,
+        # the configured thresholds (not models_dir's own file): the logged exceeds and accuracy
+        # errors then use the weights the loop decides with
+        thr = cfg.perception.thresholds if Path(cfg.perception.thresholds).is_file() else None
+        perception = Perception(cfg.perception.models_dir, camera_model, threads=1, thresholds=thr,
                                 segment_window=cfg.perception.segment_window,
                                 segmenter_precision=cfg.perception.segmenter_precision)
         if realtime:
@@ -202,7 +203,7 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
             # the in-process instance above only serves the checks (regressor hash, thresholds)
             from cell.vision_proc import VisionProcess
             try:
-                vision_proc = VisionProcess(cfg.perception.models_dir, camera_model, threads=1,
+                vision_proc = VisionProcess(cfg.perception.models_dir, camera_model, threads=1, thresholds=thr,
                                             segment_window=cfg.perception.segment_window,
                                             segmenter_precision=cfg.perception.segmenter_precision)
             except RuntimeError as e:

@@ -100,3 +100,39 @@ def test_real_cell_config_refuses_dry_run(capsys):
 def test_wire_needs_dry_run(capsys):
     err = _one_line_exit_2(capsys, ["run", str(JOBS / "default.yaml"), "--wire"])
     assert "--wire" in err
+
+
+def test_the_configured_thresholds_file_is_the_one_the_loop_uses(tmp_path):
+    """perception.thresholds names the file, even where models_dir holds a thresholds.yaml of its own;
+    a missing file is a config error naming the key; one made for another regressor is refused."""
+    import types
+
+    import yaml
+
+    from _cell_util import ROOT
+    from cell.build import loop_params
+    from cell.config import load_config
+    from planning.validate import ConfigError
+    from vision import thresholds as th
+
+    shipped = th.load(ROOT / "models" / "thresholds.yaml")
+    doc = yaml.safe_load((ROOT / "models" / "thresholds.yaml").read_text())
+    doc["eps"] = 2.5 * shipped.eps
+    mine = tmp_path / "mine.yaml"
+    mine.write_text(yaml.safe_dump(doc))
+    perception = types.SimpleNamespace(regressor=types.SimpleNamespace(sha256=shipped.model_sha256),
+                                       thresholds=shipped)      # what Perception loaded from models_dir
+
+    def cfg(path):
+        p = tmp_path / "c.yaml"
+        p.write_text(f"base: {ROOT / 'config' / 'mock.yaml'}\nperception: {{thresholds: {path}}}\n")
+        return load_config(p)
+
+    params, info = loop_params(cfg(mine), perception)
+    assert params.eps == pytest.approx(2.5 * shipped.eps) and info["source"] == str(mine)
+    with pytest.raises(ConfigError, match="perception.thresholds"):
+        loop_params(cfg(tmp_path / "absent.yaml"), perception)
+    doc["model_sha256"] = "f" * 64
+    mine.write_text(yaml.safe_dump(doc))
+    with pytest.raises(ConfigError, match="model_sha256"):
+        loop_params(cfg(mine), perception)

@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vision.segment import ModelFileError, SegResult, YoloSegmenter, mask_box, touches_edge
+from vision.segment import (ModelFileError, SegResult, YoloSegmenter, inner_edge_touched, mask_box, snap_roi,
+                            touches_edge)
 
 REPO = Path(__file__).resolve().parent.parent
 WEIGHTS = REPO / "models" / "segmenter.pt"
@@ -352,6 +353,7 @@ def test_a_window_around_the_strip_gives_its_mask_cheaper_and_a_cut_strip_the_wh
     a window that cuts the strip, or holds none, makes the network look at the whole frame."""
     import time
 
+    cuts = 0
     for name, stage in (("steak", 2), ("salmon", 3), ("yellow_cheese", 1)):
         img, truth = _cell_frame(name, stage)
         x0, y0, x1, y1 = mask_box(truth)
@@ -361,12 +363,37 @@ def test_a_window_around_the_strip_gives_its_mask_cheaper_and_a_cut_strip_the_wh
         assert iou(win.mask, truth) > 0.8 and iou(win.mask, whole.mask) > 0.8
         cut = seg.segment(img, roi=(x0, y0, (x0 + x1) // 2, (y0 + y1) // 2))
         assert cut.roi is None and iou(cut.mask, truth) > 0.8, (name, stage)
+        # most of the strip in the window, its far third cut off: the network sees it cross the
+        # window's border (not an empty window), so the whole frame, even for a caller that asks
+        # for the window alone
+        for side in range(4):
+            roi = [x0 - 40, y0 - 40, x1 + 40, y1 + 40]
+            w, h = x1 - x0, y1 - y0
+            if side == 0:
+                roi[2] = x1 - w // 3
+            elif side == 1:
+                roi[0] = x0 + w // 3
+            elif side == 2:
+                roi[3] = y1 - h // 3
+            else:
+                roi[1] = y0 + h // 3
+            win_ = snap_roi(roi, img.shape[:2], seg.imgsz / max(img.shape[:2]))
+            if win_ is None or not (truth.any() and inner_edge_touched(
+                    truth[win_[1]:win_[3], win_[0]:win_[2]], win_, img.shape[:2])):
+                continue             # the snapped window still holds the strip whole: no cut to see
+            cut = seg.segment(img, roi=roi, whole_if_empty=False)
+            assert cut.roi is None and cut.n_instances == 1 and iou(cut.mask, truth) > 0.8, \
+                (name, stage, side, cut.reason)
+            cuts += 1
+    assert cuts >= 6, cuts
     # a window beside the strip (on whichever side has room): none in it, so the whole frame
     W = img.shape[1]
     far_box = (x1 + 70, y0, x1 + 200, y1) if x1 + 200 < W else (x0 - 200, y0, x0 - 70, y1)
     assert far_box[0] >= 0 and far_box[2] <= W, (x0, x1, W)
     far = seg.segment(img, roi=far_box)
     assert far.roi is None and far.n_instances == 1 and iou(far.mask, truth) > 0.8
+    alone = seg.segment(img, roi=far_box, whole_if_empty=False)     # the caller's cheaper second opinion first
+    assert alone.roi is not None and alone.n_instances == 0 and "window" in alone.reason
     # the saving: the window is a fraction of the frame
     img, truth = _cell_frame("steak", 2)
     x0, y0, x1, y1 = mask_box(truth)

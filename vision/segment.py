@@ -25,6 +25,9 @@ from vision.yolo_offline import ultralytics_offline
 
 REBUILD = "dlo-cell train segmenter"   # the command that rebuilds models/segmenter.pt
 EDGE_MARGIN_PX = 1
+# a mask of a strip the window cuts may stop this many network pixels short of the window's side
+# (the 1/4-resolution prototypes fade at the input's border): that counts as touching it
+INNER_MARGIN_NET_PX = 2
 
 
 class ModelFileError(RuntimeError):
@@ -257,8 +260,10 @@ class YoloSegmenter:
 
             masks = np.stack([cv2.resize(m.astype(np.uint8), (sw, sh), interpolation=cv2.INTER_NEAREST) > 0
                               for m in masks])
-        if roi is not None and any(inner_edge_touched(m, roi, (h, w)) for m in masks):
-            return None
+        if roi is not None:
+            margin = max(EDGE_MARGIN_PX, int(np.ceil(INNER_MARGIN_NET_PX / scale)))
+            if any(inner_edge_touched(m, roi, (h, w), margin) for m in masks):
+                return None
         return masks, confs
 
     def segment(self, bgr: np.ndarray, roi=None, whole_if_empty: bool = True) -> SegResult:
