@@ -43,7 +43,9 @@ class Thresholds:
     def save(self, path: str | Path) -> Path:
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text("# written by dlo-cell eval-vision; weights = 1/sigma of each error\n"
+        by = ("dlo-cell thresholds, from sessions of nominal placements" if self.stats.get("method") == "sessions"
+              else "dlo-cell eval-vision")
+        p.write_text(f"# written by {by}; weights = 1/sigma of each error\n"
                      + yaml.safe_dump(self.to_dict(), sort_keys=False))
         return p
 
