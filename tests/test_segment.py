@@ -260,6 +260,15 @@ def test_int8_graph_gives_the_fp32_masks_and_is_cached_by_hash_and_recipe(seg, t
     assert any(n.endswith("cv3.0.2/Conv") for n in kept_float)
     assert not any(n.endswith("cv3.0.0/conv/Conv") or "/proto/" in n for n in kept_float)
     assert any(n.op_type == "QuantizeLinear" for n in nodes)
+    # a quantizer that fails (another onnxruntime's tools): the fp32 graph runs, with a warning
+    def broken(*a, **k):
+        raise RuntimeError("quantizer exploded")
+
+    monkeypatch.setattr(yolo_int8, "quantize", broken)
+    monkeypatch.setenv("DLO_CELL_CACHE", str(tmp_path / "fresh"))
+    with pytest.warns(RuntimeWarning, match="fp32 graph"):
+        fallback = YoloSegmenter(WEIGHTS, precision="int8")
+    assert (fallback.backend, fallback.precision) == ("onnxruntime", "fp32")
     with pytest.raises(ValueError, match="int8 runs on ONNX Runtime"):
         YoloSegmenter(WEIGHTS, backend="torch", precision="int8")
     with pytest.raises(ValueError, match="precision"):

@@ -481,7 +481,6 @@ class Perception:
             try:
                 img = np.asarray(image)
                 seg = segm.segment(img, roi=win, whole_if_empty=not colour) if win is not None else segm.segment(img)
-                alt = None
                 if seg.n_instances == 0 and colour:
                     # the model missed the strip (a flat strip on the tray, unusual light): the strip's
                     # colour near the plan is a second opinion; the fit and coverage still judge it.

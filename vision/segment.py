@@ -225,8 +225,19 @@ class YoloSegmenter:
         from vision.regressor import file_sha256
         sha = file_sha256(self.weights_path)
         blank = np.full((240, 320, 3), 127, np.uint8)
-        yolo_ort.install(self.model, lambda: self._predict(blank),
-                         yolo_ort.ort_session(self.weights_path, sha, threads, precision))
+        session = None
+        if precision == "int8":
+            try:
+                session = yolo_ort.ort_session(self.weights_path, sha, threads, "int8")
+            except Exception as e:  # noqa: BLE001 - the quantizer's own errors: the fp32 graph still runs
+                import warnings
+
+                warnings.warn(f"segmenter: int8 graph not made ({type(e).__name__}: {str(e)[:80]}); "
+                              f"running the fp32 graph", RuntimeWarning, stacklevel=3)
+                precision = "fp32"
+        if session is None:
+            session = yolo_ort.ort_session(self.weights_path, sha, threads, "fp32")
+        yolo_ort.install(self.model, lambda: self._predict(blank), session)
         self.precision = precision
         return "onnxruntime"
 
