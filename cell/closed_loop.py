@@ -34,6 +34,10 @@ class LoopParams:
     # below this planned modulus the strip is nearly straight and its elastica parameters (L~, s0)
     # are not observable: the elastica term is left out of the error there (shape and tangent stay)
     elastica_min_k: float = 0.0
+    # the planned stages the rule applies in. All three: at the touch the plan's last stage I node
+    # is a straight strip (k ~ 0.005) and its L~ and s0 are as unobservable as in stage II's first
+    # nodes (a false alarm at every touch otherwise). Sessions recorded before the field: (2, 3)
+    elastica_min_k_stages: tuple = (1, 2, 3)
 
 
 @dataclass(frozen=True)
@@ -73,20 +77,22 @@ class ClosedLoop:
         """After a re-plan the reference changes: the count starts again."""
         self.run = 0
 
-    def weights_for(self, planned_k: float | None) -> dict:
+    def weights_for(self, planned_k: float | None, planned_stage: int | None = None) -> dict:
         w = self.params.weights
+        if planned_stage is not None and int(planned_stage) not in self.params.elastica_min_k_stages:
+            return w
         if planned_k is not None and math.isfinite(planned_k) and planned_k < self.params.elastica_min_k:
             return {k: v for k, v in w.items() if k != "elastica"}
         return w
 
     def update(self, now: float, frame_t: float, errors: dict, confidence: float,
-               reason: str = "", planned_k: float | None = None) -> Decision:
+               reason: str = "", planned_k: float | None = None, planned_stage: int | None = None) -> Decision:
         p = self.params
         age = now - frame_t
         if not math.isfinite(frame_t) or age > p.max_age:
             d = Decision(frame_t, Verdict.STALE, math.nan, self.run, f"estimate {age:.3f} s old > {p.max_age} s")
         else:
-            e = accuracy_error(errors, self.weights_for(planned_k))
+            e = accuracy_error(errors, self.weights_for(planned_k, planned_stage))
             conf = float(confidence) if confidence is not None else math.nan
             if not math.isfinite(e) or not math.isfinite(conf) or conf < p.min_confidence:
                 why = "error not finite" if not math.isfinite(e) else f"confidence {conf:.2f}"

@@ -101,7 +101,8 @@ def session_loop_params(data: SessionData) -> LoopParams:
         raise ValueError("the session has no loop_params in its provenance")
     return LoopParams(weights=dict(d["weights"]), eps=float(d["eps"]), n_frames=int(d["n_frames"]),
                       max_age=float(d.get("max_age", 0.2)), min_confidence=float(d.get("min_confidence", 0.5)),
-                      elastica_min_k=float(d.get("elastica_min_k", 0.0)))
+                      elastica_min_k=float(d.get("elastica_min_k", 0.0)),
+                      elastica_min_k_stages=tuple(int(s) for s in d.get("elastica_min_k_stages", (2, 3))))
 
 
 def session_camera(data: SessionData):
@@ -164,7 +165,7 @@ def replay(data: SessionData, perception, *, realtime: bool = False, on_frame=No
                 gen = g
             now = _f(logged.get("decided_at"))
             d = loop.update(now if math.isfinite(now) else t, t, dict(e.errors or {}), e.confidence, e.reason,
-                            planned_k=float(node.k) if int(node.stage) in (2, 3) else None)
+                            planned_k=float(node.k), planned_stage=int(node.stage))
             rv, re = d.verdict.value, d.error
         fr = FrameResult(t=t, frame=int(est.get("frame", -1)), stage=logged.get("stage"),
                          logged_error=_f(logged.get("weighted")), replay_error=_f(re), logged_verdict=verdict,

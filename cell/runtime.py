@@ -550,7 +550,7 @@ class CellRun:
         if act and node is not None:
             errors, conf, reason = self._est_fields(est)
             dec = self.closed.update(self.clock.now(), frame.t, errors, conf, reason,
-                                     planned_k=float(node.k) if int(node.stage) in (2, 3) else None)
+                                     planned_k=float(node.k), planned_stage=int(node.stage))
             self._last_decision = dec
             if dec.verdict in (Verdict.OK, Verdict.HIGH, Verdict.RECOVER):
                 self._last_good_estimate_t = frame.t

@@ -48,9 +48,10 @@ perception:
   thresholds: models/thresholds.yaml   # written by `dlo-cell eval-vision`, stamped with the model hash
   max_age: 0.2               # s: older estimates are never acted on
   min_confidence: 0.5
-  # nearly straight strips (start of stage II): L~ and s0 are not observable, compare shape and
-  # tangent only
-  elastica_min_k: 0.05
+  # nearly straight strips (the touch, the start of stage II): L~ and s0 are not observable,
+  # compare shape and tangent only. On 20 nominal campaign sessions (5 019 decided frames) the
+  # elastica error's p95 is 2.5-2.8 below k = 0.1, 0.14 at k 0.1-0.15 and <= 0.06 above 0.15
+  elastica_min_k: 0.15
   # the segmenter looks at the corridor around the planned shape first, the whole frame when a
   # strip crosses the corridor's border or none is in it (false: always the whole frame)
   segment_window: true

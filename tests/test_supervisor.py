@@ -159,3 +159,18 @@ def test_elastica_term_is_left_out_only_for_nearly_straight_planned_nodes():
     assert d.verdict is Verdict.HIGH and abs(d.error - 10.5) < 1e-9
     d = loop.update(1.2, 1.2, ill, 0.9)                             # no planned k (stage I): all terms
     assert abs(d.error - 10.5) < 1e-9
+
+
+def test_elastica_term_is_left_out_for_a_straight_stage_one_node_at_the_touch():
+    """The plan's last transport node is a straight strip (k ~ 0.005); at the touch the strip
+    already shows stage II and its L~ is as unobservable: that frame must not ask for a recovery.
+    Sessions recorded before the rule (stages 2, 3 only) replay as they ran."""
+    from cell.closed_loop import Verdict
+    ill = {"shape": 0.001, "elastica": 0.9, "tangent": 0.01}
+    loop = _loop(elastica_min_k=0.05)
+    d = loop.update(1.0, 1.0, ill, 0.9, planned_k=0.005, planned_stage=1)
+    assert d.verdict is Verdict.OK and abs(d.error - 1.5) < 1e-9
+    old = _loop(elastica_min_k=0.05, elastica_min_k_stages=(2, 3))
+    d = old.update(1.0, 1.0, ill, 0.9, planned_k=0.005, planned_stage=1)
+    assert d.verdict is Verdict.HIGH and abs(d.error - 10.5) < 1e-9
+    assert old.update(1.1, 1.1, ill, 0.9, planned_k=0.005, planned_stage=2).verdict is Verdict.OK

@@ -34,12 +34,13 @@ DECIDED = ("ok", "high", "recover")     # verdicts of frames the loop compared w
 
 @dataclass(frozen=True)
 class SessionErrors:
-    """The decided frames of one session, in order: errors (N, 3) and the plan's k of each."""
+    """The decided frames of one session, in order: errors (N, 3), the plan's k and stage of each."""
 
     name: str
     errors: np.ndarray
     planned_k: np.ndarray
     regressor_sha256: str
+    planned_stage: np.ndarray | None = None     # None: every frame counts as gated by k
 
 
 def session_errors(data, name: str = "") -> SessionErrors:
@@ -48,7 +49,7 @@ def session_errors(data, name: str = "") -> SessionErrors:
     for _, est in data.topic("/vision/estimate"):
         node = est.get("planned_node") or {}
         if "frame" in est and "k" in node:
-            ks[int(est["frame"])] = float(node["k"])
+            ks[int(est["frame"])] = (float(node["k"]), int(node.get("stage", 0)))
     rows, k = [], []
     for _, d in data.topic("/vision/errors"):
         if d.get("verdict") not in DECIDED:
@@ -57,16 +58,25 @@ def session_errors(data, name: str = "") -> SessionErrors:
         if not all(math.isfinite(v) for v in e):
             continue
         rows.append(e)
-        k.append(ks.get(int(d.get("frame", -1)), math.nan))
+        k.append(ks.get(int(d.get("frame", -1)), (math.nan, 0)))
     sha = str(((data.provenance or {}).get("hashes") or {}).get("regressor", ""))
-    return SessionErrors(name or str(data.path), np.asarray(rows, float).reshape(-1, 3), np.asarray(k, float), sha)
+    kk = np.asarray(k, float).reshape(-1, 2)
+    return SessionErrors(name or str(data.path), np.asarray(rows, float).reshape(-1, 3), kk[:, 0], sha,
+                         kk[:, 1].astype(int))
 
 
-def weighted(s: SessionErrors, weights: dict, elastica_min_k: float) -> np.ndarray:
-    """The loop's accuracy error of each frame (cell.closed_loop.ClosedLoop.weights_for)."""
+def uses_elastica(s: SessionErrors, elastica_min_k: float, stages=(1, 2, 3)) -> np.ndarray:
+    """Frames whose error has the elastica term (cell.closed_loop.ClosedLoop.weights_for)."""
+    gated = np.isfinite(s.planned_k) & (s.planned_k < elastica_min_k)
+    if s.planned_stage is not None:
+        gated &= np.isin(s.planned_stage, stages)
+    return ~gated
+
+
+def weighted(s: SessionErrors, weights: dict, elastica_min_k: float, stages=(1, 2, 3)) -> np.ndarray:
+    """The loop's accuracy error of each frame."""
     w = np.array([weights[n] for n in NAMES], float)
-    use_el = ~(np.isfinite(s.planned_k) & (s.planned_k < elastica_min_k))
-    W = np.where(use_el[:, None], w[None], w[None] * np.array([1.0, 0.0, 1.0]))
+    W = np.where(uses_elastica(s, elastica_min_k, stages)[:, None], w[None], w[None] * np.array([1.0, 0.0, 1.0]))
     return (s.errors * W).sum(axis=1)
 
 
@@ -95,10 +105,9 @@ def derive(sessions: list[SessionErrors], n_frames: int = 3, margin: float = 1.2
     if not margin >= 1.0:
         raise ConfigError(f"--margin: must be >= 1, got {margin}")
     E = np.vstack([s.errors for s in sessions])
-    K = np.concatenate([s.planned_k for s in sessions])
     if len(E) < 20:
         raise ConfigError(f"sessions: {len(E)} decided frames in all (fix: give more or longer nominal sessions)")
-    use_el = ~(np.isfinite(K) & (K < elastica_min_k))
+    use_el = np.concatenate([uses_elastica(s, elastica_min_k) for s in sessions])
     sig = {"shape": float(np.std(E[:, 0])), "elastica": float(np.std(E[use_el, 1])) if use_el.sum() > 1 else 1.0,
            "tangent": float(np.std(E[:, 2]))}
     w = {n: 1.0 / max(sig[n], 1e-9) for n in NAMES}
