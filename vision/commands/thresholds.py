@@ -39,6 +39,7 @@ def run(args) -> int:
         raise ConfigError(f"sessions: recorded with elastica_min_k {sorted(mink)} (fix: --elastica-min-k)")
     k_min = args.elastica_min_k if args.elastica_min_k is not None else next(iter(mink))
     thr = st.derive(runs, n_frames=args.n_frames, margin=args.margin, elastica_min_k=k_min)
+    thr.stats["session_dirs"] = sorted({str(Path(p).parent) for p in args.sessions})
     out = thr.save(args.out)
     s = thr.stats
     print(f"{s['sessions']} sessions, {s['frames']} decided frames; weights "
