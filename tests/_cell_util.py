@@ -94,3 +94,14 @@ def after_placing(delay: float):
             state["t"] = run.clock.now()
         return state["t"] is not None and run.clock.now() >= state["t"] + delay
     return when
+
+
+def record_until(tmp: Path, name: str, delay: float, job: str = "default.yaml"):
+    """A dry run of ``job`` on write_config(tmp), stopped ``delay`` s into placing, recorded to
+    tmp / name: (session path, result, run)."""
+    path = tmp / name
+    run, _parts, sess = make_run(JOBS / job, write_config(tmp), path,
+                                 faults=[(after_placing(delay), lambda: run.request_stop("recorded enough"), "stop")])
+    res = run.run()
+    sess.close()
+    return path, res, run

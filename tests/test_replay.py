@@ -5,7 +5,7 @@ import math
 import shutil
 
 import pytest
-from _cell_util import JOBS, after_placing, make_run, write_config
+from _cell_util import record_until
 
 from cell.cli import main
 from cell.replay import replay, session_camera
@@ -15,14 +15,7 @@ from vision.pipeline import Perception
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("replay")
-    cfg = write_config(tmp)
-    path = tmp / "rec.mcap"
-    run, parts, sess = make_run(JOBS / "default.yaml", cfg, path,
-                                faults=[(after_placing(3.0), lambda: run.request_stop("recorded enough"), "stop")])
-    res = run.run()
-    sess.close()
-    return path, res, run
+    return record_until(tmp_path_factory.mktemp("replay"), "rec.mcap", 3.0)
 
 
 def test_replay_reproduces_every_decision(session):

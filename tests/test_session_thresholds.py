@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from _cell_util import JOBS, after_placing, make_run, write_config
+from _cell_util import record_until
 
 from cell.cli import main
 from cell.closed_loop import ClosedLoop, LoopParams, Verdict
@@ -77,12 +77,7 @@ def test_bad_session_sets_are_refused():
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sessthr")
-    cfg = write_config(tmp)
-    path = tmp / "nominal.mcap"
-    run, parts, sess = make_run(JOBS / "default.yaml", cfg, path,
-                                faults=[(after_placing(4.0), lambda: run.request_stop("recorded enough"), "stop")])
-    run.run()
-    sess.close()
+    path, _res, run = record_until(tmp, "nominal.mcap", 4.0)
     return tmp, path, run
 
 
