@@ -127,3 +127,27 @@ def test_a_short_centreline_is_matched_at_the_end_it_really_has(cut):
     assert er.shape_error(res.shape, true) < 1.5e-3
     assert res.seen[1] - res.seen[0] == pytest.approx(0.88 * L_F, rel=0.03)
     assert (res.seen[0] > 0.05 * L_F) == (cut == "tip")
+
+
+def test_best_fit_does_not_polish_a_candidate_that_starts_far_worse_than_a_polished_fit(monkeypatch):
+    """The skip rule: the near candidate is polished; one starting 3x farther from the points than
+    that fit ended is not (skip_factor=inf polishes it, and the answer is the same)."""
+    x_true = np.array([0.6, 0.25, 0.7, SETUP.x_tip, 0.0, 0.9, 0.0])
+    s = np.linspace(0.0, L_F, 24)
+    obs = refine.model_points(x_true[None], s, L_F)[0, :, :2] + np.random.default_rng(0).normal(0, 3e-4, (24, 2))
+    pb = refine.Problem(obs=obs, s=s, L_f=L_F, base_prior=x_true[[3, 4, 5]])
+    near = x_true + np.array([0.03, 0.01, 0.02, 0.001, 0.0, 0.02, 0.0])
+    far = x_true + np.array([-0.4, 0.3, 0.3, 0.02, 0.0, -0.6, 0.0])
+    polished = []
+    real_fit = refine.fit
+
+    def counting(pb_, x0, start="", max_nfev=40):
+        polished.append(start)
+        return real_fit(pb_, x0, start, max_nfev)
+
+    monkeypatch.setattr(refine, "fit", counting)
+    got = refine.best_fit(pb, {"near": near, "far": far}, max_nfev=12)
+    assert polished == ["near"] and got.rms < 6e-4
+    polished.clear()
+    every = refine.best_fit(pb, {"near": near, "far": far}, max_nfev=12, skip_factor=math.inf)
+    assert polished == ["near", "far"] and every.rms == pytest.approx(got.rms, abs=1e-6)
