@@ -23,7 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "dataset": ("vision.commands.dataset", "generate the synthetic and camera-like datasets"),
     "train": ("vision.commands.train", "train the segmenter or the elastica regressor"),
     "eval-vision": ("vision.commands.eval_vision", "evaluate the perception pipeline, write thresholds.yaml"),
-    "thresholds": ("vision.commands.thresholds", "derive thresholds.yaml from sessions of nominal placements"),
+    "thresholds": ("cell.commands.thresholds", "derive thresholds.yaml from sessions of nominal placements"),
     "ursim": ("drivers.ursim.command", "start the loopback UR controller simulator"),
 }
 

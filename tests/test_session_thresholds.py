@@ -11,7 +11,7 @@ from _cell_util import record_until
 from cell.cli import main
 from cell.closed_loop import ClosedLoop, LoopParams, Verdict
 from planning.validate import ConfigError
-from vision import session_thresholds as st
+from cell import session_thresholds as st
 from vision import thresholds as th
 
 SHA = "ab" * 32

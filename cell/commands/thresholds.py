@@ -1,4 +1,4 @@
-"""`dlo-cell thresholds SESSION.mcap ...`: thresholds.yaml from nominal placements (vision.session_thresholds)."""
+"""`dlo-cell thresholds SESSION.mcap ...`: thresholds.yaml from nominal placements (cell.session_thresholds)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -18,7 +18,7 @@ def configure(parser) -> None:
 
 def run(args) -> int:
     from cell.session import SessionUnreadable, read_session
-    from vision import session_thresholds as st
+    from cell import session_thresholds as st
 
     runs, mink = [], set()
     for p in args.sessions:

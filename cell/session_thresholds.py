@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cell.closed_loop import ClosedLoop, LoopParams
 from planning.validate import ConfigError
 from vision import thresholds as th
 
@@ -65,18 +66,18 @@ def session_errors(data, name: str = "") -> SessionErrors:
                          kk[:, 1].astype(int))
 
 
-def uses_elastica(s: SessionErrors, elastica_min_k: float, stages=(1, 2, 3)) -> np.ndarray:
-    """Frames whose error has the elastica term (cell.closed_loop.ClosedLoop.weights_for)."""
-    gated = np.isfinite(s.planned_k) & (s.planned_k < elastica_min_k)
-    if s.planned_stage is not None:
-        gated &= np.isin(s.planned_stage, stages)
-    return ~gated
+def uses_elastica(s: SessionErrors, elastica_min_k: float) -> np.ndarray:
+    """Frames whose error has the elastica term, by the loop's own rule (ClosedLoop.weights_for)."""
+    rule = ClosedLoop(LoopParams(weights={n: 1.0 for n in NAMES}, eps=1.0, n_frames=1, elastica_min_k=elastica_min_k))
+    stages = s.planned_stage if s.planned_stage is not None else [None] * len(s.planned_k)
+    return np.array([("elastica" in rule.weights_for(float(k), None if st is None else int(st)))
+                     for k, st in zip(s.planned_k, stages)], bool)
 
 
-def weighted(s: SessionErrors, weights: dict, elastica_min_k: float, stages=(1, 2, 3)) -> np.ndarray:
+def weighted(s: SessionErrors, weights: dict, elastica_min_k: float) -> np.ndarray:
     """The loop's accuracy error of each frame."""
     w = np.array([weights[n] for n in NAMES], float)
-    W = np.where(uses_elastica(s, elastica_min_k, stages)[:, None], w[None], w[None] * np.array([1.0, 0.0, 1.0]))
+    W = np.where(uses_elastica(s, elastica_min_k)[:, None], w[None], w[None] * np.array([1.0, 0.0, 1.0]))
     return (s.errors * W).sum(axis=1)
 
 
