@@ -22,9 +22,11 @@ ROOT = Path(__file__).resolve().parents[1]
 PAST_TRANSPORT = {"TRANSPORT", "TIP_ROLL", "LAY", "RECOVER", "RELEASE", "RETREAT", "DONE"}
 
 
-def _run_until_past_transport(log: Path, timeout: float = 90.0, mode: str = "--wire") -> tuple[int, str, bool]:
+def _run_until_past_transport(log: Path, timeout: float = 150.0, mode: str = "--wire") -> tuple[int, str, bool]:
     """Run the CLI; once a state after TRANSPORT shows on the status lines, press Ctrl-C (the run
-    then brings the arm to rest and closes the session). Returns (exit code, output, interrupted)."""
+    then brings the arm to rest and closes the session). Returns (exit code, output, interrupted).
+    Stage II comes ~40 s in on a quiet host; a shared one has taken over 90 s (four processes at
+    real time on 2 cores), hence the room: the test checks what the run does, not how fast."""
     proc = subprocess.Popen([sys.executable, "-m", "cell.cli", "run", "config/jobs/default.yaml", "--dry-run",
                              mode, "--yes", "--log", str(log)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
@@ -51,7 +53,7 @@ def _run_until_past_transport(log: Path, timeout: float = 90.0, mode: str = "--w
     return rc, b"".join(chunks).decode(errors="replace"), interrupted
 
 
-@pytest.mark.timeout(100)
+@pytest.mark.timeout(170)
 def test_wire_dry_run_drives_the_simulator_through_transport_and_rests(tmp_path):
     log = tmp_path / "wire.mcap"
     rc, out, interrupted = _run_until_past_transport(log)
@@ -92,7 +94,7 @@ def test_wire_dry_run_drives_the_simulator_through_transport_and_rests(tmp_path)
     assert any(s in PAST_TRANSPORT for s in seen)
 
 
-@pytest.mark.timeout(100)
+@pytest.mark.timeout(170)
 def test_realtime_dry_run_runs_the_mock_arm_in_the_control_process(tmp_path):
     """--realtime: the wall clock, the mock arm and the 500 Hz loop in the control process (a loop
     thread beside the planner and perception starved on the GIL: "robot state 50 ms old" at HOME)."""
