@@ -61,13 +61,11 @@ def live_frames(folder: Path, n: int):
     """(images, [(job, node)], camera) of the first ``n`` frames of a shapes dataset."""
     import cv2
 
-    from drivers.camera_model import PinholeCamera
-    from vision.eval import job_of
+    from vision.eval import job_of, load_camera
 
     labels = sd.read_labels(folder)[:n]
     images = [cv2.imread(str(folder / d["image"]), cv2.IMREAD_COLOR) for d in labels]
-    return images, [(job_of(d), sd.LabelNode.from_label(d)) for d in labels], \
-        PinholeCamera.from_yaml(folder / "camera.yaml")
+    return images, [(job_of(d), sd.LabelNode.from_label(d)) for d in labels], load_camera(folder)
 
 
 def main() -> int:
