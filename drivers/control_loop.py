@@ -130,7 +130,9 @@ class ControlLoop:
         self.gain = float(gain)
         self.stop_decel = float(stop_decel)
         self.kick = bool(kick_watchdog)
-        # Cycles without a new state timestamp before the loop stops the arm (25 = 50 ms; 0 = never).
+        # Periods without a new state timestamp before the loop stops the arm (25 = 50 ms; 0 = never).
+        # Counted on the loop's clock, not in ticks: a loop that overruns and skips cycles still
+        # stops after stale_limit periods of a frozen stream.
         self.stale_limit = int(stale_limit)
         # After a refused command: how long to wait for the state to show why (s, loop clock).
         self.refusal_grace = float(refusal_grace)
@@ -139,7 +141,8 @@ class ControlLoop:
         self.last_state = None
         self.last_command = None        # (q, dq, ddq, done) of the last cycle
         self.done = False
-        self.stale_cycles = 0           # consecutive cycles whose state timestamp did not advance
+        self.stale_cycles = 0           # periods since the state timestamp last advanced (loop clock)
+        self._fresh_at = None           # loop-clock time the state timestamp last advanced
         self.rt_status: rt.RtStatus | None = None
         self._mailbox: collections.deque = collections.deque()
         self._next_deadline = None
@@ -156,6 +159,7 @@ class ControlLoop:
         st = self.robot.state()
         self.streamer.reset(np.asarray(st.q, dtype=float), np.asarray(st.dq, dtype=float))
         self.last_state = st
+        self._fresh_at = self.clock.now()
 
     def clear_fault(self) -> None:
         """After the operator's reset: resume from the arm's state."""
@@ -185,10 +189,11 @@ class ControlLoop:
             return False
         prev = self.last_state
         self.last_state = st
-        if prev is not None and st.t <= prev.t:
-            self.stale_cycles += 1
-        else:
-            self.stale_cycles = 0
+        now = self.clock.now()
+        if prev is None or st.t > prev.t or self._fresh_at is None:
+            self._fresh_at = now
+        # rounded: on the lock-step clock k periods of float steps must read as k
+        self.stale_cycles = round((now - self._fresh_at) / self.period + 1e-6) if now > self._fresh_at else 0
         if self.stale_cycles >= self.stale_limit > 0 and not self.fault:
             # Streaming blind is unsafe: stop the arm (commands still reach the controller).
             self._halt(f"state stream frozen: timestamp unchanged for {self.stale_cycles} cycles")

@@ -316,7 +316,12 @@ class URRTDERobot:
 
     def _read_state(self, r, connected: bool) -> RobotState:
         try:
+            # Each getter reads the newest package on its own, so a package may land between two
+            # of them. The runtime state goes first and the safety codes after: safety codes at
+            # least as new as the runtime state, so an e-stop that stops the program in the
+            # package just read is never taken for a plain program stop.
             ts = float(r.getTimestamp())
+            runtime = int(r.getRuntimeState())
             q = np.asarray(r.getActualQ(), dtype=float)
             dq = np.asarray(r.getActualQd(), dtype=float)
             pose = np.asarray(r.getActualTCPPose(), dtype=float)
@@ -324,7 +329,6 @@ class URRTDERobot:
             force = np.asarray(r.getActualTCPForce(), dtype=float)
             safety = int(r.getSafetyMode())
             bits = int(r.getSafetyStatusBits())
-            runtime = int(r.getRuntimeState())
             mode = int(r.getRobotMode())
         except RuntimeError as e:
             raise ConnectionError(f"state: RTDE receive from {self.host} failed ({e})") from None

@@ -24,6 +24,7 @@ BIT_SAFEGUARD = 1 << 4
 BIT_VIOLATION = 1 << 8
 BIT_FAULT = 1 << 9
 RUNTIME_PLAYING = 2
+_RUNTIME_NAMES = {0: "STOPPING", 1: "STOPPED", 2: "PLAYING", 3: "PAUSING", 4: "PAUSED", 5: "RESUMING"}
 
 
 @dataclass(frozen=True)
@@ -37,11 +38,16 @@ class Trip:
 class SafetyModeMonitor:
     """Controller safety mode and status bits: protective / emergency stop -> FAULT."""
 
-    def __init__(self, require_program: bool = True):
+    def __init__(self, require_program: bool = True, program_grace: float = 0.006):
         self.require_program = require_program
+        # s of state packages (the state's own clock) that a program stop with normal safety must
+        # last before it trips as one: a safety stop may end the program a package before the
+        # safety mode shows, and the cause must then name the safety stop
+        self.program_grace = float(program_grace)
+        self.reset()
 
     def reset(self) -> None:
-        pass
+        self._stopped_t = None        # state time a program stop (normal safety) was first seen
 
     def check(self, now, robot_state, camera_t=None, loop_stats=None) -> Trip | None:
         st = robot_state
@@ -60,8 +66,16 @@ class SafetyModeMonitor:
         if bits & (BIT_SAFEGUARD | BIT_VIOLATION | BIT_FAULT) or mode not in _MOVING_MODES:
             return Trip("safety_mode", f"safety mode {_MODE_NAMES.get(mode, mode)} (bits 0x{bits:x})", now)
         if self.require_program and int(getattr(st, "runtime_state", RUNTIME_PLAYING)) != RUNTIME_PLAYING:
-            return Trip("program_stopped", f"control script not running (runtime state "
-                                           f"{int(st.runtime_state)})", now)
+            t = float(getattr(st, "t", now))
+            if self._stopped_t is None or t < self._stopped_t:
+                self._stopped_t = t
+            if t - self._stopped_t < self.program_grace - 1e-9:
+                return None
+            rs = int(st.runtime_state)
+            # The same words as the driver's reason: whichever sees the stop first, the cause reads alike.
+            return Trip("program_stopped", f"program stopped on the controller: control script not running "
+                                           f"({_RUNTIME_NAMES.get(rs, f'runtime state {rs}')})", now)
+        self._stopped_t = None
         return None
 
 

@@ -109,6 +109,24 @@ def test_frozen_state_stream_is_seen_by_the_loop_and_a_stop_brings_the_arm_to_re
     assert comes_to_rest(robot, clock, 1.0)
 
 
+def test_a_loop_that_overruns_still_stops_after_the_stale_limits_time_not_its_tick_count():
+    """A loaded host: each cycle takes 3 periods (the real-time loop skips the missed ones). The
+    frozen stream must stop the arm after stale_limit periods of time (50 ms), not after
+    stale_limit ticks (150 ms): CI once streamed blind through a 0.5 s gap this way."""
+    clock, robot, loop = moving_cell()
+    robot.inject(Fault.FROZEN_STATE, duration=1.0)
+    t0 = clock.now()
+    ticks = 0
+    while not loop.fault and clock.now() - t0 < 0.2:
+        clock.advance(3 * STEP)
+        loop.tick()
+        ticks += 1
+    assert "state stream frozen" in loop.fault
+    assert abs(clock.now() - t0 - 0.05) <= 3 * STEP + 1e-9, clock.now() - t0    # within one slow cycle
+    assert ticks < loop.stale_limit // 2
+    assert comes_to_rest(robot, clock, 1.0)
+
+
 def test_latency_spike_delays_states_and_commands():
     clock, robot, loop = moving_cell()
     robot.inject(Fault.LATENCY_SPIKE, delay=0.04, duration=0.3)

@@ -384,7 +384,18 @@ def test_safety_mode_monitor():
     assert m.check(0.0, _state(safety_mode=3)).kind == "protective_stop"
     assert m.check(0.0, _state(safety_status_bits=1 << 7, safety_mode=7)).kind == "emergency_stop"
     assert m.check(0.0, _state(safety_mode=5, safety_status_bits=1 << 4)).kind == "safety_mode"
-    assert m.check(0.0, _state(runtime_state=1)).kind == "program_stopped"
+    # a program stop with normal safety trips once it lasts the grace (3 packages) ...
+    assert m.check(0.0, _state(t=1.0, runtime_state=1)) is None
+    assert m.check(0.0, _state(t=1.004, runtime_state=1)) is None
+    trip = m.check(0.0, _state(t=1.006, runtime_state=1))
+    assert trip.kind == "program_stopped" and "program stopped" in trip.reason and "STOPPED" in trip.reason
+    m.reset()
+    # ... so that a safety stop whose mode shows a package after the program ended is named as one
+    assert m.check(0.0, _state(t=2.0, runtime_state=1)) is None
+    assert m.check(0.0, _state(t=2.002, runtime_state=1, safety_mode=7, safety_status_bits=1 << 7)).kind \
+        == "emergency_stop"
+    assert m.check(0.0, _state(t=3.0)) is None                       # playing again: the grace restarts
+    assert m.check(0.0, _state(t=3.002, runtime_state=1)) is None
     assert m.check(0.0, _state(connected=False)).kind == "link_lost"
     assert SafetyModeMonitor(require_program=False).check(0.0, _state(runtime_state=1)) is None
 

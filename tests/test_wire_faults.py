@@ -155,7 +155,7 @@ def _assert_at_rest(shared, d):
     assert states and max(abs(v) for v in states[-1][1]["dq"]) < 1e-2
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(120)      # a loaded 2-core host: the first run also starts the shared simulator
 @pytest.mark.parametrize("fault,kw,words", [
     ("protective_stop", {}, ("protective stop",)),
     ("emergency_stop", {}, ("emergency stop",)),
