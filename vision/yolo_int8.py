@@ -42,17 +42,14 @@ def float_nodes(graph_nodes) -> list[str]:
 
 
 def letterbox(bgr: np.ndarray, imgsz: int, stride: int = 32) -> np.ndarray:
-    """(1, 3, H, W) float32 RGB in [0, 1] as ultralytics' rectangular letterbox feeds the network:
-    the long side scaled to ``imgsz``, the rest padded with grey 114 to whole strides, centred."""
-    import cv2
+    """(1, 3, H, W) float32 RGB in [0, 1] as ultralytics' predictor feeds the network: its own
+    rectangular LetterBox (the long side scaled to ``imgsz``, grey padding to whole strides)."""
+    from vision.yolo_offline import ultralytics_offline
 
-    h, w = bgr.shape[:2]
-    r = imgsz / max(h, w)
-    nh, nw = round(h * r), round(w * r)
-    im = cv2.resize(bgr, (nw, nh), interpolation=cv2.INTER_LINEAR) if (nh, nw) != (h, w) else bgr
-    ph, pw = (-nh) % stride, (-nw) % stride
-    im = cv2.copyMakeBorder(im, ph // 2, ph - ph // 2, pw // 2, pw - pw // 2, cv2.BORDER_CONSTANT,
-                            value=(114, 114, 114))
+    ultralytics_offline()
+    from ultralytics.data.augment import LetterBox
+
+    im = LetterBox(new_shape=(imgsz, imgsz), auto=True, stride=stride)(image=bgr)
     return np.ascontiguousarray(im[..., ::-1].transpose(2, 0, 1)[None], dtype=np.float32) / 255.0
 
 
