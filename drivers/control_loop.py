@@ -193,7 +193,7 @@ class ControlLoop:
         if prev is None or st.t > prev.t or self._fresh_at is None:
             self._fresh_at = now
         # rounded: on the lock-step clock k periods of float steps must read as k
-        self.stale_cycles = round((now - self._fresh_at) / self.period + 1e-6) if now > self._fresh_at else 0
+        self.stale_cycles = round(max(0.0, now - self._fresh_at) / self.period)
         if self.stale_cycles >= self.stale_limit > 0 and not self.fault:
             # Streaming blind is unsafe: stop the arm (commands still reach the controller).
             self._halt(f"state stream frozen: timestamp unchanged for {self.stale_cycles} cycles")
