@@ -177,11 +177,14 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
     if simulated:
         from cell.world import SimWorld
         from drivers.sim.model_error import ModelError
-        from drivers.sim.strip import SimStrip
+        from drivers.sim.engine import make_strip
         sim = cfg.sim
         me = ModelError.from_config(dict(sim.model_error) if sim else {}, src.rstrip(": "),
                                     rng=np.random.default_rng(sim.seed if sim else 0))
-        strip = SimStrip(job.dlo, job.surface, me)
+        try:
+            strip = make_strip(sim.engine if sim else "rod", job.dlo, job.surface, me)
+        except RuntimeError as e:
+            raise ConfigError(f"{src}sim.engine: {e}") from None
         world = SimWorld(job, geometry, robot, kin, strip, clock)
         gripper = make_gripper(cfg.gripper, clock, listener=world.on_gripper, object_width=world.object_width,
                                source=src)

@@ -103,6 +103,7 @@ class SimConfig:
     model_error: dict = field(default_factory=dict)
     bounds: dict = field(default_factory=dict)
     seed: int = 0
+    engine: str = "rod"            # drivers.sim.engine.ENGINES: which physics plays the true strip
 
 
 @dataclass(frozen=True)
@@ -204,13 +205,17 @@ def _sim(f: Fields) -> SimConfig | None:
     from drivers.sim.model_error import ModelErrorBounds  # owns the model-error keys and their ranges
 
     s = f.sub("sim")
-    s.unknown({"model_error", "bounds", "seed"})
+    from drivers.sim.engine import ENGINES
+
+    s.unknown({"model_error", "bounds", "seed", "engine"})
+    engine = s.string("engine", "rod", choices=ENGINES)
     me = s.sub("model_error", {})
     b = s.sub("bounds", {})
     where = f"{f.source.rstrip(': ')}: sim" if f.source else "sim"
     for sec in (me, b):
         ModelErrorBounds.from_config(sec.data, where)
-    return SimConfig(model_error=dict(me.data), bounds=dict(b.data), seed=s.integer("seed", 0, ge=0))
+    return SimConfig(model_error=dict(me.data), bounds=dict(b.data), seed=s.integer("seed", 0, ge=0),
+                     engine=engine)
 
 
 def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:

@@ -119,14 +119,15 @@ class SimWorld:
         is rebuilt with that much less of it held and hangs from the fingers again."""
         from dataclasses import replace
 
-        from drivers.sim.strip import SimStrip
+        from drivers.sim.engine import engine_of, make_strip
         me = self.strip.model_error
         if me.grasp_slip <= 0.0 or self.grasp_slipped_at is not None or self._travel < GRASP_SLIP_TRAVEL:
             return
         if np.any(self.strip.contact_mask):
             return                                 # only in the air: the tray would hold it
         slipped = replace(me, grasp_offset=me.grasp_offset - me.grasp_slip, grasp_slip=0.0)
-        self.strip = SimStrip(self.job.dlo, self.job.surface, slipped, n_segments=self.strip.N)
+        self.strip = make_strip(engine_of(self.strip), self.job.dlo, self.job.surface, slipped,
+                                n_segments=self.strip.N)
         self.strip.reset(g)
         self.strip.t = now
         self.grasp_slipped_at = now

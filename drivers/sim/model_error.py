@@ -15,6 +15,21 @@ Config (``model_error:`` in mock.yaml; each key a number or a [min, max] range):
       friction_scale: [0.8, 1.2]     # mu_true = mu * scale
       grasp_slip: 0.006              # m of the strip that slides out of the fingers, once, while
                                      # the transport carries it (cell.world.SimWorld; 0 = a firm grasp)
+      rest_curvature: [-0.3, 0.3]    # rad: the natural curl, total turning of the unloaded strip
+                                     # over its whole length L (signed, see below)
+      rest_curvature_gradient: 0.0   # rad: how the curl varies along the strip (see below)
+      initial_bow: 0.0               # m: out-of-straightness of the strip as it is put in the fingers
+
+Rest (natural) curvature, in the placement plane with kappa = dphi/ds and s = 0 at the free tip::
+
+    kappa0(s) = (rest_curvature + rest_curvature_gradient * (2 s / L - 1)) / L
+
+so the unloaded strip turns by ``rest_curvature`` from tip to end; positive curls
+counter-clockwise in the plane (seen with plane x to the right, y up). Real food is never
+straight and nobody knows the sign before it touches (DESIGN §5: the touch is a pitchfork
+decided by it). ``initial_bow`` is the amplitude of a half-sine offset of the hanging strip
+at the first reset (an imperfection of the starting shape, which picks a branch where the
+rest curvature is zero).
 """
 from __future__ import annotations
 
@@ -34,6 +49,10 @@ _RANGES = {  # key -> (allowed min, allowed max)
     "grasp_offset": (-0.05, 0.05),
     "friction_scale": (0.0, 20.0),
     "grasp_slip": (0.0, 0.05),
+    # appended after the older keys: a seed draws the same older errors as before
+    "rest_curvature": (-3.0, 3.0),
+    "rest_curvature_gradient": (-3.0, 3.0),
+    "initial_bow": (-0.02, 0.02),
 }
 
 
@@ -47,6 +66,15 @@ class ModelError:
     # m: the grasp gives way once while the strip is carried through the air (a wet fillet in a
     # parallel gripper): that much more of it hangs free (applied by cell.world.SimWorld)
     grasp_slip: float = 0.0
+    rest_curvature: float = 0.0           # rad over the length (module doc)
+    rest_curvature_gradient: float = 0.0  # rad
+    initial_bow: float = 0.0              # m
+
+    def rest_kappa(self, s, length: float):
+        """Natural curvature kappa0(s) (1/m) of the true strip of ``length`` at arclength ``s``
+        (s = 0 the free tip)."""
+        s = np.asarray(s, dtype=float)
+        return (self.rest_curvature + self.rest_curvature_gradient * (2.0 * s / length - 1.0)) / length
 
     @classmethod
     def none(cls) -> ModelError:
@@ -92,6 +120,9 @@ class ModelErrorBounds:
     grasp_offset: tuple[float, float] = (0.0, 0.0)
     friction_scale: tuple[float, float] = (1.0, 1.0)
     grasp_slip: tuple[float, float] = (0.0, 0.0)
+    rest_curvature: tuple[float, float] = (0.0, 0.0)
+    rest_curvature_gradient: tuple[float, float] = (0.0, 0.0)
+    initial_bow: tuple[float, float] = (0.0, 0.0)
     seed: int | None = None
 
     def sample(self, rng: np.random.Generator) -> ModelError:

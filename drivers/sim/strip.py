@@ -64,6 +64,8 @@ class _Solve:
 class SimStrip:
     """Quasi-static discretised rod held by the gripper, resting on a horizontal tray."""
 
+    engine = "rod"   # drivers.sim.engine
+
     def __init__(self, dlo: DLO, surface: Surface, model_error: ModelError | None = None,
                  n_segments: int = 40, *, gripper=None, slip_event_threshold: float = 5e-4,
                  penalty: float = 1e7):
