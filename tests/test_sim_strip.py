@@ -218,8 +218,11 @@ def test_release_lays_the_strip_flat_where_it_was_rolled():
     assert np.allclose(sim.tip_position(), full[0, :2])
 
 
-def test_analytic_gradient_and_hessian_match_finite_differences():
-    sim = SimStrip(STEAK, _surface(0.5), ModelError(gravity_scale=1.0), 12)
+@pytest.mark.parametrize("err", [ModelError(gravity_scale=1.0),
+                                 ModelError(gravity_scale=1.0, rest_curvature=-0.3, rest_curvature_gradient=0.2,
+                                            initial_bow=0.002)])
+def test_analytic_gradient_and_hessian_match_finite_differences(err):
+    sim = SimStrip(STEAK, _surface(0.5), err, 12)
     sim.reset([0.0, sim.Lf * 0.9, 1.3])
     sim.update([0.01, sim.Lf * 0.85, 1.2])
     for held in (True, False):
@@ -290,3 +293,100 @@ def test_bad_gripper_pose_is_refused():
     sim = _hanging()
     with pytest.raises(ValueError):
         sim.update([0.0, float("nan"), 1.0])
+
+
+# -- natural (rest) curvature: the unloaded and the heavy curved strip against independent forms --
+def _integrated_rest_shape(me, sim, g, n=4001):
+    """Tip-to-clamp shape of the free part with no load: phi(s) = phi_g - int_s^Lf kappa0, the
+    positions integrated from the clamp (trapezoid on a fine grid, kappa0 from ModelError itself)."""
+    s = np.linspace(0.0, sim.Lf, n)
+    k0 = me.rest_kappa(s, sim.L)
+    turn = np.concatenate([[0.0], np.cumsum(0.5 * (k0[1:] + k0[:-1]) * np.diff(s))])
+    phi = g[2] - (turn[-1] - turn)
+    c, sn = np.cos(phi), np.sin(phi)
+    x = np.concatenate([[0.0], np.cumsum(0.5 * (c[1:] + c[:-1]) * np.diff(s))])
+    y = np.concatenate([[0.0], np.cumsum(0.5 * (sn[1:] + sn[:-1]) * np.diff(s))])
+    return s, g[0] - (x[-1] - x), g[1] - (y[-1] - y), phi
+
+
+@pytest.mark.parametrize("curl", [0.3, -0.3, 0.1])
+def test_unloaded_curved_strip_is_a_circular_arc(curl):
+    me = ModelError(gravity_scale=0.0, rest_curvature=curl)
+    sim = SimStrip(STEAK, _surface(0.5), me, 40)
+    g = np.array([0.02, 0.3, math.pi / 2])
+    sim.reset(g)
+    R = sim.L / curl                                   # signed radius, centre on the tangent's left
+    centre = g[:2] + R * np.array([-1.0, 0.0])         # left normal of the upward tangent
+    p = sim.shape()
+    np.testing.assert_allclose(np.hypot(*(p[:, :2] - centre).T), abs(R), atol=1e-6 * sim.Lf)
+    # the tip where the arc of length L_f from the clamp ends, its tangent turned by curl L_f / L
+    a = sim.Lf / R
+    tip = centre + R * np.array([math.cos(-a), math.sin(-a)])
+    np.testing.assert_allclose(p[0, :2], tip, atol=1e-5 * sim.Lf)
+    assert p[0, 2] == pytest.approx(math.pi / 2 - curl * sim.Lf / sim.L, abs=0.02 * abs(curl) + 1e-3)
+    # positive curls counter-clockwise: the hanging tip swings to -x
+    assert np.sign(p[0, 0] - g[0]) == -np.sign(curl)
+    assert sim.bending_energy() < 1e-12 * sim.EI / sim.Lf
+
+
+@pytest.mark.parametrize("curl, grad, phi_g", [(0.2, 0.25, math.pi / 2), (-0.3, 0.3, 1.2), (0.0, -0.3, 2.0)])
+def test_unloaded_varying_curvature_is_its_integral(curl, grad, phi_g):
+    me = ModelError(gravity_scale=0.0, rest_curvature=curl, rest_curvature_gradient=grad)
+    sim = SimStrip(STEAK, _surface(0.5), me, 40)
+    g = np.array([0.0, 0.3, phi_g])
+    sim.reset(g)
+    s, x, y, _ = _integrated_rest_shape(me, sim, g)
+    p = sim.shape()
+    err = np.max(np.hypot(p[:, 0] - np.interp(sim.s, s, x), p[:, 1] - np.interp(sim.s, s, y)))
+    assert err < 2e-4 * sim.Lf, f"{err / sim.Lf:.2e} L_f"
+
+
+def _heavy_cantilever(sim, me, phi_g):
+    """The heavy curved cantilever by scipy's solve_bvp: phi' = kappa0 + m/EI, m' = -q s cos(phi)
+    (Kirchhoff with the weight of [0, s] hanging below s), m(0) = 0 at the free tip, phi(L_f) = phi_g."""
+    from scipy.integrate import solve_bvp
+    EI, q, L, Lf = sim.EI, sim.q, sim.L, sim.Lf
+
+    def f(s, y):
+        return np.vstack([me.rest_kappa(s, L) + y[1] / EI, -q * s * np.cos(y[0])])
+
+    s = np.linspace(0.0, Lf, 200)
+    y0 = np.vstack([np.full_like(s, phi_g), np.zeros_like(s)])
+    sol = solve_bvp(f, lambda a, b: np.array([a[1], b[0] - phi_g]), s, y0, tol=1e-10, max_nodes=100000)
+    assert sol.success, sol.message
+    sf = np.linspace(0.0, Lf, 8001)
+    phi = sol.sol(sf)[0]
+    c, sn = np.cos(phi), np.sin(phi)
+    x = np.concatenate([[0.0], np.cumsum(0.5 * (c[1:] + c[:-1]) * np.diff(sf))])
+    y = np.concatenate([[0.0], np.cumsum(0.5 * (sn[1:] + sn[:-1]) * np.diff(sf))])
+    return sf, x - x[-1], y - y[-1]
+
+
+@pytest.mark.parametrize("curl, grad, phi_g, soft", [(0.3, 0.0, math.pi / 2, 20.0), (-0.3, 0.2, 1.0, 5.0),
+                                                     (0.1, 0.0, 0.3, 1.0)])
+def test_heavy_curved_cantilever_matches_an_independent_bvp(curl, grad, phi_g, soft):
+    from dataclasses import replace
+    dlo = replace(STEAK, EI=STEAK.EI / soft)       # softer: gravity bends it well beyond the curl
+    me = ModelError(gravity_scale=1.0, rest_curvature=curl, rest_curvature_gradient=grad)
+    sim = SimStrip(dlo, _surface(0.5), me, 40)
+    g = np.array([0.0, 0.4, phi_g])
+    sim.reset(g)
+    s, x, y = _heavy_cantilever(sim, me, phi_g)
+    p = sim.shape()
+    dev = np.max(np.hypot(p[:, 0] - g[0] - np.interp(sim.s, s, x), p[:, 1] - g[1] - np.interp(sim.s, s, y)))
+    assert dev < 2e-4 * sim.Lf, f"{dev / sim.Lf:.2e} L_f"
+    # gravity matters here: the unloaded strip is far from it
+    s0, x0, y0, _ = _integrated_rest_shape(me, sim, g)
+    assert np.hypot(x0[0] - g[0] - x[0], y0[0] - g[1] - y[0]) > 10 * dev
+
+
+def test_initial_bow_is_a_half_sine_imperfection_that_stays_while_held():
+    b = 0.002
+    sim = SimStrip(STEAK, _surface(0.5), ModelError(gravity_scale=0.0, initial_bow=b), 40)
+    g = np.array([0.0, 0.3, math.pi / 2])
+    sim.reset(g)
+    p = sim.shape()
+    # offset along the upward tangent's left normal (-x): w(s) = b sin^2(pi s / L_f), tip and clamp on the axis
+    np.testing.assert_allclose(g[0] - p[:, 0], b * np.sin(math.pi * sim.s / sim.Lf) ** 2, atol=5e-3 * b)
+    sim.update(g + np.array([0.01, 0.0, 0.0]))
+    assert g[0] + 0.01 - sim.shape()[20, 0] == pytest.approx(b, rel=0.01)

@@ -3,7 +3,9 @@
 Independent of the planner's closed form on purpose: a discretised inextensible
 rod whose unknowns are the segment angles (so inextensibility is exact), with
 
-    bending   sum_joints EI / h_q * (theta_{q+1} - theta_q)^2 / 2   (h_q: midpoint spacing)
+    bending   sum_joints EI / h_q * (theta_{q+1} - theta_q - b_q)^2 / 2   (h_q: midpoint spacing;
+              b_q: the natural turning between the two segment centres, the integral of the rest
+              curvature kappa0 (ModelError.rest_kappa) plus the initial bow's half-sine imperfection)
     gravity   sum_nodes  w_i y_i                                   (w_i: lumped rho A g ds)
     contact   sum_nodes  Kc/2 min(0, y_i - h)^2                    (unilateral tray, penalty)
     friction  sum_contact Huber(x_i - a_i; Kt, mu N_i)              (stick spring, capped at mu N)
@@ -98,6 +100,15 @@ class SimStrip:
         self._c_clamp = self._c_release.copy()
         self._c_clamp[N - 1] = self.EI / (0.5 * dsf)      # half cell from the last midpoint to s = L_f
         self._c_clamp[N:] = 0.0                            # the grasped part is rigid
+        # natural turning per joint: exact integrals of kappa0 between the segment centres (and
+        # from the last free centre to s = L_f for the clamp's half cell), so the unloaded shape
+        # is exact at the centres
+        centres = self.s_nodes[:-1] + 0.5 * self.ds
+        self._b_release = np.diff(self.rest_turning(centres))
+        self._b_clamp = self._b_release.copy()
+        self._b_clamp[N - 1] = self.rest_turning(self.Lf) - self.rest_turning(centres[N - 1])
+        self._b_clamp[N:] = 0.0
+        self._centres = centres
         lump = np.zeros(M + 1)
         lump[:-1] += 0.5 * self.ds
         lump[1:] += 0.5 * self.ds
@@ -134,6 +145,30 @@ class SimStrip:
         if gripper is not None:
             self.reset(gripper)
 
+    def rest_turning(self, s):
+        """Integral of the natural curvature from the tip to arclength ``s`` (rad): the rest
+        curvature of the model error over the whole strip, plus the initial bow: a stress-free
+        offset ``initial_bow`` sin^2(pi s / L_f) of the free part along the tangent's left normal
+        (the classic column imperfection, so it stays while the strip is held; the squared
+        half-sine is zero at the tip and the clamp and level at the clamp, which holds it straight)."""
+        s = np.asarray(s, dtype=float)
+        me, L, Lf = self.model_error, self.L, self.Lf
+        a, g = me.rest_curvature, me.rest_curvature_gradient
+        turn = (a * s + g * (s * s / L - s)) / L          # int_0^s ModelError.rest_kappa
+        b = me.initial_bow
+        if b:
+            # w = b sin^2(pi s / Lf): the turning is w' = b (pi / Lf) sin(2 pi s / Lf), none net
+            sc = np.minimum(s, Lf)
+            turn = turn + b * (math.pi / Lf) * np.sin(2.0 * math.pi * sc / Lf)
+        return turn
+
+    def rest_shape(self, gripper_xyphi) -> np.ndarray:
+        """The unloaded strip (no gravity, no tray) clamped at ``gripper_xyphi``: segment angles (M,)."""
+        g = np.asarray(gripper_xyphi, dtype=float).reshape(3)
+        th = np.full(self.M, g[2])
+        th[: self.N] = g[2] - (self.rest_turning(self.Lf) - self.rest_turning(self._centres[: self.N]))
+        return th
+
     @staticmethod
     def _bending_hessian(c) -> np.ndarray:
         n = len(c) + 1
@@ -148,13 +183,15 @@ class SimStrip:
 
     # -- set-up ---------------------------------------------------------------------
     def reset(self, gripper_xyphi, shape_xy=None) -> None:
-        """Start held at ``gripper_xyphi``: straight along the gripper tangent (hanging when
-        the gripper is vertical), or from a given free-part polyline (N+1, 2), tip first."""
+        """Start held at ``gripper_xyphi`` in the equilibrium reached from the unloaded strip
+        (straight along the gripper tangent for a straight strip, hanging when the gripper is
+        vertical; curved by its natural curvature and initial bow otherwise), or from a given
+        free-part polyline (N+1, 2), tip first."""
         g = np.asarray(gripper_xyphi, dtype=float).reshape(3)
         self.held = True
         self.gripper = g.copy()
         self.root = g[:2].copy()
-        self.theta = np.full(self.M, g[2])
+        self.theta = self.rest_shape(g)              # Newton starts from the unloaded curved strip
         if shape_xy is not None:
             p = np.asarray(shape_xy, dtype=float).reshape(-1, 2)
             if p.shape[0] != self.N + 1:
@@ -225,10 +262,11 @@ class SimStrip:
 
     def bending_energy(self) -> float:
         c = self._c_clamp if self.held else self._c_release
+        b = self._b_clamp if self.held else self._b_release
         th = self.theta.copy()
         if self.held:
             th[self.N:] = self.gripper[2]
-        return float(0.5 * np.sum(c * np.diff(th) ** 2))
+        return float(0.5 * np.sum(c * (np.diff(th) - b) ** 2))
 
     def is_flat(self, tol: float = 1e-3) -> bool:
         """Every node of the strip within ``tol`` of the tray, no fold, tangents level."""
@@ -264,7 +302,7 @@ class SimStrip:
         # friction resists motion and never drives it
         u = np.where(has, x - anc, 0.0)
         inside = np.abs(u) <= dlt
-        dth = theta[1:] - theta[:-1]
+        dth = theta[1:] - theta[:-1] - (self._b_clamp if c is self._c_clamp else self._b_release)
         E = (0.5 * np.sum(c * dth * dth) + self._w @ y + 0.5 * self.Kc * pen @ pen
              + np.sum(np.where(inside, 0.5 * self.Kt * u * u, cap * (np.abs(u) - 0.5 * dlt_fin))))
         if drag is not None:
