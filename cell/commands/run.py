@@ -106,9 +106,12 @@ def run(args) -> int:
         cfg = dataclasses.replace(cfg, robot={"type": "ur_rtde", "host": sim.host})
         print(f"dlo-cell run: UR simulator on {sim.host} (log {sim.log_path})", file=sys.stderr)
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    log = Path(args.log) if args.log else ROOT / "runs" / f"{job.name}-{stamp}.mcap"
+    from cell.session import check_session_path, session_path
+    # the job's name is sanitised into one file-name component ('../x', '/etc/x' stay in runs/)
+    log = Path(args.log) if args.log else session_path(ROOT / "runs", job.name, stamp)
     if log.suffix != ".mcap":
         raise ConfigError(f"--log: {log} must end in .mcap (fix: --log runs/NAME.mcap)")
+    check_session_path(log)     # one line now, not a traceback after the cell is built
     _recover_unfinished(log.parent, log)
     parts = None
     session = None
@@ -127,6 +130,8 @@ def run(args) -> int:
         printer = None if args.quiet else StatusPrinter()
         confirm = None if (args.yes or args.dry_run) else _confirm_tty
         cell = CellRun(job, cfg, parts, session, realtime=realtime, confirm=confirm, on_status=printer)
+        # a session that cannot be written (a full disk) stops the run at once: the arm to rest
+        session.on_error = lambda e: cell.request_stop(session.failure)
         stops = {"n": 0}
 
         def on_sigint(signum, frame):
@@ -147,7 +152,7 @@ def run(args) -> int:
             parts.close()
         if sim is not None:
             sim.stop()
-    print(summary(res, str(log)))
+    print(summary(res, str(session.path if session is not None else log)))
     if stops["n"]:
         return 130
     return 0 if res.success else 1
