@@ -18,9 +18,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from planning import elastica as el  # noqa: E402
-from planning import heavy as hv  # noqa: E402
-from planning.job import load_dlo_profile  # noqa: E402
+from planning import elastica as el
+from planning import heavy as hv
+from planning.job import load_dlo_profile
 
 
 def main(argv=None) -> int:

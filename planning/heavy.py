@@ -153,7 +153,7 @@ def hanging(gripper, *, EI: float, w: float, L_f: float, kappa0=None, n: int = 1
         p0 = solve(gphi, 0.0)
         lo = 1e-3 * EI / L_f ** 3
         if w > lo:
-            steps = int(math.ceil(math.log(w / lo) / math.log(1.25))) + 1   # the weight up 25 % a step
+            steps = math.ceil(math.log(w / lo) / math.log(1.25)) + 1   # the weight up 25 % a step
             for wi in np.geomspace(lo, w, steps):
                 p0 = solve(p0, float(wi))
         elif w > 0.0:
