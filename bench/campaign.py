@@ -1,22 +1,29 @@
-"""Campaign of randomised dry-run jobs: success rate, recoveries, job time, placement error.
+"""Campaign of randomised dry-run jobs: success rate, recoveries by cause, job time, placement error.
 
     .venv/bin/python bench/campaign.py [--n 50] [--seed 0] [--fps 10] [--config config/mock.yaml]
-                                       [--no-models] [--out runs/campaign.json] [--log-dir DIR] [--only I ...]
+        [--no-models] [--engine rod|mujoco] [--rest-curvature A] [--friction-scale LO HI]
+        [--workers N | --address HOST:PORT] [--out runs/campaign.jsonl] [--resume] [--compare]
+        [--log-dir DIR] [--only I ...] [--draws per-job|sequential]
 
 Each job: one of the four food profiles, a random placement plane on the tray (position, yaw),
 a random target along it, a random rolling direction and start pose, and a random model error
-of the simulated strip drawn within ``sim.bounds`` of the config. Success as the simulated
-strip reports it: the run ends DONE and the tip lies within 5 mm of the target, the strip is
-flat on the tray, slip <= 1 mm, no fold. Printed figures only; nothing is asserted.
+of the simulated strip drawn within ``sim.bounds`` of the config (``--rest-curvature`` and
+``--friction-scale`` override two of them). Success as the simulated strip reports it: the run
+ends DONE and the tip lies within 5 mm of the target, the strip is flat on the tray, slip <= 1 mm,
+no fold. Per job also: each recovery with its kind (accuracy, no_estimate, grasp_slip, ...) and
+the stage it left, and the fraction of the free length on the tray when the fingers open
+(measured on the true strip; the last plan's own figure beside it). The jobs run as Ray tasks
+(bench/campaign_runner.py): a 1000-job campaign on a cluster is
+``bench/campaign.py --n 1000 --address HEAD:6379``. Printed figures only; nothing is asserted.
 """
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
-import json
 import math
 import sys
-import time
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -25,10 +32,12 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 FOODS = ("steak", "salmon", "bass_fillet", "yellow_cheese")
+ENTRY = "bench.campaign:run_cell_job"
 
 
-def random_job(rng: np.random.Generator, i: int):
-    from planning.job import job_from_dict, load_dlo_profile
+def random_job_doc(rng: np.random.Generator, i: int) -> dict:
+    """The job document (planning.job.job_from_dict) of campaign job ``i``, drawn from ``rng``."""
+    from planning.job import load_dlo_profile
     food = FOODS[i % len(FOODS)]
     dlo = load_dlo_profile(food)
     L_f = dlo.free_length
@@ -40,7 +49,7 @@ def random_job(rng: np.random.Generator, i: int):
     c, sn = math.cos(yaw), math.sin(yaw)
     back = -s * float(rng.uniform(0.03, 0.09))                     # start behind the target, above the tray
     sx, sy = px + (target + back) * c, py + (target + back) * sn
-    doc = {
+    return {
         "name": f"campaign-{i:03d}-{food}-{direction}",
         "dlo": {"profile": food},
         "surface": {"height": 0.0, "mu_dlo_tray": float(rng.uniform(0.45, 0.8)), "mu_tray_table": 0.6},
@@ -52,10 +61,63 @@ def random_job(rng: np.random.Generator, i: int):
         # thickness (minimum bend radius), so thicker strips are released higher
         "clearance": round(max(0.01, 2.0 * float(dlo.thickness) + 0.001), 4),
     }
+
+
+def random_job(rng: np.random.Generator, i: int):
+    from planning.job import job_from_dict
+    doc = random_job_doc(rng, i)
     return job_from_dict(doc, doc["name"])
 
 
-def run_one(job, cfg, model_error_doc: dict, perception_none: bool, log: Path | None = None):
+def job_specs(seed: int, n: int, bounds, draws: str = "per-job", only=None) -> list[dict]:
+    """Campaign jobs 0..n-1 (or ``only`` of them) as specs: the job document and the model error.
+
+    ``per-job``: job i's geometry from ``job_rng(seed, i, STREAM_JOB)`` and its model error from
+    ``job_rng(seed, i, STREAM_MODEL_ERROR)``, so a job is the same whatever else is run or drawn.
+    ``sequential``: one generator of ``seed`` through the jobs, job then model error, as this
+    bench drew before the runner (the older figures' jobs, for the same bounds)."""
+    from bench.campaign_runner import STREAM_JOB, STREAM_MODEL_ERROR, job_rng
+    seq = np.random.default_rng(seed) if draws == "sequential" else None
+    keep = None if only is None else set(only)
+    specs = []
+    for i in range(n):
+        if seq is not None:
+            doc, me = random_job_doc(seq, i), bounds.sample(seq)
+        else:
+            doc, me = random_job_doc(job_rng(seed, i, STREAM_JOB), i), bounds.sample(job_rng(seed, i, STREAM_MODEL_ERROR))
+        if keep is None or i in keep:
+            specs.append({"index": i, "name": doc["name"], "job": doc, "model_error": dataclasses.asdict(me)})
+    return specs
+
+
+class ReleaseWatch:
+    """Supervisor listener: the true strip's laid fraction when the run enters RELEASE (the fingers
+    still closed), and the plan's own end figures."""
+
+    def __init__(self, run):
+        self.run = run
+        self.laid = math.nan
+        self.plan_end: dict = {}
+        self.planned_Lf = math.nan
+
+    def __call__(self, tr) -> None:
+        from bench.campaign_runner import laid_fraction
+        from cell.supervisor import State
+        if tr.dst is not State.RELEASE:
+            return
+        world = self.run.p.world
+        if world is not None:
+            self.laid = laid_fraction(world.strip)
+        plan = self.run.plan
+        if plan is not None:
+            self.plan_end = dict(plan.meta.get("end", {}))
+        self.planned_Lf = float(self.run.job.dlo.free_length)
+
+
+def run_one(job, cfg, model_error_doc: dict, log: Path | None = None):
+    """(RunResult, wall seconds, ReleaseWatch) of one dry-run job with this model error."""
+    import time
+
     from cell.build import build_parts
     from cell.runtime import CellRun
     sim = dataclasses.replace(cfg.sim, model_error=model_error_doc)
@@ -68,6 +130,8 @@ def run_one(job, cfg, model_error_doc: dict, perception_none: bool, log: Path | 
         session = SessionWriter(log, {"job": job_to_dict(job), "config": c.raw, "model_error": model_error_doc,
                                       **parts.provenance}, flush_s=c.session.flush_s)
     run = CellRun(job, c, parts, session)
+    watch = ReleaseWatch(run)
+    run.sup.subscribe(watch)
     t0 = time.perf_counter()
     try:
         res = run.run()
@@ -75,10 +139,123 @@ def run_one(job, cfg, model_error_doc: dict, perception_none: bool, log: Path | 
         if session is not None:
             session.close()
         parts.close()
-    return res, time.perf_counter() - t0
+    return res, time.perf_counter() - t0, watch
+
+
+def cell_config(context: dict, workdir: Path):
+    """The campaign's cell config from the context (the merged document; the --no-models
+    thresholds written into ``workdir``, so a worker on another machine needs no file of ours)."""
+    from cell.config import config_from_dict
+    doc = copy.deepcopy(context["config_doc"])
+    if context.get("thresholds") is not None:
+        import yaml
+        thr = workdir / "campaign-thresholds.yaml"
+        thr.write_text(yaml.safe_dump(context["thresholds"]))
+        doc.setdefault("perception", {})["thresholds"] = str(thr)
+    cfg = config_from_dict(doc, context["source"], ROOT)
+    return dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, engine=context["engine"]))
+
+
+def run_cell_job(context: dict, spec: dict) -> dict:
+    """The runner's entry: one campaign job, its row."""
+    from bench.campaign_runner import recoveries
+    from planning.job import job_from_dict
+    job = job_from_dict(spec["job"], spec["name"])
+    log = None
+    if context.get("log_dir"):
+        Path(context["log_dir"]).mkdir(parents=True, exist_ok=True)
+        log = Path(context["log_dir"]) / f"{job.name}.mcap"
+    with tempfile.TemporaryDirectory(prefix="dlo-campaign-") as tmp:
+        cfg = cell_config(context, Path(tmp))
+        res, _, watch = run_one(job, cfg, spec["model_error"], log)
+    p = res.placement or {}
+    recs = recoveries(res.transitions)
+    by_cause: dict[str, int] = {}
+    for r in recs:
+        by_cause[r["kind"]] = by_cause.get(r["kind"], 0) + 1
+    end = watch.plan_end
+    planned_laid = end.get("laid_length_m", math.nan) / watch.planned_Lf if end else math.nan
+    return {"state": res.state.value, "success": bool(res.success), "reason": res.reason,
+            "recoveries": res.recoveries, "recoveries_by_cause": by_cause, "recovery_list": recs,
+            "elapsed": res.elapsed, "tip_error": p.get("tip_error", math.nan), "flat": p.get("flat"),
+            "slip": p.get("slip"), "folded": p.get("folded"), "released": p.get("released"),
+            "laid_fraction": watch.laid, "planned_laid_fraction": planned_laid,
+            "planned_finger_height": end.get("finger_height_m"), "goal_reached": end.get("goal_reached"),
+            "engine": context["engine"], "model_error": spec["model_error"]}
+
+
+HEADER = (f"{'#':>4s} {'job':34s} {'state':7s} {'ok':3s} {'rec':>3s} {'t_sim':>6s} {'tip_mm':>7s} {'flat':>4s} "
+          f"{'slip_mm':>7s} {'fold':>4s} {'laid':>5s} {'wall_s':>6s}  model error / reason")
+
+
+def _f(v, scale=1.0) -> float:
+    return float(v) * scale if v is not None and isinstance(v, (int, float)) and math.isfinite(v) else math.nan
+
+
+def print_row(r: dict) -> None:
+    if r.get("state") == "CRASH":
+        print(f"{r['index']:4d} {r['job']:34s} CRASH   {r.get('infra_error') or r.get('reason')}")
+    else:
+        me = r["model_error"]
+        me_s = (f"EI x{me['stiffness_scale']:.2f} L x{me['length_scale']:.3f} g {me['grasp_offset'] * 1000:+.1f}mm "
+                f"mu x{me['friction_scale']:.2f} k0 {me.get('rest_curvature', 0.0):+.2f}")
+        rec = "".join(f" {k}:{v}" for k, v in r["recoveries_by_cause"].items())
+        print(f"{r['index']:4d} {r['job']:34s} {r['state']:7s} {'yes' if r['success'] else 'no':3s} "
+              f"{r['recoveries']:3d} {_f(r['elapsed']):6.1f} {_f(r['tip_error'], 1000):7.1f} "
+              f"{'y' if r['flat'] else 'n':>4s} {_f(r['slip'] or 0, 1000):7.2f} {'y' if r['folded'] else 'n':>4s} "
+              f"{_f(r['laid_fraction']):5.2f} {r['wall']:6.1f}  {me_s}{rec}"
+              + ("" if r["state"] == "DONE" else f" | {str(r['reason'])[:70]}"))
+    sys.stdout.flush()
+
+
+def summarise(rows: list[dict]) -> dict:
+    ok = [r for r in rows if r.get("success")]
+    done = [r for r in rows if r.get("state") == "DONE"]
+    tips = np.array([_f(r.get("tip_error")) for r in done])
+    tips = tips[np.isfinite(tips)]
+    times = np.array([_f(r.get("elapsed")) for r in done])
+    rec = np.array([r.get("recoveries", 0) for r in rows])
+    laid = np.array([_f(r.get("laid_fraction")) for r in rows if r.get("state") != "CRASH"])
+    laid = laid[np.isfinite(laid)]
+    states: dict[str, int] = {}
+    causes: dict[str, int] = {}
+    for r in rows:
+        states[r.get("state")] = states.get(r.get("state"), 0) + 1
+        for k, v in (r.get("recoveries_by_cause") or {}).items():
+            causes[k] = causes.get(k, 0) + v
+    return {"jobs": len(rows), "success": len(ok), "states": states,
+            "recoveries_mean": float(rec.mean()) if rec.size else 0.0, "recoveries_max": int(rec.max()) if rec.size else 0,
+            "recoveries_by_cause": causes,
+            "job_time_mean": float(times.mean()) if times.size else None,
+            "job_time_std": float(times.std()) if times.size else None,
+            "tip_median_mm": float(np.median(tips) * 1000) if tips.size else None,
+            "tip_p95_mm": float(np.percentile(tips, 95) * 1000) if tips.size else None,
+            "tip_within_5mm": float(np.mean(tips <= 0.005)) if tips.size else None,
+            "laid_fraction_median": float(np.median(laid)) if laid.size else None,
+            "laid_fraction_min": float(laid.min()) if laid.size else None,
+            "laid_fraction_ge_90": int(np.sum(laid >= 0.9)), "laid_fraction_n": int(laid.size)}
+
+
+def print_summary(s: dict) -> None:
+    n = max(1, s["jobs"])
+    print(f"jobs {s['jobs']}: success {s['success']}/{s['jobs']} = {100 * s['success'] / n:.0f} % "
+          f"(target >= 95 %); end states {s['states']}")
+    print(f"recoveries per job: mean {s['recoveries_mean']:.2f}, max {s['recoveries_max']}; "
+          f"by cause {s['recoveries_by_cause'] or '{}'}")
+    if s["job_time_mean"] is not None:
+        print(f"job time (DONE, cell clock): {s['job_time_mean']:.1f} +/- {s['job_time_std']:.1f} s "
+              "(paper: 55 +/- 5 s per placement)")
+    if s["tip_median_mm"] is not None:
+        print(f"placement error (DONE): median {s['tip_median_mm']:.1f} mm, p95 {s['tip_p95_mm']:.1f} mm, "
+              f"within 5 mm {s['tip_within_5mm'] * 100:.0f} %")
+    if s["laid_fraction_n"]:
+        print(f"laid fraction at release (true strip): median {s['laid_fraction_median']:.2f}, "
+              f"min {s['laid_fraction_min']:.2f}, >= 0.9 in {s['laid_fraction_ge_90']}/{s['laid_fraction_n']}")
 
 
 def main(argv=None) -> int:
+    from bench import campaign_runner as cr
+    from planning.validate import ConfigError
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
@@ -87,85 +264,69 @@ def main(argv=None) -> int:
     ap.add_argument("--no-models", action="store_true",
                     help="perception without learned models (colour segmenter + refinement), eps from --eps")
     ap.add_argument("--eps", type=float, default=8.0, help="with --no-models: accuracy threshold")
-    ap.add_argument("--out", default=str(ROOT / "runs" / "campaign.json"))
-    ap.add_argument("--log-dir", help="write each job's session MCAP here (replay or open in Foxglove)")
-    ap.add_argument("--only", type=int, nargs="*", help="run only these job indices (same draws as the full run)")
+    ap.add_argument("--log-dir", help="write each job's session MCAP here (replay or open in Foxglove); "
+                                      "on a cluster, on the node that ran the job")
+    cr.add_arguments(ap, str(ROOT / "runs" / "campaign.jsonl"))
     args = ap.parse_args(argv)
+    try:
+        return _main(args, cr)
+    except ConfigError as e:
+        print(f"campaign: error: {e}", file=sys.stderr)
+        return 2
 
-    import yaml
 
+def _main(args, cr) -> int:
     from cell.config import load_config
     from drivers.sim.model_error import ModelErrorBounds
+    from planning.validate import ConfigError
+    cr.validate_run_options(args)
+    workers, note = cr.resolve_workers(args)
     cfg_path = Path(args.config)
     over = {"base": str(cfg_path.resolve()), "camera": {"type": "mock", "fps": args.fps}}
-    tmp = Path(args.out).parent
-    tmp.mkdir(parents=True, exist_ok=True)
+    thresholds = None
     if args.no_models:
-        thr = tmp / "campaign-thresholds.yaml"
-        thr.write_text(yaml.safe_dump({"weights": {"shape": 500.0, "elastica": 1 / 0.6, "tangent": 5.0},
-                                       "eps": args.eps, "n_frames": 3, "model_sha256": "0" * 64}))
-        over["perception"] = {"models_dir": None, "thresholds": str(thr)}
+        thresholds = {"weights": {"shape": 500.0, "elastica": 1 / 0.6, "tangent": 5.0},
+                      "eps": args.eps, "n_frames": 3, "model_sha256": "0" * 64}
+        over["perception"] = {"models_dir": None}
         over["recovery"] = {"stale_limit": 2.0}
-    merged = tmp / "campaign-config.yaml"
-    merged.write_text(yaml.safe_dump(over))
-    cfg = load_config(merged, dry_run=True)
+    import yaml
+    with tempfile.TemporaryDirectory(prefix="dlo-campaign-") as tmp:
+        merged = Path(tmp) / "campaign-config.yaml"
+        merged.write_text(yaml.safe_dump(over))
+        cfg = load_config(merged, dry_run=True)
     if cfg.sim is None:
-        print("campaign: the config has no sim section (model error bounds)", file=sys.stderr)
-        return 2
-    bounds = ModelErrorBounds.from_config(cfg.sim.bounds, "sim.bounds")
-    rng = np.random.default_rng(args.seed)
-    rows = []
-    print(f"{'job':34s} {'state':7s} {'ok':3s} {'rec':>3s} {'t_sim':>6s} {'tip_mm':>7s} {'flat':>4s} "
-          f"{'slip_mm':>7s} {'fold':>4s} {'wall_s':>6s}  model error / reason")
-    for i in range(args.n):
-        job = random_job(rng, i)
-        me = bounds.sample(rng)
-        me_doc = dataclasses.asdict(me)
-        if args.only and i not in args.only:
-            continue
-        log = None
-        if args.log_dir:
-            Path(args.log_dir).mkdir(parents=True, exist_ok=True)
-            log = Path(args.log_dir) / f"{job.name}.mcap"
-        try:
-            res, wall = run_one(job, cfg, me_doc, args.no_models, log)
-        except Exception as e:  # a crash is a failed job, reported with its reason
-            rows.append({"job": job.name, "state": "CRASH", "success": False, "reason": f"{type(e).__name__}: {e}",
-                         "recoveries": 0, "elapsed": math.nan, "tip_error": math.nan, "model_error": me_doc})
-            print(f"{job.name:34s} CRASH   {type(e).__name__}: {e}")
-            continue
-        p = res.placement or {}
-        row = {"job": job.name, "state": res.state.value, "success": bool(res.success), "reason": res.reason,
-               "recoveries": res.recoveries, "elapsed": res.elapsed, "tip_error": p.get("tip_error", math.nan),
-               "flat": p.get("flat"), "slip": p.get("slip"), "folded": p.get("folded"), "wall": wall,
-               "model_error": me_doc}
-        rows.append(row)
-        me_s = f"EI x{me.stiffness_scale:.2f} L x{me.length_scale:.3f} g {me.grasp_offset * 1000:+.1f}mm " \
-               f"mu x{me.friction_scale:.2f}"
-        print(f"{job.name:34s} {row['state']:7s} {'yes' if row['success'] else 'no':3s} {res.recoveries:3d} "
-              f"{res.elapsed:6.1f} {row['tip_error'] * 1000 if row['tip_error'] is not None else math.nan:7.1f} "
-              f"{'y' if row['flat'] else 'n':>4s} {(row['slip'] or 0) * 1000:7.2f} {'y' if row['folded'] else 'n':>4s} "
-              f"{wall:6.1f}  {me_s}" + ("" if res.state.value == "DONE" else f" | {res.reason[:70]}"))
-        sys.stdout.flush()
-    ok = [r for r in rows if r["success"]]
-    done = [r for r in rows if r["state"] == "DONE"]
-    tips = np.array([r["tip_error"] for r in done if r["tip_error"] is not None and math.isfinite(r["tip_error"])])
-    times = np.array([r["elapsed"] for r in done])
-    rec = np.array([r["recoveries"] for r in rows])
-    states = {}
-    for r in rows:
-        states[r["state"]] = states.get(r["state"], 0) + 1
+        raise ConfigError(f"{cfg_path.name}: sim: the config has no sim section (model error bounds) "
+                          "(fix: a mock config with sim.bounds, e.g. config/mock.yaml)")
+    bdoc = cr.bounds_doc(cfg.sim.bounds, args)
+    bounds = ModelErrorBounds.from_config(bdoc, "sim.bounds")
+    context = {"config_doc": cfg.raw, "source": str(cfg_path), "thresholds": thresholds, "engine": args.engine,
+               "log_dir": str(Path(args.log_dir).resolve()) if args.log_dir else None}
+    identity = {"script": "campaign", "seed": args.seed, "draws": args.draws, "bounds": bdoc,
+                "engine": args.engine, "fps": args.fps, "no_models": args.no_models,
+                "eps": args.eps if args.no_models else None, "config": cfg.raw}
+    specs = job_specs(args.seed, args.n, bounds, args.draws, args.only)
+    out = Path(args.out)
+    if note:
+        print(f"campaign: {note}", file=sys.stderr)
+    print(HEADER)
+    if args.compare:
+        runs = cr.compare(ENTRY, context, specs, out, identity, on_row=print_row)
+        stats = runs[0]
+    else:
+        print(f"--- {len(specs)} jobs, {'sequential' if workers == 0 and not args.address else ''}"
+              f"{f'Ray cluster {args.address}' if args.address else ''}"
+              f"{f'{workers} local Ray workers' if workers and not args.address else ''}")
+        stats = cr.run_jobs(ENTRY, context, specs, workers=workers, address=args.address, out=out,
+                            identity=identity, resume=args.resume, on_row=print_row)
+        if stats.ran < len(specs):
+            print(f"(resumed: {len(specs) - stats.ran} jobs from {out})")
+    s = summarise(stats.rows)
     print()
-    print(f"jobs {len(rows)}: success {len(ok)}/{len(rows)} = {100 * len(ok) / max(1, len(rows)):.0f} % "
-          f"(target >= 95 %); end states {states}")
-    print(f"recoveries per job: mean {rec.mean():.2f}, max {rec.max() if rec.size else 0}")
-    if times.size:
-        print(f"job time (DONE, cell clock): {times.mean():.1f} +/- {times.std():.1f} s (paper: 55 +/- 5 s per placement)")
-    if tips.size:
-        print(f"placement error (DONE): median {np.median(tips) * 1000:.1f} mm, p95 "
-              f"{np.percentile(tips, 95) * 1000:.1f} mm, within 5 mm {np.mean(tips <= 0.005) * 100:.0f} %")
-    Path(args.out).write_text(json.dumps({"args": vars(args), "rows": rows}, indent=1, default=str))
-    print(f"rows: {args.out}")
+    print_summary(s)
+    print(f"wall: {stats.total_s:.1f} s ({stats.mode}, {stats.ran} jobs run; Ray start-up {stats.startup_s:.1f} s)")
+    p = cr.write_summary(out, args, identity, s, stats)
+    print(f"rows: {out if not args.compare else out.with_name(out.name.rsplit('.', 1)[0] + '.seq.jsonl')}; "
+          f"summary: {p}")
     return 0
 
 

@@ -19,16 +19,19 @@ import time
 import numpy as np
 
 
-def follow(job, plan, model_error=None, substeps: int = 4, true_job=None, from_transport: bool = False):
+def follow(job, plan, model_error=None, substeps: int = 4, true_job=None, from_transport: bool = False,
+           engine: str = "rod", on_release=None):
     """The plan's stage II/III gripper poses driven into a simulated strip, then released:
     (strip after release, slip while held). ``true_job``: the job the strip is made from (the
     planned one otherwise), e.g. when LOAD changed the planned hanging length. The strip starts
     hanging 1 cm above the first stage II node, or with ``from_transport`` as the transport
-    leaves it: hanging straight from the transport's last pose (then on along the plan)."""
+    leaves it: hanging straight from the transport's last pose (then on along the plan).
+    ``engine``: the physics of the strip (drivers.sim.engine); ``on_release(strip)`` is called
+    with the held strip just before the fingers open (what lies on the tray then)."""
+    from drivers.sim.engine import make_strip
     from drivers.sim.model_error import ModelError
-    from drivers.sim.strip import SimStrip
     true_job = job if true_job is None else true_job
-    s = SimStrip(true_job.dlo, true_job.surface, ModelError() if model_error is None else model_error)
+    s = make_strip(engine, true_job.dlo, true_job.surface, ModelError() if model_error is None else model_error)
     nodes = [n for n in plan.nodes if n.stage >= 2]
     if not nodes:
         raise ValueError("the plan has no stage II/III node to follow")
@@ -45,6 +48,8 @@ def follow(job, plan, model_error=None, substeps: int = 4, true_job=None, from_t
             s.update(prev + f * (g - prev))
         prev = g
     held = s.slip_total
+    if on_release is not None:
+        on_release(s)
     s.release()
     return s, held
 
