@@ -79,7 +79,7 @@ def main() -> int:
                     help="the networks' forward passes (auto: ONNX Runtime where installed)")
     ap.add_argument("--whole-frame", action="store_true",
                     help="with --yolo: the network sees the whole frame (no window around the plan)")
-    ap.add_argument("--precision", choices=("int8", "fp32"), default="int8",
+    ap.add_argument("--precision", choices=("int8", "fp32", "auto"), default="int8",
                     help="with --yolo: the segmenter's ONNX Runtime graph (vision.yolo_int8)")
     ap.add_argument("--baseline", action="store_true",
                     help="also run the configuration before the speed work (torch regressor; with --yolo "

@@ -260,6 +260,19 @@ def test_int8_graph_gives_the_fp32_masks_and_is_cached_by_hash_and_recipe(seg, t
     assert any(n.endswith("cv3.0.2/Conv") for n in kept_float)
     assert not any(n.endswith("cv3.0.0/conv/Conv") or "/proto/" in n for n in kept_float)
     assert any(n.op_type == "QuantizeLinear" for n in nodes)
+    # 7-bit weights: exact on AVX2's saturating u8s8 kernels, so the integer kernels ONNX Runtime
+    # picks on this CPU give the graph's own float reference (its Q/DQ nodes unfused) to rounding
+    from onnx import numpy_helper
+
+    w8 = [numpy_helper.to_array(t) for t in onnx.load(str(made)).graph.initializer]
+    assert max(int(np.abs(w.astype(int)).max()) for w in w8 if w.dtype == np.int8) <= 64
+    calib = yolo_int8.calibration_inputs(n=yolo_int8.N_CHECK)
+    exact = yolo_int8.fused_matches_reference(made, calib)
+    assert exact.ok and exact.worst_score_diff < 0.03, exact
+    # the start-up check ran on this CPU and its verdict is cached beside the graph
+    assert q.graph_check is not None and q.graph_check.ok and "checked" in q.precision_note
+    (note,) = tmp_path.glob(f"{made.stem}.check-{yolo_int8.cpu_signature()}-*.json")
+    assert json.loads(note.read_text())["ok"] is True
     # a quantizer that fails (another onnxruntime's tools): the fp32 graph runs, with a warning
     def broken(*a, **k):
         raise RuntimeError("quantizer exploded")
@@ -273,6 +286,60 @@ def test_int8_graph_gives_the_fp32_masks_and_is_cached_by_hash_and_recipe(seg, t
         YoloSegmenter(WEIGHTS, backend="torch", precision="int8")
     with pytest.raises(ValueError, match="precision"):
         YoloSegmenter(WEIGHTS, precision="int4")
+
+
+def _skewed_graph(fp32_onnx: Path, out_dir: Path) -> Path:
+    """A stand-in int8 graph that gives other detections than fp32, on any CPU: the fp32 graph with
+    the class towers' last biases raised (every score up, as a saturating kernel did to some)."""
+    import onnx
+    from onnx import numpy_helper
+
+    m = onnx.load(str(fp32_onnx))
+    biases = {n.input[2] for n in m.graph.node if n.op_type == "Conv" and len(n.input) > 2
+              and n.name.endswith("/Conv") and "/cv3." in n.name and ".2/" in n.name}
+    assert biases
+    for t in m.graph.initializer:
+        if t.name in biases:
+            t.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(t) + np.float32(3.0), t.name))
+    out = out_dir / "segmenter_int8.onnx"
+    onnx.save(m, str(out))
+    return out
+
+
+@needs_model
+def test_an_int8_graph_that_disagrees_with_fp32_on_this_cpu_is_not_run(tmp_path, monkeypatch):
+    """The start-up check compares the int8 graph with fp32 on calibration frames: a graph that
+    disagrees runs as fp32 with a warning (the verdict cached per CPU); ``auto`` takes int8 only
+    when it agrees and is the faster here."""
+    pytest.importorskip("onnxruntime")
+    from vision import segment, yolo_int8
+
+    monkeypatch.setenv("DLO_CELL_CACHE", str(tmp_path))
+    monkeypatch.setattr(yolo_int8, "quantize", lambda fp32, out, imgsz=320: _skewed_graph(fp32, out))
+    with pytest.warns(RuntimeWarning, match="disagrees with the fp32 graph"):
+        s = YoloSegmenter(WEIGHTS, precision="int8")
+    assert (s.backend, s.precision) == ("onnxruntime", "fp32")
+    assert not s.graph_check.ok and s.graph_check.bad and "disagrees" in s.precision_note
+    # the verdict is read back, not computed again, at the next start on this CPU
+    def no_check(*a, **k):
+        raise AssertionError("checked again")
+
+    monkeypatch.setattr(yolo_int8, "check", no_check)
+    with pytest.warns(RuntimeWarning, match="disagrees"):
+        assert YoloSegmenter(WEIGHTS, precision="auto").precision == "fp32"
+    # another CPU (another signature): checked there
+    monkeypatch.setattr(yolo_int8, "cpu_signature", lambda: "another-cpu")
+    with pytest.raises(AssertionError, match="checked again"):
+        YoloSegmenter(WEIGHTS, precision="int8")
+    # the real check on a graph that agrees (here fp32 itself as the "int8" graph): auto times both
+    monkeypatch.undo()
+    monkeypatch.setenv("DLO_CELL_CACHE", str(tmp_path / "same"))
+    monkeypatch.setattr(yolo_int8, "quantize", lambda fp32, out, imgsz=320: fp32)
+    for times, want in (([0.010, 0.020], "int8"), ([0.020, 0.010], "fp32")):
+        monkeypatch.setattr(segment, "time_forward", lambda sessions, *a, _t=times, **k: list(_t))
+        a = YoloSegmenter(WEIGHTS, precision="auto")
+        assert a.graph_check.ok and a.graph_check.worst_score_diff == 0.0
+        assert a.precision == want and f"{want} runs" in a.precision_note, a.precision_note
 
 
 def test_colour_refinement_sharpens_a_coarse_mask():

@@ -167,7 +167,8 @@ def segmenter_provenance(perception) -> dict:
     from vision.regressor import file_sha256
 
     return {"kind": "yolo", "sha256": file_sha256(seg.weights_path), "backend": seg.backend,
-            "precision": getattr(seg, "precision", "fp32"), "window": bool(getattr(perception, "segment_window", False))}
+            "precision": getattr(seg, "precision", "fp32"), "window": bool(getattr(perception, "segment_window", False)),
+            "precision_note": getattr(seg, "precision_note", "")}
 
 
 def format_report(rep: dict) -> str:

@@ -52,11 +52,14 @@ def cached(name: str, export) -> Path:
     return out
 
 
-def session(onnx_path: Path, threads: int = 1):
-    """An ONNX Runtime CPU session that runs on ``threads`` threads, sequentially."""
+def session(onnx_path: Path, threads: int = 1, optimization=None):
+    """An ONNX Runtime CPU session that runs on ``threads`` threads, sequentially; ``optimization``
+    an ``onnxruntime.GraphOptimizationLevel`` (None: ONNX Runtime's default, all)."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
+    if optimization is not None:
+        so.graph_optimization_level = optimization
     so.intra_op_num_threads = max(1, int(threads))
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL

@@ -375,15 +375,22 @@ class Perception:
     def __init__(self, models_dir, camera, segmenter=None, *, regressor=None, thresholds=None,
                  use_refine: bool = True, threads: int | None = None, crop_pad: int = 12,
                  gripper_anchor: bool = True, color_fallback: bool = True, segment_window: bool = True,
-                 segmenter_precision: str = "int8"):
+                 segmenter_precision: str = "int8", model_sha256: dict | None = None,
+                 model_sha256_source: str = ""):
+        # model_sha256: {"regressor": sha, "segmenter": sha} each file must have before it is loaded
+        # (vision.model_files.verified); "absent": that model was not used, and is not loaded now
+        from vision.model_files import ABSENT, verified
         self.models_dir = Path(models_dir) if models_dir is not None else None
+        expect = dict(model_sha256 or {})
         self.camera = camera
         if threads:
             import torch
 
             torch.set_num_threads(int(threads))
-        if regressor is None and self.models_dir is not None:
-            regressor = rg.load(self.models_dir / "regressor.pt", threads=threads, backend="auto")
+        if regressor is None and self.models_dir is not None and expect.get("regressor") != ABSENT:
+            path = verified(self.models_dir / "regressor.pt", expect.get("regressor"), "regressor",
+                            recorded_in=model_sha256_source)
+            regressor = rg.load(path, threads=threads, backend="auto")
         self.regressor = regressor
         if isinstance(thresholds, (str, Path)):
             thresholds = th.load(thresholds)
@@ -392,11 +399,15 @@ class Perception:
         if thresholds is not None and self.regressor is not None:
             thresholds.check_model(self.regressor.sha256)
         self.thresholds = thresholds
-        if segmenter is None and self.models_dir is not None and (self.models_dir / "segmenter.pt").is_file():
+        seg_path = None if self.models_dir is None else self.models_dir / "segmenter.pt"
+        if (segmenter is None and seg_path is not None and expect.get("segmenter") != ABSENT
+                and (seg_path.is_file() or expect.get("segmenter") is not None)):
             from vision.segment import YoloSegmenter  # a bad weights file fails here, at start-up
 
-            # int8: ONNX Runtime's quantized graph (vision.yolo_int8), ~1.7x cheaper; fp32 where it is missing
-            segmenter = YoloSegmenter(self.models_dir / "segmenter.pt", precision=segmenter_precision)
+            # the hash before ultralytics' loader unpickles the file
+            verified(seg_path, expect.get("segmenter"), "segmenter", recorded_in=model_sha256_source)
+            # int8: ONNX Runtime's quantized graph (vision.yolo_int8) once checked against fp32 on this CPU
+            segmenter = YoloSegmenter(seg_path, precision=segmenter_precision)
         self._segmenter = segmenter
         self._color_cache: dict = {}
         self.use_refine = use_refine

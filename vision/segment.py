@@ -30,6 +30,9 @@ EDGE_MARGIN_PX = 1
 INNER_MARGIN_NET_PX = 2
 
 
+PRECISIONS = ("fp32", "int8", "auto")
+
+
 class ModelFileError(RuntimeError):
     """The weights file is missing or unreadable."""
 
@@ -163,6 +166,24 @@ def refine_mask(bgr: np.ndarray, mask: np.ndarray, band: int = 3, ring: int = 3)
     return out, True
 
 
+def time_forward(sessions, shape=(1, 3, 256, 320), reps: int = 7) -> list[float]:
+    """Median seconds of one forward pass of each of ``sessions`` on an input of the window's usual
+    size (convolution time does not depend on the pixels), interleaved so that the load of a shared
+    host hits each alike, after a warm-up pass."""
+    import time
+
+    x = np.random.default_rng(0).random(shape, dtype=np.float32)
+    names = [s.get_inputs()[0].name for s in sessions]
+    t = [[] for _ in sessions]
+    for r in range(reps + 1):
+        for k, (s, name) in enumerate(zip(sessions, names)):
+            t0 = time.perf_counter()
+            s.run(None, {name: x})
+            if r:
+                t[k].append(time.perf_counter() - t0)
+    return [float(np.median(v)) for v in t]
+
+
 def dedupe_masks(masks: np.ndarray, confs: np.ndarray, candidates, max_overlap: float = 0.3) -> list[int]:
     """Mask-level NMS: box NMS keeps a second box on part of a bent strip; drop masks mostly inside a kept one."""
     kept: list[int] = []
@@ -206,37 +227,64 @@ class YoloSegmenter:
         self.min_area_px = int(min_area_px)
         self.refine = bool(refine)
         self.model = load_yolo(self.weights_path)
-        self.precision = "fp32"
+        self.precision = "fp32"          # the graph that runs (int8 only once checked on this CPU)
+        self.precision_note = ""
+        self.graph_check = None          # vision.yolo_int8.GraphCheck where an int8 graph was checked
         self.backend = self._backend(backend, threads, precision)
 
     def _backend(self, backend: str, threads: int, precision: str) -> str:
         """``auto``: the forward pass on ONNX Runtime where it is installed and the device is the CPU
         (vision.yolo_ort), else torch; ``torch`` / ``onnxruntime`` force one. ``precision="int8"``:
-        ONNX Runtime runs the quantized graph (vision.yolo_int8); torch always runs fp32."""
+        ONNX Runtime runs the quantized graph (vision.yolo_int8) once it has given the fp32 graph's
+        detections on the calibration frames on this CPU, else the fp32 graph with a warning;
+        ``precision="auto"``: the int8 graph where it passes that check and is faster here (timed
+        now), else fp32. torch always runs fp32. ``precision_note`` says what decided."""
         if backend not in ("auto", "torch", "onnxruntime"):
             raise ValueError(f"YoloSegmenter: backend {backend!r} (use auto | torch | onnxruntime)")
-        if precision not in ("fp32", "int8"):
-            raise ValueError(f"YoloSegmenter: precision {precision!r} (use fp32 | int8)")
+        if precision not in PRECISIONS:
+            raise ValueError(f"YoloSegmenter: precision {precision!r} (use {' | '.join(PRECISIONS)})")
         if backend == "torch" and precision == "int8":
             raise ValueError("YoloSegmenter: precision int8 runs on ONNX Runtime only (use backend auto | onnxruntime)")
         from vision import yolo_ort
         if backend == "torch" or str(self.device) != "cpu" or (backend == "auto" and not yolo_ort.available()):
             return "torch"
+        import warnings
+
         from vision.regressor import file_sha256
         sha = file_sha256(self.weights_path)
         blank = np.full((240, 320, 3), 127, np.uint8)
-        session = None
-        if precision == "int8":
+        session = session32 = None
+        if precision in ("int8", "auto"):
             try:
                 session = yolo_ort.ort_session(self.weights_path, sha, threads, "int8")
             except Exception as e:  # noqa: BLE001 - the quantizer's own errors: the fp32 graph still runs
-                import warnings
-
                 warnings.warn(f"segmenter: int8 graph not made ({type(e).__name__}: {str(e)[:80]}); "
                               f"running the fp32 graph", RuntimeWarning, stacklevel=3)
-                precision = "fp32"
+                self.precision_note = f"int8 graph not made ({type(e).__name__})"
+            if session is not None:
+                from vision import yolo_int8
+                from vision.ort_runtime import cache_dir
+
+                session32 = yolo_ort.ort_session(self.weights_path, sha, threads, "fp32")
+                self.graph_check = yolo_int8.checked(cache_dir() / yolo_ort.graph_name(sha, "int8"),
+                                                     session, session32, self.conf)
+                if not self.graph_check.ok:
+                    warnings.warn(f"segmenter: the int8 graph disagrees with the fp32 graph on this CPU "
+                                  f"({self.graph_check.summary()}); running the fp32 graph",
+                                  RuntimeWarning, stacklevel=3)
+                    self.precision_note = f"int8 disagrees with fp32 on this CPU: {self.graph_check.summary()}"
+                    session = None
+                elif precision == "auto":
+                    t8, t32 = time_forward([session, session32])
+                    faster = t8 < 0.95 * t32
+                    self.precision_note = (f"auto: int8 {t8 * 1e3:.1f} ms vs fp32 {t32 * 1e3:.1f} ms a forward "
+                                           f"pass here; {'int8' if faster else 'fp32'} runs")
+                    session = session if faster else None
+                else:
+                    self.precision_note = f"int8 checked: {self.graph_check.summary()}"
+            precision = "int8" if session is not None else "fp32"
         if session is None:
-            session = yolo_ort.ort_session(self.weights_path, sha, threads, "fp32")
+            session = session32 or yolo_ort.ort_session(self.weights_path, sha, threads, "fp32")
         yolo_ort.install(self.model, lambda: self._predict(blank), session)
         self.precision = precision
         return "onnxruntime"

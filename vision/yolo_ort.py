@@ -19,7 +19,7 @@ from pathlib import Path
 
 from vision.ort_runtime import available, cached, cached_session
 
-__all__ = ["available", "ort_session", "OrtNet", "install"]
+__all__ = ["available", "ort_session", "graph_name", "OrtNet", "install"]
 
 
 def ort_session(weights_path: Path, sha256: str, threads: int = 1, precision: str = "fp32"):
@@ -39,7 +39,7 @@ def ort_session(weights_path: Path, sha256: str, threads: int = 1, precision: st
         return Path(ultralytics_offline().YOLO(str(src), task="segment").export(
             format="onnx", dynamic=True, simplify=False, opset=17, half=False, device="cpu", verbose=False))
 
-    name = f"segmenter-{sha256[:16]}.onnx"
+    name = graph_name(sha256, "fp32")
     if precision == "fp32":
         return cached_session(name, export, threads)
     from vision import yolo_int8
@@ -47,7 +47,16 @@ def ort_session(weights_path: Path, sha256: str, threads: int = 1, precision: st
     def export_int8(tmp: Path) -> Path:
         return yolo_int8.quantize(cached(name, export), tmp)
 
-    return cached_session(f"segmenter-{sha256[:16]}-{yolo_int8.RECIPE}.onnx", export_int8, threads)
+    return cached_session(graph_name(sha256, "int8"), export_int8, threads)
+
+
+def graph_name(sha256: str, precision: str) -> str:
+    """The cache name of the weights' graph: their hash, and for int8 the quantizer recipe's version."""
+    if precision == "fp32":
+        return f"segmenter-{sha256[:16]}.onnx"
+    from vision import yolo_int8
+
+    return f"segmenter-{sha256[:16]}-{yolo_int8.RECIPE}.onnx"
 
 
 class OrtNet:

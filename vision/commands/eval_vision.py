@@ -14,7 +14,7 @@ def configure(parser) -> None:
     parser.add_argument("--regressor", default=None, help="regressor file (default MODELS/regressor.pt)")
     parser.add_argument("--segmenter", default="auto", choices=("auto", "yolo", "color"),
                         help="auto: MODELS/segmenter.pt when present, else the colour threshold")
-    parser.add_argument("--precision", default="int8", choices=("int8", "fp32"),
+    parser.add_argument("--precision", default="int8", choices=("int8", "fp32", "auto"),
                         help="the YOLO segmenter's ONNX Runtime graph (int8: as the cell runs it)")
     parser.add_argument("--out", default=None, help="report folder (default runs/eval/<dataset name>)")
     parser.add_argument("--thresholds", default=None,
