@@ -71,6 +71,20 @@ def _real_geometry_and_camera(job, cfg: CellConfig):
     return geometry, model, checks
 
 
+def model_expectations(cfg: CellConfig) -> tuple[dict, str]:
+    """The SHA-256 each model file must have before it is loaded, and where that is recorded: the
+    config's perception.model_sha256 pins; the regressor's, unpinned, from thresholds.yaml (the
+    loop's weights are only valid for that model)."""
+    exp = dict(cfg.perception.model_sha256)
+    where = [f"{Path(cfg.source).name} perception.model_sha256"] if exp else []
+    thr = Path(cfg.perception.thresholds)
+    if "regressor" not in exp and cfg.perception.models_dir is not None and thr.is_file():
+        from vision import thresholds as th
+        exp["regressor"] = th.load(thr).model_sha256
+        where.append(f"{thr.name} model_sha256")
+    return exp, " / ".join(where)
+
+
 def loop_params(cfg: CellConfig, perception) -> tuple[LoopParams, dict]:
     """Weights, eps and N from the configured thresholds.yaml (``perception.thresholds``, checked
     against the loaded regressor), config overrides."""
@@ -124,8 +138,8 @@ def wire_robot(cfg: CellConfig, kin, src: str = "", geometry=None, simulated: bo
     cp = ControlProcess(dict(cfg.robot), dict(cfg.limits or {}), period=1.0 / c.rate_hz, v_max=v, a_max=acc,
                         lookahead=c.lookahead, gain=c.gain, priority=None, lock_memory=False,
                         stale_limit=WIRE_STALE_CYCLES if simulated else REAL_STALE_CYCLES,
-                        flange_T_tcp=kin.flange_T_tcp, geometry=geometry)
-    return cp, WireRobot(cp), WireGate()
+                        flange_T_tcp=kin.flange_T_tcp, geometry=geometry, watchdog_hz=c.watchdog_hz)
+    return cp, WireRobot(cp), WireGate(cp)
 
 
 def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None, render=None,
@@ -198,7 +212,9 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
         # the configured thresholds (not models_dir's own file): the logged exceeds and accuracy
         # errors then use the weights the loop decides with
         thr = cfg.perception.thresholds if Path(cfg.perception.thresholds).is_file() else None
+        expect, expect_src = model_expectations(cfg)
         perception = Perception(cfg.perception.models_dir, camera_model, threads=1, thresholds=thr,
+                                model_sha256=expect, model_sha256_source=expect_src,
                                 segment_window=cfg.perception.segment_window,
                                 segmenter_precision=cfg.perception.segmenter_precision)
         if realtime:
@@ -207,6 +223,7 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
             from cell.vision_proc import VisionProcess
             try:
                 vision_proc = VisionProcess(cfg.perception.models_dir, camera_model, threads=1, thresholds=thr,
+                                            model_sha256=expect, model_sha256_source=expect_src,
                                             segment_window=cfg.perception.segment_window,
                                             segmenter_precision=cfg.perception.segmenter_precision)
             except RuntimeError as e:

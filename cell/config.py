@@ -53,6 +53,10 @@ class PerceptionConfig:
     # int8: the segmenter's forward pass on ONNX Runtime's quantized graph (vision.yolo_int8),
     # ~1.7x cheaper than fp32 with the same masks to a few percent IoU (bench/segmenter.py --precision int8)
     segmenter_precision: str = "int8"
+    # {"regressor": sha, "segmenter": sha}: the files in models_dir must have these SHA-256 before
+    # they are loaded (vision.model_files.verified); a model left out is checked against what
+    # else records it (the regressor: thresholds.yaml's model_sha256)
+    model_sha256: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -243,7 +247,15 @@ def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
     )
     p = f.sub("perception", {})
     p.unknown({"models_dir", "thresholds", "eps", "n_frames", "max_age", "min_confidence", "elastica_min_k",
-               "segment_window", "segmenter_precision"})
+               "segment_window", "segmenter_precision", "model_sha256"})
+    from vision.model_files import ABSENT, FILES, expected_hashes
+    pins = p.sub("model_sha256", {})
+    pins.unknown(set(FILES))
+    model_sha256 = {k: v for k, v in expected_hashes(pins.data, f"{src}perception.model_sha256").items()
+                    if v is not None}
+    if ABSENT in model_sha256.values():
+        raise pins.error(next(k for k, v in model_sha256.items() if v == ABSENT),
+                         "must be a SHA-256 (fix: the file's sha256sum, or leave the key out)")
     # models_dir: null runs perception without learned models (the colour segmenter and the
     # plan-seeded refinement); thresholds then are not tied to a model hash
     no_models = "models_dir" in p.data and p.data["models_dir"] is None
@@ -256,7 +268,8 @@ def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
         min_confidence=p.num("min_confidence", 0.5, ge=0.0, le=1.0),
         elastica_min_k=p.num("elastica_min_k", 0.0, ge=0.0, lt=1.0),
         segment_window=p.boolean("segment_window", True),
-        segmenter_precision=p.string("segmenter_precision", "int8", choices=("int8", "fp32")),
+        segmenter_precision=p.string("segmenter_precision", "int8", choices=("int8", "fp32", "auto")),
+        model_sha256=model_sha256,
     )
     r = f.sub("recovery", {})
     r.unknown(set(RecoveryConfig.__dataclass_fields__))

@@ -18,7 +18,8 @@ import pickle
 import threading
 
 
-def _child(conn, models_dir, camera_doc, threads, segment_window=True, segmenter_precision="int8", thresholds=None):
+def _child(conn, models_dir, camera_doc, threads, segment_window=True, segmenter_precision="int8", thresholds=None,
+           model_sha256=None, model_sha256_source=""):
     from drivers.camera import Frame
     from drivers.camera_model import PinholeCamera
     from planning.job import job_from_dict
@@ -26,7 +27,8 @@ def _child(conn, models_dir, camera_doc, threads, segment_window=True, segmenter
     from vision.pipeline import Perception
     try:
         perception = Perception(models_dir, PinholeCamera.from_dict(camera_doc, "camera"), threads=threads,
-                                thresholds=thresholds,
+                                thresholds=thresholds, model_sha256=model_sha256,
+                                model_sha256_source=model_sha256_source,
                                 segment_window=segment_window, segmenter_precision=segmenter_precision)
         perception.warm_up()
     except Exception as e:  # noqa: BLE001 -- a bad model file: the parent reports it and stops
@@ -62,13 +64,15 @@ class VisionProcess:
     """``process(frame, node, job)`` like Perception, computed in a child process."""
 
     def __init__(self, models_dir, camera_model, threads: int | None = 1, ready_timeout: float = 120.0,
-                 segment_window: bool = True, segmenter_precision: str = "int8", thresholds=None):
+                 segment_window: bool = True, segmenter_precision: str = "int8", thresholds=None,
+                 model_sha256: dict | None = None, model_sha256_source: str = ""):
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_child, args=(child, None if models_dir is None else str(models_dir),
                                                       camera_model.to_dict(), threads, segment_window,
                                                       segmenter_precision,
-                                                      None if thresholds is None else str(thresholds)),
+                                                      None if thresholds is None else str(thresholds),
+                                                      dict(model_sha256 or {}), model_sha256_source),
                                   daemon=True)
         self._proc.start()
         child.close()

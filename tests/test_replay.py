@@ -137,14 +137,14 @@ def test_replay_sees_the_frames_as_the_session_did(monkeypatch):
     from cell.commands import replay as cmd
 
     made = []
-    monkeypatch.setattr(vp, "Perception", lambda models, cam, threads=1, segment_window=True, segmenter_precision="int8":
-                        made.append((segment_window, segmenter_precision)) or types.SimpleNamespace(regressor=None))
+    monkeypatch.setattr(vp, "Perception", lambda models, cam, threads=1, segment_window=True, segmenter_precision="int8",
+                        **kw: made.append((segment_window, segmenter_precision)) or types.SimpleNamespace(regressor=None))
     monkeypatch.setattr("cell.replay.session_camera", lambda data: None)
 
     def data(pdoc):
         return types.SimpleNamespace(provenance={"config": {"perception": dict(pdoc, models_dir=None)}})
 
-    no_cfg = types.SimpleNamespace(config=None)
+    no_cfg = types.SimpleNamespace(config=None, models=None, accept_models=False)
     cmd._perception(data({"segment_window": True, "segmenter_precision": "int8"}), no_cfg)
     cmd._perception(data({"segment_window": False, "segmenter_precision": "fp32"}), no_cfg)
     cmd._perception(data({}), no_cfg)

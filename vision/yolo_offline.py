@@ -10,6 +10,8 @@ Call :func:`ultralytics_offline` and use the module it returns instead of
 - a bundled font copied there as ``Arial.ttf`` / ``Arial.Unicode.ttf``: the
   dataset check and the plotting code otherwise download Arial on every run.
 - ``settings.update(sync=False)``: no usage events.
+- ``ULTRALYTICS_SAFE_LOAD=1``: checkpoints load with ``weights_only=True`` against
+  ultralytics' allow-list of its layer classes (vision.model_files.ultralytics_safe_load).
 
 Training must also pass ``amp=False`` (the AMP check downloads a model) and
 build the network from ``yolov8n-seg.yaml`` (no pretrained weights): see
@@ -70,8 +72,13 @@ def ultralytics_offline(config_dir: str | Path | None = None):
 
             base = Path(tempfile.gettempdir()) / f"dlo-cell-yolo-{os.getuid()}"
         os.environ["YOLO_CONFIG_DIR"] = str(base)
+    # restricted (weights_only) checkpoint loading: read when ultralytics is first imported
+    os.environ["ULTRALYTICS_SAFE_LOAD"] = "1"
     import ultralytics
     from ultralytics import utils
+
+    from vision.model_files import ultralytics_safe_load
+    ultralytics_safe_load()
 
     # Wherever ultralytics settled (it may have been imported before us), put the fonts there.
     install_fonts(Path(utils.USER_CONFIG_DIR))

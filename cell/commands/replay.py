@@ -1,8 +1,16 @@
-"""`dlo-cell replay SESSION.mcap [--report OUT] [--realtime] [--config CFG]`.
+"""`dlo-cell replay SESSION.mcap [--report OUT] [--realtime] [--config CFG] [--models DIR] [--accept-models]`.
 
 Re-runs perception and the controller's decisions on the logged frames and
 reports where they differ from the logged ones. Exit 0: the replay reproduces
-the session; 1: it differs (or the file was incomplete); 2: unreadable.
+the session; 1: it differs (or the file was incomplete); 2: unreadable, or the
+models do not match the session.
+
+Models come only from the configured folder: ``--models DIR``, else
+``--config``'s perception.models_dir, else config/cell.yaml's; never from a path
+inside the session (a session is input from anywhere, and the segmenter's loader
+unpickles). Each file's SHA-256 must be the one the session recorded
+(provenance.hashes) before it is loaded; ``--accept-models`` replays with the
+folder's files as they are (the differences then say what the new models change).
 """
 from __future__ import annotations
 
@@ -16,33 +24,73 @@ def configure(parser) -> None:
     parser.add_argument("session", help="session MCAP written by 'dlo-cell run'")
     parser.add_argument("--report", metavar="OUT", help="folder for summary.md/json, errors.png, boxplots.png")
     parser.add_argument("--realtime", action="store_true", help="play the frames back at their logged timing")
-    parser.add_argument("--config", help="cell config whose perception models to use (default: the session's)")
+    parser.add_argument("--config", help="cell config whose perception.models_dir holds the models "
+                                         "(default config/cell.yaml)")
+    parser.add_argument("--models", metavar="DIR", help="folder holding regressor.pt / segmenter.pt "
+                                                        "(default: the config's perception.models_dir)")
+    parser.add_argument("--accept-models", action="store_true",
+                        help="replay with the folder's models even where their SHA-256 is not the session's")
+
+
+def _models_dir(args, cfg):
+    """The configured folder: --models, else the config's perception.models_dir (None: no models)."""
+    if getattr(args, "models", None):
+        d = Path(args.models)
+        if not d.is_dir():
+            raise ConfigError(f"--models: {d} is not a folder (fix: the folder holding regressor.pt and segmenter.pt)")
+        return d
+    return cfg.perception.models_dir
 
 
 def _perception(data, args):
-    from cell.build import file_sha256
     from cell.config import load_config
     from cell.replay import session_camera
+    from vision.model_files import ABSENT, FILES, expected_hashes, file_sha256
     from vision.pipeline import Perception
     cfg_doc = data.provenance.get("config") or {}
-    pdoc = cfg_doc.get("perception") or {}
+    pdoc = cfg_doc.get("perception") if isinstance(cfg_doc, dict) else None
+    pdoc = pdoc if isinstance(pdoc, dict) else {}
+    cfg = load_config(getattr(args, "config", None))
     if args.config:
-        pc = load_config(args.config).perception
-        models, window, precision = pc.models_dir, pc.segment_window, pc.segmenter_precision
+        pc = cfg.perception
+        window, precision = pc.segment_window, pc.segmenter_precision
     else:
-        from cell.config import ROOT, _path
-        models = None if ("models_dir" in pdoc and pdoc["models_dir"] is None) else _path(
-            pdoc.get("models_dir", "models"), ROOT)
         # a session recorded before perception.segment_window existed saw the whole frame
         window = bool(pdoc.get("segment_window", False))
         # and one recorded before perception.segmenter_precision ran the fp32 graph
         precision = pdoc.get("segmenter_precision", "fp32")
         precision = precision if precision in ("int8", "fp32") else "fp32"
-    perception = Perception(models, session_camera(data), threads=1, segment_window=window,
-                            segmenter_precision=precision)
-    logged = ((data.provenance.get("hashes") or {}).get("regressor"))
+    name = Path(getattr(data, "path", "session")).name
+    recorded = expected_hashes((data.provenance.get("hashes") or {}) if isinstance(data.provenance, dict) else {},
+                               f"{name}: provenance.hashes")
+    accept = bool(getattr(args, "accept_models", False))
+    # what the hashes say wins over the session's config; a session that records no hashes at all
+    # ran without models only when its config says so
+    ran_without = all(recorded[k] == ABSENT for k in FILES) or (
+        all(recorded[k] is None for k in FILES) and "models_dir" in pdoc and pdoc["models_dir"] is None)
+    if ran_without:
+        models, expect = None, {}            # the session's perception had no learned models
+    else:
+        models = _models_dir(args, cfg)
+        if models is None:
+            raise ConfigError(f"perception.models_dir: null, but {name} was recorded with models "
+                              f"(fix: --models DIR)")
+        if not accept and all(recorded[k] is None for k in FILES):
+            raise ConfigError(f"{name}: no model hashes recorded (provenance.hashes) to check {models} against "
+                              f"(fix: --accept-models to replay with the models in {models})")
+        # --accept-models: the folder's files as they are, but a model the session ran without stays out
+        expect = {k: v for k, v in recorded.items() if v is not None and (not accept or v == ABSENT)}
+    src = f"{name} provenance.hashes"
+    try:
+        perception = Perception(models, session_camera(data), threads=1, segment_window=window,
+                                segmenter_precision=precision, model_sha256=expect, model_sha256_source=src)
+    except ConfigError as e:
+        # one line, with the way out
+        raise ConfigError(f"{str(e).split(' (fix:')[0]} (fix: --models DIR holding the session's models, or "
+                          f"--accept-models to replay with these)") from None
+    logged = recorded["regressor"]
     now = getattr(getattr(perception, "regressor", None), "sha256", None) or (
-        file_sha256(Path(models) / "regressor.pt") if models is not None else "absent")
+        file_sha256(Path(models) / "regressor.pt") if models is not None else ABSENT)
     note = "" if logged in (None, now) else (f"the session was recorded with regressor {str(logged)[:12]}..., "
                                               f"replaying with {str(now)[:12]}...: differences are expected")
     return perception, note
@@ -67,6 +115,8 @@ def run(args) -> int:
         return 2
     try:
         perception, note = _perception(data, args)
+    except ConfigError:
+        raise
     except (KeyError, ValueError) as e:
         raise ConfigError(f"{p}: provenance unusable ({e})") from None
     if note:
