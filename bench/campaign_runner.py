@@ -53,8 +53,12 @@ FORMAT = "dlo-cell-campaign/1"
 
 
 def job_rng(seed: int, index: int, stream: int) -> np.random.Generator:
-    """The generator of job ``index``'s ``stream``: a function of (seed, index, stream) only."""
-    return np.random.default_rng([int(seed), int(index), int(stream)])
+    """The generator of job ``index``'s ``stream``: a function of (seed, index, stream) only.
+
+    (index, stream) is the SeedSequence's spawn key, not more entropy words: numpy pads entropy
+    with zeros, so ``default_rng([seed, i, 0])`` would be the very stream of ``default_rng([seed, i])``
+    (plan_follow's length error) and ``default_rng([seed, 0, 0])`` that of ``default_rng(seed)``."""
+    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(int(index), int(stream))))
 
 
 def ray_available() -> str | None:
