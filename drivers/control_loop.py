@@ -119,7 +119,7 @@ class ControlLoop:
     def __init__(self, robot, streamer, clock, period: float = 0.002, lookahead: float = 0.1,
                  gain: float = 300.0, stop_decel: float = 10.0, kick_watchdog: bool = False,
                  stale_limit: int = 25, stats_size: int = 1 << 16, refusal_grace: float = 0.01,
-                 stats_arrays=None):
+                 stats_arrays=None, force_monitor=None, force_stop_decel: float = 20.0):
         if not period > 0:
             raise ValueError(f"ControlLoop: period must be > 0, got {period}")
         self.robot = robot
@@ -129,7 +129,14 @@ class ControlLoop:
         self.lookahead = float(lookahead)
         self.gain = float(gain)
         self.stop_decel = float(stop_decel)
+        # Kick the controller's watchdog every cycle the state read works, faulted or not: the
+        # watchdog says "the loop is alive", so only a dead or hung loop (or link) lets it expire.
         self.kick = bool(kick_watchdog)
+        # The measured TCP wrench checked every cycle (safety.monitors.ForceMonitor or None): a trip
+        # latches the gate and stops the arm with ``force_stop_decel`` in the same cycle.
+        self.force_monitor = force_monitor
+        self.force_stop_decel = float(force_stop_decel)
+        self.force_trip_at: float | None = None     # loop-clock time of the force trip (bench, tests)
         # Periods without a new state timestamp before the loop stops the arm (25 = 50 ms; 0 = never).
         # Counted on the loop's clock, not in ticks: a loop that overruns and skips cycles still
         # stops after stale_limit periods of a frozen stream.
@@ -189,6 +196,8 @@ class ControlLoop:
             return False
         prev = self.last_state
         self.last_state = st
+        if self.kick:
+            self._kick()
         now = self.clock.now()
         if prev is None or st.t > prev.t or self._fresh_at is None:
             self._fresh_at = now
@@ -205,6 +214,8 @@ class ControlLoop:
             return False
         if self.fault:
             return False
+        if self.force_monitor is not None and self._force_tripped(st, now):
+            return False
         box = self._mailbox
         while box:
             kind, q, dq = box.popleft()
@@ -218,13 +229,34 @@ class ControlLoop:
         self.done = bool(cmd[3])
         try:
             robot.servo_j(cmd[0], self.period, self.lookahead, self.gain)
-            if self.kick:
-                robot.kick_watchdog()
         except Exception as e:  # noqa: BLE001 -- a gate trip, a lost link, a refused command: stop streaming
             reason = self._stop_reason_after_refusal() if isinstance(e, RobotError) else ""
             self._halt(reason or f"{type(e).__name__}: {e}")
             self._stop_arm()
             return False
+        return True
+
+    def _kick(self) -> None:
+        try:
+            self.robot.kick_watchdog()
+        except Exception:  # noqa: BLE001, S110 -- a refused kick (program stopped) shows in the state read
+            pass
+
+    def _force_tripped(self, st, now: float) -> bool:
+        """The collision check on the measured wrench; on a trip: latch, fast stop, fault (this cycle)."""
+        trip = self.force_monitor.check(now, st)
+        if trip is None:
+            return False
+        self.force_trip_at = now
+        self._halt(f"collision: {trip.reason}")
+        halt = getattr(self.robot, "halt", None)           # GatedRobot: latch, then stop
+        try:
+            if halt is not None:
+                halt(trip, decel=self.force_stop_decel)
+            else:
+                self.robot.servo_stop(self.force_stop_decel)
+        except Exception:  # noqa: BLE001, S110 -- best effort: the fault is already set
+            pass
         return True
 
     def _stop_reason_after_refusal(self) -> str:
@@ -272,8 +304,10 @@ class ControlLoop:
 
     # -- real time -------------------------------------------------------------------
     def run_realtime(self, stop_event: threading.Event, priority: int | None = 80, spin: float = 0.001,
-                     cpu: int | None = None, lock_memory: bool = False) -> LoopSummary:
-        """Run on the wall clock until ``stop_event`` is set; call from the loop's own thread/process."""
+                     cpu: int | None = None, lock_memory: bool = False, on_start=None) -> LoopSummary:
+        """Run on the wall clock until ``stop_event`` is set; call from the loop's own thread/process.
+        ``on_start()`` runs once the loop is set up for real time (after the collector's full pass),
+        right before the first cycle: what must be followed by a cycle at once (arming a watchdog)."""
         if getattr(self.clock, "is_simulated", False):
             raise ValueError("run_realtime needs the wall clock (a SimClock only moves in lock-step)")
         now = time.monotonic
@@ -281,6 +315,8 @@ class ControlLoop:
         st = rt.enter_realtime(priority, lock_memory=lock_memory, cpu=cpu)
         self.rt_status = st
         try:
+            if on_start is not None:
+                on_start()
             deadline = now() + period
             while not stop_event.is_set():
                 self._next_deadline = deadline

@@ -15,6 +15,14 @@ inherited threads, so the robot driver is built and connected there before any o
 thread starts (ur_rtde's constructors hold the GIL while they connect). The robot is
 wrapped in ``safety.gate.GatedRobot``: nothing reaches the arm without passing the gate.
 
+The controller's watchdog (ur_rtde ``setWatchdog``) is armed in the child right after connect
+and kicked every cycle, so a child that dies (SIGKILL, the OOM killer, a segfault) or hangs
+(SIGSTOP, a stall) stops the arm ON THE CONTROLLER within 1/``watchdog_hz`` s (the control
+script stops the program). The child ignores SIGINT (it shares the terminal's process group:
+the owner decides what Ctrl-C means); SIGTERM and SIGHUP stop the arm (servoStop, then the
+control script is stopped on disconnect) and end the child with exit code 128+signum. A child
+that exited without being asked to is a fault in the owner, with its exit code or signal.
+
 Shared memory, two blocks, each with a single writer and a seqlock (an even/odd
 sequence number around each write; readers retry until it is even and unchanged):
 
@@ -49,6 +57,7 @@ ROBOT_MODE, SAFETY_MODE, SAFETY_BITS, RUNTIME, CONNECTED = 21, 22, 23, 24, 25
 WP_INDEX, WP_COUNT, DONE, GEN_APPLIED, STOPS_APPLIED, RESETS_APPLIED = 26, 27, 28, 29, 30, 39
 CYCLES, OVER_2X, MISSED, MAX_ERR, MAX_COMPUTE, HEARTBEAT, FAULT_LEN, FIFO = 31, 32, 33, 34, 35, 36, 37, 38
 TCP_SPEED, TCP_FORCE = slice(40, 46), slice(46, 52)
+WATCHDOG_HZ, FORCE_TRIP_T = 52, 53
 HDR = 56
 FAULT_BYTES = 512
 STARTING, RUNNING, FAILED, EXITED = 0.0, 1.0, 2.0, 3.0
@@ -165,13 +174,18 @@ class WaypointStreamer:
 
 
 class _QuitFlag:
-    """``run_realtime``'s stop event: the owner's quit flag, or the owner gone."""
+    """``run_realtime``'s stop event: the owner's quit flag, the owner gone, or SIGTERM/SIGHUP."""
 
     def __init__(self, cmd: np.ndarray, parent_pid: int):
         self.cmd, self.parent_pid = cmd, parent_pid
+        self.signum = 0              # the terminating signal that arrived (0: none)
+
+    def on_signal(self, signum, frame) -> None:
+        if not self.signum:
+            self.signum = int(signum)
 
     def is_set(self) -> bool:
-        return self.cmd[C_QUIT] != 0.0 or os.getppid() != self.parent_pid
+        return self.signum != 0 or self.cmd[C_QUIT] != 0.0 or os.getppid() != self.parent_pid
 
 
 class _MailboxLoop(ControlLoop):
@@ -276,6 +290,8 @@ class _MailboxLoop(ControlLoop):
         s[MAX_ERR] = stats.max_abs_err
         s[MAX_COMPUTE] = stats.max_compute
         s[HEARTBEAT] = time.monotonic()
+        if self.force_trip_at is not None:
+            s[FORCE_TRIP_T] = self.force_trip_at
         if self.fault is not self._fault_pub:       # rare: only when the reason changes
             raw = self.fault.encode("utf-8", "replace")[:FAULT_BYTES]
             self.box.fault[:len(raw)] = np.frombuffer(raw, np.uint8)
@@ -310,7 +326,13 @@ def _tcp_kinematics(robot, robot_cfg, kin, given: bool, tolerance: float):
 
 
 def _child_main(names, robot_cfg, limits_cfg, opts) -> None:
+    # Ctrl-C reaches the whole process group: the owner decides, the child must not die mid-stop.
+    # SIGTERM/SIGHUP (systemd, a closed terminal, the owner's terminate()) end the loop with a stop.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     box = _Mailbox(opts["max_waypoints"], opts["stats_size"], names)
+    quit_flag = _QuitFlag(box.cmd, opts["parent_pid"])
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, quit_flag.on_signal)
     robot = None
 
     def fail(msg: str) -> None:
@@ -328,19 +350,26 @@ def _child_main(names, robot_cfg, limits_cfg, opts) -> None:
         from planning.ur5e import UR5e
         from safety.gate import GatedRobot, SafetyGate
         from safety.limits import limits_from_config
+        from safety.monitors import ForceMonitor
 
         clock = WallClock()
         kin = UR5e(opts["flange_T_tcp"])
         robot = make_robot(robot_cfg, clock=clock, kin=kin)
         robot.connect()                             # before any thread of ours starts
+        # the mock arm lives in this process (it dies and hangs with the loop): no watchdog to arm
+        wd = opts["watchdog_hz"] if robot_cfg.get("type") != "mock" else None
         kin = _tcp_kinematics(robot, robot_cfg, kin, opts["flange_T_tcp"] is not None, opts["tcp_tolerance"])
-        gated = GatedRobot(robot, SafetyGate(limits_from_config(limits_cfg, opts["geometry"], kin), kin),
-                           stop_decel=opts["stop_decel"])
+        limits = limits_from_config(limits_cfg, opts["geometry"], kin)
+        gated = GatedRobot(robot, SafetyGate(limits, kin), stop_decel=opts["stop_decel"])
+        # the collision check at 500 Hz on the measured wrench, with the limits the gate uses
+        # (the supervisor's ForceMonitor stays as a second layer)
+        force = ForceMonitor(limits.tcp_force, limits.force_samples) if opts["force_check"] else None
         period = opts["period"]
         streamer = WaypointStreamer(JointStreamer(dt=period, v_max=opts["v_max"], a_max=opts["a_max"]))
         loop = _MailboxLoop(gated, streamer, clock, period=period, lookahead=opts["lookahead"],
                             gain=opts["gain"], stop_decel=opts["stop_decel"], stale_limit=opts["stale_limit"],
-                            stats_size=opts["stats_size"], stats_arrays=box.rings)
+                            stats_size=opts["stats_size"], stats_arrays=box.rings, kick_watchdog=bool(wd),
+                            force_monitor=force, force_stop_decel=opts["force_stop_decel"])
         loop.attach(box)
         loop.sync_from_robot()
         loop.publish()
@@ -353,20 +382,64 @@ def _child_main(names, robot_cfg, limits_cfg, opts) -> None:
                 pass
         box.close()
         return
-    box.state[STATUS] = RUNNING
+
+    def arm_watchdog() -> None:
+        # Armed last, right before the loop's first kick (after enter_realtime's full collector
+        # pass, which takes over a watchdog period on a loaded host); nothing moves before it.
+        # From here a dead or hung child stops the arm on the controller.
+        if wd:
+            robot.set_watchdog(wd)
+            robot.kick_watchdog()
+        box.state[WATCHDOG_HZ] = float(wd or 0.0)
+        loop.publish()
+        box.state[STATUS] = RUNNING             # the owner's start() returns now
+
     try:
-        loop.run_realtime(_QuitFlag(box.cmd, opts["parent_pid"]), priority=opts["priority"], cpu=opts["cpu"],
-                          lock_memory=opts["lock_memory"])
+        loop.run_realtime(quit_flag, priority=opts["priority"], cpu=opts["cpu"], lock_memory=opts["lock_memory"],
+                          on_start=arm_watchdog)
+    except Exception as e:  # noqa: BLE001 -- reported to the owner (start() raises it while STARTING)
+        if box.state[STATUS] == STARTING:
+            fail(f"startup: controller watchdog: {type(e).__name__}: {e}")
+        else:
+            loop._halt(f"control loop: {type(e).__name__}: {e}")
     finally:
+        # run_realtime's own finally sent servoStop (it returns once the arm is at rest)
         if loop.rt_status is not None:
             box.state[FIFO] = float(loop.rt_status.fifo)
+        if quit_flag.signum:
+            _observe_stop(loop)
+            loop._halt(f"control process stopped by {_signal_name(quit_flag.signum)}: servoStop sent, "
+                       f"control script stopped")
         loop.publish()
         try:
-            robot.disconnect()
+            robot.disconnect()               # stops the control script (ur_rtde: stopScript)
         except Exception:  # noqa: BLE001, S110 -- best effort on the way out
             pass
         box.state[STATUS] = EXITED
         box.close()
+    if quit_flag.signum:
+        raise SystemExit(128 + quit_flag.signum)
+
+
+def _observe_stop(loop, timeout: float = 2.0) -> None:
+    """After the stop on a signal: read the arm until it is at rest, so the owner sees where it stopped."""
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        try:
+            st = loop.robot.state()
+        except Exception:  # noqa: BLE001 -- the link may be what is failing
+            return
+        loop.last_state = st
+        if float(np.max(np.abs(st.dq))) < 1e-3:
+            return
+        time.sleep(0.004)
+
+
+def _signal_name(signum: int) -> str:
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"
 
 
 @dataclass
@@ -404,7 +477,8 @@ class ControlProcess:
                  stale_limit: int = 25, priority: int | None = 80, cpu: int | None = None,
                  lock_memory: bool = True, max_waypoints: int = 1024, stats_size: int = 1 << 16,
                  start_method: str = "spawn", start_timeout: float = 60.0, flange_T_tcp=None, geometry=None,
-                 tcp_tolerance: float = 0.003):
+                 tcp_tolerance: float = 0.003, watchdog_hz: float | None = 10.0, force_check: bool = True,
+                 force_stop_decel: float = 20.0, hang_limit: float | None = None):
         from drivers.clock import WallClock
         from drivers.factory import make_robot
         from planning.ur5e import UR5e
@@ -414,6 +488,12 @@ class ControlProcess:
             raise ValueError(f"start_method: 'spawn' or 'forkserver', got {start_method!r}")
         if not period > 0:
             raise ValueError(f"period: must be > 0, got {period}")
+        # watchdog_hz: the controller stops the program when no kick came for 1/this s (None: not armed,
+        # tests of the loop alone); it must leave room for a few missed cycles
+        if watchdog_hz is not None and not (0 < watchdog_hz <= 0.25 / period):
+            from planning.validate import ConfigError
+            raise ConfigError(f"control.watchdog_hz: must be in (0, {0.25 / period:g}] Hz (a watchdog period of "
+                              f"4 control cycles or more), got {watchdog_hz:g} (fix: 10)")
         # flange_T_tcp: the planner's TCP (the gate checks limits there; a real controller's must
         # match it); None: the controller's own (ur_rtde) or the model's default (mock).
         # geometry: the cell's, for the limits' defaults (workspace box, tray keep-out plane).
@@ -432,7 +512,13 @@ class ControlProcess:
             "parent_pid": os.getpid(),
             "flange_T_tcp": None if flange_T_tcp is None else kin.flange_T_tcp.copy(), "geometry": geometry,
             "tcp_tolerance": float(tcp_tolerance),
+            "watchdog_hz": None if watchdog_hz is None else float(watchdog_hz), "force_check": bool(force_check),
+            "force_stop_decel": float(force_stop_decel),
         }
+        # a running child silent for this long is hung (fault()); by then the controller's watchdog
+        # has stopped the program (3 of its periods, at least 0.5 s: a loaded host stalls a while)
+        self.hang_limit = float(hang_limit) if hang_limit is not None else max(
+            0.5, 3.0 / watchdog_hz if watchdog_hz else 1.0)
         self.start_method = start_method
         self.start_timeout = float(start_timeout)
         self._box: _Mailbox | None = None
@@ -563,6 +649,13 @@ class ControlProcess:
             stops_applied=int(s[STOPS_APPLIED]), resets_applied=int(s[RESETS_APPLIED]), cycles=int(s[CYCLES]),
             age=time.monotonic() - float(s[HEARTBEAT]) if s[HEARTBEAT] else float("inf"), alive=self.alive)
 
+    def final_state(self) -> ControlState | None:
+        """What a child that exited on its own published last (after its stop); None while it
+        runs, when it died without a word (SIGKILL, a crash), or after close()."""
+        if self._box is None or self.alive or self._box.state[STATUS] != EXITED:
+            return None
+        return self.state()
+
     def stats(self) -> LoopSummary:
         """Period-error percentiles over the child's ring window, computed here (not in the loop)."""
         box = self._require("stats")
@@ -575,24 +668,53 @@ class ControlProcess:
         ls.max_abs_err, ls.max_compute = float(s[MAX_ERR]), float(s[MAX_COMPUTE])
         return ls.summary()
 
+    @property
+    def watchdog_hz(self) -> float:
+        """The controller watchdog's frequency the child armed (0: not armed)."""
+        return 0.0 if self._box is None else float(self._box.state[WATCHDOG_HZ])
+
+    @property
+    def exitcode(self) -> int | None:
+        return None if self._proc is None else self._proc.exitcode
+
+    def force_trip_t(self) -> float | None:
+        """Wall-clock (monotonic) time the child's 500 Hz force check tripped; None if it did not."""
+        if self._box is None:
+            return None
+        t = float(self._box.state[FORCE_TRIP_T])
+        return t if t else None
+
     def fault(self) -> str:
-        """Why streaming stopped ("" while it runs); a child that died says so."""
+        """Why streaming stopped ("" while it runs); a child that died, or exited unasked, says so."""
         if self._box is None:
             return self._last_fault
         text = self._box.fault_text()
         proc = self._proc
-        if proc is not None and not proc.is_alive() and self._box.state[STATUS] != EXITED:
-            died = f"control process died ({_describe_exit(proc.exitcode)})"
-            return f"{died}; last fault: {text}" if text else died
+        if proc is not None and not proc.is_alive():
+            exited = self._box.state[STATUS] == EXITED
+            if not exited or self._box.cmd[C_QUIT] == 0.0:
+                died = f"control process {'exited' if exited else 'died'} ({_describe_exit(proc.exitcode)})"
+                return f"{died}; last fault: {text}" if text else died
+        elif not text and proc is not None and self._box.state[STATUS] == RUNNING:
+            beat = float(self._box.state[HEARTBEAT])
+            age = time.monotonic() - beat if beat else 0.0
+            if age > self.hang_limit:
+                return f"control process hung: no cycle published for {age:.2f} s ({self.watchdog_note()})"
         return text
+
+    def watchdog_note(self) -> str:
+        """What stops the arm when the child cannot: for the owner's fault reason."""
+        hz = self.watchdog_hz
+        if not hz:
+            return "no controller watchdog armed"
+        return f"the controller's watchdog stops the program {1.0 / hz:.2f} s after the last kick"
 
 
 def _describe_exit(code: int | None) -> str:
     if code is None:
         return "still running"
     if code < 0:
-        try:
-            return f"{signal.Signals(-code).name}"
-        except ValueError:
-            return f"signal {-code}"
+        return _signal_name(-code)
+    if code > 128:                          # the child's own exit on SIGTERM/SIGHUP: 128 + signum
+        return f"exit code {code}, {_signal_name(code - 128)}"
     return f"exit code {code}"

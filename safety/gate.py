@@ -208,11 +208,11 @@ class GatedRobot:
         return st
 
     # -- the latch ---------------------------------------------------------------
-    def _stop_arm(self) -> None:
+    def _stop_arm(self, decel: float | None = None) -> None:
         stops = [self.robot.servo_stop] + ([self.robot.stop_l] if self._in_move else [])
         for stop in stops:
             try:
-                stop(self.stop_decel)
+                stop(self.stop_decel if decel is None else float(decel))
             except Exception:  # noqa: BLE001, S110 - a dead link must not hide the trip being reported
                 pass
 
@@ -227,15 +227,16 @@ class GatedRobot:
         if self.tripped is not None:
             raise SafetyTrip(f"{what} refused: gate tripped ({self.tripped.reason}); reset() first", "latched")
 
-    def halt(self, trip) -> SafetyTrip:
-        """Latch a trip found elsewhere (a monitor's ``Trip``, or a reason string) and stop the arm."""
+    def halt(self, trip, decel: float | None = None) -> SafetyTrip:
+        """Latch a trip found elsewhere (a monitor's ``Trip``, or a reason string) and stop the arm
+        (with ``decel`` instead of the gate's own stop deceleration: a collision stops harder)."""
         e = trip if isinstance(trip, SafetyTrip) else SafetyTrip(
             getattr(trip, "reason", str(trip)), getattr(trip, "kind", "monitor"))
         with self._lock:
             first = self.tripped is None
             if first:
                 self.tripped = e
-            self._stop_arm()
+            self._stop_arm(decel)
         if first and self.on_trip is not None:
             self.on_trip(e)
         return self.tripped

@@ -56,6 +56,8 @@ class SimConfig:
     dashboard_port: int = 29999
     script_port: int = 30003
     max_lifetime_s: float | None = None      # the simulator stops itself after this long (tests)
+    force_limit: float = 150.0               # N, the controller's own TCP force limit (PolyScope's default):
+                                             # above it the controller protective-stops by itself
 
 
 @dataclass
@@ -123,6 +125,8 @@ class Controller:
         self.pstop_at: float | None = None      # wall time of the last protective stop
         self.popup = ""
         self.watchdog_register = IN_INT_NAMES[0]
+        self._contact = np.zeros(6)             # injected external wrench at the TCP (a collision)
+        self._contact_until = 0.0
         self._delay = 0.0
         self._delay_until = 0.0
         self._freeze_until = 0.0
@@ -232,7 +236,9 @@ class Controller:
         self._prev_dq = dq.copy()
         powered = arm.robot_mode in (RobotMode.IDLE, RobotMode.RUNNING, RobotMode.POWER_ON)
         playing = arm.playing
-        force = st.tcp_force - self.ft_offset
+        contact = self._contact if time.monotonic() < self._contact_until else None
+        raw = st.tcp_force if contact is None else st.tcp_force + contact
+        force = raw - self.ft_offset
         target_q = arm.target_q
         elbow = arm.kin.data.oMi[3].translation.tolist()          # set by sense()'s kinematics
         target_pose = arm.kin.fk_pose(target_q)
@@ -262,7 +268,7 @@ class Controller:
             "tool_mode": 0, "tool_analog_input_types": 0, "tool_analog_input0": 0.0, "tool_analog_input1": 0.0,
             "tool_output_voltage": 24, "tool_output_current": 0.0, "tool_temperature": 32.0,
             "tcp_force_scalar": float(np.linalg.norm(force[:3])), "output_bit_registers0_to_31": 0,
-            "output_bit_registers32_to_63": 0, "ft_raw_wrench": st.tcp_force.tolist(),
+            "output_bit_registers32_to_63": 0, "ft_raw_wrench": raw.tolist(),
             "payload": self.payload_mass, "payload_cog": list(self.payload_cog), "payload_inertia": z6,
             "script_control_line": 0,
         }
@@ -322,6 +328,18 @@ class Controller:
     def set_freeze(self, seconds: float) -> None:
         self._freeze_until = time.monotonic() + float(seconds)
         self.log_event(f"state stream frozen for {seconds:.2f} s")
+
+    def set_contact(self, wrench, duration: float) -> None:
+        """An external wrench at the TCP for ``duration`` s (a collision the F/T sensor measures); over
+        ``force_limit`` the controller protective-stops, as PolyScope's force limit does."""
+        w = np.asarray(wrench, dtype=float).reshape(6)
+        with self.lock:
+            self._contact = w
+            self._contact_until = time.monotonic() + float(duration)
+            mag = float(np.linalg.norm(w[:3]))
+            self.log_event(f"external force {mag:.1f} N at the TCP for {duration:.2f} s")
+            if mag > self.cfg.force_limit:
+                self.protective_stop(f"TCP force limit: {mag:.0f} N over {self.cfg.force_limit:.0f} N")
 
     def clear_link_faults(self) -> None:
         self._delay_until = 0.0
@@ -411,6 +429,7 @@ class Controller:
         (else where it is). Not a UR function: the simulator's own test hook."""
         with self.lock:
             self.clear_link_faults()
+            self._contact_until = 0.0
             self._pending_inputs.clear()
             self.pending = None
             if self.program is not None:

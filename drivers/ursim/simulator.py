@@ -14,6 +14,9 @@ Faults (``inject(name, **kw)``; the drivers' ``Fault`` names are accepted too):
   ``safeguard_release``,
   ``program_stop`` (the operator presses stop on the pendant), ``watchdog`` / ``ik_failure``
   (a runtime error halts the control script), ``clear`` (ends link faults).
+- ``force`` (``newtons`` default 60, ``direction`` default [0, 0, 1] (base), ``duration`` default 1 s):
+  an external force on the TCP (a collision): the F/T reading shows it; over the controller's own
+  force limit (``SimConfig.force_limit``, 150 N) the controller protective-stops.
 - ``reset`` (``q`` optional): not a fault but the test hook of tests that share one simulator:
   every client dropped, every stop and link fault cleared, the arm powered and at rest (at ``q``).
 """
@@ -21,6 +24,8 @@ from __future__ import annotations
 
 import logging
 import time
+
+import numpy as np
 
 from drivers.ursim.controller import Controller, SimConfig
 from drivers.ursim.dashboard import DashboardServer
@@ -36,7 +41,7 @@ FAULT_ALIASES = {
     "operator_stop": "program_stop", "stop_program": "program_stop",
 }
 FAULTS = ("drop_connection", "delay", "freeze", "protective_stop", "emergency_stop", "estop_release",
-          "safeguard_stop", "safeguard_release", "program_stop", "watchdog", "ik_failure", "clear", "reset")
+          "safeguard_stop", "safeguard_release", "program_stop", "watchdog", "ik_failure", "force", "clear", "reset")
 
 
 def is_loopback(host: str) -> bool:
@@ -117,6 +122,14 @@ class Simulator:
                                      else "inverse kinematics failed"))
         elif name == "program_stop":
             ctl.stop_program(kw.get("reason", "program stopped by the operator"))
+        elif name == "force":
+            d = np.asarray(kw.get("direction", [0.0, 0.0, 1.0]), dtype=float).reshape(3)
+            n = float(np.linalg.norm(d))
+            if not n > 0:
+                raise ValueError("force: direction must be a non-zero 3-vector")
+            ctl.set_contact(np.r_[d / n * float(kw.get("newtons", 60.0)), 0.0, 0.0, 0.0],
+                            float(kw.get("duration", 1.0)))
+            return {"fault": name, "at": time.monotonic()}
         elif name == "clear":
             ctl.clear_link_faults()
         elif name == "reset":
