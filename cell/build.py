@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -114,10 +115,9 @@ WIRE_LEVER = np.array([1.0, 1.0, 0.6, 0.35, 0.3, 0.25])
 
 # cycles without a new state before the child stops the arm: the loopback simulator (and the mock
 # arm in the child) are Python sharing the host's cores with perception and the simulated strip, and
-# stall for tens of ms under load; the real controller's stream does not: the lab cell keeps the
-# driver's default of 25 cycles = 50 ms
+# stall for tens of ms under load, so they get at least this many; the real controller's stream does
+# not: the lab cell uses limits.state_timeout (default 0.05 s = 25 cycles at 500 Hz)
 WIRE_STALE_CYCLES = 150
-REAL_STALE_CYCLES = 25
 
 
 def wire_robot(cfg: CellConfig, kin, src: str = "", geometry=None, simulated: bool = True):
@@ -133,11 +133,13 @@ def wire_robot(cfg: CellConfig, kin, src: str = "", geometry=None, simulated: bo
     # ruckig in the child caps joint speeds only (no TCP-speed timing as PlanStreamer does): cap each
     # joint so that its share of the TCP speed stays at half the gate's limit (the joints' shares add)
     tcp = float((cfg.limits or {}).get("tcp_speed", 0.25))
+    # limits.state_timeout as the child's stale-state limit, in its cycles
+    stale = max(1, int(round(float((cfg.limits or {}).get("state_timeout", 0.05)) * c.rate_hz)))
     v = np.minimum(np.asarray(kin.v_max) * c.speed_scale, 0.5 * tcp / WIRE_LEVER)
     acc = np.minimum(np.asarray(kin.a_max) * c.speed_scale, 4.0 * v)    # full speed within 0.25 s
     cp = ControlProcess(dict(cfg.robot), dict(cfg.limits or {}), period=1.0 / c.rate_hz, v_max=v, a_max=acc,
                         lookahead=c.lookahead, gain=c.gain, priority=None, lock_memory=False,
-                        stale_limit=WIRE_STALE_CYCLES if simulated else REAL_STALE_CYCLES,
+                        stale_limit=max(stale, WIRE_STALE_CYCLES) if simulated else stale,
                         flange_T_tcp=kin.flange_T_tcp, geometry=geometry, watchdog_hz=c.watchdog_hz)
     return cp, WireRobot(cp), WireGate(cp)
 
@@ -160,6 +162,10 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
     if not realtime and cfg.robot.get("type") != "mock":
         raise ConfigError("robot.type: a real robot runs on the wall clock only (programming error: pass "
                           "realtime=True)")
+    if not wire:
+        # --wire's loopback controller is the dry run's arm; any other real robot needs real peripherals
+        from cell.config import check_real_peripherals
+        check_real_peripherals(cfg)
     src = f"{Path(cfg.source).name}: " if cfg.source else ""
     clock = WallClock() if realtime else SimClock()
     checks: dict = {}
@@ -174,6 +180,8 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
         checks.update(c)
     kin = UR5e(flange_T_tcp_for(geometry.gripper))
     limits = limits_from_config(cfg.limits, geometry, kin, src)
+    for line in limits.loosened:   # accepted, but never silently: here at start and in the session
+        print(f"dlo-cell: warning: {line}", file=sys.stderr)
     control_process = None
     if realtime:
         control_process, robot, gated = wire_robot(cfg, kin, src, geometry,
@@ -243,6 +251,7 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
                for k, v in cfg.calibration.items()},
         },
         "thresholds": thr_info,
+        "limits_loosened": list(limits.loosened),
         "loop_params": dataclasses.asdict(loop),
         "camera_model": camera_model.to_dict(),
         "geometry": dataclasses.asdict(geometry),

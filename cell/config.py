@@ -192,15 +192,44 @@ def _geometry(f: Fields) -> CellGeometry:
                         tray_size=tuple(size), workspace=tuple(ws))
 
 
-def _limits(f: Fields) -> dict:
+# keys a real robot refuses: check_links: false removes a check; max_missed / miss_window configure
+# the owner's deadline monitor, which the real cell does not run (its loop is in the control child,
+# whose stale-state limit and the controller's watchdog stop a loop that falls behind)
+REAL_REFUSED = {
+    "max_missed": "not used on a real robot: the control child's stale-state limit (limits.state_timeout) and "
+                  "the controller watchdog (limits.watchdog_hz) stop a late loop (fix: remove it)",
+    "miss_window": "not used on a real robot: the control child's stale-state limit (limits.state_timeout) and "
+                   "the controller watchdog (limits.watchdog_hz) stop a late loop (fix: remove it)",
+}
+
+
+def _limits(f: Fields, robot: dict, geometry: CellGeometry, control: ControlConfig) -> tuple[dict, ControlConfig]:
+    """The ``limits`` mapping, every key checked against safety.limits.TABLE here (one line at
+    load time, not in the control child), with ``watchdog_hz`` from either section (they must
+    agree) so that the child's Limits carry it."""
+    import dataclasses
+
+    from safety.limits import limits_from_config
     lim = f.sub("limits", {})
     out = dict(lim.data)
-    lim.num("tcp_speed", 0.25, gt=0.0, le=1.0)
-    lim.num("tcp_force", 40.0, gt=0.0)
-    lim.num("joint_speed_scale", 1.0, gt=0.0, le=1.0)
-    lim.num("state_timeout", 0.05, gt=0.0)
-    lim.num("camera_timeout", 0.5, gt=0.0)
-    return out
+    in_control = isinstance(f.data.get("control"), dict) and "watchdog_hz" in f.data["control"]
+    if "watchdog_hz" in out:
+        w = lim.num("watchdog_hz")
+        if in_control and w != control.watchdog_hz:
+            raise lim.error("watchdog_hz", f"{w:g} Hz differs from control.watchdog_hz {control.watchdog_hz:g} Hz "
+                                           f"(fix: set one of them)")
+        control = dataclasses.replace(control, watchdog_hz=w)
+    else:
+        out["watchdog_hz"] = control.watchdog_hz
+    limits_from_config(out, geometry, None, f.source)
+    if robot.get("type") != "mock":
+        if out.get("check_links") is False:
+            raise lim.error("check_links", "false turns off the arm's link checks against the keep-out planes; "
+                                           "refused on a real robot (fix: remove it; a dry run may set it)")
+        for k, why in REAL_REFUSED.items():
+            if k in out:
+                raise lim.error(k, why)
+    return out, control
 
 
 def _sim(f: Fields) -> SimConfig | None:
@@ -242,7 +271,7 @@ def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
         home_speed=c.num("home_speed", dc.home_speed, gt=0.0, le=3.0),
         rest_speed=c.num("rest_speed", dc.rest_speed, gt=0.0),
         plan_speed=c.num("plan_speed", dc.plan_speed, gt=0.0, le=0.25),
-        watchdog_hz=c.num("watchdog_hz", dc.watchdog_hz, ge=1.0, le=500.0),
+        watchdog_hz=c.num("watchdog_hz", dc.watchdog_hz, ge=2.0, le=500.0),
         contact_speed_scale=c.num("contact_speed_scale", dc.contact_speed_scale, gt=0.0, le=1.0),
     )
     p = f.sub("perception", {})
@@ -294,9 +323,11 @@ def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
         jpeg_quality=se.integer("jpeg_quality", ds.jpeg_quality, ge=10, le=100),
         state_rate_hz=se.num("state_rate_hz", ds.state_rate_hz, gt=0.0, le=500.0),
     )
+    geometry = _geometry(f)
+    limits, control = _limits(f, robot, geometry, control)
     return CellConfig(name=f.string("name", Path(source).stem if source else "cell"), source=str(source),
                       robot=robot, gripper=gripper, camera=camera, calibration=cal_paths,
-                      geometry=_geometry(f), limits=_limits(f), control=control, perception=perception,
+                      geometry=geometry, limits=limits, control=control, perception=perception,
                       recovery=recovery, session=session, sim=_sim(f), raw=doc)
 
 
@@ -308,4 +339,20 @@ def load_config(path: str | Path | None = None, *, dry_run: bool = False) -> Cel
     if dry_run and not cfg.is_mock:
         raise ConfigError(f"{p.name}: --dry-run needs robot, gripper and camera of type mock "
                           f"(fix: use config/mock.yaml or drop --dry-run)")
+    if not dry_run:
+        check_real_peripherals(cfg)
     return cfg
+
+
+def check_real_peripherals(cfg: CellConfig) -> None:
+    """A real robot with a mock camera or gripper is refused outside dry runs: the mock camera
+    renders the simulated strip (the tray registration and camera calibration checks are skipped)
+    and the mock gripper holds nothing, so the arm would move for a strip nobody sees."""
+    if cfg.robot.get("type") == "mock":
+        return
+    src = f"{Path(cfg.source).name}: " if cfg.source else ""
+    for key in ("camera", "gripper"):
+        if getattr(cfg, key).get("type") == "mock":
+            raise ConfigError(f"{src}{key}.type: mock with a real robot (robot.type: {cfg.robot.get('type')}) "
+                              f"is refused outside dry runs (fix: the real {key}, or --dry-run with "
+                              f"config/mock.yaml)")
