@@ -294,12 +294,13 @@ class Controller:
                 del self.claims[n]
 
     def write_inputs(self, values: dict) -> None:
-        with self.lock:
-            faults = self.link_faults(time.monotonic())
-            if faults.delay > 0 or self._pending_inputs:
-                self._pending_inputs.append((time.monotonic() + faults.delay, values))
-            else:
-                self._apply_inputs(values)
+        """A client's input package: applied at the start of the next controller cycle, in order,
+        as the controller does. The RTDE reader only queues it (a deque append is atomic): taking
+        the controller's lock here starved the reader behind a catch-up burst of cycles on a loaded
+        host (a lock is not fair), so 100 ms of controller time passed with kicks waiting in the
+        queue and the watchdog stopped a program that was kicked every 50 ms."""
+        now = time.monotonic()
+        self._pending_inputs.append((now + self.link_faults(now).delay, values))
 
     def _apply_inputs(self, values: dict) -> None:
         inp = self.inputs
