@@ -315,3 +315,86 @@ def test_a_centreline_far_longer_than_the_strip_says_so_at_once_with_its_length(
     bad(est, "centreline")
     assert "characterize" not in est.timings
     assert est.centreline_length == pytest.approx(JOB.dlo.free_length, rel=0.1)
+
+
+def _limits_off(monkeypatch):
+    from vision import pipeline as pl
+
+    for k, v in (("MASK_EXPLAINED_MIN", 0.0), ("BAND_COVERED_MIN", 0.0), ("GRIPPER_GAP_MAX_FRAC", math.inf),
+                 ("END_GAP_MAX", math.inf)):
+        monkeypatch.setattr(pl, k, v)
+
+
+def test_the_estimate_must_explain_the_mask_band_centreline_and_fingers():
+    """vision.explain on masks drawn from known shapes: the estimate's own band explains it fully;
+    a mask of another shape, a strip hidden over a stretch, a mask away from the fingers do not."""
+    import cv2
+
+    from vision.explain import explain
+
+    sh = np.asarray(NODE2.shape, float)
+    t = JOB.dlo.thickness
+    w = t / CAM.metres_per_pixel(sh[50, :2])
+
+    def mask_of(shape, lo=0.0, hi=1.0):
+        m = np.zeros((CAM.height, CAM.width), np.uint8)
+        px = CAM.project(np.asarray(shape)[int(lo * 100):int(hi * 100) + 1, :2])
+        cv2.polylines(m, [np.round(px).astype(np.int32).reshape(-1, 1, 2)], False, 1, max(1, round(w)))
+        return m.astype(bool)
+
+    args = dict(width_m=t, gripper_xy=NODE2.gripper, hide_m=1.5 * t + 0.003, tol_m=0.5 * t + 0.002)
+    own = explain(mask_of(sh), CAM, sh, **args)
+    assert own.mask_explained > 0.97 and own.band_covered > 0.97 and own.iou > 0.7
+    assert own.gripper_gap < 0.002 and own.end_gap < 1e-9
+    other = lnode(stages.stage2(SETUP, 0.6, 0.7, 0.23, fast=False)).shape   # another bend, same fingers
+    dev = er.shape_error(other, sh)
+    assert dev > 0.01
+    x = explain(mask_of(other), CAM, sh, **args)
+    assert x.mask_explained < 0.85 and x.band_covered < 0.85, (dev, x)
+    hidden = explain(mask_of(sh, 0.3, 1.0), CAM, sh, **args)                  # the tip's 30 % hidden
+    assert hidden.mask_explained > 0.97 and 0.6 < hidden.band_covered < 0.8, hidden
+    away = sh.copy()
+    away[:, 0] += 0.05                                                           # a look-alike 5 cm off
+    x = explain(mask_of(away), CAM, sh, **args)
+    assert x.gripper_gap > 0.04 and x.mask_explained < 0.2
+    # an estimate whose gripper end is not at the fingers
+    assert explain(mask_of(sh), CAM, away, **args).end_gap == pytest.approx(0.05, abs=1e-6)
+    assert not np.isfinite(explain(np.zeros((CAM.height, CAM.width), bool), CAM, sh, **args).gripper_gap)
+
+
+def test_a_lookalike_or_a_decoy_never_gives_a_confident_wrong_shape(monkeypatch):
+    """Strip-coloured look-alikes beside the strip (bench/perception_hard.py's faults): with the
+    explain checks no frame is confident and off by more than 10 mm; without them (the control:
+    the build before) one of the same frames was, so the test can fail."""
+    from bench.perception_hard import perturb
+
+    perc = Perception(None, CAM, regressor=None)
+    sh = np.asarray(NODE3.shape, float)
+    px = CAM.project(sh[:, :2])
+    w = JOB.dlo.thickness / CAM.metres_per_pixel(sh[50, :2])
+    imgs = [perturb(frame(NODE3), f, px, w, JOB.dlo.color_bgr, np.random.default_rng(s))
+            for f in ("lookalike", "decoy") for s in range(6)]
+
+    def wrong(p):
+        out = []
+        for im in imgs:
+            e = p.process(im, NODE3, JOB)
+            if e.ok and er.shape_error(e.shape, NODE3.shape) > 0.010:
+                out.append(e)
+        return out
+
+    assert wrong(perc) == []
+    with monkeypatch.context() as m:
+        _limits_off(m)
+        assert len(wrong(perc)) >= 1
+    refused = perc.process(imgs[4], NODE3, JOB)
+    assert not refused.ok and "of the mask" in refused.reason and refused.explained["mask_explained"] < 0.85
+    assert refused.to_json()["explained"]["mask_explained"] == refused.explained["mask_explained"]
+
+
+def test_a_strip_hidden_over_a_stretch_is_not_confident_and_a_clean_frame_is_explained(perc):
+    est = perc.process(frame(NODE2), NODE2, JOB)
+    assert est.ok and est.explained["mask_explained"] > 0.95 and est.explained["band_covered"] > 0.95
+    assert "explain" in est.timings
+    mid = perc.process(hide(frame(NODE2), NODE2, 0.35, 0.6), NODE2, JOB)
+    assert not mid.ok and mid.reason

@@ -24,6 +24,7 @@ from vision import errors as er
 from vision import medial_axis
 from vision import regressor as rg
 from vision import thresholds as th
+from vision.explain import Explained, explain
 
 CONF_OK = 0.5   # the cell ignores frames below this (cell.config min_confidence default)
 SEG_FOUND = 0.25  # detection score at which a strip counts as found (vision.segment.YoloSegmenter conf)
@@ -33,6 +34,33 @@ THICK_MAX = 2.5
 # the segmenter's window: the planned shape and the fingers grown by this fraction of the free length
 # (a strip farther off the plan crosses the window's border, and the whole frame is looked at)
 WINDOW_MARGIN = 0.15
+# the estimate must explain the image (vision.explain): the band may miss the mask by this much
+# (a fraction of the strip's width plus the mask's own blur) ...
+EXPLAIN_TOL_FRAC, EXPLAIN_TOL_M = 0.5, 0.002
+MASK_EXPLAINED_MIN = 0.85     # ... of the mask inside the band
+BAND_COVERED_MIN = 0.85       # ... of the estimated centreline (outside the fingers) on the mask
+# the mask must reach the fingers (a look-alike elsewhere does not), though a shadow or the fingers
+# themselves may hide the last stretch: within this fraction of the free length plus the thickness
+GRIPPER_GAP_MAX_FRAC = 0.15
+# clean and live-style renders: the estimate's gripper end within 3.8 mm of the fingers on every
+# confident frame; a fit pulled onto a look-alike leaves them by 7-25 mm
+END_GAP_MAX = 0.005           # m
+
+
+def unexplained(xp: Explained, thickness: float, free_length: float) -> list[str]:
+    """The reasons a frame's estimate does not explain its image (none: it does)."""
+    out = []
+    if xp.mask_explained < MASK_EXPLAINED_MIN:
+        out.append(f"the estimate explains {xp.mask_explained * 100:.0f} % of the mask (another shape or "
+                   f"something else in it)")
+    if xp.band_covered < BAND_COVERED_MIN:
+        out.append(f"{(1 - xp.band_covered) * 100:.0f} % of the estimated strip is not in the mask "
+                   f"(hidden or wrong)")
+    if xp.gripper_gap > GRIPPER_GAP_MAX_FRAC * free_length + thickness:
+        out.append(f"the mask ends {xp.gripper_gap * 1000:.0f} mm from the fingers")
+    if xp.end_gap > END_GAP_MAX:
+        out.append(f"the estimate's gripper end {xp.end_gap * 1000:.0f} mm from the fingers")
+    return out
 
 
 @dataclass
@@ -319,6 +347,8 @@ class Estimate:
     # m, length of the observed centreline (fingers to tip) in the plane, measured on the mask
     # whether or not the elastica fit explains it: the cell watches the hanging length with it
     centreline_length: float = math.nan
+    # how the estimate explains the image (vision.explain.Explained as a dict; empty when not formed)
+    explained: dict = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -332,7 +362,7 @@ class Estimate:
                 "confidence": self.confidence, "reason": self.reason, "errors": self.errors,
                 "timings": self.timings, "exceeds": self.exceeds, "rms": self.rms,
                 "frame_t": self.frame_t, "frame_index": self.frame_index,
-                "centreline_length": self.centreline_length,
+                "centreline_length": self.centreline_length, "explained": dict(self.explained),
                 "resnet": {k: v for k, v in self.resnet.items() if k != "shape"}}
 
 
@@ -586,6 +616,14 @@ class Perception:
         reasons = []
         if not np.all(np.isfinite(main_shape)):
             return failed("non-finite shape estimate", node, tm, ft, fi)
+        t = time.perf_counter()
+        hide = 1.5 * ctx.thickness + 0.003      # the points next to the fingers (characterize) + tip
+        xp = explain(mask, self.camera, main_shape, job.dlo.thickness,
+                     node.gripper if self.gripper_anchor else None, hide,
+                     EXPLAIN_TOL_FRAC * job.dlo.thickness + EXPLAIN_TOL_M, box,
+                     far_m=2 * (GRIPPER_GAP_MAX_FRAC * L_f + job.dlo.thickness))
+        tm["explain"] = time.perf_counter() - t
+        reasons += unexplained(xp, job.dlo.thickness, L_f)
         if self.regressor is not None and res.resnet_x is None:
             reasons.append("regressor output not finite (refined from the plan)")
         # confidence: the fit must explain the centreline to a fraction of the strip thickness,
@@ -594,7 +632,6 @@ class Perception:
         # segmenter's own threshold counts as found (its score is no shape quality)
         rms_ok = max(0.002, 0.3 * ctx.thickness)
         c_fit = math.exp(-((res.rms / rms_ok) ** 2))
-        hide = 1.5 * ctx.thickness + 0.003      # the points next to the fingers (characterize) + tip
         unseen = max(0.0, L_f - (res.seen[1] - res.seen[0]) - hide) / L_f
         over = max(0.0, L_obs - L_f) / L_f
         c_len = math.exp(-((max(unseen, over) / 0.15) ** 2))
@@ -616,4 +653,4 @@ class Perception:
                         base=prm["base"], shape=main_shape, observed=obs, confidence=conf,
                         reason="; ".join(reasons), errors=e, timings=tm, gripper=main_shape[-1].tolist(),
                         exceeds=exceeds, resnet=resnet, frame_t=ft, frame_index=fi, rms=res.rms,
-                        centreline_length=float(L_obs))
+                        centreline_length=float(L_obs), explained=xp.as_dict())
