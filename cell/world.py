@@ -9,6 +9,13 @@ gripper's listener attaches the strip on grasp and lets it lie down on release.
 The "operator" of LOAD is ``insert()``. A model error's ``grasp_slip`` is applied here: once the
 fingers have carried the hanging strip ``GRASP_SLIP_TRAVEL`` through the air, that much more of
 it slides out of the grasp (the cell must notice the longer strip and re-plan for it).
+
+The strip's natural curl belongs to the material: the fingers' jaw axis (the TCP x axis) lies on
+the plane's in-plane normal of the strip tangent, and a tool turned by pi about its approach
+axis shows the plane the mirrored strip (cell/curl.py). The model error's curl is the one seen
+with the jaw axis along the normal; with it reversed the world's strip is the mirrored one, and a
+turn while the strip hangs in the air mirrors it (rebuilt hanging from the fingers, like the
+grasp slip).
 """
 from __future__ import annotations
 
@@ -38,6 +45,8 @@ class SimWorld:
         self._follow_t = -math.inf
         self._travel = 0.0         # m the fingers carried the strip since the grasp
         self.grasp_slipped_at = None   # clock time of the model error's grasp slip, once applied
+        self.mirrored = False      # the strip is seen mirrored (the tool turned by pi since the model error's view)
+        self.mirror_turns = 0      # how often a turn of the tool mirrored the hanging strip
         # real-time runs: the camera renders from the vision thread while the supervisor's thread
         # moves the strip with the arm; one lock keeps the rod's state whole for both
         self._lock = threading.RLock()
@@ -63,6 +72,8 @@ class SimWorld:
         if event == "grasp" and self.inserted:
             self.grasped = True
             self._travel = 0.0
+            if self._tool_reversed() != self.mirrored:
+                self._mirror_strip()
             self.strip.reset(self.gripper_in_plane())
             self.strip.t = t
         elif event == "release" and self.grasped and not self.released:
@@ -79,6 +90,27 @@ class SimWorld:
         p = T[:3, 3] - self.geometry.gripper.tcp_depth * tangent
         phi = math.atan2(tangent[1], tangent[0])
         return np.array([p[0], p[1], phi])
+
+    def _tool_reversed(self) -> bool:
+        """The jaw axis (TCP x) points against the plane's in-plane normal of the strip tangent."""
+        q = self.robot.true_q if hasattr(self.robot, "true_q") else self.robot.state().q
+        T = self._plane_T_base @ self.kin.fk(np.asarray(q, dtype=float))
+        t = -T[:3, 2]
+        return bool(T[0, 0] * -t[1] + T[1, 0] * t[0] < 0.0)
+
+    def _mirror_strip(self) -> None:
+        """Replace the strip by its mirror image in the plane (the same material, seen turned)."""
+        from dataclasses import replace
+
+        from drivers.sim.engine import engine_of, make_strip
+        me = self.strip.model_error
+        flipped = replace(me, rest_curvature=-me.rest_curvature,
+                          rest_curvature_gradient=-me.rest_curvature_gradient, initial_bow=-me.initial_bow)
+        t = self.strip.t
+        self.strip = make_strip(engine_of(self.strip), self.job.dlo, self.job.surface, flipped,
+                                n_segments=self.strip.N)
+        self.strip.t = t
+        self.mirrored = not self.mirrored
 
     def sync(self) -> None:
         with self._lock:
@@ -101,6 +133,13 @@ class SimWorld:
         g = self.gripper_in_plane()
         last = self.gripper_pose
         now = self.clock.now()
+        if self._tool_reversed() != self.mirrored and not np.any(self.strip.contact_mask):
+            # the wrist turned the hanging strip past edge-on (the finger exit point need not move):
+            # the plane now sees it mirrored
+            self._mirror_strip()
+            self.strip.reset(g)
+            self.gripper_pose = g
+            self.mirror_turns += 1
         moved = None if last is None else max(math.hypot(g[0] - last[0], g[1] - last[1]), abs(g[2] - last[2]))
         # small moves are applied too once 10 ms have passed: otherwise the last sub-threshold part of
         # a motion (the arm settling onto the touch pose) would arrive only with the next large step,
@@ -144,6 +183,12 @@ class SimWorld:
     def events(self):
         return self.strip.events
 
+    def _target_x(self, job) -> float:
+        """The job's target on this world's plane x axis (the cell may plan in the mirrored plane)."""
+        T = self._plane_T_base @ frames.base_T_plane(self.geometry, job.plane)
+        p = T[:3, 3] + job.target.x * T[:3, 0]
+        return float(p[0])
+
     def placement_report(self, job) -> dict:
         """Success as the simulated strip reports it: tip within 5 mm, flat, slip <= 1 mm while
         rolling, no fold.
@@ -158,8 +203,13 @@ class SimWorld:
 
     def _placement_report(self, job) -> dict:
         s = self.strip
-        tip_err = float(s.tip_offset(job.target.x))
-        flat = bool(s.is_flat())
+        tip_err = float(s.tip_offset(self._target_x(job)))
+        # a strip with a natural curl lies curled by itself (its weight does not flatten a steak's
+        # 0.3 rad): flat is within its natural sagitta over the length plus the straight strip's 1 mm
+        me = s.model_error
+        natural = (s.dlo.length * (abs(me.rest_curvature) + abs(me.rest_curvature_gradient)) / 8.0
+                   + abs(me.initial_bow))
+        flat = bool(s.is_flat(1e-3 + natural))
         release_slip = float(s.release_slip)
         slip = float(s.slip_total) - release_slip if self.released else float(s.slip_total)
         folded = bool(s.folded())

@@ -7,7 +7,7 @@ fingers and the strip's tangent there (pointing from the tip towards the gripper
 
 TCP frame (the UR convention: z is the approach axis): z_tcp = -t (from the
 fingers into the free strip), x_tcp = the jaw closing axis (the in-plane normal
-of t), y_tcp = z_tcp cross x_tcp. The TCP point lies ``geometry.tcp_depth`` along
+of t; its negative with ``CellGeometry.tool_turned``), y_tcp = z_tcp cross x_tcp. The TCP point lies ``geometry.tcp_depth`` along
 t from where the strip leaves the fingers (0: the TCP is set at the fingertips).
 UR poses are [x, y, z, rx, ry, rz] with a rotation vector.
 """
@@ -42,6 +42,10 @@ class CellGeometry:
     tray_size: tuple = (0.40, 0.30)   # m, x and y extent around the tray origin (centred)
     # Workspace box of the TCP in the base frame [xmin, ymin, zmin, xmax, ymax, zmax].
     workspace: tuple = (-0.80, -0.80, 0.0, 0.80, 0.80, 0.90)
+    # The tool turned by pi about its approach axis (the wrist's last joint): the jaw axis points
+    # against the in-plane normal, so the plane sees the held strip mirrored (its natural curl
+    # negated; cell/curl.py turns it so the curl agrees with the planned bow).
+    tool_turned: bool = False
 
 
 def pose_to_matrix(pose) -> np.ndarray:
@@ -78,7 +82,7 @@ def plane_T_tcp(gripper_xyphi, geometry: CellGeometry) -> np.ndarray:
     t = np.array([np.cos(phi), np.sin(phi), 0.0])
     n = np.array([-np.sin(phi), np.cos(phi), 0.0])
     z = -t
-    xa = n
+    xa = -n if geometry.tool_turned else n
     ya = np.cross(z, xa)
     T = np.eye(4)
     T[:3, 0], T[:3, 1], T[:3, 2] = xa, ya, z

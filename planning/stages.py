@@ -242,6 +242,8 @@ def tcp_poses(setup: Setup, batch: Batch) -> np.ndarray:
     t = np.stack([np.cos(g[:, 2]), np.sin(g[:, 2]), np.zeros(n)], axis=-1)
     nrm = np.stack([-np.sin(g[:, 2]), np.cos(g[:, 2]), np.zeros(n)], axis=-1)
     z = -t
+    if setup.geometry.tool_turned:
+        nrm = -nrm                                                    # frames.plane_T_tcp: turned by pi
     R_pt = np.stack([nrm, np.cross(z, nrm), z], axis=-1)              # plane_T_tcp rotation
     p_pt = np.concatenate([g[:, :2], np.zeros((n, 1))], axis=1) + setup.geometry.gripper.tcp_depth * t
     yaw = batch.frame[:, 3]

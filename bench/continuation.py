@@ -1,0 +1,69 @@
+"""Does the strip take the planned bow? Every bundled job's stage II against rest curvatures.
+
+    .venv/bin/python bench/continuation.py [--curls -0.3 -0.1 0 0.1 0.3] [--engine rod|mujoco]
+                                          [--jobs config/jobs/*.yaml] [--mirror]
+
+Each job is planned as the cell plans it (LOAD's hanging length less the press margin, the
+touch lift), then its gripper poses are driven into a strip with each natural curl (gravity on,
+the nominal strip otherwise) by planning/continuation.py: the largest shape deviation from the
+planned stage II shapes (mm) and the tip's slide while held (mm). ``--mirror``: as the cell does
+with the curl LOAD measures (cell/curl.py): a curl that disagrees with the plan's bow is seen
+mirrored (the wrist turned by pi). The curl 0 row has a 1 mm initial bow of either sign.
+Printed figures only; the judge is the engine named.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def cell_plan(job):
+    """(planned job, plan) as the cell's LOAD and PLAN make them for the nominal strip."""
+    from cell.config import RecoveryConfig
+    from cell.runtime import planned_job_for_length
+    from planning.planner import Planner, PlannerSettings
+    rc = RecoveryConfig()
+    pj, _ = planned_job_for_length(job, job.dlo.free_length, rc)
+    settings = PlannerSettings(touch_lift=rc.touch_lift(pj.dlo.free_length))
+    return pj, Planner(pj, settings=settings).plan()
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--curls", type=float, nargs="+", default=[-0.3, -0.1, 0.0, 0.1, 0.3])
+    ap.add_argument("--engine", default="rod")
+    ap.add_argument("--jobs", nargs="+", default=sorted(str(p) for p in (ROOT / "config" / "jobs").glob("*.yaml")))
+    ap.add_argument("--mirror", action="store_true", help="mirror a curl that disagrees with the plan's bow")
+    ap.add_argument("--stage3", action="store_true", help="compare the stage III shapes too")
+    args = ap.parse_args(argv)
+    from planning import continuation as cont
+    from planning.job import load_job
+    print(f"judge: {args.engine}; {'mirrored to agree' if args.mirror else 'as drawn'}")
+    print(f"{'job':16s} {'bow':>3s} {'curl':>18s} {'touch_mm':>8s} {'err_mm':>7s} {'slide_mm':>8s} {'wrong_at':>8s} "
+          f"{'bow_ok':>6s} {'s':>5s}")
+    for path in args.jobs:
+        job = load_job(Path(path))
+        pj, plan = cell_plan(job)
+        bow = cont.planned_bow(plan)
+        for curl in args.curls:
+            cases = [cont.Case(f"{curl:+.2f}", curl)] if curl else [cont.Case("+bow", 0.0, 0.001),
+                                                                    cont.Case("-bow", 0.0, -0.001)]
+            for c in cases:
+                if args.mirror and c.rest_curvature * bow < 0:
+                    c = cont.mirrored(c)
+                t0 = time.perf_counter()
+                r = cont.follow_case(pj, plan, c, engine=args.engine, true_job=job, stage3=args.stage3)
+                print(f"{job.name:16s} {bow:+3d} {c.label:>18s} {r.touch_offset * 1e3:8.1f} {r.max_error * 1e3:7.1f} "
+                      f"{r.slide * 1e3:8.1f} {r.wrong_bow:8d} {'y' if r.branch_ok else 'n':>6s} "
+                      f"{time.perf_counter() - t0:5.2f}")
+                sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,147 @@
+"""The touch picks its bow: the continuation check (planning/continuation.py) against the rod, the
+curl LOAD measures (cell/curl.py), the turned tool (planning/frames.py) and the mirrored world."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from cell import curl as C
+from cell.config import RecoveryConfig
+from cell.runtime import planned_job_for_length
+from drivers.sim.model_error import ModelError
+from drivers.sim.strip import SimStrip
+from planning import continuation as K
+from planning import frames
+from planning.job import load_job
+from planning.planner import Planner, PlannerSettings, PlanningError
+
+from _cell_util import JOBS
+
+
+def _cell_plan(job, geometry=None):
+    rc = RecoveryConfig()
+    pj, _ = planned_job_for_length(job, job.dlo.free_length, rc)
+    planner = Planner(pj, geometry, settings=PlannerSettings(touch_lift=rc.touch_lift(pj.dlo.free_length)))
+    return pj, planner.plan()
+
+
+@pytest.fixture(scope="module")
+def default():
+    job = load_job(JOBS / "default.yaml")
+    pj, plan = _cell_plan(job)
+    return job, pj, plan
+
+
+def test_planned_bow_is_the_curl_of_the_rolling_side(default):
+    job, _, plan = default
+    assert K.planned_bow(plan) == C.expected_bow(job.direction) == 1
+    # the sign convention: a hanging strip of positive curl bows to the right of its chord (bow_of < 0)
+    s = SimStrip(job.dlo, job.surface, ModelError(gravity_scale=0.0, rest_curvature=0.2))
+    s.reset([0.0, 0.5, math.pi / 2])
+    assert K.bow_of(s.shape()[:, :2]) < 0.0 and s.tip_position()[0] < 0.0
+
+
+def test_the_curl_decides_the_bow_at_the_touch(default):
+    job, pj, plan = default
+    agree = K.follow_case(pj, plan, K.Case("agree", 0.1), true_job=job, fail_fast=True)
+    assert agree.branch_ok and agree.slide < 1e-4, agree.to_json()
+    # the curled strip is not the straight plan's elastica: about its tip it stays off by roughly
+    # what its tip hung off the gripper's vertical (8 mm here), the other bow is off by 10 cm
+    assert agree.max_error < 0.015
+    # the hanging tip touches down off the gripper's vertical: a positive curl swings it to -x
+    assert -0.012 < agree.touch_offset < -0.005
+    oppose = K.follow_case(pj, plan, K.Case("oppose", -0.1), true_job=job, fail_fast=True)
+    first2 = min(i for i, n in enumerate(plan.nodes) if n.stage == 2)
+    assert not oppose.branch_ok and first2 <= oppose.wrong_bow <= first2 + 2, oppose.to_json()
+
+
+def test_a_plan_that_cannot_guarantee_its_bow_is_refused(default):
+    job, pj, plan = default
+    with pytest.raises(PlanningError, match="cannot guarantee its stage II bow.*other way"):
+        K.require(pj, plan, [K.Case("curl +0.10", 0.1), K.Case("curl -0.10", -0.1)], true_job=job)
+    rep = K.require(pj, plan, [K.Case("curl +0.30", 0.3)], true_job=job)
+    assert rep.branch_ok and rep.seconds > 0.0
+    # turned to agree, a plan meets its sign up to the bound and what LOAD cannot resolve of either sign
+    assert sorted(c.rest_curvature for c in K.default_cases(agree=1)) == [-0.03, 0.0, 0.0, 0.03, 0.3]
+    assert sorted(c.rest_curvature for c in K.default_cases()) == [-0.3, 0.0, 0.0, 0.3]
+
+
+def test_the_turned_tool_is_the_same_path_with_the_last_joint_turned_by_pi(default):
+    job, pj, plan = default
+    geo = dataclasses.replace(frames.CellGeometry(), tool_turned=True)
+    g = [0.01, 0.2, 1.3]
+    a, b = frames.plane_T_tcp(g, frames.CellGeometry()), frames.plane_T_tcp(g, geo)
+    np.testing.assert_allclose(b[:3, :3], a[:3, :3] @ np.diag([-1.0, -1.0, 1.0]), atol=1e-12)
+    np.testing.assert_allclose(b[:3, 3], a[:3, 3])
+    turned = Planner(pj, geo, settings=PlannerSettings(touch_lift=RecoveryConfig().touch_lift(pj.dlo.free_length))
+                     ).plan()
+    assert len(turned.nodes) == len(plan.nodes)
+    R = frames.pose_to_matrix(turned.nodes[-1].tcp)[:3, :3]      # the vectorised planner TCP is turned too
+    np.testing.assert_allclose(R, frames.pose_to_matrix(plan.nodes[-1].tcp)[:3, :3] @ np.diag([-1.0, -1.0, 1.0]),
+                               atol=1e-9)
+    for n, m in zip(plan.nodes, turned.nodes):
+        np.testing.assert_allclose(m.tcp[:3], n.tcp[:3], atol=1e-9)
+        d = np.asarray(m.q) - np.asarray(n.q)
+        np.testing.assert_allclose(d[:5], 0.0, atol=1e-6)
+        assert abs(abs(d[5]) - math.pi) < 1e-6
+    assert K.planned_bow(turned) == K.planned_bow(plan)       # the plan is the same; the strip is mirrored
+
+
+@pytest.mark.parametrize("curl", [0.3, -0.12, 0.0])
+def test_load_measures_the_curl_from_the_hanging_strip(default, curl):
+    job = default[0]
+    s = SimStrip(job.dlo, job.surface, ModelError(stiffness_scale=1.6, rest_curvature=curl))
+    g = np.array([-0.02, 0.28, math.pi / 2 + 0.01])
+    s.reset(g)
+    u = np.linspace(0.0, 1.0, 101)
+    sh = np.column_stack([np.interp(u, s.s / s.Lf, s.shape()[:, 0]), np.interp(u, s.s / s.Lf, s.shape()[:, 1])])
+    rng = np.random.default_rng(3)
+    views = [sh + rng.normal(0.0, 0.0007, sh.shape) for _ in range(3)]
+    # perception knows the job's nominal stiffness, not the true one: the curl must not care much
+    est = C.estimate(views, [g] * 3, job.dlo, job.surface)
+    assert abs(est.curl - curl) < max(3.0 * est.sigma, 0.1 * abs(curl)), est
+    assert 0.005 < est.sigma < 0.03
+    dec = C.decide(est, "right")
+    assert dec.action == ("keep" if curl > 0 else "mirror" if curl < 0 else "unresolved")
+    if dec.action == "mirror":
+        assert dec.curl_in_plane == pytest.approx(-est.curl) and C.decide(est, "left").action == "keep"
+    assert C.decide(None, "right").action == "unmeasured"
+
+
+def test_the_world_mirrors_the_strip_when_the_wrist_turns(default):
+    from cell.world import SimWorld
+    from planning.stages import Setup, nodes_from_batch, stage1
+    from planning.ur5e import UR5e, flange_T_tcp_for
+    job = default[0]
+    geo = frames.CellGeometry()
+    kin = UR5e(flange_T_tcp_for(geo.gripper))
+    setup = Setup(job, geo)
+    node = nodes_from_batch(setup, stage1(setup, np.array([[job.start.x, job.start.y, job.start.z, job.plane.yaw]])))[0]
+    q0 = kin.ik(frames.pose_to_matrix(node.tcp), np.asarray(kin.HOME_Q))
+
+    class Arm:
+        true_q = np.asarray(q0, dtype=float)
+
+    class Clock:
+        t = 0.0
+
+        def now(self):
+            self.t += 0.02
+            return self.t
+
+    strip = SimStrip(job.dlo, job.surface, ModelError(rest_curvature=0.2))
+    w = SimWorld(job, geo, Arm, kin, strip, Clock())
+    w.insert()
+    w.on_gripper("grasp", 0.0, 0.0)
+    before = w.shape()[0, 0] - w.gripper_in_plane()[0]
+    assert before < -0.01 and not w.mirrored
+    Arm.true_q = Arm.true_q + np.array([0, 0, 0, 0, 0, math.pi])        # the wrist turns by pi
+    w.follow()
+    after = w.shape()[0, 0] - w.gripper_in_plane()[0]
+    assert w.mirrored and w.mirror_turns == 1 and w.strip.model_error.rest_curvature == pytest.approx(-0.2)
+    assert after == pytest.approx(-before, rel=1e-6)
+    # the placement is judged on the world's own plane whatever plane the cell names
+    assert w._target_x(job) == pytest.approx(job.target.x)
