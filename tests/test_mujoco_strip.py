@@ -62,28 +62,46 @@ def test_pinned_clamped_column_buckles_at_the_euler_load():
     assert abs(sim.tip_position()[0] - tip0[0]) < 5e-4
 
 
-def _stage2_gripper(Lf, phi0, k, Lt, direction):
-    s0 = el.inflection_phase(Lt, direction)
-    sh = el.shape(k, s0, Lt, np.array([0.0, Lf]), 0.0, 0.0, phi0)
-    return np.array([sh.x[-1], sh.y[-1], sh.phi[-1]])
+def _elastica_through(tip, gripper, Lf, phi0_guess):
+    """The closed-form pinned-clamped elastica (planning.elastica; inflection at the pinned tip) from
+    the tip position to the gripper pose (x, y, phi): (direction, phi0, k, Ltilde), by least squares
+    on the three end conditions with the tip tangent near ``phi0_guess`` (both rolling phases tried)."""
+    from scipy.optimize import least_squares
+
+    def resid(v, direction):
+        phi0, k, Lt = v
+        sh = el.shape(k, el.inflection_phase(Lt, direction), Lt, np.array([0.0, Lf]), tip[0], tip[1], phi0)
+        return [sh.x[-1] - gripper[0], sh.y[-1] - gripper[1], (sh.phi[-1] - gripper[2]) * Lf]
+
+    best = None
+    for direction in ("right", "left"):
+        for k0 in (0.1, 0.3, 0.6):
+            r = least_squares(resid, [phi0_guess, k0, Lf / 0.8], args=(direction,),
+                              bounds=([phi0_guess - 0.3, 1e-4, 0.2 * Lf], [phi0_guess + 0.3, 0.99, 30 * Lf]))
+            if best is None or r.cost < best[0].cost:
+                best = (r, direction)
+    r, direction = best
+    assert r.cost < 1e-14, f"no elastica through the ends (cost {r.cost:.2e})"
+    return (direction, *r.x)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "measured: driven along the closed-form stage II family from the hanging strip, the MuJoCo tip "
-    "slides while its normal force is still ~0 (a fresh contact has no friction to hold it, unlike the "
-    "rod's stick-on-touch anchor) and the shape ends 0.36 L_f off; see the module doc"))
 def test_pinned_clamped_strip_matches_the_closed_form_elastica():
+    # the column of the Euler test pressed much further (30 mm, about k = 0.4): its shape and its
+    # end force against the closed-form elastica through the same ends (tip pinned where it stands)
     sim = MujocoStrip(STEAK, _surface(5.0), ModelError.none(), N)
-    Lf = sim.Lf
-    sim.reset([0.0, Lf, math.pi / 2])
-    k, ratio, phi_end = 0.5, 0.7, 0.3
-    for t in np.linspace(0.0, 1.0, 30):
-        phi0 = math.pi / 2 * (1 - t) + phi_end * t
-        Lt = Lf / (0.002 + (ratio - 0.002) * t)
-        sim.update(_stage2_gripper(Lf, phi0, k, Lt, "right"))
-    sh = el.shape(k, el.inflection_phase(Lt, "right"), Lt, sim.s, 0.0, 0.0, phi0)
-    err = np.max(np.hypot(sim.shape()[:, 0] - sh.x, sim.shape()[:, 1] - sh.y))
-    assert err < 0.02 * Lf, f"{err / Lf:.3f} L_f"
+    tilt = 0.01
+    sim.reset([0.0, sim.Lf + 1e-4, math.pi / 2 + tilt])
+    for dy in np.linspace(0.0, -0.03, 16)[1:]:
+        g = np.array([0.0, sim.Lf + 1e-4 + dy, math.pi / 2 + tilt])
+        sim.update(g)
+    p = sim.shape()
+    direction, phi0, k, Lt = _elastica_through(p[0, :2], g, sim.Lf, p[0, 2])
+    sh = el.shape(k, el.inflection_phase(Lt, direction), Lt, sim.s, p[0, 0], p[0, 1], phi0)
+    err = float(np.max(np.hypot(p[:, 0] - sh.x, p[:, 1] - sh.y)))
+    assert err < 0.005 * sim.Lf, f"{err / sim.Lf:.4f} L_f"
+    assert k > 0.2                                  # a real bend, not the straight column
+    lam = float(el.force_magnitude(sim.EI, k, Lt))
+    assert float(np.hypot(*sim.tray_force())) == pytest.approx(lam, rel=0.03)
 
 
 def _flat_on_incline(ratio, mu=0.5):

@@ -17,8 +17,14 @@ from __future__ import annotations
 ENGINES = ("rod", "mujoco")
 
 
-def make_strip(engine: str, dlo, surface, model_error=None, n_segments: int = 40, **kw):
-    """A true strip of ``engine`` for the job's ``dlo`` and ``surface`` and the ``model_error``."""
+DEFAULT_SEGMENTS = {"rod": 40, "mujoco": 20}   # the cable's dense chain costs ~n^3 a step (its module doc)
+
+
+def make_strip(engine: str, dlo, surface, model_error=None, n_segments: int | None = None, **kw):
+    """A true strip of ``engine`` for the job's ``dlo`` and ``surface`` and the ``model_error``
+    (``n_segments`` over the free part: the engine's default when None)."""
+    if n_segments is None:
+        n_segments = DEFAULT_SEGMENTS.get(engine, 40)
     if engine == "rod":
         from drivers.sim.strip import SimStrip
         return SimStrip(dlo, surface, model_error, n_segments, **kw)
