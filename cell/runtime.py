@@ -699,7 +699,47 @@ class CellRun:
         # replay reads planned_now: perception sees this job from here on
         self._event("length_measured", planned=L_f, measured=measured, planned_now=self.job.dlo.free_length,
                     corrected=measured is not None and abs(measured - L_f) > self.cfg.recovery.length_tolerance * L_f)
+        cause += self._pick_bow()
         self.sup.fire(Event.LOADED, cause)
+
+    def _pick_bow(self) -> str:
+        """The strip's natural curl from LOAD's hanging frames (cell/curl.py): where it opposes the
+        bow the plan will take, the wrist turns by pi (the plane then sees the curl mirrored) and
+        every plan from here on is made for the turned tool. Recorded as ``curl_measured``."""
+        from cell import curl as C
+        views = getattr(self, "_load_views", [])
+        est = None
+        if views:
+            try:
+                est = C.estimate([v[0] for v in views], [v[1] for v in views], self.job.dlo, self.job.surface)
+            except (ValueError, ArithmeticError, RuntimeError) as e:
+                self._event("curl_measured", error=f"{type(e).__name__}: {e}")
+        dec = C.decide(est, self.job.direction)
+        geo = self.p.geometry or self.cfg.geometry
+        turned = dec.action == "mirror" and geo is not None
+        if turned:
+            geo = dataclasses.replace(geo, tool_turned=not geo.tool_turned)
+            self.p.geometry = geo
+            self.p.planner_factory = C.turned_factory(self.p.planner_factory, geo)
+            q, self._start_node = self._start_q()
+            self._move_to(q, "wrist turn (the strip mirrored in the plane)")
+            # look again (fresh frames for the monitors): the plane must now see the curl mirrored
+            self._measure_length()
+            try:
+                after = C.estimate([v[0] for v in self._load_views], [v[1] for v in self._load_views],
+                                   self.job.dlo, self.job.surface) if self._load_views else None
+            except (ValueError, ArithmeticError, RuntimeError):
+                after = None
+            self._event("curl_after_turn", **({} if after is None else after.to_json()))
+        # the curled tip hangs off the gripper's vertical and touches down there: the plan aims at
+        # the target that much the other way (seen mirrored after the turn)
+        off = 0.0 if est is None or not math.isfinite(est.tip_offset) else float(est.tip_offset)
+        self._touch_offset = -off if turned else off
+        self._bow_decision = dec
+        self._event("curl_measured", **({} if est is None else est.to_json()), decision=dec.action,
+                    curl_in_plane=dec.curl_in_plane, planned_bow=dec.planned_bow, reason=dec.reason,
+                    tool_turned=bool(geo is not None and geo.tool_turned), touch_offset=self._touch_offset)
+        return f"; {dec.reason}"
 
     def _measure_length(self, at_load: bool = True, frames: int = 3, window: float = 1.0) -> float | None:
         """The hanging length vision sees with the arm at rest: the median over up to ``frames``
@@ -710,6 +750,8 @@ class CellRun:
         after a grasp slip every frame whose centreline is off the job's length is. The same frames' centreline length becomes the reference the
         transport's frames are compared with (_grasp_slip)."""
         vals, lines = [], []
+        if at_load:
+            self._load_views = []            # (shape, gripper pose) of the hanging strip: its curl
         t_start = self.clock.now()
         # real time: each look costs a perception step of the wall clock (0.1-0.3 s on 2 busy cores)
         t_end = t_start + (max(window, 3.0) if self.realtime else window)
@@ -730,6 +772,8 @@ class CellRun:
             if L is not None:
                 vals.append(L)
                 lines.append(float(getattr(est, "centreline_length", math.nan)))
+                if at_load:
+                    self._load_views.append((np.asarray(used.shape, dtype=float), self._gripper_pose_in_plane()))
         lines = [v for v in lines if math.isfinite(v)]
         self._loaded_centreline = float(np.median(lines)) if lines else None
         return float(np.median(vals)) if vals else None
@@ -761,6 +805,16 @@ class CellRun:
         from planning import frames
         T = np.linalg.inv(frames.base_T_plane(geo, self.job.plane)) @ self.p.kin.fk(np.asarray(st.q, dtype=float))
         return T[:2, 3] + geo.gripper.tcp_depth * T[:2, 2]      # the TCP z points from the fingers into the strip
+
+    def _gripper_pose_in_plane(self) -> np.ndarray:
+        """(x, y, phi) of the finger exit point and the strip tangent there, from the measured joints."""
+        st = self.loop.last_state
+        geo = self.p.geometry or self.cfg.geometry
+        from planning import frames
+        T = np.linalg.inv(frames.base_T_plane(geo, self.job.plane)) @ self.p.kin.fk(np.asarray(st.q, dtype=float))
+        t = -T[:3, 2]                                  # the TCP z points from the fingers into the strip
+        p = T[:3, 3] - geo.gripper.tcp_depth * t
+        return np.array([p[0], p[1], math.atan2(t[1], t[0])])
 
     def _hanging_length(self, est) -> float | None:
         """Distance from the finger exit point to the estimated tip (the hanging strip is straight)."""
@@ -806,7 +860,8 @@ class CellRun:
 
     def _plan(self) -> None:
         from planning.planner import PlanningError
-        self.planner = self.p.planner_factory(self.job)
+        job = self._touch_job()
+        self.planner = self.p.planner_factory(job)
         t0 = time.perf_counter()
         try:
             plan = self.planner.plan()
@@ -815,19 +870,61 @@ class CellRun:
             return
         cause = f"planned {len(plan.nodes)} nodes in {time.perf_counter() - t0:.2f} s"
         if self.cfg.recovery.release_compensation:
-            plan, note = self._compensate_release(plan)
+            plan, note = self._compensate_release(plan, job)
             cause += note
-        if not self._force_ok(plan):
+        if not self._force_ok(plan) or not self._bow_ok(plan, job):
             return
         self._start_plan(plan, cause)
 
-    def _compensate_release(self, plan):
+    def _touch_job(self):
+        """The job the plan aims with: a curled strip's tip hangs ``_touch_offset`` off the gripper's
+        vertical (LOAD measured it), so the straight-strip plan aims that much the other way."""
+        from cell import curl as C
+        off = float(getattr(self, "_touch_offset", 0.0) or 0.0)
+        if abs(off) < C.TOUCH_SHIFT_MIN:
+            return self.job
+        return C.touch_shifted(self.job, off)
+
+    def _bow_ok(self, plan, job) -> bool:
+        """The continuation check (planning/continuation.py) for the curl LOAD measured: a measured
+        curl (agreeing after the turn) must give the planned bow, or the plan is refused; a strip
+        too straight to tell is checked with a small imperfection of either sign and, where the plan
+        cannot guarantee its bow for it, the session says so (nothing guarantees it yet)."""
+        from cell import curl as C
+        from planning import continuation as K
+        dec = getattr(self, "_bow_decision", None)
+        if dec is None:
+            return True
+        true_job = job
+        if self._loaded_length is not None:
+            true_job = dataclasses.replace(job, dlo=dataclasses.replace(
+                job.dlo, length=self._loaded_length + job.dlo.grasp_length))
+        resolved = dec is not None and dec.action in ("keep", "mirror")
+        cases = ([K.Case(f"measured curl {dec.curl_in_plane:+.3f} rad", dec.curl_in_plane)] if resolved else
+                 [K.Case(f"straight, bow {b * 1e3:+.1f} mm", 0.0, b) for b in (C.STRAIGHT_BOW, -C.STRAIGHT_BOW)])
+        try:
+            rep = K.check(job, plan, cases, true_job=true_job, fail_fast=True)
+        except (ValueError, ArithmeticError, RuntimeError) as e:
+            self._event("bow_check", error=f"{type(e).__name__}: {e}")
+            return True
+        self._event("bow_check", **rep.to_json(), decision=None if dec is None else dec.action)
+        if rep.branch_ok:
+            return True
+        msg = f"the plan cannot guarantee its stage II bow ({rep.summary()})"
+        if resolved:
+            self.sup.fire(Event.PLAN_FAILED, msg)
+            return False
+        if self.session is not None:
+            self.session.log(self.clock.now(), "warning", msg + " -- the strip is too straight to pick its bow")
+        return True
+
+    def _compensate_release(self, plan, aimed=None):
         """Re-plan with the target moved against the predicted release shift (cell/release_model.py);
         the placement is still judged against the job's own target."""
         from cell.release_model import compensated_job
         from planning.planner import PlanningError
         try:
-            job, comp = compensated_job(self.job, plan)
+            job, comp = compensated_job(self.job if aimed is None else aimed, plan)
         except (ValueError, ArithmeticError) as e:
             self._event("release_compensation", error=f"{type(e).__name__}: {e}")
             return plan, "; release not predicted"
