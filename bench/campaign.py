@@ -313,9 +313,8 @@ def _main(args, cr) -> int:
         runs = cr.compare(ENTRY, context, specs, out, identity, on_row=print_row)
         stats = runs[0]
     else:
-        print(f"--- {len(specs)} jobs, {'sequential' if workers == 0 and not args.address else ''}"
-              f"{f'Ray cluster {args.address}' if args.address else ''}"
-              f"{f'{workers} local Ray workers' if workers and not args.address else ''}")
+        print(f"--- {len(specs)} jobs, " + (f"Ray cluster {args.address}" if args.address else
+                                           f"{workers} local Ray workers" if workers else "sequential"))
         stats = cr.run_jobs(ENTRY, context, specs, workers=workers, address=args.address, out=out,
                             identity=identity, resume=args.resume, on_row=print_row)
         if stats.ran < len(specs):

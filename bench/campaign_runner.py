@@ -46,7 +46,7 @@ from planning.validate import ConfigError
 # curvature) leave the jobs' geometry as it was
 STREAM_JOB, STREAM_MODEL_ERROR = 0, 1
 # row keys that depend on the machine, not on the job (left out when runs are compared)
-TIMING_KEYS = frozenset({"wall", "worker", "plan_s"})
+TIMING_KEYS = frozenset({"wall", "cpu", "worker", "plan_s"})
 SHIP_EXCLUDES = [".venv", ".git", "runs", "*.mcap", "__pycache__", ".hypothesis", ".pytest_cache",
                  "*.egg-info", ".ruff_cache"]
 FORMAT = "dlo-cell-campaign/1"
@@ -215,15 +215,17 @@ def run_spec(entry: str, context: dict, spec: dict) -> dict:
     An exception in the job is the job's result (a crash row), not the campaign's end."""
     mod, fn = entry.split(":")
     func = getattr(importlib.import_module(mod), fn)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         row = dict(func(context, spec))
     except ConfigError:
         raise
     except Exception as e:  # noqa: BLE001 - a crashed job is reported with its reason
         row = {"state": "CRASH", "success": False, "reason": f"{type(e).__name__}: {e}"}
+    # cpu: this process's CPU seconds for the job (on a shared host the wall time says how busy
+    # the others were; the CPU time says what the job cost)
     return {"index": spec["index"], "job": spec["name"], **row, "wall": time.perf_counter() - t0,
-            "worker": f"{socket.gethostname()}:{os.getpid()}"}
+            "cpu": time.process_time() - c0, "worker": f"{socket.gethostname()}:{os.getpid()}"}
 
 
 @dataclass
@@ -244,11 +246,14 @@ def _init_ray(workers: int, address: str | None):
     if address:
         ray.init(address=address, runtime_env={"working_dir": str(ROOT), "excludes": SHIP_EXCLUDES}, **common)
     else:
-        # a fresh local instance of our own (never one found running on the machine), on loopback;
-        # its workers import the project from this checkout
+        # a fresh local instance of our own ("local": never one found running on the machine,
+        # which address=None would join), N CPUs, no dashboard, no usage report; its workers
+        # import the project from this checkout. (Ray 2.61 resolves a 127.0.0.1 node address to
+        # the host's own and its servers listen on the node's interfaces, token-authenticated;
+        # nothing here connects beyond this machine.)
         os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in os.environ.get("PYTHONPATH", "")
                                                                   .split(os.pathsep) if p])
-        ray.init(address="local", num_cpus=workers, _node_ip_address="127.0.0.1", **common)
+        ray.init(address="local", num_cpus=workers, **common)
     return ray
 
 
@@ -339,20 +344,27 @@ def compare(entry: str, context: dict, specs: list[dict], out: Path, identity: d
     runs = []
     for w in (0, *worker_counts):
         tag = "seq" if w == 0 else f"ray{w}"
-        print(f"--- {tag}: {'sequential, in this process' if w == 0 else f'{w} local Ray worker(s)'}")
+        load = os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan
+        print(f"--- {tag}: {'sequential, in this process' if w == 0 else f'{w} local Ray worker(s)'} "
+              f"(host load average {load:.1f})")
         sys.stdout.flush()
         runs.append(run_jobs(entry, context, specs, workers=w, address=None, out=out.with_name(f"{stem}.{tag}.jsonl"),
                              identity=identity, on_row=on_row))
     base = runs[0]
     print()
-    print(f"{'mode':16s} {'jobs':>4s} {'startup_s':>9s} {'jobs_s':>8s} {'total_s':>8s} {'vs seq':>7s}  same rows")
+    print(f"{'mode':16s} {'jobs':>4s} {'startup_s':>9s} {'jobs_s':>8s} {'total_s':>8s} {'vs seq':>7s} "
+          f"{'job_cpu_s':>9s} {'job_wall_s':>10s}  same rows")
     for r in runs:
+        cpu = sum(x.get("cpu") or 0.0 for x in r.rows)
+        wall = sum(x.get("wall") or 0.0 for x in r.rows)
         same = [comparable(a) == comparable(b) for a, b in zip(r.rows, base.rows)]
         agree = "yes" if all(same) and len(r.rows) == len(base.rows) else \
             f"NO (jobs {[a['index'] for a, s in zip(r.rows, same) if not s]})"
         print(f"{r.mode:16s} {r.ran:4d} {r.startup_s:9.2f} {r.jobs_s:8.2f} {r.total_s:8.2f} "
-              f"{base.total_s / r.total_s if r.total_s else math.nan:6.2f}x  {agree}")
-    print(f"(host: {os.cpu_count()} CPUs as the OS reports them; the sequential run is the baseline)")
+              f"{base.total_s / r.total_s if r.total_s else math.nan:6.2f}x {cpu:9.1f} {wall:10.1f}  {agree}")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan
+    print(f"(host: {os.cpu_count()} CPUs, load average {load:.1f} at the end; the sequential run is the baseline; "
+          "job_cpu_s / job_wall_s: the jobs' own CPU and wall seconds, summed)")
     return runs
 
 
