@@ -118,6 +118,10 @@ WIRE_LEVER = np.array([1.0, 1.0, 0.6, 0.35, 0.3, 0.25])
 # stall for tens of ms under load, so they get at least this many; the real controller's stream does
 # not: the lab cell uses limits.state_timeout (default 0.05 s = 25 cycles at 500 Hz)
 WIRE_STALE_CYCLES = 150
+# the controller watchdog's frequency on the loopback simulator: a normal-priority Python child on
+# this shared host was measured silent for up to ~150 ms (load 15 on 2 cores), past a 100 ms
+# watchdog; the lab cell arms control.watchdog_hz (10 Hz: stopped 0.10 s after the last kick)
+WIRE_WATCHDOG_HZ = 2.0
 
 
 def wire_robot(cfg: CellConfig, kin, src: str = "", geometry=None, simulated: bool = True):
@@ -140,7 +144,8 @@ def wire_robot(cfg: CellConfig, kin, src: str = "", geometry=None, simulated: bo
     cp = ControlProcess(dict(cfg.robot), dict(cfg.limits or {}), period=1.0 / c.rate_hz, v_max=v, a_max=acc,
                         lookahead=c.lookahead, gain=c.gain, priority=None, lock_memory=False,
                         stale_limit=max(stale, WIRE_STALE_CYCLES) if simulated else stale,
-                        flange_T_tcp=kin.flange_T_tcp, geometry=geometry, watchdog_hz=c.watchdog_hz)
+                        flange_T_tcp=kin.flange_T_tcp, geometry=geometry,
+                        watchdog_hz=min(c.watchdog_hz, WIRE_WATCHDOG_HZ) if simulated else c.watchdog_hz)
     return cp, WireRobot(cp), WireGate(cp)
 
 

@@ -312,7 +312,9 @@ class CellRun:
         """Loop faults and monitor trips -> SAFETY_TRIP / LINK_LOST (raised as CellFault)."""
         fault = self.loop.fault
         if fault:
-            ev = Event.LINK_LOST if "link" in fault.lower() or "connection" in fault.lower() else Event.SAFETY_TRIP
+            low = fault.lower()
+            ev = Event.LINK_LOST if ("link" in low or "connection" in low or low.startswith("control process")) \
+                else Event.SAFETY_TRIP
             raise CellFault(ev, fault)
         t_frame = self._camera_t()
         mon = self.p.monitors
@@ -406,6 +408,11 @@ class CellRun:
                 except CellFault:
                     pass
             if self.loop.fault:
+                if self.wire and self.loop.fault.startswith("control process"):
+                    # dead or hung: what it published last is not the arm now, unless it exited on
+                    # its own after stopping the arm (SIGTERM/SIGHUP)
+                    st = self.p.wire.final_state()
+                    return st is not None and float(np.max(np.abs(st.dq))) < self.cfg.control.rest_speed
                 try:
                     st = self.p.robot.state()
                 except (ConnectionError, OSError):
@@ -563,6 +570,17 @@ class CellRun:
 
     # realtime: the vision worker publishes (frame, node, est, latency); the supervisor consumes
     def _vision_worker(self) -> None:
+        try:
+            self._vision_loop()
+        except (ConnectionError, RuntimeError) as e:
+            # the control process died under a frame (the simulated camera reads the arm through it):
+            # the supervisor raises it as the FAULT that names the child
+            f = self._child_death(e)
+            if f is None:
+                raise
+            self.shared.publish(math.nan, ("fault", f))
+
+    def _vision_loop(self) -> None:
         while not self._stop_event.is_set():
             try:
                 frame = self._new_frame()
@@ -1215,10 +1233,16 @@ class CellRun:
                 if state in PLACING:
                     self._placing_since = self.clock.now()
                 try:
-                    handlers[state]()
+                    try:
+                        handlers[state]()
+                    except (ConnectionError, RuntimeError) as e:
+                        f = self._child_death(e)
+                        if f is None:
+                            raise
+                        raise f from None
                 except CellFault as f:
                     rested = self._to_rest()
-                    cause = f"{f.reason}; arm {'at rest' if rested else 'rest not confirmed'}"
+                    cause = f"{f.reason}; arm {'at rest' if rested else self._rest_unconfirmed(f.reason)}"
                     if not self.sup.try_fire(f.event, cause):
                         self.sup.fire(Event.SAFETY_TRIP, cause)
                 except KeyboardInterrupt:
@@ -1234,6 +1258,25 @@ class CellRun:
                     th.join(timeout=2.0)
             self._log_state(force=True)
         return self._result()
+
+    def _child_gone(self) -> bool:
+        cp = self.p.wire
+        return cp is not None and cp.pid is not None and not cp.alive
+
+    def _child_death(self, e: Exception) -> CellFault | None:
+        """An error that comes from the control process having died or exited (a read or a command
+        through its mailbox) as the FAULT that names it; None for any other error."""
+        if not self._child_gone():
+            return None
+        return CellFault(Event.LINK_LOST, self.p.wire.fault() or f"control process gone ({e})")
+
+    def _rest_unconfirmed(self, reason: str = "") -> str:
+        """Where a dead or hung child left the arm: nobody here can see it, the controller stops it."""
+        cp = self.p.wire
+        if (cp is not None and cp.pid is not None and "watchdog" not in reason
+                and (self._child_gone() or cp.fault().startswith("control process"))):
+            return f"rest not confirmed ({cp.watchdog_note()})"
+        return "rest not confirmed"
 
     def _result(self) -> RunResult:
         placement, err = {}, None
@@ -1293,10 +1336,23 @@ class WireRobot:
 
 
 class WireGate:
-    """The owner's handle on the gate: the child wraps its driver in the real ``GatedRobot``."""
+    """The owner's handle on the gate: the child wraps its driver in the real ``GatedRobot``, arms
+    the controller's watchdog after connect and kicks it every cycle (drivers/control_process.py)."""
+
+    def __init__(self, cp=None):
+        self.cp = cp
 
     def set_watchdog(self, hz) -> None:
-        pass   # the child's loop streams every cycle; its own stale-state limit stops the arm
+        """Check that the child armed the controller's watchdog (ConnectionError if not): at ``hz``
+        (control.watchdog_hz), or at the slower rate cell/build.py gives the loopback simulator.
+        The mock arm runs inside the child (it stops with it): it has no watchdog to arm."""
+        cp = self.cp
+        if cp is None or cp.robot_cfg.get("type") == "mock":
+            return
+        armed, want = cp.watchdog_hz, cp.opts.get("watchdog_hz") or 0.0
+        if not armed or abs(armed - want) > 1e-6 * want or want > float(hz) * (1 + 1e-9):
+            raise ConnectionError(f"the control process armed the controller's watchdog at {armed:g} Hz "
+                                  f"(asked {want:g} Hz, control.watchdog_hz {float(hz):g} Hz)")
 
 
 class _WireStats:
@@ -1342,18 +1398,12 @@ class WireLoop:
     def last_command(self):
         return None   # the commands live in the child
 
-    heartbeat_limit = 1.0   # s without a published cycle: the child is stuck (it stops the arm itself)
-
     @property
     def fault(self) -> str:
+        # a dead, exited or hung child (ControlProcess.hang_limit) names itself ("control process ...")
         if self.cp.pid is None:
             return ""
-        f = self.cp.fault()
-        if f or not self.cp.alive:
-            return f
-        age = self.cp.state().age
-        return f"link lost: control process published no cycle for {age:.2f} s" \
-            if age > self.heartbeat_limit else ""
+        return self.cp.fault()
 
     def tick(self) -> bool:
         return True

@@ -3,8 +3,10 @@
 Runs one placement job: connect checks, a confirmation before the first motion
 (real cell, unless --yes), the supervisor's states with a live status line,
 and an end summary. Ctrl-C brings the arm to rest with ruckig, closes the
-session file and exits 130; a second Ctrl-C during that stop is ignored
-until the arm is at rest. Exit status: 0 success, 1 the job failed (FAULT,
+session file and exits 130; SIGTERM and SIGHUP do the same and exit 143 / 129
+(128 + the signal); a second signal during that stop is ignored until the arm
+is at rest. Before the cell runs (building, connecting), SIGTERM/SIGHUP end the
+command like a Ctrl-C there (the parts are closed, the controller stops). Exit status: 0 success, 1 the job failed (FAULT,
 ABORT, or a placement outside tolerance), 2 bad input.
 """
 from __future__ import annotations
@@ -17,6 +19,7 @@ from pathlib import Path
 from planning.validate import ConfigError
 
 ROOT = Path(__file__).resolve().parents[2]
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 def configure(parser) -> None:
@@ -115,6 +118,24 @@ def run(args) -> int:
     _recover_unfinished(log.parent, log)
     parts = None
     session = None
+    stops = {"n": 0, "signum": 0}
+    live = {"cell": None, "closing": False}
+
+    def on_stop_signal(signum, frame):
+        # SIGTERM (timeout, systemd, a container stop) and SIGHUP (the terminal closed) are a Ctrl-C:
+        # the run loop brings the arm to rest and the session is closed with its footer; a second
+        # signal during that stop (or while the session closes) only asks again
+        stops["n"] += 1
+        if not stops["signum"]:
+            stops["signum"] = signum
+        cell = live["cell"]
+        if cell is not None:
+            cell.request_stop("operator stop (Ctrl-C)" if signum == signal.SIGINT
+                              else f"stopped by {signal.Signals(signum).name}")
+        elif not live["closing"]:
+            raise KeyboardInterrupt     # still building or connecting: unwind, the parts are closed below
+
+    old = {sig: signal.signal(sig, on_stop_signal) for sig in STOP_SIGNALS}
     try:
         parts = build_parts(job, cfg, realtime=realtime, wire=bool(args.wire))
         if cfg.robot.get("type") == "ur_rtde":
@@ -132,27 +153,35 @@ def run(args) -> int:
         cell = CellRun(job, cfg, parts, session, realtime=realtime, confirm=confirm, on_status=printer)
         # a session that cannot be written (a full disk) stops the run at once: the arm to rest
         session.on_error = lambda e: cell.request_stop(session.failure)
-        stops = {"n": 0}
-
-        def on_sigint(signum, frame):
-            stops["n"] += 1
-            cell.request_stop("operator stop (Ctrl-C)")   # the run loop brings the arm to rest
-
-        old = signal.signal(signal.SIGINT, on_sigint)
+        live["cell"] = cell
+        if stops["n"]:                   # a signal while the cell was being built
+            live["cell"].request_stop("operator stop (Ctrl-C)" if stops["signum"] == signal.SIGINT
+                                      else f"stopped by {signal.Signals(stops['signum']).name}")
         try:
             res = cell.run()
         finally:
-            signal.signal(signal.SIGINT, old)
+            live["cell"], live["closing"] = None, True
             if printer is not None:
                 printer.finish()
+    except KeyboardInterrupt:
+        if not stops["signum"] or stops["signum"] == signal.SIGINT:
+            raise
+        print(f"dlo-cell run: stopped by {signal.Signals(stops['signum']).name} before the run started",
+              file=sys.stderr)
+        return 128 + int(stops["signum"])
     finally:
-        if session is not None:
-            session.close()
-        if parts is not None:
-            parts.close()
-        if sim is not None:
-            sim.stop()
+        live["closing"] = True
+        try:
+            if session is not None:
+                session.close()
+            if parts is not None:
+                parts.close()
+            if sim is not None:
+                sim.stop()
+        finally:
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
     print(summary(res, str(session.path if session is not None else log)))
     if stops["n"]:
-        return 130
+        return 128 + int(stops["signum"])         # 130 Ctrl-C, 143 SIGTERM, 129 SIGHUP
     return 0 if res.success else 1
