@@ -99,6 +99,21 @@ def force_trial(sim, hz: float, newtons: float, limits: dict) -> dict:
         cp.close()
 
 
+def repeat(trial, n: int, max_tries: int | None = None) -> tuple[list, list]:
+    """n trials of ``trial()``; a trial whose arm never got moving (the watchdog stopped a program
+    that the loop did kick, on a loaded host: the child was silent past the period) is retried and
+    its reason kept. Returns (results, spurious reasons)."""
+    runs, spurious = [], []
+    for _ in range(max_tries or 3 * n):
+        if len(runs) == n:
+            break
+        try:
+            runs.append(trial())
+        except RuntimeError as e:
+            spurious.append(str(e))
+    return runs, spurious
+
+
 def _ms(x) -> str:
     x = [v for v in x if v is not None]
     if not x:
@@ -117,18 +132,20 @@ def main(argv=None) -> int:
     sig = getattr(signal, f"SIG{a.signal}")
     sim = start_simulator(None, noisy=False, unlock_delay_s=0.2, max_lifetime_s=600.0)
     try:
-        runs = [watchdog_trial(sim, a.hz, sig) for _ in range(a.trials)]
+        runs, spurious = repeat(lambda: watchdog_trial(sim, a.hz, sig), a.trials)
         print(f"watchdog {a.hz:g} Hz (period {1e3 / a.hz:.0f} ms), SIG{a.signal} of the control process mid-motion "
-              f"(joint 0 at >= {MOVING} rad/s), {a.trials} trials, loopback UR controller:")
+              f"(joint 0 at >= {MOVING} rad/s), {len(runs)} trials, loopback UR controller:")
+        print(f"  trials lost before the signal (a kicked program stopped: the host starved the child): "
+              f"{len(spurious)}" + (f" ({spurious[0]})" if spurious else ""))
         print(f"  signal -> program stopped on the controller: {_ms([r['stopped'] for r in runs])}")
         print(f"  signal -> simulated arm at rest:            {_ms([r['rest'] for r in runs])}")
         print(f"  controller's reason: {sorted({r['reason'] for r in runs})}")
         print(f"  owner's fault: {runs[-1]['fault']!r}")
         if a.force_trials:
             lim = {"tcp_force": 40.0, "force_samples": 3}
-            fr = [force_trial(sim, a.hz, a.newtons, lim) for _ in range(a.force_trials)]
+            fr, lost = repeat(lambda: force_trial(sim, a.hz, a.newtons, lim), a.force_trials)
             print(f"force trip: {a.newtons:g} N injected mid-motion (limits.tcp_force {lim['tcp_force']:g} N, "
-                  f"force_samples {lim['force_samples']}), {a.force_trials} trials:")
+                  f"force_samples {lim['force_samples']}), {len(fr)} trials ({len(lost)} lost before the injection):")
             print(f"  injection -> child's trip (its 500 Hz loop): {_ms([r['trip'] for r in fr])}")
             print(f"  injection -> simulated arm at rest (zero joint speed): {_ms([r['rest'] for r in fr])}")
             print(f"  owner's fault: {fr[-1]['fault']!r}")

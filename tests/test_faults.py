@@ -209,3 +209,45 @@ def test_a_refused_servo_is_reported_by_the_stop_the_state_shows_a_moment_later(
     loop2.sync_from_robot()
     assert not loop2.tick()
     assert "refused" in loop2.fault
+
+
+def test_a_collision_force_trips_the_loops_check_within_its_samples_latches_the_gate_and_stops_hard():
+    """The 500 Hz force check of the control loop (as the ControlProcess child runs it): the measured
+    wrench over limits.tcp_force for force_samples consecutive cycles trips in that cycle, latches the
+    gate and stops the arm with the collision deceleration; noise spikes shorter than that do not."""
+    from planning.ur5e import UR5e
+    from safety.gate import GatedRobot, SafetyGate, SafetyTrip
+    from safety.limits import limits_from_config
+    from safety.monitors import ForceMonitor
+    clock = SimClock()
+    robot = MockRobot(clock, params=ArmParams(noise_q=0.0, noise_force=0.0), seed=0)
+    robot.connect()
+    kin = UR5e()
+    limits = limits_from_config({"tcp_speed": 1.0}, None, kin)
+    gated = GatedRobot(robot, SafetyGate(limits, kin))
+    loop = ControlLoop(gated, JointStreamer(dt=STEP, v_max=np.full(6, 0.5), a_max=np.full(6, 2.0)), clock,
+                       force_monitor=ForceMonitor(limits.tcp_force, limits.force_samples), force_stop_decel=20.0)
+    loop.sync_from_robot()
+    loop.set_target(robot.true_q + np.r_[0.8, 0, 0, 0, 0, 0])
+    loop.run_for(0.4)
+    assert abs(robot.arm.dq[0]) > 0.3 and not loop.fault
+    push = {"n": 0}
+
+    def spike(t, tcp):                       # limits.force_samples - 1 cycles over the limit: no trip
+        push["n"] += 1
+        return np.r_[0.0, 0.0, limits.tcp_force + 20.0 if push["n"] < limits.force_samples else 0.0, 0, 0, 0]
+    robot.arm.external_force = spike
+    loop.run_for(0.05)
+    assert not loop.fault, loop.fault
+    t_on = clock.now()
+    robot.arm.external_force = lambda t, tcp: np.r_[0.0, 0.0, limits.tcp_force + 20.0, 0, 0, 0]
+    loop.run_for(0.1)
+    assert loop.fault.startswith("collision: TCP force 60.0 N over 40.0 N"), loop.fault
+    # tripped on the force_samples-th cycle that saw it (the state read lags the arm by at most a cycle)
+    assert loop.force_trip_at - t_on <= (limits.force_samples + 1) * STEP + 1e-9, loop.force_trip_at - t_on
+    assert gated.tripped is not None                                   # latched
+    assert robot.arm.decel == pytest.approx(20.0)                      # the collision stop, not the gentle one
+    assert comes_to_rest(robot, clock, 0.1)                            # 0.5 rad/s at 20 rad/s^2: 25 ms
+    robot.arm.external_force = None
+    with pytest.raises(SafetyTrip, match="gate tripped"):
+        gated.servo_j(robot.true_q + 0.01)
