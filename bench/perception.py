@@ -84,6 +84,10 @@ def main() -> int:
     ap.add_argument("--baseline", action="store_true",
                     help="also run the configuration before the speed work (torch regressor; with --yolo "
                          "the fp32 graph on the whole frame) on the same frames, interleaved, and print the ratio")
+    ap.add_argument("--variant", action="append", default=[], metavar="NAME:KEY=V,...",
+                    help="with --yolo: also run this configuration on the same frames, interleaved "
+                         "(keys: imgsz, precision, every (segment every N-th frame, a track between), "
+                         "nfev, polish, window); e.g. --variant old:every=1 --variant track4:every=4")
     ap.add_argument("--live", metavar="DATASET_DIR",
                     help="the frames, plans and camera of a shapes dataset instead of clean renders")
     ap.add_argument("--models", default=str(Path(__file__).resolve().parents[1] / "models"))
@@ -114,6 +118,20 @@ def main() -> int:
         reg0 = rg.load(Path(a.models) / "regressor.pt", threads=a.threads, backend="torch")
         runs["baseline"] = Perception(None, cam, seg0, regressor=reg0, use_refine=not a.no_refine,
                                       threads=a.threads, segment_window=False)
+    for spec in a.variant:
+        name, _, kv = spec.partition(":")
+        opts = dict(x.split("=", 1) for x in kv.split(",") if x)
+        bad = set(opts) - {"imgsz", "precision", "every", "nfev", "polish", "window"}
+        if bad or not a.yolo:
+            ap.error(f"--variant {spec}: unknown keys {sorted(bad)} (or no --yolo)")
+        from vision.segment import YoloSegmenter
+
+        sv = YoloSegmenter(Path(a.models) / "segmenter.pt", backend=a.backend, threads=a.threads,
+                           precision=opts.get("precision", a.precision), imgsz=int(opts.get("imgsz", 320)))
+        runs[name] = Perception(None, cam, sv, regressor=reg, use_refine=not a.no_refine, threads=a.threads,
+                                segment_window=opts.get("window", "1") != "0",
+                                segment_every=int(opts.get("every", 1)), refine_nfev=int(opts.get("nfev", 12)),
+                                refine_polish=int(opts.get("polish", 3)))
     for p in runs.values():
         for i in range(3):   # warm-up
             p.process(frames[i], nodes[i][1], nodes[i][0])
@@ -143,7 +161,7 @@ def main() -> int:
     print(f"perception on {len(frames)} {'frames of ' + a.live if a.live else 'clean renders'} ({a.threads} threads, refine={not a.no_refine}, segmenter={seg_name}, "
           f"regressor {reg.backend}{', beside a 500 Hz loop' if a.with_loop else ''})")
     for name in runs:
-        if a.baseline:
+        if a.baseline or a.variant:
             print(f" {name}" + (f" (regressor torch{', fp32 segmenter on the whole frame' if a.yolo else ''})"
                                 if name == "baseline" else ""))
         for k, v in T[name].items():
@@ -153,6 +171,12 @@ def main() -> int:
         e = np.asarray(err[name]) * 1000
         print(f"  fps {1000.0 / tot.mean():.1f}; confident frames {int(np.isfinite(e).sum())}/{len(e)}, their shape "
               f"error mean {np.nanmean(e):.2f} mm, max {np.nanmax(e):.2f} mm")
+    t1 = np.asarray(T["this build"]["total"])
+    for name in runs:
+        if name not in ("this build", "baseline"):
+            tv = np.asarray(T[name]["total"])
+            print(f"  {name} / this build: mean x{tv.mean() / t1.mean():.2f}, "
+                  f"p95 x{np.quantile(tv, 0.95) / np.quantile(t1, 0.95):.2f}")
     if a.baseline:
         t1, t0 = np.asarray(T["this build"]["total"]), np.asarray(T["baseline"]["total"])
         print(f"  baseline / this build: mean x{t0.mean() / t1.mean():.2f}, "

@@ -75,6 +75,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=5)
     ap.add_argument("--segmenter", choices=("yolo", "color"), default="yolo")
     ap.add_argument("--precision", choices=("int8", "fp32", "auto"), default="int8")
+    ap.add_argument("--faults", default=",".join(FAULTS), help="comma-separated subset of " + ", ".join(FAULTS))
     ap.add_argument("--models", default=str(Path(__file__).resolve().parents[1] / "models"))
     a = ap.parse_args()
     warnings.simplefilter("ignore")
@@ -98,15 +99,17 @@ def main() -> int:
     P = pl.Perception(None, cam, seg, regressor=rg.load(Path(a.models) / "regressor.pt", threads=1), threads=1)
     limits = {k: getattr(pl, k) for k in ("MASK_EXPLAINED_MIN", "BAND_COVERED_MIN", "GRIPPER_GAP_MAX_FRAC", "END_GAP_MAX")}
     off = {"MASK_EXPLAINED_MIN": 0.0, "BAND_COVERED_MIN": 0.0, "GRIPPER_GAP_MAX_FRAC": math.inf, "END_GAP_MAX": math.inf}
-    rng = np.random.default_rng(a.seed)
-    res = {(f, b): [] for f in FAULTS for b in ("checks", "no checks")}
+    faults = [f for f in a.faults.split(",") if f]
+    if set(faults) - set(FAULTS):
+        ap.error(f"--faults: unknown {sorted(set(faults) - set(FAULTS))} (use {', '.join(FAULTS)})")
+    res = {(f, b): [] for f in faults for b in ("checks", "no checks")}
     for i, d in enumerate(labels):
         img = cv2.imread(str(folder / d["image"]), cv2.IMREAD_COLOR)
         node, job = sd.LabelNode.from_label(d), job_of(d)
         shp = np.asarray(node.shape, float)
         px = cam.project(shp[:, :2])
         wpx = job.dlo.thickness / cam.metres_per_pixel(shp[50, :2])
-        for f in FAULTS:
+        for f in faults:
             im = perturb(img, f, px, wpx, job.dlo.color_bgr, np.random.default_rng([a.seed, i, FAULTS.index(f)]))
             for name, lim in (("checks", limits), ("no checks", off)):
                 for k, v in lim.items():
@@ -115,12 +118,11 @@ def main() -> int:
                 res[(f, name)].append((e.ok, e.errors["shape"] * 1000 if e.ok else math.nan))
         for k, v in limits.items():
             setattr(pl, k, v)
-    del rng
-    print(f"perception on {len(labels)} frames of {folder} x {len(FAULTS)} faults (segmenter {a.segmenter}"
+    print(f"perception on {len(labels)} frames of {folder} x {len(faults)} faults (segmenter {a.segmenter}"
           f"{' ' + seg.precision if seg is not None else ''}); judge: the dataset's rendered labels")
     print(f"  {'fault':<10} {'build':<10} usable   shape error of confident frames (mean / p95 / max mm)  > 10 mm")
     tot = {b: [0, 0, 0] for b in ("checks", "no checks")}
-    for f in FAULTS:
+    for f in faults:
         for b in ("checks", "no checks"):
             r = res[(f, b)]
             e = np.array([x for ok, x in r if ok])

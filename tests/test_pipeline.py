@@ -398,3 +398,50 @@ def test_a_strip_hidden_over_a_stretch_is_not_confident_and_a_clean_frame_is_exp
     assert "explain" in est.timings
     mid = perc.process(hide(frame(NODE2), NODE2, 0.35, 0.6), NODE2, JOB)
     assert not mid.ok and mid.reason
+
+
+class CountingSegmenter:
+    """A model segmenter (the strip's colour near nothing in particular) that counts its calls."""
+
+    def __init__(self):
+        self.calls = 0
+        self._colour = ColorSegmenter(tuple(JOB.dlo.color_bgr))
+
+    def segment(self, image):
+        self.calls += 1
+        return self._colour.segment(image)
+
+
+def test_the_segmenter_runs_every_nth_frame_while_the_last_mask_tracks_the_strip():
+    """segment_every=3: between the segmenter's frames the last confident mask seeds the colour
+    redraw, the estimates stay as good; a refused frame, a new job or a camera gap segments again."""
+    import dataclasses
+
+    seg = CountingSegmenter()
+    p = Perception(None, CAM, seg, regressor=None, segment_every=3)
+    errs, tracked = [], []
+    for i in range(7):                                  # the strip creeping 1 mm a frame
+        sh = NODE2.shape.copy()
+        sh[:, 0] += 0.001 * i
+        true = LabelNode(2, NODE2.k, NODE2.s0, NODE2.Ltilde, 0.0, list(sh[0]), list(sh[-1]), sh)
+        e = p.process(frame(true, seed=i), true, JOB)
+        assert e.ok, (i, e.reason)
+        errs.append(er.shape_error(e.shape, sh))
+        tracked.append("tracked" in e.timings)
+    assert seg.calls == 3 and tracked == [False, True, True, False, True, True, False], tracked
+    assert max(errs) < 1.5e-3, errs
+    bad(p.process(np.zeros((480, 640, 3), np.uint8), NODE2, JOB), "empty")   # tracking a frame it could not see
+    n = seg.calls
+    assert p.process(frame(NODE2), NODE2, JOB).ok and seg.calls == n + 1      # refused: the segmenter again
+    other = dataclasses.replace(JOB, dlo=dataclasses.replace(JOB.dlo, name="another strip"))
+    p.process(frame(NODE2), NODE2, other)
+    assert seg.calls == n + 2                                                 # a new job: segment
+    from drivers.camera import Frame
+
+    assert "tracked" in p.process(Frame(image=frame(NODE2), t=1.0, index=1), NODE2, other).timings
+    late = p.process(Frame(image=frame(NODE2), t=1.5, index=2), NODE2, other)  # 0.5 s later: segment
+    assert "tracked" not in late.timings and late.ok and seg.calls == n + 3
+    every = Perception(None, CAM, CountingSegmenter(), regressor=None)
+    for _ in range(3):
+        every.process(frame(NODE2), NODE2, JOB)
+    assert every._segmenter.calls == 3                                        # the default: every frame

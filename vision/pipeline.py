@@ -36,7 +36,7 @@ THICK_MAX = 2.5
 WINDOW_MARGIN = 0.15
 # the estimate must explain the image (vision.explain): the band may miss the mask by this much
 # (a fraction of the strip's width plus the mask's own blur) ...
-EXPLAIN_TOL_FRAC, EXPLAIN_TOL_M = 0.5, 0.002
+EXPLAIN_TOL_FRAC, EXPLAIN_TOL_M = 0.25, 0.001
 MASK_EXPLAINED_MIN = 0.85     # ... of the mask inside the band
 BAND_COVERED_MIN = 0.85       # ... of the estimated centreline (outside the fingers) on the mask
 # the mask must reach the fingers (a look-alike elsewhere does not), though a shadow or the fingers
@@ -45,6 +45,24 @@ GRIPPER_GAP_MAX_FRAC = 0.15
 # clean and live-style renders: the estimate's gripper end within 3.8 mm of the fingers on every
 # confident frame; a fit pulled onto a look-alike leaves them by 7-25 mm
 END_GAP_MAX = 0.005           # m
+
+
+# the longest camera time a mask is carried to the next frame without the segmenter, and the
+# least overlap of the carried mask with the one the strip's colour redraws from it
+TRACK_MAX_GAP_S = 0.2
+TRACK_MIN_IOU = 0.5
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    import cv2
+
+    a8, b8 = np.ascontiguousarray(a).view(np.uint8), np.ascontiguousarray(b).view(np.uint8)
+    return cv2.countNonZero(a8 & b8) / max(1, cv2.countNonZero(a8 | b8))
+
+
+def _job_key(job) -> tuple:
+    return (job.dlo.name if hasattr(job.dlo, "name") else id(job.dlo), tuple(job.dlo.color_bgr),
+            float(job.dlo.free_length), getattr(job, "direction", ""))
 
 
 def unexplained(xp: Explained, thickness: float, free_length: float) -> list[str]:
@@ -72,6 +90,7 @@ class SegResult:
     confidence: float
     n_instances: int
     reason: str = ""
+    n_tracked: int = 0           # frames this mask has been carried without the segmenter (Perception)
 
 
 @dataclass
@@ -406,7 +425,8 @@ class Perception:
                  use_refine: bool = True, threads: int | None = None, crop_pad: int = 12,
                  gripper_anchor: bool = True, color_fallback: bool = True, segment_window: bool = True,
                  segmenter_precision: str = "int8", model_sha256: dict | None = None,
-                 model_sha256_source: str = ""):
+                 model_sha256_source: str = "", segment_every: int = 1, refine_nfev: int = 12,
+                 refine_polish: int = 3):
         # model_sha256: {"regressor": sha, "segmenter": sha} each file must have before it is loaded
         # (vision.model_files.verified); "absent": that model was not used, and is not loaded now
         from vision.model_files import ABSENT, verified
@@ -446,6 +466,12 @@ class Perception:
         self.gripper_anchor = bool(gripper_anchor)   # the planned gripper is where the robot holds the strip
         # the segmenter looks at the corridor around the plan first (YoloSegmenter.segment's roi)
         self.segment_window = bool(segment_window)
+        # the segmenter runs on every ``segment_every``-th frame; between, the last confident
+        # frame's mask seeds the colour redraw (complete_cut_mask) of the next one, and any frame
+        # the checks refuse makes the next one segment again (see _tracked)
+        self.segment_every = max(1, int(segment_every))
+        self._track = None            # (mask, detection score, frame time, job key, frames tracked)
+        self.refine_nfev, self.refine_polish = int(refine_nfev), int(refine_polish)
 
     def warm_up(self, n: int = 2) -> float:
         """Run the networks ``n`` times on a noise frame of the camera's size, so the first live
@@ -489,6 +515,21 @@ class Perception:
         (x0, y0), (x1, y1) = pts.min(0) - r, pts.max(0) + r
         return float(x0), float(y0), float(x1), float(y1)
 
+    def _tracked(self, job, ft: float):
+        """The last confident frame's mask as this frame's segmentation, while the segmenter may be
+        skipped: fewer than ``segment_every - 1`` frames tracked since it ran, the same job, and
+        no more than TRACK_MAX_GAP_S of camera time since (a stalled camera, a new strip: segment)."""
+        if self._track is None or self.segment_every <= 1:
+            return None
+        mask, score, t0, key, age = self._track
+        if age >= self.segment_every - 1 or key != _job_key(job):
+            return None
+        if math.isfinite(ft) and math.isfinite(t0) and not 0.0 <= ft - t0 <= TRACK_MAX_GAP_S:
+            return None
+        from vision.segment import mask_box
+
+        return SegResult(mask, mask_box(mask), score, 1, "", n_tracked=age)
+
     def _hinted_color(self, segm: ColorSegmenter, image, node, job) -> SegResult:
         """The colour segmenter cannot tell the strip from food-coloured clutter: look near the plan."""
         hint, r = self._corridor(node, job)
@@ -514,7 +555,12 @@ class Perception:
             tm["segment"] = time.perf_counter() - t
             return failed("empty frame", node, tm, ft, fi)
         segm = self.segmenter_for(job)
-        if isinstance(segm, ColorSegmenter) and self._segmenter is None:
+        tracked = self._tracked(job, ft)
+        self._track = None             # kept again below only by a frame that ends confident
+        if tracked is not None:
+            seg = tracked
+            tm["tracked"] = 1.0
+        elif isinstance(segm, ColorSegmenter) and self._segmenter is None:
             seg = self._hinted_color(segm, image, node, job)
         else:
             win = self._window(node, job) if self.segment_window and getattr(segm, "takes_roi", False) else None
@@ -550,6 +596,12 @@ class Perception:
             reach = 0.2 * job.dlo.free_length / self.camera.metres_per_pixel(shp[50, :2])
             seed = np.asarray(seg.mask, bool)
             mask, added = complete_cut_mask(np.asarray(image), seed, reach, color_bgr=tuple(job.dlo.color_bgr))
+            if tracked is not None and (mask is seed or _iou(mask, seed) < TRACK_MIN_IOU):
+                # the strip's colour does not redraw the carried mask (the strip moved off it, the
+                # frame does not show it): this frame is the segmenter's after all
+                tm.clear()
+                tm["track_lost"] = 1.0
+                return self._process(image, node, job, tm, ft, fi)
             if mask is not seed:      # grown and/or a look-alike dropped: a new box
                 from vision.segment import mask_box
 
@@ -594,7 +646,8 @@ class Perception:
             return est
 
         t = time.perf_counter()
-        res = ch.characterize(xy, node, ctx, self.regressor, gripper_known=self.gripper_anchor)
+        res = ch.characterize(xy, node, ctx, self.regressor, gripper_known=self.gripper_anchor,
+                              n_polish=self.refine_polish, max_nfev=self.refine_nfev)
         tm["characterize"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -649,6 +702,9 @@ class Perception:
             exceeds = bool(e["accuracy"] > self.thresholds.eps)
         obs = _observed_state(res.stage, prm["k"], prm["Ltilde"], prm["l"], prm["base"], main_shape[-1],
                               getattr(node, "frame", None))
+        if conf >= CONF_OK and not reasons and not isinstance(segm, ColorSegmenter) and self.segment_every > 1:
+            age = tracked.n_tracked + 1 if tracked is not None else 0
+            self._track = (mask, float(seg.confidence), ft, _job_key(job), age)
         return Estimate(stage=res.stage, k=prm["k"], s0=prm["s0"], Ltilde=prm["Ltilde"], l=prm["l"],
                         base=prm["base"], shape=main_shape, observed=obs, confidence=conf,
                         reason="; ".join(reasons), errors=e, timings=tm, gripper=main_shape[-1].tolist(),
