@@ -20,6 +20,7 @@ MIN_SLIP = 0.003     # m: tip motion along the tray below this is perception's o
 STEP_MOVING = 3e-4   # m between frames: the tip is still moving
 CONFIRM = 2          # frames past MIN_SLIP in a row before it counts as a slip
 SAFETY = 0.8         # identified mu = SAFETY * the smallest upper bound
+PUSH_ANGLE = math.radians(0.5)   # a force this close to the normal has no direction to slide in
 
 
 @dataclass(frozen=True)
@@ -101,6 +102,12 @@ def identify(slip: Slip, mu_job: float, safety: float = SAFETY, mu_floor: float 
     upper = math.tan(a)
     mu = min(float(mu_job), safety * upper)
     reason = ""
+    d = slip.signed_angle_onset
+    if abs(d) > PUSH_ANGLE and math.copysign(1.0, d) != math.copysign(1.0, slip.distance):
+        # friction gives way in the direction of the force's tangential part (psi - alpha > 0: +x)
+        return FrictionId(mu_job=float(mu_job), mu_upper=math.inf, mu=float(mu_job), angle=a, slip=slip.distance,
+                          reason=f"the tip moved {slip.distance * 1e3:+.1f} mm against the tangential part of the "
+                                 f"contact force ({math.degrees(d):+.1f} deg): a push, not a slip")
     if mu < mu_floor:
         reason = (f"the tip moved {slip.distance * 1e3:+.1f} mm at a force {math.degrees(a):.1f} deg off the normal: "
                   f"no friction explains that (a push, not a slip)")

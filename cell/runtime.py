@@ -38,6 +38,7 @@ from cell.supervisor import PLACING, STAGE_EVENT, STAGE_STATE, Event, State, Sup
 from cell.tracking import PlanStreamer, paths_from_nodes
 
 RETREAT_HEIGHT = 0.05   # m, straight up after the release
+LAID_FIT_RMS = 0.002    # m: a fit of the released strip this close to its mask gives its tip
 
 
 class CellFault(Exception):
@@ -565,6 +566,8 @@ class CellRun:
                 self.status.error = dec.error
             elif dec.verdict is Verdict.UNUSABLE:
                 self._event("estimate_rejected", frame=int(frame.index), reason=dec.reason)
+            if dec.verdict is not Verdict.STALE:
+                self._note_tip(frame, node, est)
         self._record_estimate(frame, node, est, dec, latency)
         return dec
 
@@ -989,6 +992,7 @@ class CellRun:
         self.streamer.load(paths_from_nodes(plan.nodes, contact_scale=self.cfg.control.contact_speed_scale,
                                             setup=setup, kin=self.p.kin if setup is not None else None))
         self.closed.reset()
+        self._tips = []
         stage = int(plan.nodes[0].stage)
         self.sup.fire(STAGE_EVENT[stage], cause)
 
@@ -1034,6 +1038,10 @@ class CellRun:
             if dec is not None and dec.verdict is Verdict.RECOVER:
                 self.sup.fire(Event.DIVERGED, dec.reason)
                 return
+            slipped = self._slip_seen(stage)
+            if slipped and self.recoveries < self.cfg.recovery.max_recoveries:
+                self.sup.fire(Event.DIVERGED, slipped)
+                return
             if STAGE_STATE[stage] is not self.sup.state and self.sup.can(STAGE_EVENT[stage]):
                 self.sup.fire(STAGE_EVENT[stage], f"node {node_i}")
             if self.streamer.finished():
@@ -1055,7 +1063,25 @@ class CellRun:
         if slid:
             self._replan_for_length(slid)
             return
+        self._rest_views = []
         est, err, n_seen = self._observe_at_rest()
+        # a slip seen in the shape (while placing, or the tip at rest off the planned one): plan on
+        # with the friction it shows
+        friction = self._friction_planner()
+        other = self._other_bow()
+        if other is not None:
+            again = getattr(self, "_unpressed_at", None) == self.recoveries - 1
+            self._unpressed_at = self.recoveries
+            self._unusable_run = ""
+            self._unpress(other, again, friction)
+            return
+        off = self._tip_off(est)
+        if off:
+            # the tip is on the tray off the place the plan pins it (a slip, a push): rolling on
+            # from the observed shape would lay it there; lift it back to hanging and touch again
+            self._unusable_run = ""
+            self._unpress(est, False, friction, what=off)
+            return
         unusable, self._unusable_run = getattr(self, "_unusable_run", ""), ""
         if est is None and not unusable:
             est = self._last_estimate     # the estimate that diverged (fresh: it triggered this recovery)
@@ -1064,7 +1090,7 @@ class CellRun:
                           + (f" ({unusable}, and none at rest)" if unusable else ""))
             return
         st = self.loop.last_state
-        if n_seen and math.isfinite(err) and err <= self.closed.params.eps:
+        if n_seen and math.isfinite(err) and err <= self.closed.params.eps and not friction:
             # at rest the strip matches the plan: what diverged was the view of a moving strip
             # (motion blur, a glitch), not the strip. Re-planning from that view would steer the
             # strip to a wrong state; resume from the planned state nearest the arm instead.
@@ -1098,13 +1124,188 @@ class CellRun:
                 observed = near
             except PlanningError as e2:
                 self.sup.fire(Event.PLAN_FAILED, f"re-plan failed from the observed state ({e}) and from the "
-                                                 f"nearest planned state ({e2})")
+                                                 f"nearest planned state ({e2}){friction}")
                 return
         self._event("replanned", recovery=self.recoveries, observed=dataclasses.asdict(observed),
                     seconds=time.perf_counter() - t0, nodes=len(plan.nodes))
         self._start_plan(plan, f"recovery {self.recoveries}: re-planned {len(plan.nodes)} nodes from stage "
                                f"{observed.stage} in "
-                               f"{time.perf_counter() - t0:.2f} s")
+                               f"{time.perf_counter() - t0:.2f} s{friction}")
+
+    # ------------------------------------------------------------------ recovery: slip, bow, laid tip
+    def _note_tip(self, frame, node, est) -> None:
+        """An estimate of the held strip on the tray: the observed tip against the planned one with
+        the planned contact force direction (cell/friction_id.py). Perception's doubts about the
+        fingers' end do not matter for the tip: a fit that explains the mask to 2 mm counts."""
+        from cell.friction_id import TipSample
+        base = getattr(est, "base", None)
+        fits = self._usable(est) or float(getattr(est, "rms", math.nan)) <= LAID_FIT_RMS
+        if est is None or not fits or node is None or int(node.stage) not in (2, 3) or base is None \
+                or not _finite(base) or int(getattr(est, "stage", 0) or 0) not in (2, 3):
+            return
+        self.__dict__.setdefault("_tips", []).append(TipSample(
+            t=float(frame.t), stage=int(node.stage), tip_x=float(base[0]), planned_tip_x=float(node.base[0]),
+            psi=float(node.psi), normal_angle=float(self.job.surface.normal_angle)))
+
+    def _slip_seen(self, stage: int) -> str:
+        """The tip moving along the tray while the gripper holds it (stages II/III): a slip."""
+        from cell.friction_id import find_slip
+        if stage not in (2, 3):
+            return ""
+        slip = find_slip(getattr(self, "_tips", []))
+        if slip is None:
+            return ""
+        self._slip = slip
+        return (f"the tip slid {slip.distance * 1e3:+.1f} mm along the tray while held (since "
+                f"{slip.onset_t:.2f} s): a slip")
+
+    def _friction_planner(self) -> str:
+        """After a slip: a planner for the friction the slip shows (the current plan's target), so
+        the next attempt keeps its contact force inside the cone that slipped. Returns the cause
+        ("" when no slip was seen or it bounds nothing)."""
+        from cell.friction_id import find_slip, identify
+        slip = getattr(self, "_slip", None) or find_slip(getattr(self, "_tips", []))
+        self._slip = None
+        if slip is None:
+            return ""
+        surf = self.job.surface
+        fid = identify(slip, surf.mu)
+        self._event("friction_identified", recovery=self.recoveries, **fid.to_json(),
+                    onset_t=slip.onset_t, angles_deg=[math.degrees(a) for a in slip.angles],
+                    signed_angle_onset_deg=math.degrees(slip.signed_angle_onset))
+        if fid.reason or fid.mu >= surf.mu:
+            return ""
+        scale = fid.mu / surf.mu
+        new_surf = dataclasses.replace(surf, mu_dlo_tray=surf.mu_dlo_tray * scale,
+                                       mu_tray_table=surf.mu_tray_table * scale)
+        self.job = dataclasses.replace(self.job, surface=new_surf)
+        aim = (self.planner.job if self.planner is not None else self.job).target
+        self.planner = self.p.planner_factory(dataclasses.replace(self.job, target=aim))
+        return f"; friction mu {surf.mu:g} -> {fid.mu:.3f} from a {slip.distance * 1e3:+.1f} mm slip"
+
+    def _other_bow(self):
+        """At rest in stage II: the estimate of the strip on the other bow's branch when most frames
+        at rest fit it better than the planned branch and it bows to the other side; else None."""
+        from planning.replan_branch import bow, on_other_branch, planned_bow_sign
+        views = getattr(self, "_rest_views", None) or []
+        self._rest_views = []
+        if not views or self.plan is None:
+            return None
+        better = [o for p, o in views if o is not None and (p is None or o.rms < p.rms)]
+        if 2 * len(better) <= len(views):
+            return None
+        sign = planned_bow_sign(self.plan.nodes)
+        better.sort(key=lambda e: bow(e.shape))
+        est = better[(len(better) - 1) // 2]
+        return est if on_other_branch(est.shape, sign) else None
+
+    def _tip_off(self, est) -> str:
+        """At rest with the strip held on the tray: the observed tip farther than the placement
+        tolerance from the plan's pinned tip ("" otherwise, or when no tip is seen)."""
+        from cell.recovery_placement import TIP_TOLERANCE
+        st = self.loop.last_state
+        node = self._planned_node(None if st is None else st.q)
+        base = getattr(est, "base", None)
+        if est is None or node is None or int(node.stage) not in (2, 3) or base is None or not _finite(base) \
+                or int(getattr(est, "stage", 0) or 0) not in (2, 3):
+            return ""
+        d = float(base[0]) - float(node.base[0])
+        if abs(d) <= TIP_TOLERANCE:
+            return ""
+        self._event("tip_off", recovery=self.recoveries, offset=d, tolerance=TIP_TOLERANCE, stage=int(node.stage))
+        return f"the tip lies {d * 1e3:+.1f} mm from where the plan pins it"
+
+    def _unpress(self, est, again: bool, friction: str = "", what: str = "") -> None:
+        """The strip took the other bow at the touch: lift it back to the straight hanging strip
+        above the tip and re-plan the touch from there (re-planning from the observed state would
+        start on the planned bow's branch: ObservedState has no phase). The second time in a row
+        the strip itself picks that bow (a natural curl against the plan's): FAULT, lifted, and say so."""
+        from planning.frames import pose_to_matrix
+        from planning.plan import ObservedState
+        from planning.planner import PlanningError
+        from planning.replan_branch import bow, planned_bow_sign
+        from planning.stages import Setup, nodes_from_batch, stage1
+        planner = self.planner
+        setup = Setup(planner.job, planner.geometry)     # the planner's: the tool may be turned
+        p = planner.job.plane
+        lift = 0.01 + float(getattr(planner.settings, "touch_lift", 0.0))
+        gx, gy = setup.x_tip, setup.h + setup.L_f + lift
+        grip = (p.x + gx * math.cos(p.yaw), p.y + gx * math.sin(p.yaw), p.z + gy, p.yaw)
+        node = nodes_from_batch(setup, stage1(setup, np.array([grip])))[0]
+        st = self.loop.last_state
+        q = self.p.kin.ik(pose_to_matrix(node.tcp), np.asarray(st.q))
+        if not what:
+            seen = bow(est.shape)
+            planned = planned_bow_sign(self.plan.nodes)
+            self._event("wrong_bow", recovery=self.recoveries, observed_bow=seen, planned_sign=planned,
+                        observed=dataclasses.asdict(est.observed) if dataclasses.is_dataclass(est.observed) else None,
+                        again=again, unpress_to=list(grip))
+            what = (f"the strip bows {seen * 1e3:+.1f} mm, the plan {'+' if planned > 0 else '-'}: the other "
+                    f"branch of the touch")
+        if q is None:
+            self.sup.fire(Event.PLAN_FAILED, f"recovery: {what}; no IK to lift it back above the tip")
+            return
+        # frames keep being taken while it lifts (the camera monitor watches them in RECOVER)
+        self.streamer.goto(q, self.streamer.js.q)
+        self._wait(lambda: not self.streamer.pending and self.streamer.finished(), 60.0, "un-press", vision=True)
+        self._wait(self._at_rest, self.cfg.recovery.rest_timeout, "un-press: settle", vision=True)
+        if again:
+            self.sup.fire(Event.PLAN_FAILED, f"recovery: {what} again after a re-touch (its natural curl opposes "
+                                             f"the plan's bow); lifted back to hanging (fix: the other rolling "
+                                             f"direction or the strip turned over)")
+            return
+        st = self.loop.last_state
+        obs = ObservedState(stage=1, gripper=grip, q=tuple(float(v) for v in st.q))
+        t0 = time.perf_counter()
+        try:
+            plan = planner.replan(obs)
+        except PlanningError as e:
+            self.sup.fire(Event.PLAN_FAILED, f"recovery: {what}{friction}; lifted, no plan for the re-touch ({e})")
+            return
+        self._event("replanned", recovery=self.recoveries, observed=dataclasses.asdict(obs),
+                    seconds=time.perf_counter() - t0, nodes=len(plan.nodes), source="unpress")
+        self._start_plan(plan, f"recovery {self.recoveries}: {what}; lifted back to hanging and re-planned "
+                               f"the touch ({len(plan.nodes)} nodes){friction}")
+
+    def _check_laid(self) -> None:
+        """After the retreat: the laid strip's tip seen at rest against the job's target."""
+        from cell.recovery_placement import laid_check
+        tips = []
+        t_end = self.clock.now() + self.cfg.recovery.observe_s
+        node = self._laid_node()
+        while node is not None and self.clock.now() < t_end and len(tips) < self.cfg.recovery.observe_frames:
+            self._tick()
+            frame = self._new_frame() if not self.realtime else self._latest_frame_rt()
+            if frame is None:
+                continue
+            e, dt = self._perceive(frame, node, job=self._laid_job())
+            self._record_estimate(frame, node, e, None, dt)
+            base = getattr(e, "base", None)
+            # the released strip: perception's doubts about the fingers' end (they let go of it)
+            # do not matter here; a fit that explains the mask to 2 mm gives the tip
+            fits = self._usable(e) or float(getattr(e, "rms", math.nan)) <= LAID_FIT_RMS
+            if e is not None and fits and base is not None and _finite(base):
+                tips.append(float(base[0]))
+        self._laid = laid_check(tips, self.job.target.x)
+        self._event("laid_check", **self._laid.to_json(), target=self.job.target.x)
+        if self._laid.ok is False and self.session is not None:
+            self.session.log(self.clock.now(), "error", f"placement off target: {self._laid.reason}")
+
+    def _laid_node(self):
+        """The strip laid flat from the plan's tip, its end where the fingers let it go: what
+        perception compares the released strip with (the plan's last node still holds it)."""
+        if self.plan is None:
+            return None
+        from planning.stages import Setup, nodes_from_batch, stage3
+        job = self._laid_job()
+        setup = Setup(job, self.p.geometry or self.cfg.geometry, tip_x=float(self.plan.nodes[-1].base[0]))
+        L_f = setup.L_f
+        return nodes_from_batch(setup, stage3(setup, [0.999 * L_f], [0.01], [L_f], fast=False))[0]
+
+    def _laid_job(self):
+        """The job as the released strip shows it: all of it lies on the tray (the grasped part too)."""
+        dlo = self.job.dlo
+        return dataclasses.replace(self.job, dlo=dataclasses.replace(dlo, grasp_length=1e-3 * dlo.length))
 
     def _replan_for_length(self, why: str) -> None:
         """The strip slid in the fingers during the transport. At rest its hanging length is measured
@@ -1166,6 +1367,19 @@ class CellRun:
             node = self._planned_node(None if st is None else st.q)
             e, dt = self._perceive(frame, node)
             self._record_estimate(frame, node, e, None, dt)
+            if node is not None and int(node.stage) == 2:
+                # the same frame as the other bow's branch (planning/replan_branch.py): a fit that
+                # starts from the planned bow cannot find the strip on the other one
+                from planning.replan_branch import other_branch_node
+                e2, _ = self._perceive(frame, other_branch_node(node), record=False)
+                self.__dict__.setdefault("_rest_views", []).append(
+                    (e if self._usable(e) else None, e2 if self._usable(e2) else None))
+                if self._usable(e2) and not (self._usable(e) and e.rms <= e2.rms):
+                    self._note_tip(frame, node, e2)      # the strip at rest on the other branch
+                elif e is not None:
+                    self._note_tip(frame, node, e)
+            elif e is not None:
+                self._note_tip(frame, node, e)
             errs = self._est_fields(e)[0]
             err = accuracy_error(errs, self.closed.weights_for(getattr(node, "k", None)))
             if e is not None and getattr(e, "observed", None) is not None and \
@@ -1213,6 +1427,7 @@ class CellRun:
         if q is None:
             raise CellFault(Event.SAFETY_TRIP, "retreat: no IK for the pose above the release")
         self._move_to(q, "retreat")
+        self._check_laid()
         self.sup.fire(Event.RETRACTED, f"{RETREAT_HEIGHT * 1000:.0f} mm above the release")
 
     # ------------------------------------------------------------------ the run
@@ -1292,8 +1507,17 @@ class CellRun:
             if base is not None and _finite(base):
                 err = abs(float(base[0]) - self.job.target.x)
         ok_place = placement.get("success", True) if placement else True
+        laid = getattr(self, "_laid", None)
+        reason = self.sup.reason()
+        if laid is not None and self.sup.state is State.DONE:
+            placement["laid_check"] = laid.to_json()
+            if laid.ok is False:
+                ok_place = False           # a DONE with the tip off the target is not a success
+                reason = f"{reason}; NOT PLACED: {laid.reason}"
+            elif laid.ok is None:
+                reason = f"{reason}; {laid.reason}"
         success = self.sup.state is State.DONE and bool(ok_place)
-        res = RunResult(state=self.sup.state, reason=self.sup.reason(), success=success,
+        res = RunResult(state=self.sup.state, reason=reason, success=success,
                         elapsed=self.clock.now() - self._t_start, recoveries=self.recoveries,
                         placement_error=err, placement=placement, transitions=list(self.sup.history),
                         frames=self.frames, session=str(self.session.path) if self.session is not None else "")

@@ -59,3 +59,16 @@ def test_a_push_at_a_normal_force_is_no_friction():
 def test_stage_one_samples_are_ignored():
     s = [TipSample(t=0.2 * i, stage=1, tip_x=0.01 * i, planned_tip_x=0.0, psi=math.pi / 2) for i in range(10)]
     assert find_slip(s) is None
+
+
+def test_motion_against_the_tangential_force_is_a_push():
+    # the plan's force leans to -x (psi < pi/2): friction would give way toward -x, the tip went +x
+    s = [TipSample(t=0.2 * i, stage=3, tip_x=0.001 * max(0, i - 5), planned_tip_x=0.0,
+                   psi=math.pi / 2 - math.radians(6.0)) for i in range(20)]
+    fid = identify(find_slip(s), mu_job=0.5)
+    assert "push" in fid.reason and fid.mu == 0.5
+
+
+def test_the_slip_direction_follows_the_force():
+    fid = identify(find_slip(coulomb_track(0.1, -np.linspace(0.0, 25.0, 120))), mu_job=0.5)
+    assert not fid.reason and 0.1 < fid.mu_upper < 0.125
