@@ -9,7 +9,8 @@ Call :func:`ultralytics_offline` and use the module it returns instead of
   set before the first import because ultralytics reads it at import time.
 - a bundled font copied there as ``Arial.ttf`` / ``Arial.Unicode.ttf``: the
   dataset check and the plotting code otherwise download Arial on every run.
-- ``settings.update(sync=False)``: no usage events.
+- ``settings.update(sync=False)``: no usage events; the training integrations (ray tune,
+  wandb, mlflow, ...) off.
 - ``ULTRALYTICS_SAFE_LOAD=1``: checkpoints load with ``weights_only=True`` against
   ultralytics' allow-list of its layer classes (vision.model_files.ultralytics_safe_load).
 
@@ -84,4 +85,10 @@ def ultralytics_offline(config_dir: str | Path | None = None):
     install_fonts(Path(utils.USER_CONFIG_DIR))
     if utils.SETTINGS.get("sync", True):
         utils.SETTINGS.update({"sync": False})
+    # no training integration: each is imported when its package is installed and may reach a
+    # service (ray, installed with the [scale] extra, opens sockets when ray.tune is imported)
+    off = {k: False for k in ("clearml", "comet", "dvc", "mlflow", "raytune", "tensorboard", "wandb")
+           if utils.SETTINGS.get(k) is not False}
+    if off:
+        utils.SETTINGS.update(off)
     return ultralytics
