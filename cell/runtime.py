@@ -742,8 +742,7 @@ class CellRun:
             geo = dataclasses.replace(geo, tool_turned=not geo.tool_turned)
             self.p.geometry = geo
             self.p.planner_factory = C.turned_factory(self.p.planner_factory, geo)
-            q, self._start_node = self._start_q()
-            self._move_to(q, "wrist turn (the strip mirrored in the plane)")
+            self._move_to(self._turned_start(), "wrist turn (the strip mirrored in the plane)")
             # look again (fresh frames for the monitors): the plane must now see the curl mirrored
             self._measure_length()
             try:
@@ -826,6 +825,26 @@ class CellRun:
         from planning import frames
         T = np.linalg.inv(frames.base_T_plane(geo, self.job.plane)) @ self.p.kin.fk(np.asarray(st.q, dtype=float))
         return T[:2, 3] + geo.gripper.tcp_depth * T[:2, 2]      # the TCP z points from the fingers into the strip
+
+    def _turned_start(self):
+        """Joints of the start pose with the tool turned by pi: the last joint alone turns (the
+        TCP's z is the wrist's axis), the way the planner's first plan will pick (nearest HOME)."""
+        from planning.frames import pose_to_matrix
+        _, self._start_node = self._start_q()
+        kin = self.p.kin
+        q_now = np.asarray(self.loop.last_state.q, dtype=float)
+        T = pose_to_matrix(self._start_node.tcp)
+        cands = []
+        for turn in (math.pi, -math.pi):
+            seed = q_now + np.array([0.0, 0.0, 0.0, 0.0, 0.0, turn])
+            q = kin.ik(T, seed)
+            if q is not None and np.max(np.abs(np.asarray(q) - seed)) < 1e-3:
+                cands.append(np.asarray(q, dtype=float))
+        if not cands:
+            raise CellFault(Event.SAFETY_TRIP, "load: the start pose with the tool turned by pi is out of reach")
+        q = min(cands, key=lambda c: float(np.linalg.norm(c - np.asarray(kin.HOME_Q, dtype=float))))
+        self._start_node.q = list(q)
+        return q
 
     def _gripper_pose_in_plane(self) -> np.ndarray:
         """(x, y, phi) of the finger exit point and the strip tangent there, from the measured joints."""
