@@ -28,9 +28,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from drivers.control_process import ControlProcess  # noqa: E402
-from drivers.ursim.process import start_simulator  # noqa: E402
-from planning.ur5e import UR5e  # noqa: E402
+from drivers.control_process import ControlProcess
+from drivers.ursim.process import start_simulator
+from planning.ur5e import UR5e
 
 REST = 1e-3          # rad/s
 MOVING = 0.2         # rad/s on joint 0: mid-motion

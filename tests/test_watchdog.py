@@ -27,8 +27,8 @@ pytest.importorskip("rtde_receive")
 
 from _wire_util import SIM_KW, wait_until
 
-import cell.runtime as runtime
 import drivers.ursim.process as ursim_process
+from cell import runtime
 from cell.build import WIRE_WATCHDOG_HZ
 from drivers.control_process import ControlProcess
 from planning.ur5e import UR5e
@@ -195,19 +195,23 @@ def test_a_cli_run_whose_control_child_is_killed_ends_in_a_clean_fault_naming_it
 
 @pytest.mark.timeout(150)
 def test_sigterm_of_a_dry_run_closes_the_session_with_its_footer_and_it_replays(tmp_path):
+    """What timeout(1), systemd and a container stop send: the arm to rest, ABORT, the session
+    closed with its footer, exit 143. SIGTERM comes once the run is HOME (the status lines say)."""
     from cell.session import has_footer, read_session
     log = tmp_path / "term.mcap"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen([sys.executable, "-m", "cell.cli", "run", "config/jobs/default.yaml", "--dry-run",
-                             "--quiet", "--log", str(log)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                             "--log", str(log)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
+    lines = []
     try:
-        # mid-run: the session is open and the cell has moved past CONNECT
-        assert wait_until(lambda: log.exists() and log.stat().st_size > 200_000 or proc.poll() is not None,
-                          120.0, 0.05), "the dry run wrote no session"
-        assert proc.poll() is None, proc.communicate()[0]
-        proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=60)
+        for line in proc.stdout:                  # one status line per state change (not a tty)
+            lines.append(line)
+            if "] HOME" in line:
+                proc.send_signal(signal.SIGTERM)
+                break
+        assert any("] HOME" in x for x in lines), "".join(lines)
+        out = "".join(lines) + proc.communicate(timeout=60)[0]
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -219,6 +223,5 @@ def test_sigterm_of_a_dry_run_closes_the_session_with_its_footer_and_it_replays(
     tr = [m for _, m in d.topic("/cell/events") if m["kind"] == "transition"]
     assert tr[-1]["dst"] == "ABORT" and "stopped by SIGTERM" in tr[-1]["cause"], tr[-1]
     assert "at rest" in tr[-1]["cause"] and "NOT at rest" not in tr[-1]["cause"], tr[-1]
-    rp = subprocess.run([sys.executable, "-m", "cell.cli", "replay", str(log)], cwd=ROOT, env=env,
-                        capture_output=True, text=True, timeout=120)
-    assert rp.returncode == 0, rp.stdout + rp.stderr
+    from cell.cli import main as cli_main
+    assert cli_main(["replay", str(log)]) == 0          # in this process: the suite has its modules loaded

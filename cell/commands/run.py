@@ -6,8 +6,9 @@ and an end summary. Ctrl-C brings the arm to rest with ruckig, closes the
 session file and exits 130; SIGTERM and SIGHUP do the same and exit 143 / 129
 (128 + the signal); a second signal during that stop is ignored until the arm
 is at rest. Before the cell runs (building, connecting), SIGTERM/SIGHUP end the
-command like a Ctrl-C there (the parts are closed, the controller stops). Exit status: 0 success, 1 the job failed (FAULT,
-ABORT, or a placement outside tolerance), 2 bad input.
+command like a Ctrl-C there (the parts are closed, the controller stops).
+Exit status: 0 success, 1 the job failed (FAULT, ABORT, or a placement outside
+tolerance), 2 bad input, 128 + the signal after a stop signal.
 """
 from __future__ import annotations
 
