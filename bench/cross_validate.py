@@ -51,12 +51,12 @@ def bow(xy) -> float:
     return float((c[0] * (m[1] - a[1]) - c[1] * (m[0] - a[0])) / max(n, 1e-12))
 
 
-def drive(engine, job, plan, model_error, substeps, every=1):
+def drive(engine, job, plan, model_error, substeps, every=1, max_nodes=None, engine_kw=None):
     """Drive the plan into a strip of ``engine``: per recorded node (index, stage, free-part shape
     at 101 arclengths, tip x), the strip after release and the wall seconds."""
     from drivers.sim.engine import make_strip
-    strip = make_strip(engine, job.dlo, job.surface, model_error)
-    nodes = [n for n in plan.nodes if n.stage >= 2]
+    strip = make_strip(engine, job.dlo, job.surface, model_error, **((engine_kw or {}).get(engine, {})))
+    nodes = [n for n in plan.nodes if n.stage >= 2][:max_nodes]
     touch = [n for n in plan.nodes if n.stage == 1]
     g0 = np.asarray((touch[-1] if touch else nodes[0]).gripper, dtype=float)
     t0 = time.perf_counter()
@@ -77,10 +77,13 @@ def drive(engine, job, plan, model_error, substeps, every=1):
     return out, strip, held_slip, time.perf_counter() - t0
 
 
-def cross_validate(job, model_error, substeps=2, every=1, engines=ENGINES):
-    plan = plan_job(job)
+def cross_validate(job, model_error, substeps=2, every=1, engines=ENGINES, max_nodes=None, plan=None,
+                   engine_kw=None):
+    """(plan, per-node rows, after-release summary per engine); ``max_nodes``: only the first stage
+    II/III nodes (then the release outcome is that of a strip let go mid-plan)."""
+    plan = plan_job(job) if plan is None else plan
     nodes = [n for n in plan.nodes if n.stage >= 2]
-    runs = {e: drive(e, job, plan, model_error, substeps, every) for e in engines}
+    runs = {e: drive(e, job, plan, model_error, substeps, every, max_nodes, engine_kw) for e in engines}
     rows = []
     first = {e: runs[e][0][0]["tip_x"] for e in engines}
     for k, rec in enumerate(runs[engines[0]][0]):
@@ -113,6 +116,7 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", nargs="*", default=sorted(str(p) for p in (ROOT / "config" / "jobs").glob("*.yaml")))
     ap.add_argument("--every", type=int, default=1, help="record every n-th stage II/III node")
     ap.add_argument("--substeps", type=int, default=2)
+    ap.add_argument("--nodes", type=int, default=None, help="only the first n stage II/III nodes")
     ap.add_argument("--rest-curvature", type=float, default=0.0, help="rad over the length (model_error)")
     ap.add_argument("--gravity", type=float, default=1.0, help="gravity_scale (model_error)")
     ap.add_argument("--json", default=None)
@@ -123,7 +127,7 @@ def main(argv=None) -> int:
     report = []
     for path in args.jobs:
         job = load_job(path)
-        plan, rows, after = cross_validate(job, me, args.substeps, args.every)
+        plan, rows, after = cross_validate(job, me, args.substeps, args.every, max_nodes=args.nodes)
         print(f"\n== {job.name}  (gravity {args.gravity:g}, rest curvature {args.rest_curvature:+g} rad; "
               f"mm; bow + = left of the tip-gripper chord)")
         print(f"{'node':>4s} {'st':>2s} {'between':>7s} {'rod-plan':>8s} {'mj-plan':>7s} {'slide_rod':>9s} "

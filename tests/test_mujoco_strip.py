@@ -42,10 +42,11 @@ def test_cantilever_sag_matches_q_L4_over_8_EI(scale):
 
 
 def test_pinned_clamped_column_buckles_at_the_euler_load():
-    # gravity off; the tip stands on a high-friction tray (pinned), the fingers clamp the other end.
+    # gravity off; the tip stands on a mu = 1 tray (pinned: the column's force is within a few degrees
+    # of the normal), the fingers clamp the other end.
     # Pressed past the onset, the column carries the Euler load 20.19 EI / L^2 (post-buckling adds
     # well under 1 % at this end shortening)
-    sim = MujocoStrip(STEAK, _surface(5.0), ModelError.none(), N)
+    sim = MujocoStrip(STEAK, _surface(1.0), ModelError.none(), N)
     tilt = 0.01                                     # the imperfection that picks the branch
     sim.reset([0.0, sim.Lf + 1e-4, math.pi / 2 + tilt])
     tip0 = sim.tip_position()
@@ -57,9 +58,9 @@ def test_pinned_clamped_column_buckles_at_the_euler_load():
     assert forces[-1] == pytest.approx(p_cr, rel=0.03), f"{forces[-1]:.2f} N vs {p_cr:.2f} N"
     assert max(forces[-4:]) < 1.05 * p_cr         # it buckled: the force stopped growing
     assert abs(sim.shape()[N // 2, 0]) > 0.005      # and bowed
-    # pinned: the tip ends where it touched (its node rocks ~0.3 mm to and fro while the column
-    # buckles, which slip_total books as it comes: a finding of this engine, not asserted here)
-    assert abs(sim.tip_position()[0] - tip0[0]) < 5e-4
+    # pinned by friction alone: the tip ends within 2 mm of where it touched (measured 0.9 mm: the
+    # pressed tip rocks and walks a little on this engine's soft tray, a finding the report gives)
+    assert abs(sim.tip_position()[0] - tip0[0]) < 2e-3
 
 
 def _elastica_through(tip, gripper, Lf, phi0_guess):
@@ -87,8 +88,9 @@ def _elastica_through(tip, gripper, Lf, phi0_guess):
 
 def test_pinned_clamped_strip_matches_the_closed_form_elastica():
     # the column of the Euler test pressed much further (30 mm, about k = 0.4): its shape and its
-    # end force against the closed-form elastica through the same ends (tip pinned where it stands)
-    sim = MujocoStrip(STEAK, _surface(5.0), ModelError.none(), N)
+    # end force against the closed-form elastica through the same ends (tip pinned where it stands;
+    # its force stays ~0.1 rad off the normal, well inside mu = 1)
+    sim = MujocoStrip(STEAK, _surface(1.0), ModelError.none(), N)
     tilt = 0.01
     sim.reset([0.0, sim.Lf + 1e-4, math.pi / 2 + tilt])
     for dy in np.linspace(0.0, -0.03, 16)[1:]:

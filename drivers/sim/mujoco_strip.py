@@ -32,12 +32,13 @@ Model (placement plane (x, y) = MuJoCo world (x, z); gravity along -z; the plane
   unloaded held strip keeps them (the grasped segment is straightened by the fingers).
 - contact: a sphere of radius ``NODE_RADIUS`` at every node collides with the tray plane, which lies
   that radius below ``surface.height`` so that a node touching the tray sits on it, as the planner's
-  elastica (a line) does; condim 3, friction mu = min(mu1, mu2), the noslip solver (without it a
-  stuck tip creeps 0.4 mm per 0.1 s under a buckled column's load) and the pyramidal cone, which is
-  exact for in-plane friction. The elliptic cone bounced the pressed tip off the tray by tens of mm
-  here; the pyramid is calm but soft along the normal (its edges mix the normal with the light
-  tangential direction): about 1 mm of penetration under the 50 N of a pressed steak column. The
-  strip does not collide with itself: a fold is found geometrically (``fold_checks``), as the rod does.
+  elastica (a line) does; condim 3, friction mu = min(mu1, mu2) on the elliptic cone, and the noslip
+  solver (without it a stuck tip creeps under a buckled column's load). The pyramidal cone was tried
+  and dropped: its edges mix the normal with the light tangential direction, so the tray's normal
+  stiffness fell with mu (a high-mu tray let the column sink without load). The impedance is the one
+  that kept a pressed column calm (``contact_solref`` / ``contact_solimp``): ~0.9 mm of penetration
+  under a steak column's 50 N. The strip does not collide with itself: a fold is found
+  geometrically (``fold_checks``), as the rod does.
 - the fingers: a body with three planar joints (x, z, rotation about y) whose position and velocity
   are prescribed every step (a heavy armature: the solver treats them as the arm), so the strip is
   moved through velocities and the tray's friction sees the motion (a teleported mocap parent drags
@@ -59,9 +60,10 @@ carries load, so a tip that touches and is dragged before it is pressed slides (
 node the moment it touches); the normal compliance above; a node rocks by about r * (turn) as its
 sphere rolls.
 
-Slip is measured on the nodes: each contact node has an anchor where it touched down; when it has
-moved more than ``SLIP_RESOLUTION`` from it the distance is booked and the anchor follows, so the
-stick contacts' own compliance is not counted as slip and slip does not drift with solver noise.
+Slip is measured on the nodes: a contact node's slip is the farthest it has moved along the tray
+from where it touched down, summed over its contact episodes (a node that lifts off and lands again
+starts a new one); under ``SLIP_RESOLUTION`` it is the contacts' own compliance and counts as none.
+A path length would book the pressed tip's rocking (~0.3 mm to and fro) over and over.
 """
 from __future__ import annotations
 
@@ -74,7 +76,7 @@ from drivers.sim.model_error import ModelError
 from planning.job import DLO, Surface
 
 MUJOCO_VERSION = "3.17.0"      # pyproject.toml pins the same
-SLIP_RESOLUTION = 2e-5         # m: a contact node must move this far from its anchor to count as slip
+SLIP_RESOLUTION = 5e-5         # m: a contact node must move this far from where it touched to count as slip
 CONTACT_TOL = 2e-4             # m: a node this close to the tray (centreline) counts as touching (geometric)
 NODE_RADIUS = 2.5e-4           # m: the contact spheres (a node turning by a rolls r a along the tray)
 
@@ -157,6 +159,8 @@ class MujocoStrip:
         self.gripper = np.array([0.0, self.h + self.Lf, math.pi / 2])
         self.anchor = np.full(self.M + 1, np.nan)
         self.slip = np.zeros(self.M + 1)
+        self._slip_base = np.zeros(self.M + 1)
+        self._episode = np.zeros(self.M + 1)
         self.slip_total = 0.0
         self.release_slip = 0.0
         self.pre_release_tip = None
@@ -266,7 +270,7 @@ class MujocoStrip:
       </instance>
     </plugin>
   </extension>
-  <option timestep="{dt}" integrator="implicitfast" cone="pyramidal"
+  <option timestep="{dt}" integrator="implicitfast" cone="elliptic"
           solver="{("PGS", "CG", "Newton")[self.solver]}" jacobian="dense"
           noslip_iterations="{self.noslip_iterations}" gravity="{_fmt(gvec)}"/>
   <size memory="20M"/>
@@ -285,8 +289,12 @@ class MujocoStrip:
         # so that its explicit spring is stable at the step (dt k < 2 c) and relaxes in a few steps
         self.grip_stiffness = 100.0 * self.EI / self.Lf ** 2 / 5e-5
         self.grip_damping = self.grip_stiffness * self.timestep
-        self.contact_solref = f"{2 * self.timestep} 1"
-        self.contact_solimp = "0.99 0.9999 0.0005 0.5 2"
+        # the tray's impedance, chosen on a pressed steak column (mu 0.5 and 1) and an incline: stiffer
+        # (0.002 s, d 0.99-0.999) bounces the pressed tip off the tray and whips it +-30-50 mm; softer
+        # (0.005 s, d 0.9-0.95) sinks it ~10 mm; this one carries the Euler load with ~0.9 mm of
+        # penetration and the tip within 0.6 mm of where it stood, and no creep on the incline
+        self.contact_solref = f"{3 * self.timestep} 1"
+        self.contact_solimp = "0.95 0.99 0.001 0.5 2"
         self._models = {}
         self._use(True)
 
@@ -375,6 +383,8 @@ class MujocoStrip:
         self._set_shape(ang)
         self.anchor[:] = np.nan
         self.slip[:] = 0.0
+        self._slip_base[:] = 0.0
+        self._episode[:] = 0.0
         self.slip_total = 0.0
         self.release_slip = 0.0
         self.pre_release_tip = None
@@ -518,21 +528,23 @@ class MujocoStrip:
     def _book_slip(self) -> None:
         """Contacts' anchors and slip (module doc); called every few steps."""
         n = self.N + 1 if self.held else self.M + 1
-        p = self.nodes()
+        x = self.nodes()[:, 0]
         on = self._contact_nodes()
         on[n:] = False
-        x = p[:, 0]
         new = on & np.isnan(self.anchor)
         self.anchor[new] = x[new]
-        gone = ~on & ~np.isnan(self.anchor)
-        self.anchor[gone] = np.nan
+        self._episode[new] = 0.0
         known = ~np.isnan(self.anchor)
-        u = np.where(known, x - np.where(known, self.anchor, 0.0), 0.0)
-        moved = known & (np.abs(u) > SLIP_RESOLUTION)
-        if np.any(moved):
-            self.slip[moved] += np.abs(u[moved])
-            self.anchor[moved] = x[moved]
-            self.slip_total = float(np.max(self.slip))
+        u = np.abs(np.where(known, x - np.where(known, self.anchor, 0.0), 0.0))
+        grow = known & (u > self._episode)
+        self._episode[grow] = u[grow]
+        gone = ~on & known
+        # a contact that lifts off keeps what it slid; the next touchdown starts a new episode
+        self._slip_base[gone] += np.where(self._episode[gone] > SLIP_RESOLUTION, self._episode[gone], 0.0)
+        self._episode[gone] = 0.0
+        self.anchor[gone] = np.nan
+        self.slip = self._slip_base + np.where(self._episode > SLIP_RESOLUTION, self._episode, 0.0)
+        self.slip_total = float(np.max(self.slip))
 
     def _advance(self, g_from, g_to, duration: float, chunk: int = 5) -> None:
         """Move the fingers along the straight line g_from -> g_to over ``duration`` (held)."""
