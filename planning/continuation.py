@@ -218,7 +218,7 @@ def require(job, plan, cases=None, shape: bool = False, **kw) -> ContinuationRep
     bad = [r for r in rep.results if not (r.ok if shape else r.branch_ok)]
     if bad:
         b = bad[0]
-        what = (f"bows the other way at node {b.wrong_bow}" if b.wrong_bow >= 0 else
+        what = ("bows the other way" if b.wrong_bow >= 0 else
                 f"slides {b.slide * 1e3:.1f} mm" if b.slide > SLIDE_TOL else
                 f"lands {b.max_error * 1e3:.1f} mm off the planned shape (tolerance {b.tol * 1e3:.0f} mm)")
         raise PlanningError(f"the plan cannot guarantee its stage II bow: a strip with {b.case.label} {what}",

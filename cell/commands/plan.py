@@ -19,6 +19,10 @@ def configure(parser) -> None:
     parser.add_argument("--plot", metavar="PLAN.png", help="draw the planned frames and the gripper path")
     parser.add_argument("--weight", type=float, default=None,
                         help="weighted-A* factor (default 8; 1 = plain A*, slower, shorter paths)")
+    parser.add_argument("--check-bow", type=float, nargs="?", const=0.3, default=None, metavar="CURL",
+                        help="refuse a plan whose stage II bow a strip curled up to CURL rad (default 0.3; the "
+                             "cell turns the tool to agree) or too straight to measure would not take "
+                             "(planning/continuation.py)")
 
 
 def _writable(path: str, what: str) -> Path:
@@ -76,6 +80,19 @@ def run(args) -> int:
         print(f"dlo-cell plan: no plan: {e}", file=sys.stderr)
         return 1
     print(summary(plan))
+    if args.check_bow is not None:
+        from cell import curl as C
+        from planning import continuation as K
+        if not 0.0 < args.check_bow <= 3.0 or not math.isfinite(args.check_bow):
+            raise ConfigError(f"--check-bow: a curl in (0, 3] rad, got {args.check_bow:g}")
+        cases = K.default_cases(bound=args.check_bow, agree=C.expected_bow(job.direction))
+        try:
+            rep = K.require(job, plan, cases)
+        except PlanningError as e:
+            print(f"dlo-cell plan: no plan: {e}", file=sys.stderr)
+            return 1
+        plan.meta["continuation"] = rep.to_json()
+        print(f"bow checked in {rep.seconds:.2f} s: {rep.summary()}")
     if json_path:
         plan.save(json_path)
         print(f"wrote {json_path}")
