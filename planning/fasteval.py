@@ -106,13 +106,18 @@ def first_self_crossing(k: float, direction: str = "right", w_max: float = W_MAX
 
 @lru_cache(maxsize=4)
 def table(direction: str) -> KTable:
-    """The per-k table for a rolling direction (built once per process)."""
+    """The per-k table for a rolling direction (once per process; kept on disk between processes
+    by planning.tablecache: a fresh ``dlo-cell plan`` loads it instead of ~1 s of elliptic functions)."""
+    from planning import tablecache
     ks, cpc = _cpc_table(K_STEP, K_MAX)
     w = np.linspace(0.0, W_MAX, N_W)
-    sh = elastica.shape(ks[:, None], elastica.inflection_phase(1.0, direction), 1.0, w[None, :])
-    si = np.array([first_self_crossing(float(k), direction) for k in ks])
-    return KTable(ks=ks, x=np.ascontiguousarray(sh.x), y=np.ascontiguousarray(sh.y),
-                  phi=np.ascontiguousarray(sh.phi), kappa=np.ascontiguousarray(sh.kappa),
-                  c_pc=cpc, si_ratio=si, dw=w[1] - w[0],
-                  xyphi=np.ascontiguousarray(np.stack([sh.x, sh.y, sh.phi], axis=-1)),
-                  kappa_max=np.maximum.accumulate(np.abs(sh.kappa), axis=1))
+
+    def build():
+        sh = elastica.shape(ks[:, None], elastica.inflection_phase(1.0, direction), 1.0, w[None, :])
+        si = np.array([first_self_crossing(float(k), direction) for k in ks])
+        return {"x": sh.x, "y": sh.y, "phi": sh.phi, "kappa": sh.kappa, "si": si}
+    t = tablecache.load_or_build(f"ktable-{direction}", (K_STEP, K_MAX, W_MAX, N_W, N_SI), build)
+    x, y, phi, kappa = (np.ascontiguousarray(t[n]) for n in ("x", "y", "phi", "kappa"))
+    return KTable(ks=ks, x=x, y=y, phi=phi, kappa=kappa, c_pc=cpc, si_ratio=t["si"], dw=w[1] - w[0],
+                  xyphi=np.ascontiguousarray(np.stack([x, y, phi], axis=-1)),
+                  kappa_max=np.maximum.accumulate(np.abs(kappa), axis=1))

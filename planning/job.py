@@ -14,7 +14,7 @@ from pathlib import Path
 
 from planning.validate import ConfigError, Fields, load_yaml
 
-FORCE_FACTOR = 200.0   # default contact force limit in EI / L_f^2 (see DLO.max_contact_force)
+FORCE_FACTOR = 200.0   # legacy contact force limit in EI / L_f^2, for a strip with no crush_pressure
 DLO_DIR = Path(__file__).resolve().parent.parent / "config" / "dlo"
 
 
@@ -29,15 +29,40 @@ class DLO:
     color_bgr: tuple[int, int, int] = (60, 60, 200)
     density: float = 1050.0  # kg/m^3, for the simulated strip's gravity
     # N: the largest contact force the strip may take (the elastica's end force lambda_r, which the
-    # fingers and the tray share). None: FORCE_FACTOR EI / L_f^2, about 5 times the tip load when
-    # stage II starts (~36 EI / L_f^2). Unbounded, the end of stage III pressed the default steak
-    # with 1.6 kN and the simulated strip snapped; the bound trades the rolled length for force.
+    # tray contact and the fingers share). Set explicitly it overrides the food's bound below.
     max_contact_force: float | None = None
+    # Pa: the contact pressure the food takes without damage (its fracture / crush stress in
+    # compression; the profiles cite their source). The contact force bound is this pressure over
+    # the contact area width x contact_length: the elastica's end force is a concentrated load (the
+    # tip's end face in stage II, the lift-off line in stage III) that a food strip spreads over
+    # about its own thickness, the default contact length.
+    crush_pressure: float | None = None
+    contact_length: float | None = None      # m; None: the thickness
+
+    @property
+    def contact_area(self) -> float:
+        return self.width * (self.thickness if self.contact_length is None else self.contact_length)
+
+    @property
+    def crush_force(self) -> float | None:
+        """N: crush_pressure x contact area (None without a crush pressure)."""
+        return None if self.crush_pressure is None else float(self.crush_pressure) * self.contact_area
+
+    @property
+    def contact_force_source(self) -> str:
+        if self.max_contact_force is not None:
+            return "max_contact_force"
+        return "crush_pressure" if self.crush_pressure is not None else "stiffness"
 
     @property
     def contact_force_limit(self) -> float:
+        """max_contact_force if given, else the food's crush force; a strip with neither keeps the
+        legacy stiffness rule FORCE_FACTOR EI / L_f^2 (plan meta names the source: a limit from the
+        strip's own stiffness says nothing about what the food takes)."""
         if self.max_contact_force is not None:
             return float(self.max_contact_force)
+        if self.crush_pressure is not None:
+            return self.crush_force
         return FORCE_FACTOR * self.EI / self.free_length ** 2
 
     @property
@@ -109,7 +134,7 @@ class Job:
 
 def _dlo_from(f: Fields) -> DLO:
     f.unknown({"name", "length", "EI", "width", "thickness", "grasp_length", "color_bgr", "density",
-               "max_contact_force"})
+               "max_contact_force", "crush_pressure", "contact_length"})
     length = f.num("length", gt=0.0, le=2.0)
     grasp = f.num("grasp_length", gt=0.0)
     if grasp >= 0.5 * length:
@@ -125,6 +150,8 @@ def _dlo_from(f: Fields) -> DLO:
         color_bgr=tuple(int(max(0, min(255, c))) for c in color),
         density=f.num("density", 1050.0, gt=0.0),
         max_contact_force=f.num("max_contact_force", gt=0.0) if f.has("max_contact_force") else None,
+        crush_pressure=f.num("crush_pressure", gt=0.0, le=1e8) if f.has("crush_pressure") else None,
+        contact_length=f.num("contact_length", gt=0.0, le=length) if f.has("contact_length") else None,
     )
 
 

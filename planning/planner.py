@@ -561,6 +561,15 @@ class Planner:
         # it with its force monitor's limit before it moves
         out["max_contact_force_N"] = max(forces) if forces else 0.0
         out["contact_force_limit_N"] = float(self.job.dlo.contact_force_limit)
+        # where the bound comes from: the food's crush pressure over the contact area, an explicit
+        # max_contact_force, or (a strip with neither) the legacy rule from its own stiffness
+        d = self.job.dlo
+        out["contact_force_source"] = d.contact_force_source
+        out["crush_force_N"] = d.crush_force
+        if d.crush_force is not None:
+            out["crush_pressure_Pa"] = float(d.crush_pressure)
+            out["contact_area_m2"] = float(d.contact_area)
+            out["crush_ratio"] = out["max_contact_force_N"] / d.crush_force   # > 1: presses harder than the food takes
         return out
 
     def _ik_seed(self, obs: ObservedState, replan: bool):

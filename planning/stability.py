@@ -22,7 +22,6 @@ from functools import lru_cache
 
 import numpy as np
 from scipy import special
-from scipy.integrate import solve_ivp
 
 from planning import elastica
 
@@ -84,9 +83,15 @@ def conjugate_ratio(k, direction: str = "right", n_scan: int = 220, n_bisect: in
 
 @lru_cache(maxsize=4)
 def _table(step: float = K_STEP, k_max: float = K_MAX) -> tuple[np.ndarray, np.ndarray]:
-    """c_PC on the k grid step, 2 step, ..., k_max (computed once per process, ~0.1 s)."""
-    ks = np.arange(1, int(round(k_max / step)) + 1) * step
-    return ks, conjugate_ratio(ks)
+    """c_PC on the k grid step, 2 step, ..., k_max (once per process; kept on disk between
+    processes by planning.tablecache, ~0.3 s to build)."""
+    from planning import tablecache
+
+    def build():
+        ks = np.arange(1, int(round(k_max / step)) + 1) * step
+        return {"ks": ks, "c_pc": conjugate_ratio(ks)}
+    t = tablecache.load_or_build("c_pc", (float(step), float(k_max)), build)
+    return t["ks"], t["c_pc"]
 
 
 def c_pc(k) -> np.ndarray:
@@ -148,6 +153,8 @@ def conjugate_ratio_ode(k: float, direction: str = "right", w_max: float = 2.0) 
     def det(z):
         M = np.array([[z[2 + 6 * f], z[3 + 6 * f], z[4 + 6 * f]] for f in range(3)])
         return np.linalg.det(M)
+
+    from scipy.integrate import solve_ivp   # the cross-check only: scipy.integrate costs ~0.2 s to import
 
     ws = np.linspace(0.0, w_max, 2001)
     sol = solve_ivp(rhs, (0.0, w_max), z0, t_eval=ws, rtol=1e-11, atol=1e-13, method="DOP853",

@@ -192,7 +192,8 @@ def test_contact_force_limit_scales_with_the_period(setup):
     from planning import elastica
     dlo = setup.job.dlo
     lim = dlo.contact_force_limit
-    assert lim == pytest.approx(200.0 * dlo.EI / dlo.free_length ** 2)
+    assert lim == pytest.approx(dlo.max_contact_force if dlo.max_contact_force is not None
+                                else dlo.crush_force)
     # lambda_r = EI (4 K(k) / L~)^2: halving the period quadruples the force
     f1 = float(elastica.force_magnitude(dlo.EI, 0.6, 0.2))
     assert float(elastica.force_magnitude(dlo.EI, 0.6, 0.1)) == pytest.approx(4 * f1)
@@ -288,3 +289,34 @@ def test_min_bend_radius_fault_injection(setup):
     assert C.min_bend_radius(1, 0.0, 0.0, 1.0, 1.0, 1.0) is None        # stage I is straight
     assert int(C.batch_codes(setup, b, below)[0]) == C.OK
     assert int(C.batch_codes(setup, b, above)[0]) == C.BEND and C.CODES[C.BEND] == "bend radius"
+
+
+def test_contact_force_bound_comes_from_the_food():
+    """crush_pressure x width x contact_length (the thickness unless given); an explicit
+    max_contact_force overrides it; only a strip with neither keeps the stiffness rule, and says so."""
+    import dataclasses
+
+    from planning.job import FORCE_FACTOR, load_dlo_profile
+    from planning.validate import ConfigError
+    steak = load_dlo_profile("steak")
+    assert steak.contact_force_source == "crush_pressure"
+    assert steak.contact_force_limit == pytest.approx(steak.crush_pressure * steak.width * steak.thickness)
+    longer = dataclasses.replace(steak, contact_length=0.02)
+    assert longer.contact_force_limit == pytest.approx(steak.crush_pressure * steak.width * 0.02)
+    # the bound does not move with the stiffness (the legacy rule scaled with EI)
+    assert dataclasses.replace(steak, EI=steak.EI / 10).contact_force_limit == steak.contact_force_limit
+    over = dataclasses.replace(steak, max_contact_force=30.0)
+    assert over.contact_force_limit == 30.0 and over.contact_force_source == "max_contact_force"
+    bare = dataclasses.replace(steak, crush_pressure=None)
+    assert bare.contact_force_source == "stiffness"
+    assert bare.contact_force_limit == pytest.approx(FORCE_FACTOR * steak.EI / steak.free_length ** 2)
+    # every bundled food profile carries a crush pressure of food magnitude (kPa, not MPa)
+    for name in ("steak", "salmon", "bass_fillet", "yellow_cheese"):
+        d = load_dlo_profile(name)
+        assert 1e4 <= d.crush_pressure <= 2e5 and d.crush_force < 40.0, name
+    doc = {"name": "s", "length": 0.2, "EI": 0.01, "width": 0.05, "thickness": 0.005, "grasp_length": 0.02,
+           "crush_pressure": -5}
+    from planning.job import _dlo_from
+    from planning.validate import Fields
+    with pytest.raises(ConfigError, match="crush_pressure"):
+        _dlo_from(Fields(doc, "dlo", ""))

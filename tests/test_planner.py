@@ -195,3 +195,40 @@ def test_replan_with_measured_joints_starts_next_to_them(plans):
     with pytest.raises(PlanningError) as e:
         planner.replan(far)
     assert "reachability" in e.value.reason
+
+
+def test_table_cache_round_trips_and_keys_on_its_inputs(tmp_path, monkeypatch):
+    """planning.tablecache: the second process loads what the first built (bit for bit), a
+    different parameter builds anew, and DLO_CELL_CACHE=off never touches the disk."""
+    from planning import tablecache
+    monkeypatch.setenv("DLO_CELL_CACHE", str(tmp_path))
+    calls = []
+
+    def build():
+        calls.append(1)
+        return {"a": np.arange(5.0) ** 0.5, "b": np.array([1, 2, 3])}
+    first = tablecache.load_or_build("t", (0.005, 1025), build)
+    again = tablecache.load_or_build("t", (0.005, 1025), build)
+    assert len(calls) == 1 and np.array_equal(first["a"], again["a"]) and np.array_equal(first["b"], again["b"])
+    tablecache.load_or_build("t", (0.01, 1025), build)
+    assert len(calls) == 2 and len(list(tmp_path.glob("t-*.npz"))) == 2
+    (next(tmp_path.glob("t-*.npz"))).write_bytes(b"not a zip")          # a corrupt file is rebuilt
+    tablecache.load_or_build("t", (0.005, 1025), build)
+    tablecache.load_or_build("t", (0.01, 1025), build)
+    assert len(calls) == 3
+    monkeypatch.setenv("DLO_CELL_CACHE", "off")
+    tablecache.load_or_build("t", (0.005, 1025), build)
+    assert len(calls) == 4 and tablecache.cache_dir() is None
+
+
+def test_cached_tables_equal_the_built_ones(tmp_path, monkeypatch):
+    """The per-k table the planner loads from the cache is the one the closed form builds."""
+    from planning import elastica, fasteval, stability
+    tab = fasteval.table("left")
+    ks, cpc = stability._table()
+    assert np.array_equal(tab.ks, ks)
+    w = np.linspace(0.0, fasteval.W_MAX, fasteval.N_W)
+    rows = [0, 57, 150, len(ks) - 1]
+    sh = elastica.shape(ks[rows][:, None], elastica.inflection_phase(1.0, "left"), 1.0, w[None, :])
+    assert np.allclose(tab.x[rows], sh.x, atol=1e-12) and np.allclose(tab.phi[rows], sh.phi, atol=1e-12)
+    assert np.allclose(cpc[rows], stability.conjugate_ratio(ks[rows]), atol=1e-9)
