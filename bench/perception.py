@@ -68,6 +68,46 @@ def live_frames(folder: Path, n: int):
     return images, [(job_of(d), sd.LabelNode.from_label(d)) for d in labels], load_camera(folder)
 
 
+def session_frames(path: Path, n: int, stages=(2, 3)):
+    """(frames, [(job, node)], camera, truths) of the first ``n`` frames of stages ``stages`` of a
+    dry-run session, in the order the cell saw them: the camera frames (with their times, so a
+    track between frames sees the camera's gaps), the planned nodes and jobs perception was given
+    (LOAD's measured length included), and the simulated strip's shape at each (``/sim/truth``)."""
+    import dataclasses
+
+    from cell.replay import decode_image, session_camera, session_job
+    from cell.session import read_session
+    from drivers.camera import Frame
+    from planning.stages import PlanNode
+
+    data = read_session(path)
+    truth = {int(m["frame"]): m for _, m in data.topic("/sim/truth") if m}
+    if not truth:
+        raise SystemExit(f"{path}: no /sim/truth (not a dry run?)")
+    images = {round(t, 6): m for t, m in data.topic("/camera/image") if m}
+    job0 = job = session_job(data)
+    lengths = sorted((t, float(m["planned_now"])) for t, m in data.topic("/cell/events")
+                     if m and m.get("kind") == "length_measured" and m.get("planned_now") is not None)
+    frames, nodes, truths = [], [], []
+    for t, est in data.topic("/vision/estimate"):
+        while lengths and lengths[0][0] < t:
+            L_f = lengths.pop(0)[1]
+            job = dataclasses.replace(job0, dlo=dataclasses.replace(job0.dlo, length=L_f + job0.dlo.grasp_length))
+        if not est or est.get("planned_node") is None:
+            continue
+        f = int(est.get("frame", -1))
+        node = PlanNode.from_json(est["planned_node"])
+        img = images.get(round(t, 6))
+        if int(node.stage) not in stages or f not in truth or img is None:
+            continue
+        frames.append(Frame(image=decode_image(img), t=t, index=f))
+        nodes.append((job, node))
+        truths.append(np.asarray(truth[f]["shape"], float))
+        if len(frames) >= n:
+            break
+    return frames, nodes, session_camera(data), truths
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=200)
@@ -90,11 +130,16 @@ def main() -> int:
                          "nfev, polish, window); e.g. --variant old:every=1 --variant track4:every=4")
     ap.add_argument("--live", metavar="DATASET_DIR",
                     help="the frames, plans and camera of a shapes dataset instead of clean renders")
+    ap.add_argument("--session", metavar="SESSION.mcap",
+                    help="the stage II/III frames of a dry-run session, in order, judged against /sim/truth")
     ap.add_argument("--models", default=str(Path(__file__).resolve().parents[1] / "models"))
     a = ap.parse_args()
     from drivers.sim.render import RenderStyle
 
-    if a.live:
+    truths = None
+    if a.session:
+        frames, nodes, cam, truths = session_frames(Path(a.session), a.frames)
+    elif a.live:
         frames, nodes, cam = live_frames(Path(a.live), a.frames)
     else:
         rng = np.random.default_rng(0)
@@ -145,12 +190,16 @@ def main() -> int:
         time.sleep(0.5)
     T: dict = {name: {} for name in runs}
     err: dict = {name: [] for name in runs}
-    for img, (job, node) in zip(frames, nodes):
+    from vision.errors import shape_error
+
+    for i, (img, (job, node)) in enumerate(zip(frames, nodes)):
         for name, p in runs.items():     # interleaved: both see the same machine load
             e = p.process(img, node, job)
             for k, v in e.timings.items():
                 T[name].setdefault(k, []).append(v * 1000)
-            err[name].append(e.errors["shape"] if e.ok else math.nan)
+            # the judge: the simulated strip for a session's frames, else the rendered label (the node)
+            shape_err = e.errors["shape"] if truths is None else shape_error(np.asarray(e.shape, float), truths[i])
+            err[name].append(shape_err if e.ok else math.nan)
     stats = {}
     if th:
         stop.set()
@@ -158,13 +207,18 @@ def main() -> int:
         th.join()
     seg_name = (f"yolo/{seg.backend} {seg.precision}{'' if a.whole_frame else ' in a window around the plan'}"
                 if a.yolo else "color")
-    print(f"perception on {len(frames)} {'frames of ' + a.live if a.live else 'clean renders'} ({a.threads} threads, refine={not a.no_refine}, segmenter={seg_name}, "
+    what = f"frames of {a.session} (judge: /sim/truth)" if a.session else \
+        f"frames of {a.live}" if a.live else "clean renders"
+    print(f"perception on {len(frames)} {what} ({a.threads} threads, refine={not a.no_refine}, segmenter={seg_name}, "
           f"regressor {reg.backend}{', beside a 500 Hz loop' if a.with_loop else ''})")
     for name in runs:
         if a.baseline or a.variant:
             print(f" {name}" + (f" (regressor torch{', fp32 segmenter on the whole frame' if a.yolo else ''})"
                                 if name == "baseline" else ""))
         for k, v in T[name].items():
+            if k in ("tracked", "track_lost"):     # flags, not times: how many frames
+                print(f"  {k:14s} {len(v)} frames")
+                continue
             v = np.asarray(v)
             print(f"  {k:14s} mean {v.mean():6.2f} ms   p95 {np.quantile(v, 0.95):6.2f} ms")
         tot = np.asarray(T[name]["total"])

@@ -50,7 +50,7 @@ END_GAP_MAX = 0.005           # m
 # the longest camera time a mask is carried to the next frame without the segmenter, and the
 # least overlap of the carried mask with the one the strip's colour redraws from it
 TRACK_MAX_GAP_S = 0.2
-TRACK_MIN_IOU = 0.5
+TRACK_MIN_IOU = 0.4
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -467,10 +467,10 @@ class Perception:
         # the segmenter looks at the corridor around the plan first (YoloSegmenter.segment's roi)
         self.segment_window = bool(segment_window)
         # the segmenter runs on every ``segment_every``-th frame; between, the last confident
-        # frame's mask seeds the colour redraw (complete_cut_mask) of the next one, and any frame
-        # the checks refuse makes the next one segment again (see _tracked)
+        # estimate, moved with the plan, seeds the colour redraw (complete_cut_mask) of the next
+        # one, and any frame the checks refuse makes the next one segment again (see _tracked)
         self.segment_every = max(1, int(segment_every))
-        self._track = None            # (mask, detection score, frame time, job key, frames tracked)
+        self._track = None            # (estimate xy, plan xy, detection score, frame time, job key, frames tracked)
         self.refine_nfev, self.refine_polish = int(refine_nfev), int(refine_polish)
 
     def warm_up(self, n: int = 2) -> float:
@@ -515,20 +515,40 @@ class Perception:
         (x0, y0), (x1, y1) = pts.min(0) - r, pts.max(0) + r
         return float(x0), float(y0), float(x1), float(y1)
 
-    def _tracked(self, job, ft: float):
-        """The last confident frame's mask as this frame's segmentation, while the segmenter may be
-        skipped: fewer than ``segment_every - 1`` frames tracked since it ran, the same job, and
-        no more than TRACK_MAX_GAP_S of camera time since (a stalled camera, a new strip: segment)."""
+    def _tracked(self, image, node, job, ft: float):
+        """This frame's segmentation without the segmenter, while it may be skipped (fewer than
+        ``segment_every - 1`` frames tracked since it ran, the same job, no more than
+        TRACK_MAX_GAP_S of camera time since: a stalled camera, a new strip segment again): the
+        last confident estimate moved as the plan moved since, drawn with the strip's width. The
+        strip's colour then redraws the mask around it (complete_cut_mask), which must keep it.
+        The last frame's mask itself is no seed: at 15 Hz the strip moves more than its width."""
         if self._track is None or self.segment_every <= 1:
             return None
-        mask, score, t0, key, age = self._track
+        est_xy, plan_xy, score, t0, key, age = self._track
         if age >= self.segment_every - 1 or key != _job_key(job):
             return None
         if math.isfinite(ft) and math.isfinite(t0) and not 0.0 <= ft - t0 <= TRACK_MAX_GAP_S:
             return None
+        shp = np.asarray(node.shape, float)[:, :2]
+        if shp.shape != plan_xy.shape:
+            return None
+        import cv2
+
         from vision.segment import mask_box
 
-        return SegResult(mask, mask_box(mask), score, 1, "", n_tracked=age)
+        px = self.camera.project(est_xy + (shp - plan_xy))
+        img = np.asarray(image)
+        if not np.all(np.isfinite(px)) or img.ndim != 3 or int(img.max()) - int(img.min()) < 3:
+            return None
+        seed = np.zeros(img.shape[:2], np.uint8)
+        w = job.dlo.thickness / self.camera.metres_per_pixel(shp[len(shp) // 2])
+        cv2.polylines(seed, [np.round(px * 4).astype(np.int32).reshape(-1, 1, 2)], False, 1,
+                      thickness=max(1, int(round(w))), shift=2)
+        seed = seed.astype(bool)
+        box = mask_box(seed)
+        if box is None:
+            return None
+        return SegResult(seed, box, score, 1, "", n_tracked=age)
 
     def _hinted_color(self, segm: ColorSegmenter, image, node, job) -> SegResult:
         """The colour segmenter cannot tell the strip from food-coloured clutter: look near the plan."""
@@ -555,7 +575,7 @@ class Perception:
             tm["segment"] = time.perf_counter() - t
             return failed("empty frame", node, tm, ft, fi)
         segm = self.segmenter_for(job)
-        tracked = self._tracked(job, ft)
+        tracked = self._tracked(image, node, job, ft)
         self._track = None             # kept again below only by a frame that ends confident
         if tracked is not None:
             seg = tracked
@@ -704,7 +724,8 @@ class Perception:
                               getattr(node, "frame", None))
         if conf >= CONF_OK and not reasons and not isinstance(segm, ColorSegmenter) and self.segment_every > 1:
             age = tracked.n_tracked + 1 if tracked is not None else 0
-            self._track = (mask, float(seg.confidence), ft, _job_key(job), age)
+            self._track = (np.asarray(main_shape, float)[:, :2].copy(), np.asarray(node.shape, float)[:, :2].copy(),
+                           float(seg.confidence), ft, _job_key(job), age)
         return Estimate(stage=res.stage, k=prm["k"], s0=prm["s0"], Ltilde=prm["Ltilde"], l=prm["l"],
                         base=prm["base"], shape=main_shape, observed=obs, confidence=conf,
                         reason="; ".join(reasons), errors=e, timings=tm, gripper=main_shape[-1].tolist(),
