@@ -133,6 +133,8 @@ def validate_run_options(args) -> None:
     if args.n is not None and args.n < 0:
         raise ConfigError(f"--n: must be >= 0, got {args.n}")
     check_engine(args.engine)
+    if args.address:
+        _reachable(args.address)
 
 
 # ----------------------------------------------------------------------------- results file
@@ -238,21 +240,40 @@ class RunStats:
     total_s: float = 0.0
 
 
+def _reachable(address: str, timeout: float = 5.0) -> None:
+    """A HOST:PORT cluster address answers a TCP connect (ray.init would retry it for minutes)."""
+    hostport = address.split("://", 1)[-1]
+    if hostport == "auto" or ":" not in hostport:
+        return
+    host, _, port = hostport.rpartition(":")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"--address {address}: nothing answers there ({e}); fix: start the cluster's head "
+                          "(ray start --head --port PORT) or give its HOST:PORT") from None
+
+
 def _init_ray(workers: int, address: str | None):
     import ray
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     common = {"include_dashboard": False, "log_to_driver": False, "logging_level": "ERROR",
               "configure_logging": True}
     if address:
-        ray.init(address=address, runtime_env={"working_dir": str(ROOT), "excludes": SHIP_EXCLUDES}, **common)
+        _reachable(address)
+        try:
+            ray.init(address=address, runtime_env={"working_dir": str(ROOT), "excludes": SHIP_EXCLUDES}, **common)
+        except (ConnectionError, RuntimeError, ValueError) as e:
+            raise ConfigError(f"--address {address}: no Ray cluster there ({str(e).splitlines()[0][:160]}); "
+                              "fix: start one (ray start --head) or give its HOST:PORT") from None
     else:
         # a fresh local instance of our own ("local": never one found running on the machine,
         # which address=None would join), N CPUs, no dashboard, no usage report; its workers
         # import the project from this checkout. (Ray 2.61 resolves a 127.0.0.1 node address to
         # the host's own and its servers listen on the node's interfaces, token-authenticated;
         # nothing here connects beyond this machine.)
-        os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in os.environ.get("PYTHONPATH", "")
-                                                                  .split(os.pathsep) if p])
+        paths = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+        if str(ROOT) not in paths:
+            os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT), *paths])
         ray.init(address="local", num_cpus=workers, **common)
     return ray
 

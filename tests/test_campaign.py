@@ -98,6 +98,7 @@ def test_rest_curvature_draws_both_signs_and_the_friction_bound_overrides():
     (["--engine", "bullet"], "--engine"),
     (["--workers", "-1"], "--workers"),
     (["--compare", "--resume"], "--compare"),
+    (["--address", "127.0.0.1:1"], "--address"),
 ])
 def test_bad_options_exit_2_with_one_line(argv, field, capsys, tmp_path):
     from bench import plan_follow
