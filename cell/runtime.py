@@ -914,6 +914,9 @@ class CellRun:
             cause += note
         if not self._force_ok(plan) or not self._bow_ok(plan, job):
             return
+        # where the curled tip will touch down relative to the plan's pinned tip (m, plane x): the
+        # plan aims the gripper that much the other way (_touch_job)
+        plan.meta["touch_offset"] = float(getattr(self, "_touch_offset", 0.0) or 0.0) if job is not self.job else 0.0
         self._start_plan(plan, cause)
 
     def _touch_job(self):
