@@ -127,7 +127,7 @@ def main(argv=None) -> int:
     report = []
     for path in args.jobs:
         job = load_job(path)
-        plan, rows, after = cross_validate(job, me, args.substeps, args.every, max_nodes=args.nodes)
+        _, rows, after = cross_validate(job, me, args.substeps, args.every, max_nodes=args.nodes)
         print(f"\n== {job.name}  (gravity {args.gravity:g}, rest curvature {args.rest_curvature:+g} rad; "
               f"mm; bow + = left of the tip-gripper chord)")
         print(f"{'node':>4s} {'st':>2s} {'between':>7s} {'rod-plan':>8s} {'mj-plan':>7s} {'slide_rod':>9s} "

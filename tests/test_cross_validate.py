@@ -19,9 +19,9 @@ pytest.importorskip("mujoco")
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.cross_validate import bow, cross_validate  # noqa: E402
-from drivers.sim.model_error import ModelError  # noqa: E402
-from planning.job import load_job  # noqa: E402
+from bench.cross_validate import bow, cross_validate
+from drivers.sim.model_error import ModelError
+from planning.job import load_job
 
 
 def test_bow_is_the_signed_distance_from_the_chord():
@@ -34,7 +34,7 @@ def test_bow_is_the_signed_distance_from_the_chord():
 
 def test_both_engines_agree_at_the_touch_and_the_rod_follows_the_plan():
     job = load_job(ROOT / "config" / "jobs" / "default.yaml")
-    plan, rows, after = cross_validate(job, ModelError(), substeps=2, every=1, max_nodes=3)
+    _, rows, after = cross_validate(job, ModelError(), substeps=2, every=1, max_nodes=3)
     for r in rows:
         print({k: round(v, 2) if isinstance(v, float) else v for k, v in r.items()})
     print(after)

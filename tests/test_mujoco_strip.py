@@ -11,11 +11,11 @@ import pytest
 
 mujoco = pytest.importorskip("mujoco")
 
-from drivers.sim.engine import make_strip  # noqa: E402
-from drivers.sim.model_error import ModelError  # noqa: E402
-from drivers.sim.mujoco_strip import MUJOCO_VERSION, MujocoStrip  # noqa: E402
-from planning import elastica as el  # noqa: E402
-from planning.job import Surface, load_dlo_profile  # noqa: E402
+from drivers.sim.engine import make_strip
+from drivers.sim.model_error import ModelError
+from drivers.sim.mujoco_strip import MUJOCO_VERSION, MujocoStrip
+from planning import elastica as el
+from planning.job import Surface, load_dlo_profile
 
 STEAK = load_dlo_profile("steak")
 N = 20

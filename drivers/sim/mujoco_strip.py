@@ -548,7 +548,7 @@ class MujocoStrip:
 
     def _advance(self, g_from, g_to, duration: float, chunk: int = 5) -> None:
         """Move the fingers along the straight line g_from -> g_to over ``duration`` (held)."""
-        n = max(1, int(math.ceil(duration / self.timestep - 1e-9)))
+        n = max(1, math.ceil(duration / self.timestep - 1e-9))
         g_from, dg = np.asarray(g_from, dtype=float), np.asarray(g_to, dtype=float) - g_from
         done = 0
         while done < n:
@@ -562,7 +562,7 @@ class MujocoStrip:
     def _settle(self, chunk: int = 10, max_time: float | None = None) -> float:
         """Step with the clamp still until no node moves faster than settle_speed; simulated seconds."""
         max_time = self.settle_time if max_time is None else max_time
-        n_max = int(math.ceil(max_time / self.timestep))
+        n_max = math.ceil(max_time / self.timestep)
         done, calm = 0, 0
         prev = self.nodes()
         while done < n_max:
