@@ -49,9 +49,13 @@ def random_job_doc(rng: np.random.Generator, i: int) -> dict:
     c, sn = math.cos(yaw), math.sin(yaw)
     back = -s * float(rng.uniform(0.03, 0.09))                     # start behind the target, above the tray
     sx, sy = px + (target + back) * c, py + (target + back) * sn
+    from planning.job import FORCE_FACTOR
     return {
         "name": f"campaign-{i:03d}-{food}-{direction}",
-        "dlo": {"profile": food},
+        # the contact force as the bundled jobs state it: the profiles' EI is a stiff mock-up's
+        # (issue 17) and at that EI no plan keeps under the food's crush force, so the jobs take the
+        # force the mock-up takes (FORCE_FACTOR EI / L_f^2, config/jobs/default.yaml says why)
+        "dlo": {"profile": food, "max_contact_force": round(FORCE_FACTOR * dlo.EI / L_f ** 2, 1)},
         "surface": {"height": 0.0, "mu_dlo_tray": float(rng.uniform(0.45, 0.8)), "mu_tray_table": 0.6},
         "plane": {"x": px, "y": py, "z": 0.0, "yaw": yaw},
         "start": {"x": sx, "y": sy + float(rng.uniform(-0.04, 0.04)), "z": L_f + float(rng.uniform(0.06, 0.12)),
