@@ -119,6 +119,7 @@ def main(argv=None) -> int:
     ap.add_argument("--nodes", type=int, default=None, help="only the first n stage II/III nodes")
     ap.add_argument("--rest-curvature", type=float, default=0.0, help="rad over the length (model_error)")
     ap.add_argument("--gravity", type=float, default=1.0, help="gravity_scale (model_error)")
+    ap.add_argument("--damping-ratio", type=float, default=None, help="MujocoStrip damping_ratio (its default if unset)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     from drivers.sim.model_error import ModelError
@@ -127,7 +128,8 @@ def main(argv=None) -> int:
     report = []
     for path in args.jobs:
         job = load_job(path)
-        _, rows, after = cross_validate(job, me, args.substeps, args.every, max_nodes=args.nodes)
+        kw = {"mujoco": {} if args.damping_ratio is None else {"damping_ratio": args.damping_ratio}}
+        _, rows, after = cross_validate(job, me, args.substeps, args.every, max_nodes=args.nodes, engine_kw=kw)
         print(f"\n== {job.name}  (gravity {args.gravity:g}, rest curvature {args.rest_curvature:+g} rad; "
               f"mm; bow + = left of the tip-gripper chord)")
         print(f"{'node':>4s} {'st':>2s} {'between':>7s} {'rod-plan':>8s} {'mj-plan':>7s} {'slide_rod':>9s} "

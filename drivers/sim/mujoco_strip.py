@@ -119,7 +119,7 @@ class MujocoStrip:
                  n_segments: int = 40, *, gripper=None, slip_event_threshold: float = 5e-4,
                  timestep: float = 1e-3, max_speed: float = 0.05, max_turn_rate: float = 1.0,
                  settle_speed: float = 5e-4, settle_time: float = 1.5, incline: float = 0.0,
-                 noslip_iterations: int = 20, solver: int = 2, damping_ratio: float = 0.2):
+                 noslip_iterations: int = 20, solver: int = 2, damping_ratio: float = 1.0):
         import mujoco
         if n_segments < 4:
             raise ValueError(f"n_segments must be >= 4, got {n_segments}")
