@@ -48,17 +48,18 @@ Model (placement plane (x, y) = MuJoCo world (x, z); gravity along -z; the plane
   ``release`` hands the strip to the free model (the fingers open).
 - dynamics: implicit-in-damping integration (implicitfast, Newton solver: PGS left a pressed column
   jittering) with joint damping at ``damping_ratio`` of critical for the first clamped-free bending
-  mode (2 zeta (EI / ds) / omega_1): 0.2 lets a pressed column buckle at its Euler load instead of
-  holding 2x it while the damping slows the buckle. ``update(g, t)`` moves the clamp over
+  mode (2 zeta (EI / ds) / omega_1; default 1: at 0.2 the bass fillet's pressed strip jumped 42 mm
+  at stage II k ~ 0.36, with or without gravity). ``update(g, t)`` moves the clamp over
   max(t - t_prev, the move at ``max_speed`` / ``max_turn_rate``) of simulated time, then steps with
   the clamp still until no node moves faster than ``settle_speed`` for three 10-step chunks in a row
   (``settle_time`` at most): the rod is quasi-static, this strip is dynamic and is made quasi-static by
-  settling. ``cost`` counts the steps and the wall time.
+  settling. ``cost`` counts the steps, the updates that did not settle and the wall time.
 
-Known differences from the rod (findings, not tuned away): a fresh contact has no friction until it
-carries load, so a tip that touches and is dragged before it is pressed slides (the rod anchors a
-node the moment it touches); the normal compliance above; a node rocks by about r * (turn) as its
-sphere rolls.
+Known differences from the rod (findings, not tuned away; bench/cross_validate.py measures them):
+a fresh contact has no friction until it carries load, so a tip dragged before it is pressed
+slides (the rod anchors a node the moment it touches); the tray's normal compliance (~0.9 mm under
+50 N); a pressed tip creeps along the tray at force ratios well inside the cone (0.1-1 mm over a
+few stage II nodes) and, underdamped, can let go and jump to another equilibrium.
 
 Slip is measured on the nodes: a contact node's slip is the farthest it has moved along the tray
 from where it touched down, summed over its contact episodes (a node that lifts off and lands again
