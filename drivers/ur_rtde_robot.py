@@ -106,8 +106,9 @@ class URRTDERobot:
                  servo_speed: float = 0.5, servo_acc: float = 0.5, reconnect_attempts: int = 3,
                  reconnect_backoff: float = 0.5, control_module=None, receive_module=None,
                  pstop_confirm_s: float = 0.25, settle_s: float = 0.3, settle_timeout_s: float = 4.0,
-                 fresh_age_s: float = 0.25):
+                 fresh_age_s: float = 0.25, connect_tries: int = 2, connect_retry_s: float = 1.0):
         self.host = validate_host(host)
+        self.connect_tries, self.connect_retry_s = max(1, int(connect_tries)), float(connect_retry_s)
         self.frequency = float(frequency)
         self.flags = int(flags)
         self.ur_cap_port = int(ur_cap_port)
@@ -149,14 +150,22 @@ class URRTDERobot:
             log.warning("URRTDERobot.connect with other threads running (%s): a silent controller "
                         "would freeze them; connect before starting threads", ", ".join(others[:5]))
         c_mod, r_mod = self._modules()
-        try:
-            self._r = r_mod.RTDEReceiveInterface(self.host, self.frequency)
-            self._c = c_mod.RTDEControlInterface(self.host, self.frequency, self.flags, self.ur_cap_port,
-                                                 self.rt_priority)
-        except (RuntimeError, OSError) as e:
-            self._c = self._r = None
-            raise ConnectionError(f"ur_rtde: cannot connect to {self.host} ({e}) (fix: check the network, "
-                                  f"that the robot is on and in remote control)") from None
+        for attempt in range(self.connect_tries):
+            try:
+                self._r = r_mod.RTDEReceiveInterface(self.host, self.frequency)
+                self._c = c_mod.RTDEControlInterface(self.host, self.frequency, self.flags, self.ur_cap_port,
+                                                     self.rt_priority)
+                break
+            except (RuntimeError, OSError) as e:
+                # ur_rtde's connect times out when the controller answers late (seen against the
+                # loopback controller on a starved host): try again before giving up
+                for part in (self._c, self._r):
+                    _disconnect_quietly(part)
+                self._c = self._r = None
+                if attempt + 1 == self.connect_tries:
+                    raise ConnectionError(f"ur_rtde: cannot connect to {self.host} ({e}) (fix: check the network, "
+                                          f"that the robot is on and in remote control)") from None
+                time.sleep(self.connect_retry_s)
         self._sync_time()
 
     def _sync_time(self) -> None:

@@ -44,7 +44,9 @@ class _Shared:
     def start(self, host=None, config=None, **kw):
         if self.handle is None:
             self.kw = dict(kw)
-            self.handle = _real_start(host, config, max_lifetime_s=300.0, **kw)
+            # the lifetime is a backstop only (the simulator also exits when this process does): the
+            # whole file took over 5 min on a loaded host and the simulator must outlive it
+            self.handle = _real_start(host, config, max_lifetime_s=3600.0, **kw)
         assert kw == self.kw, "run.py started its simulator with other settings than the shared one"
         return _Proxy(self.handle)
 
@@ -78,11 +80,20 @@ def shared():
 
 
 class Injector(threading.Thread):
-    """Watches the simulator; once the arm moves, injects ``fault`` (then ``then(self)``, if given)."""
+    """Watches the simulator; once the arm moves, injects ``fault`` (then ``then(self)``, if given),
+    then watches for the simulated arm at rest.
 
-    def __init__(self, sim, fault, kw=None, then=None, timeout=30.0):
+    Two windows, each its own: ``move_timeout`` for the arm to start moving (the CLI's start-up --
+    imports, the control process and above all the vision process loading its models -- took
+    70 s at load 11 on this 2-core host; a 30 s window shared with the rest watch left an
+    injection at 29 s one second to see the arm at rest), and ``rest_timeout`` after the injection.
+    An arm that never moves ends the run (SIGINT: run.py's stop) so that the test says so instead
+    of timing out."""
+
+    def __init__(self, sim, fault, kw=None, then=None, move_timeout=200.0, rest_timeout=10.0):
         super().__init__(name="injector", daemon=True)
-        self.sim, self.fault, self.kw, self.then, self.timeout = sim, fault, kw or {}, then, timeout
+        self.sim, self.fault, self.kw, self.then = sim, fault, kw or {}, then
+        self.move_timeout, self.rest_timeout = move_timeout, rest_timeout
         self.at = None               # monotonic time of the injection
         self.rest_at = None          # ... and of the simulated arm at rest after it
         self.dq_at = 0.0
@@ -91,19 +102,23 @@ class Injector(threading.Thread):
 
     def run(self):
         try:
-            t_end = time.monotonic() + self.timeout
+            t_end = time.monotonic() + self.move_timeout
             while not self.quit.is_set() and time.monotonic() < t_end:
                 dq = float(np.abs(self.sim.status()["dq"]).max())
                 if self.at is None and dq > MOVING:
                     self.dq_at = dq
                     self.sim.inject(self.fault, **self.kw)
                     self.at = time.monotonic()
+                    t_end = self.at + self.rest_timeout
                     if self.then is not None:
                         self.then(self)
                 elif self.at is not None and dq < REST:
                     self.rest_at = time.monotonic()
                     return
                 time.sleep(0.01)
+            if self.at is None and not self.quit.is_set():
+                self.error = f"the arm did not move within {self.move_timeout:.0f} s: nothing injected"
+                os.kill(os.getpid(), signal.SIGINT)          # run.py brings the cell to ABORT
         except Exception as e:  # noqa: BLE001 -- reported by the test
             self.error = e
 
@@ -134,9 +149,10 @@ def _run(shared, tmp_path, fault, kw=None, then=None):
             inj.join(5.0)
     t_end = time.monotonic()
     wall = t_end - t0
-    assert inj is not None and inj.error is None, getattr(inj, "error", "no injector")
-    assert inj.at is not None, "the arm never moved: nothing was injected"
-    assert has_footer(log)
+    assert inj is not None, "run.py never started its simulator: no injector"
+    assert inj.error is None, f"the injector failed: {inj.error!r}"
+    assert inj.at is not None, f"the arm never moved (rc {rc}): nothing was injected"
+    assert has_footer(log), f"{log} has no footer (rc {rc})"
     d = read_session(log)
     assert d.complete, d.problem
     tr = _transitions(d)
@@ -150,12 +166,18 @@ def _transitions(d):
 
 def _assert_at_rest(shared, d):
     st = shared.handle.status()
-    assert np.abs(st["dq"]).max() < REST, st
+    assert np.abs(st["dq"]).max() < REST, f"the simulated arm is still moving: {st}"
     states = d.topic("/robot/state")
-    assert states and max(abs(v) for v in states[-1][1]["dq"]) < 1e-2
+    assert states, "the session logged no robot state"
+    last = max(abs(v) for v in states[-1][1]["dq"])
+    assert last < 1e-2, f"the last logged state moves at {last:.4f} rad/s"
 
 
-@pytest.mark.timeout(120)      # a loaded 2-core host: the first run also starts the shared simulator
+def _s(x) -> str:
+    return "never" if x is None else f"{x:.2f} s"
+
+
+@pytest.mark.timeout(360)      # a loaded 2-core host: start-up alone took 70 s (the vision process's models)
 @pytest.mark.parametrize("fault,kw,words", [
     ("protective_stop", {}, ("protective stop",)),
     ("emergency_stop", {}, ("emergency stop",)),
@@ -169,14 +191,17 @@ def test_a_wire_fault_mid_motion_ends_the_run_in_fault_with_its_reason_and_the_a
     out = capfd.readouterr()                 # fd level: the child processes' output too
     text = out.out + out.err
     tr = _transitions(d)
+    assert tr, "the session has no transitions"
     to_fault = tr[-1]["t"] - inj.at
-    print(f"{fault}: run {wall:.1f} s; injection -> simulated arm at rest {inj.rest_at - inj.at:.2f} s, -> FAULT "
-          f"{to_fault:.2f} s; FAULT -> exit {inj.shutdown:.2f} s; {tr[-1]['cause']}", file=sys.__stderr__)
-    assert rc == 1, text
+    to_rest = None if inj.rest_at is None else inj.rest_at - inj.at
+    print(f"{fault}: run {wall:.1f} s; injection -> simulated arm at rest {_s(to_rest)}, -> {tr[-1]['dst']} "
+          f"{to_fault:.2f} s; end -> exit {inj.shutdown:.2f} s; {tr[-1]['cause']}", file=sys.__stderr__)
     assert "Traceback" not in text and "UnpicklingError" not in text, text
-    assert tr[-1]["dst"] == "FAULT", [t["dst"] for t in tr]
-    assert tr[-1]["src"] == "HOME", tr[-1]                 # it came while the cell was moving
-    assert inj.rest_at is not None and to_fault < 4.0        # detected, and at rest, within the rest timeout
+    assert tr[-1]["dst"] == "FAULT", f"ended in {tr[-1]['dst']} ({tr[-1]['cause']}), not FAULT"
+    assert rc == 1, f"exit {rc}: {text[-2000:]}"
+    assert tr[-1]["src"] == "HOME", f"the fault came in {tr[-1]['src']}, not while HOME moved: {tr[-1]}"
+    assert to_rest is not None, f"the simulated arm was not seen at rest within the injector's watch: {tr[-1]}"
+    assert to_fault < 4.0, f"FAULT {to_fault:.2f} s after the injection (the rest timeout is 4 s): {tr[-1]}"
     cause = tr[-1]["cause"].lower()
     assert any(w in cause for w in words), tr[-1]["cause"]
     assert "at rest" in cause and "not confirmed" not in cause, tr[-1]["cause"]
@@ -184,7 +209,7 @@ def test_a_wire_fault_mid_motion_ends_the_run_in_fault_with_its_reason_and_the_a
     _assert_at_rest(shared, d)
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(360)
 def test_a_package_delay_under_the_stale_limit_is_tolerated(shared, tmp_path, capfd):
     """50 ms both ways for 1 s (the control process stops the arm after 0.3 s without a new state):
     the run goes on; once the delay is over an operator stop ends it (ABORT, exit 130)."""
@@ -197,11 +222,12 @@ def test_a_package_delay_under_the_stale_limit_is_tolerated(shared, tmp_path, ca
     out = capfd.readouterr()                 # fd level: the child processes' output too
     text = out.out + out.err
     tr = _transitions(d)
+    assert tr, "the session has no transitions"
     print(f"delay 50 ms: run {wall:.1f} s; end -> exit {inj.shutdown:.2f} s; {tr[-1]['cause']}", file=sys.__stderr__)
-    assert rc == 130, text
-    assert "FAULT" not in [t["dst"] for t in tr], tr
+    assert "FAULT" not in [t["dst"] for t in tr], f"a tolerated delay faulted: {[t for t in tr if t['dst'] == 'FAULT']}"
+    assert rc == 130, f"exit {rc}: {text[-2000:]}"
     assert tr[-1]["dst"] == "ABORT" and "operator stop" in tr[-1]["cause"], tr[-1]
-    assert "at rest" in tr[-1]["cause"] and "NOT at rest" not in tr[-1]["cause"]
+    assert "at rest" in tr[-1]["cause"] and "NOT at rest" not in tr[-1]["cause"], tr[-1]
     _assert_at_rest(shared, d)
 
 
