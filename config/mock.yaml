@@ -23,6 +23,10 @@ sim:
     gravity_scale: 1.0
     grasp_offset: [-0.003, 0.003]
     friction_scale: [0.9, 1.2]
+    # the natural curl, both signs (cell/curl.py measures it at LOAD and turns the wrist where it
+    # opposes the plan's bow), and a small stress-free bow that decides a strip too straight to tell
+    rest_curvature: [-0.3, 0.3]
+    initial_bow: [-0.0005, 0.0005]
 control:
   # tight servo tracking: with the tip on the tray the strip follows the gripper's path error,
   # and the mock's servoJ model lags like the real controller does at lookahead 0.1 / gain 300
