@@ -9,7 +9,12 @@ dict made in the driver from the seed and the job index alone) and name a module
   dashboard, the workers' logs kept out of the driver's output);
 - ``--address HOST:PORT`` (or ``auto``): on that Ray cluster; the repository (less .venv, .git
   and runs/) travels to the workers as the job's ``working_dir``; every node needs the project's
-  dependencies (``pip install -e '.[scale]'``).
+  dependencies (``pip install -e '.[scale]'``)::
+
+      head$    ray start --head --port 6379 --disable-usage-stats --include-dashboard=false
+      node$    ray start --address HEAD:6379 --disable-usage-stats
+      head$    .venv/bin/python bench/campaign.py --n 1000 --address HEAD:6379 --out runs/c1000.jsonl
+               (interrupted: the same command with --resume)
 
 Rows stream to one JSON-lines file as they finish (a header line naming the campaign, then one
 row per job), and ``<out>.summary.json`` holds the summary and the rows in job order at the end.
@@ -89,7 +94,8 @@ def add_arguments(ap: argparse.ArgumentParser, default_out: str) -> None:
     ap.add_argument("--workers", type=int, default=None,
                     help="local Ray workers (default: this machine's CPU count when Ray is installed); "
                          "0 = sequential in this process")
-    ap.add_argument("--address", help="run on this Ray cluster (HOST:PORT, ray://HOST:10001 or auto)")
+    ap.add_argument("--address", help="run on this Ray cluster: its head's HOST:PORT, or auto on one of its nodes "
+                                      "(ray://HOST:10001 from outside it needs ray[client])")
     ap.add_argument("--out", default=default_out, help="results, one JSON row per line as jobs finish "
                                                        "(and OUT.summary.json at the end)")
     ap.add_argument("--resume", action="store_true", help="keep the rows already in --out and run only the rest")
