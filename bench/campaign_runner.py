@@ -277,10 +277,17 @@ def _init_ray(workers: int, address: str | None):
         # import the project from this checkout. (Ray 2.61 resolves a 127.0.0.1 node address to
         # the host's own and its servers listen on the node's interfaces, token-authenticated;
         # nothing here connects beyond this machine.)
-        paths = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
-        if str(ROOT) not in paths:
-            os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT), *paths])
-        ray.init(address="local", num_cpus=workers, **common)
+        # (the raylet started by init passes its environment to the workers; the caller's is put back)
+        before = os.environ.get("PYTHONPATH")
+        paths = [p for p in (before or "").split(os.pathsep) if p]
+        os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT), *[p for p in paths if p != str(ROOT)]])
+        try:
+            ray.init(address="local", num_cpus=workers, **common)
+        finally:
+            if before is None:
+                os.environ.pop("PYTHONPATH", None)
+            else:
+                os.environ["PYTHONPATH"] = before
     return ray
 
 

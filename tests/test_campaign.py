@@ -210,6 +210,7 @@ def test_open_loop_job_on_the_sequential_path(sequential_job0):
     assert summary["rows"][0]["tip"] == r["tip"]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(cr.ray_available() is not None, reason=str(cr.ray_available()))
 def test_the_campaign_on_a_local_ray_gives_the_sequential_rows(sequential_job0, tmp_path):
     from bench import plan_follow
