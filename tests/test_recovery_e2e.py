@@ -61,7 +61,7 @@ def _push(box, amp, stage, after, whole=False):
 def _run(tmp_path, job=JOBS / "default.yaml", push=None, **cfg):
     box = {}
     faults = [(*push(box), "push")] if push is not None else []
-    run, parts, sess = make_run(job, write_config(tmp_path, **cfg), tmp_path / "s.mcap", faults=faults)
+    run, _parts, sess = make_run(job, write_config(tmp_path, **cfg), tmp_path / "s.mcap", faults=faults)
     box["run"] = run
     res = run.run()
     sess.close()
@@ -116,7 +116,7 @@ def test_a_slip_re_plans_with_the_friction_it_shows(tmp_path):
     The friction the slip shows bounds the true one from above and the re-plan uses less; with
     this plan's force angles and the planner's 5 deg cone margin no plan exists for it, so the
     job ends in a FAULT that names the friction, the strip lifted off the tray."""
-    res, ev, d = _run(tmp_path, job=_slippery_job(tmp_path), sim={"model_error": {"friction_scale": 0.4}})
+    res, ev, _d = _run(tmp_path, job=_slippery_job(tmp_path), sim={"model_error": {"friction_scale": 0.4}})
     _rested_then(res)
     fid = _kinds(ev, "friction_identified")
     assert fid, "no friction identified from the slip"
@@ -134,7 +134,7 @@ def test_a_slip_re_plans_with_the_friction_it_shows(tmp_path):
 def test_done_with_the_tip_off_target_says_so(tmp_path):
     """40 % less friction than the job says: nothing slips while held, but the strip springs
     ~16 mm when the fingers open. The cell's own look at the laid strip says so."""
-    res, ev, d = _run(tmp_path, job=_slippery_job(tmp_path), sim={"model_error": {"friction_scale": 0.6}})
+    res, ev, _d = _run(tmp_path, job=_slippery_job(tmp_path), sim={"model_error": {"friction_scale": 0.6}})
     lc = _kinds(ev, "laid_check")
     assert lc and lc[0]["seen"] >= 1, "the laid strip was not looked at"
     assert res.state is State.DONE
