@@ -3,12 +3,20 @@
     .venv/bin/python bench/planning.py [--jobs 20] [--replans 3] [--bend-factor F]
 
 Prints one line per plan and the medians. Timings are wall-clock on this machine
-(warm process: the per-k tables and c_PC are built once, the cold first plan is
-printed separately). Targets (issue 2): median <= 1 s per plan, <= 100 ms per re-plan.
+(warm process: the per-k tables and c_PC are loaded once, the cold first plan is
+printed separately), and CPU time of this process (what a shared host does not inflate as much).
+Targets (issue 13 item 5): a bundled job's whole plan <= 0.3 s, re-plan from stage II/III
+p90 <= 30 ms, ``dlo-cell plan`` as a process <= 1.5 s.
+
+The baseline runs in the same process, interleaved job by job: the planner with the former
+settings (``eager_edges``: every multi-cell move's midpoint checked during the search), and
+``dlo-cell plan`` as a process with the table cache off (DLO_CELL_CACHE=off: the tables built in
+the process, as before planning/tablecache.py). ``--no-baseline`` skips it.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import statistics
 import sys
@@ -21,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from planning.job import job_from_dict, load_job
 from planning.plan import ObservedState
-from planning.planner import Planner, PlanningError
+from planning.planner import Planner, PlannerSettings, PlanningError
 
 
 def sweep_jobs(n: int, seed: int = 7) -> list:
@@ -79,10 +87,71 @@ def replans(planner, plan, n: int, rng) -> list[float]:
     return out
 
 
+def stage3_ceiling(job, force: float, n_bisect: int = 8) -> tuple[float, str]:
+    """What the constraints permit at the end of stage III, whatever the search: the largest laid
+    fraction l / L_f for which some grid (k, L~) of stage III passes every batched check (fingers
+    at the clearance or higher, friction, stability, bend radius, anchoring, tool tilt, reach
+    envelope) with the contact force bound ``force``; bisection over l (valid ends shrink with l),
+    and the checks that block just beyond it."""
+    from planning import constraints as C
+    from planning import stages as S
+    from planning.frames import CellGeometry
+    j = dataclasses.replace(job, dlo=dataclasses.replace(job.dlo, max_contact_force=force))
+    st = S.Setup(j, CellGeometry())
+    tol = PlannerSettings().tol
+    K, Lt = np.meshgrid(np.arange(1, 199) * 0.005, np.geomspace(0.02, 1.6, 160))
+    K, Lt = K.ravel(), Lt.ravel()
+
+    def codes(l):
+        return C.batch_codes(st, S.stage3(st, np.full(K.shape, l), K, Lt), tol)
+    lo, hi = 0.0, st.L_f - 1e-3
+    if not np.any(codes(lo) == C.OK):
+        return 0.0, "no valid stage III node at l = 0"
+    for _ in range(n_bisect):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if np.any(codes(mid) == C.OK) else (lo, mid)
+    c = np.bincount(codes(hi), minlength=len(C.CODES))
+    return lo / st.L_f, ", ".join(C.CODES[i] for i in np.argsort(-c)[:3] if c[i] and i != C.OK)
+
+
+def process_times(root: Path, runs: int, baseline: bool = True) -> str:
+    """`dlo-cell plan config/jobs/default.yaml` as a process (imports, tables, plan, summary),
+    wall seconds; with the table cache on, and (baseline) off, interleaved."""
+    import subprocess
+    exe = Path(sys.executable).with_name("dlo-cell")
+    cmd = [str(exe), "plan", str(root / "config/jobs/default.yaml")] if exe.exists() else \
+        [sys.executable, "-m", "cell.cli", "plan", str(root / "config/jobs/default.yaml")]
+    import resource
+    out = {"cache": [], "off": []}
+    cpu = {"cache": [], "off": []}
+    for _ in range(runs):
+        for variant in (("cache", "off") if baseline else ("cache",)):
+            env = dict(os.environ)
+            if variant == "off":
+                env["DLO_CELL_CACHE"] = "off"
+            r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t = time.perf_counter()
+            subprocess.run(cmd, cwd=root, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
+            out[variant].append(time.perf_counter() - t)
+            r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu[variant].append(r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime)
+    line = (f"`dlo-cell plan` process: wall median {statistics.median(out['cache']):.2f} s, cpu median "
+            f"{statistics.median(cpu['cache']):.2f} s over {runs} runs (target <= 1.5 s)")
+    if out["off"]:
+        line += (f"; baseline (tables built in the process) wall median {statistics.median(out['off']):.2f} s, "
+                 f"cpu median {statistics.median(cpu['off']):.2f} s")
+    return line
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--jobs", type=int, default=20)
     ap.add_argument("--replans", type=int, default=3, help="re-plans per stage (II, III) per job")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the interleaved baseline runs")
+    ap.add_argument("--ceiling", action="store_true",
+                    help="only print, per bundled job, the most of the strip any held stage III end can lay "
+                         "(at the job's force bound, the food's crush bound, and unbounded)")
+    ap.add_argument("--process-runs", type=int, default=3, help="`dlo-cell plan` process runs (each variant)")
     ap.add_argument("--bend-factor", type=float, default=None,
                     help="minimum bend radius in strip thicknesses (default: the planner's, 1.0; "
                          "1e-6 switches the constraint off to compare with older figures)")
@@ -90,10 +159,21 @@ def main(argv=None) -> int:
     settings = None
     if a.bend_factor is not None:
         from planning.constraints import Tolerances
-        from planning.planner import PlannerSettings
         settings = PlannerSettings(tol=Tolerances(bend_radius_factor=a.bend_factor))
     rng = np.random.default_rng(1)
     root = Path(__file__).resolve().parents[1]
+    if a.ceiling:
+        for p in sorted((root / "config/jobs").glob("*.yaml")):
+            job = load_job(p)
+            bounds = [("job", job.dlo.contact_force_limit), ("crush", job.dlo.crush_force), ("unbounded", 1e12)]
+            for what, f in bounds:
+                if f is None:
+                    continue
+                frac, why = stage3_ceiling(job, f)
+                print(f"{p.stem:14s} force bound {what:9s} {min(f, 1e4):7.1f} N: at most {100 * frac:4.1f} % of "
+                      f"L_f = {job.dlo.free_length * 1e3:.0f} mm laid with the fingers >= {job.clearance * 1e3:.0f} mm "
+                      f"up (beyond: {why})")
+        return 0
     t = time.perf_counter()
     _, plan, dt, err = timed_plan(load_job(root / "config/jobs/default.yaml"), settings)
     print(f"cold first plan (tables built in-process): {time.perf_counter() - t:.3f} s")
@@ -102,13 +182,27 @@ def main(argv=None) -> int:
               f"for a core; cpu = this process's CPU time)")
     except OSError:
         pass
+    base_settings = None if a.no_baseline else dataclasses.replace(settings or PlannerSettings(), eager_edges=True)
+    base = {"plan": [], "plan_cpu": [], 2: [], 3: [], "cpu2": [], "cpu3": []}
     times, cpus, rtimes, rcpus = [], [], {2: [], 3: []}, {2: [], 3: []}
     fails = relaxed = 0
+    bundled_t = []
     bundled = sorted((root / "config/jobs").glob("*.yaml"))
     jobs = [(p.stem, load_job(p)) for p in bundled] + [(j.name, j) for j in sweep_jobs(a.jobs)]
     print(f"{'job':14s} {'L':>5s} {'mu':>5s} {'dir':5s} {'wall':>7s} {'cpu':>6s} {'nodes':>6s} {'I/II/III':>10s} {'exp':>9s} "
           f"{'l end':>6s} {'replan II/III med (ms)':>22s}")
+    brng = np.random.default_rng(1)
+    bundled_names = {p.stem for p in bundled}
     for name, job in jobs:
+        if base_settings is not None:
+            bp, bplan, (bdt, bdc), _ = timed_plan(job, base_settings)
+            if bplan is not None and name in bundled_names:
+                base["plan"].append(bdt)
+                base["plan_cpu"].append(bdc)
+                for st, t_, e_, c_ in replans(bp, bplan, a.replans, brng):
+                    if not e_:
+                        base[st].append(t_)
+                        base[f"cpu{st}"].append(c_)
         planner, plan, (dt, dc), err = timed_plan(job, settings)
         if plan is None:
             fails += 1
@@ -116,6 +210,8 @@ def main(argv=None) -> int:
                   f"FAILED: {err}")
             continue
         times.append(dt)
+        if name in bundled_names:
+            bundled_t.append((dt, dc))
         relaxed += not plan.meta.get("goal", "").startswith("fingers")
         cpus.append(dc)
         per = plan.meta["nodes_per_stage"]
@@ -138,11 +234,28 @@ def main(argv=None) -> int:
         print(f"plans: {len(times)} planned, {fails} failed; wall median {statistics.median(times):.3f} s, "
               f"p90 {np.percentile(times, 90):.3f} s, max {max(times):.3f} s; cpu median "
               f"{statistics.median(cpus):.3f} s (target median <= 1 s); {relaxed} end relaxed (goal band out of reach)")
+    if bundled_t:
+        w, c = zip(*bundled_t)
+        line = (f"bundled jobs' whole plan: wall median {statistics.median(w):.3f} s, max {max(w):.3f} s; "
+                f"cpu median {statistics.median(c):.3f} s, max {max(c):.3f} s (target <= 0.3 s)")
+        if base["plan"]:
+            line += (f"; baseline (eager edge checks) wall median {statistics.median(base['plan']):.3f} s, "
+                     f"cpu median {statistics.median(base['plan_cpu']):.3f} s")
+        print(line)
+    for st in (2, 3):
+        if base[st]:
+            print(f"baseline re-plan from stage {'II' if st == 2 else 'III'} (bundled jobs): {len(base[st])} runs, "
+                  f"median {1e3 * statistics.median(base[st]):.0f} ms, p90 {1e3 * np.percentile(base[st], 90):.0f} ms, "
+                  f"cpu median {1e3 * statistics.median(base[f'cpu{st}']):.0f} ms, "
+                  f"p90 {1e3 * np.percentile(base[f'cpu{st}'], 90):.0f} ms")
+    if a.process_runs > 0:
+        print(process_times(root, a.process_runs, baseline=base_settings is not None))
     for st in (2, 3):
         if rtimes[st]:
             print(f"re-plan from stage {'II' if st == 2 else 'III'}: {len(rtimes[st])} runs, median "
                   f"{1e3 * statistics.median(rtimes[st]):.0f} ms, p90 {1e3 * np.percentile(rtimes[st], 90):.0f} ms, "
-                  f"cpu median {1e3 * statistics.median(rcpus[st]):.0f} ms (target <= 100 ms)")
+                  f"cpu median {1e3 * statistics.median(rcpus[st]):.0f} ms, p90 {1e3 * np.percentile(rcpus[st], 90):.0f} ms "
+                  f"(target p90 <= 30 ms)")
     return 0
 
 

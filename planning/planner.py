@@ -82,6 +82,10 @@ class PlannerSettings:
     time_limit: float = 5.0       # s per search: a job with no plan fails fast, with its reason
     repair_rounds: int = 5        # lazy IK: re-searches after blocking unreachable nodes
     edge_rounds: int = 40         # lazy edges: re-searches after blocking an edge that fails between nodes
+    # Check the midpoint of every multi-cell move while searching (one more batch per expansion).
+    # Off: only the found path's edges are checked (densely, with local detours and re-searches);
+    # the same ends on the bundled jobs and the sweep in ~2/3 of the time (bench/planning.py).
+    eager_edges: bool = False
     out_step: float = 0.005       # m: gripper travel between output nodes
     out_rot: float = math.radians(3.0)
     # m: the transport runs this much higher and ends above the first stage II node, from which
@@ -143,9 +147,11 @@ class _Search:
             return
         b = self.configs(new)
         codes, fh = C.batch_codes(self.p.setup, b, self.p.settings.tol, self.p.tcp_offset, with_fingers=True)
-        for i, k in enumerate(new):
-            c = C.REACH if k in self.blocked else int(codes[i])
-            self.info[k] = (c, b.gripper[i, 0], b.gripper[i, 1], b.gripper[i, 2], fh[i])
+        g = b.gripper
+        blocked = self.blocked
+        for k, c, x, y, ph, f in zip(new, codes.tolist(), g[:, 0].tolist(), g[:, 1].tolist(), g[:, 2].tolist(),
+                                     fh.tolist()):
+            self.info[k] = (C.REACH if k in blocked else c, x, y, ph, f)
         self.evaluated += len(new)
 
     def run(self, starts: list[tuple], start_g: list[float], budget: int | None = None) -> list:
@@ -190,7 +196,7 @@ class _Search:
             nb = [n for n in self.neighbours(key) if n not in closed and (key, n) not in self.blocked_edges]
             self.evaluate(nb)
             nb = [n for n in nb if self.info[n][0] == C.OK]
-            if nb:
+            if nb and self.p.settings.eager_edges:
                 nb = self.edge_filter(key, nb)
             if not nb:
                 continue
@@ -884,8 +890,17 @@ class Planner:
         closed-form branches of the first pose nearest it; the first branch that carries
         the whole path without a jump, a limit or the wrist singularity wins.
         """
+        # The exact checks depend on the node, the tip position and the tolerances only: a re-plan
+        # that follows a known path (its stage III part, typically) takes their verdicts from before.
+        memo = self.__dict__.setdefault("_check_memo", {})
+        if len(memo) > 20000:
+            memo.clear()
         for i, n in enumerate(nodes):
-            r = self.check_node(n)
+            key = (n.stage, n.k, n.Ltilde, n.l, tuple(n.base), tuple(n.gripper), tuple(n.frame), tuple(n.tcp),
+                   self.setup.x_tip, self.settings.tol)
+            r = memo.get(key, False)
+            if r is False:
+                r = memo[key] = self.check_node(n)
             if r:
                 return i, r
         T = [_pose_matrix(n.tcp) for n in nodes]

@@ -154,7 +154,7 @@ def conjugate_ratio_ode(k: float, direction: str = "right", w_max: float = 2.0) 
         M = np.array([[z[2 + 6 * f], z[3 + 6 * f], z[4 + 6 * f]] for f in range(3)])
         return np.linalg.det(M)
 
-    from scipy.integrate import solve_ivp   # the cross-check only: scipy.integrate costs ~0.2 s to import
+    from scipy.integrate import solve_ivp  # the cross-check only: scipy.integrate costs ~0.2 s to import
 
     ws = np.linspace(0.0, w_max, 2001)
     sol = solve_ivp(rhs, (0.0, w_max), z0, t_eval=ws, rtol=1e-11, atol=1e-13, method="DOP853",
