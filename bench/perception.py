@@ -127,7 +127,7 @@ def main() -> int:
     ap.add_argument("--variant", action="append", default=[], metavar="NAME:KEY=V,...",
                     help="with --yolo: also run this configuration on the same frames, interleaved "
                          "(keys: imgsz, precision, every (segment every N-th frame, a track between), "
-                         "nfev, polish, window); e.g. --variant old:every=1 --variant track4:every=4")
+                         "nfev, polish, window, margin (the window's, a fraction of the free length)); e.g. --variant old:every=1 --variant track4:every=4")
     ap.add_argument("--live", metavar="DATASET_DIR",
                     help="the frames, plans and camera of a shapes dataset instead of clean renders")
     ap.add_argument("--session", metavar="SESSION.mcap",
@@ -166,7 +166,7 @@ def main() -> int:
     for spec in a.variant:
         name, _, kv = spec.partition(":")
         opts = dict(x.split("=", 1) for x in kv.split(",") if x)
-        bad = set(opts) - {"imgsz", "precision", "every", "nfev", "polish", "window"}
+        bad = set(opts) - {"imgsz", "precision", "every", "nfev", "polish", "window", "margin"}
         if bad or not a.yolo:
             ap.error(f"--variant {spec}: unknown keys {sorted(bad)} (or no --yolo)")
         from vision.segment import YoloSegmenter
@@ -176,7 +176,8 @@ def main() -> int:
         runs[name] = Perception(None, cam, sv, regressor=reg, use_refine=not a.no_refine, threads=a.threads,
                                 segment_window=opts.get("window", "1") != "0",
                                 segment_every=int(opts.get("every", 1)), refine_nfev=int(opts.get("nfev", 12)),
-                                refine_polish=int(opts.get("polish", 3)))
+                                refine_polish=int(opts.get("polish", 3)),
+                                window_margin=float(opts.get("margin", 0.15)))
     for p in runs.values():
         for i in range(3):   # warm-up
             p.process(frames[i], nodes[i][1], nodes[i][0])

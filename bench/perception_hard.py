@@ -44,7 +44,7 @@ def perturb(img: np.ndarray, fault: str, shape_px: np.ndarray, width_px: float, 
         out = np.clip(out * rng.uniform(0.25, 0.45) * tint + rng.normal(0, 4, out.shape), 0, 255).astype(np.uint8)
     elif fault == "blur":
         out = cv2.GaussianBlur(out, (0, 0), rng.uniform(1.2, 2.2))
-        ok, enc = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(15, 35))])
+        _, enc = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(15, 35))])
         out = cv2.imdecode(enc, cv2.IMREAD_COLOR)
     elif fault in ("occluded", "decoy"):
         n = len(shape_px)

@@ -342,7 +342,7 @@ def test_the_estimate_must_explain_the_mask_band_centreline_and_fingers():
         cv2.polylines(m, [np.round(px).astype(np.int32).reshape(-1, 1, 2)], False, 1, max(1, round(w)))
         return m.astype(bool)
 
-    args = dict(width_m=t, gripper_xy=NODE2.gripper, hide_m=1.5 * t + 0.003, tol_m=0.5 * t + 0.002)
+    args = {"width_m": t, "gripper_xy": NODE2.gripper, "hide_m": 1.5 * t + 0.003, "tol_m": 0.5 * t + 0.002}
     own = explain(mask_of(sh), CAM, sh, **args)
     assert own.mask_explained > 0.97 and own.band_covered > 0.97 and own.iou > 0.7
     assert own.gripper_gap < 0.002 and own.end_gap < 1e-9

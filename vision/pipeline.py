@@ -426,7 +426,7 @@ class Perception:
                  gripper_anchor: bool = True, color_fallback: bool = True, segment_window: bool = True,
                  segmenter_precision: str = "int8", model_sha256: dict | None = None,
                  model_sha256_source: str = "", segment_every: int = 1, refine_nfev: int = 12,
-                 refine_polish: int = 3):
+                 refine_polish: int = 3, window_margin: float = WINDOW_MARGIN):
         # model_sha256: {"regressor": sha, "segmenter": sha} each file must have before it is loaded
         # (vision.model_files.verified); "absent": that model was not used, and is not loaded now
         from vision.model_files import ABSENT, verified
@@ -472,6 +472,7 @@ class Perception:
         self.segment_every = max(1, int(segment_every))
         self._track = None            # (estimate xy, plan xy, detection score, frame time, job key, frames tracked)
         self.refine_nfev, self.refine_polish = int(refine_nfev), int(refine_polish)
+        self.window_margin = float(window_margin)
 
     def warm_up(self, n: int = 2) -> float:
         """Run the networks ``n`` times on a noise frame of the camera's size, so the first live
@@ -507,7 +508,7 @@ class Perception:
         so the strip, which hangs from it, either lies inside or crosses its border."""
         shp = np.asarray(node.shape, float)
         hint = self.camera.project(shp[:, :2])
-        r = (WINDOW_MARGIN * job.dlo.free_length + job.dlo.thickness) / self.camera.metres_per_pixel(shp[50, :2])
+        r = (self.window_margin * job.dlo.free_length + job.dlo.thickness) / self.camera.metres_per_pixel(shp[50, :2])
         g = self.camera.project(np.asarray(node.gripper, float)[None, :2])
         pts = np.vstack([hint, g])
         if not np.all(np.isfinite(pts)):

@@ -189,9 +189,9 @@ def fused_matches_reference(int8_onnx: Path, inputs, conf: float = 0.25) -> Grap
     """The int8 graph as ONNX Runtime runs it (Q/DQ fused into integer kernels) against the same
     graph run in float (no graph optimisation: each DequantizeLinear, then a float Conv): on a CPU
     whose integer kernels are exact they agree to rounding, whatever its instruction set."""
-    from vision.ort_runtime import session
-
     import onnxruntime as ort
+
+    from vision.ort_runtime import session
     ref = session(int8_onnx, 1, optimization=ort.GraphOptimizationLevel.ORT_DISABLE_ALL)
     return check(session(int8_onnx, 1), ref, inputs, conf)
 

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from vision.ort_runtime import available, cached, cached_session
 
-__all__ = ["available", "ort_session", "graph_name", "OrtNet", "install"]
+__all__ = ["OrtNet", "available", "graph_name", "install", "ort_session"]
 
 
 def ort_session(weights_path: Path, sha256: str, threads: int = 1, precision: str = "fp32"):
