@@ -25,6 +25,7 @@ pytest.importorskip("rtde_receive")
 from _wire_util import wait_until
 
 import drivers.ursim.process as ursim_process
+from cell.build import WIRE_STALE_CYCLES
 from cell.cli import main as cli_main
 from cell.session import has_footer, read_session
 from planning.ur5e import UR5e
@@ -104,7 +105,12 @@ class Injector(threading.Thread):
         try:
             t_end = time.monotonic() + self.move_timeout
             while not self.quit.is_set() and time.monotonic() < t_end:
-                dq = float(np.abs(self.sim.status()["dq"]).max())
+                try:
+                    dq = float(np.abs(self.sim.status()["dq"]).max())
+                except ursim_process.SimulatorError as e:
+                    if "did not answer" not in str(e):
+                        raise
+                    continue                    # a starved simulator answers late: ask again
                 if self.at is None and dq > MOVING:
                     self.dq_at = dq
                     self.sim.inject(self.fault, **self.kw)
@@ -240,7 +246,9 @@ def test_the_control_process_gates_at_the_controllers_tcp_and_publishes_the_tcp_
     from planning.ur5e import flange_T_tcp_for
 
     sim = _real_start(None, tcp_offset=[0.0, 0.0, 0.174, 0.0, 0.0, 0.0], noisy=False, max_lifetime_s=60.0)
-    opts = {"priority": None, "lock_memory": False, "start_timeout": 45.0}
+    # the stale-state limit the CLI gives the loopback simulator (its stream stalls on a loaded host;
+    # the real controller's default of 25 cycles froze this test at load 20)
+    opts = {"priority": None, "lock_memory": False, "start_timeout": 45.0, "stale_limit": WIRE_STALE_CYCLES}
     try:
         wrong = flange_T_tcp_for(GripperGeometry(tcp_depth=0.03))      # 30 mm short of the controller's TCP
         with pytest.raises(ControlProcessError, match=r"controller's TCP is 30\.0 mm from the planner's"):

@@ -20,6 +20,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 import weakref
 from dataclasses import asdict, fields
 from pathlib import Path
@@ -58,6 +59,7 @@ class SimulatorHandle:
         self.host: str | None = None
         self._lines: queue.Queue = queue.Queue()
         self._lock = threading.Lock()
+        self._rid = 0                           # request id: the child echoes it in its reply
         self._reader = threading.Thread(target=self._read, name="ursim-handle", daemon=True)
         self._reader.start()
         self._finalizer = weakref.finalize(self, _kill, proc)
@@ -67,23 +69,31 @@ class SimulatorHandle:
             self._lines.put(line)
         self._lines.put(None)
 
-    def _reply(self, timeout: float) -> dict:
-        try:
-            line = self._lines.get(timeout=timeout)
-        except queue.Empty:
-            raise SimulatorError(f"simulator did not answer within {timeout:.1f} s (log: {self.log_path})")
-        if line is None:
-            raise SimulatorError(f"simulator exited (code {self.proc.poll()}); log: {self.log_path}\n"
-                                 + self.log_tail())
-        return json.loads(line)
+    def _reply(self, timeout: float, rid: int | None = None) -> dict:
+        """The reply to request ``rid``: a late reply to an earlier request that timed out is dropped
+        (read as this one's, it answered a status with an injection's reply on a starved host)."""
+        t_end = time.monotonic() + timeout
+        while True:
+            try:
+                line = self._lines.get(timeout=max(0.0, t_end - time.monotonic()))
+            except queue.Empty:
+                raise SimulatorError(f"simulator did not answer within {timeout:.1f} s (log: {self.log_path})")
+            if line is None:
+                raise SimulatorError(f"simulator exited (code {self.proc.poll()}); log: {self.log_path}\n"
+                                     + self.log_tail())
+            rep = json.loads(line)
+            if rid is None or rep.get("id") == rid:
+                rep.pop("id", None)
+                return rep
 
     def request(self, op: str, timeout: float = 5.0, **kw) -> dict:
         with self._lock:
             if self.proc.poll() is not None:
                 raise SimulatorError(f"simulator is not running (exit code {self.proc.returncode})")
-            self.proc.stdin.write(json.dumps({"op": op, **kw}) + "\n")
+            self._rid += 1
+            self.proc.stdin.write(json.dumps({"op": op, "id": self._rid, **kw}) + "\n")
             self.proc.stdin.flush()
-            rep = self._reply(timeout)
+            rep = self._reply(timeout, self._rid)
         if "error" in rep:
             raise SimulatorError(rep["error"])
         return rep
@@ -216,20 +226,21 @@ def _child_main() -> int:
     threading.Thread(target=lifetime, daemon=True).start()
     try:
         for line in sys.stdin:
+            rid = None
             try:
                 msg = json.loads(line)
-                op = msg.get("op")
+                op, rid = msg.get("op"), msg.get("id")
                 if op == "stop":
-                    send({"ok": True})
+                    send({"ok": True, "id": rid})
                     break
                 if op == "inject":
-                    send({"ok": True, **sim.inject(msg["fault"], **msg.get("kw", {}))})
+                    send({"ok": True, **sim.inject(msg["fault"], **msg.get("kw", {})), "id": rid})
                 elif op == "status":
-                    send({"ok": True, **sim.status()})
+                    send({"ok": True, **sim.status(), "id": rid})
                 else:
-                    send({"error": f"unknown op {op!r}"})
+                    send({"error": f"unknown op {op!r}", "id": rid})
             except Exception as e:          # report, keep serving
-                send({"error": f"{type(e).__name__}: {e}"})
+                send({"error": f"{type(e).__name__}: {e}", "id": rid})
     finally:
         done.set()
         sim.stop()
