@@ -145,3 +145,24 @@ def test_the_world_mirrors_the_strip_when_the_wrist_turns(default):
     assert after == pytest.approx(-before, rel=1e-6)
     # the placement is judged on the world's own plane whatever plane the cell names
     assert w._target_x(job) == pytest.approx(job.target.x)
+
+
+@pytest.mark.slow
+def test_dry_run_turns_the_wrist_for_an_opposing_curl_and_places(tmp_path):
+    """End to end on the simulated clock: a steak curled against the default plan's bow is measured at
+    LOAD, the wrist turns, the world sees the strip mirrored and the strip is placed."""
+    from _cell_util import make_run, write_config
+
+    from cell.session import read_session
+    from cell.supervisor import State
+    cfg = write_config(tmp_path, sim={"model_error": {"stiffness_scale": 1.6, "rest_curvature": -0.1}})
+    run, parts, session = make_run(JOBS / "default.yaml", cfg, tmp_path / "run.mcap")
+    res = run.run()
+    session.close()
+    events = {m["kind"]: m for _, m in read_session(tmp_path / "run.mcap").topic("/cell/events")}
+    curl = events["curl_measured"]
+    assert curl["decision"] == "mirror" and abs(curl["curl"] + 0.1) < 3 * curl["sigma"], curl
+    assert events["curl_after_turn"]["curl"] > 0.0
+    assert events["bow_check"]["branch_ok"] and parts.world.mirrored and parts.world.mirror_turns == 1
+    assert res.state is State.DONE and res.placement["success"], (res.reason, res.placement)
+    assert res.recoveries == 0
