@@ -100,9 +100,9 @@ def force_trial(sim, hz: float, newtons: float, limits: dict) -> dict:
 
 
 def repeat(trial, n: int, max_tries: int | None = None) -> tuple[list, list]:
-    """n trials of ``trial()``; a trial whose arm never got moving (the watchdog stopped a program
-    that the loop did kick, on a loaded host: the child was silent past the period) is retried and
-    its reason kept. Returns (results, spurious reasons)."""
+    """n trials of ``trial()``; a trial whose arm never got moving (on a loaded host: a starved loop
+    too slow to reach the speed in time, or a watchdog stop of a program it kicked too late) is
+    retried and its reason kept. Returns (results, lost reasons)."""
     runs, spurious = [], []
     for _ in range(max_tries or 3 * n):
         if len(runs) == n:
@@ -135,8 +135,8 @@ def main(argv=None) -> int:
         runs, spurious = repeat(lambda: watchdog_trial(sim, a.hz, sig), a.trials)
         print(f"watchdog {a.hz:g} Hz (period {1e3 / a.hz:.0f} ms), SIG{a.signal} of the control process mid-motion "
               f"(joint 0 at >= {MOVING} rad/s), {len(runs)} trials, loopback UR controller:")
-        print(f"  trials lost before the signal (a kicked program stopped: the host starved the child): "
-              f"{len(spurious)}" + (f" ({spurious[0]})" if spurious else ""))
+        print(f"  trials lost before the signal (the arm never got moving; retried): "
+              f"{len(spurious)}" + (f" ({'; '.join(sorted(set(spurious)))})" if spurious else ""))
         print(f"  signal -> program stopped on the controller: {_ms([r['stopped'] for r in runs])}")
         print(f"  signal -> simulated arm at rest:            {_ms([r['rest'] for r in runs])}")
         print(f"  controller's reason: {sorted({r['reason'] for r in runs})}")
