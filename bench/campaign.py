@@ -11,8 +11,9 @@ of the simulated strip drawn within ``sim.bounds`` of the config (``--rest-curva
 ``--friction-scale`` override two of them). Success as the simulated strip reports it: the run
 ends DONE and the tip lies within 5 mm of the target, the strip is flat on the tray, slip <= 1 mm,
 no fold. Per job also: each recovery with its kind (accuracy, no_estimate, grasp_slip, ...) and
-the stage it left, and the fraction of the free length on the tray when the fingers open
-(measured on the true strip; the last plan's own figure beside it). The jobs run as Ray tasks
+the stage it left, and the fraction of the free length laid down when the fingers open (the
+true strip from its tip to its last node on the tray, i.e. behind the lift-off line; the part
+actually touching the tray beside it, less where a curl lifts the tip; the last plan's own figure). The jobs run as Ray tasks
 (bench/campaign_runner.py): a 1000-job campaign on a cluster is
 ``bench/campaign.py --n 1000 --address HEAD:6379``. Printed figures only; nothing is asserted.
 """
@@ -100,18 +101,19 @@ class ReleaseWatch:
 
     def __init__(self, run):
         self.run = run
-        self.laid = math.nan
+        self.laid = self.touching = math.nan
         self.plan_end: dict = {}
         self.planned_Lf = math.nan
 
     def __call__(self, tr) -> None:
-        from bench.campaign_runner import laid_fraction
+        from bench.campaign_runner import laid_fraction, touching_fraction
         from cell.supervisor import State
         if tr.dst is not State.RELEASE:
             return
         world = self.run.p.world
         if world is not None:
-            self.laid = laid_fraction(world.strip)
+            world.sync()                    # the strip where the arm is now
+            self.laid, self.touching = laid_fraction(world.strip), touching_fraction(world.strip)
         plan = self.run.plan
         if plan is not None:
             self.plan_end = dict(plan.meta.get("end", {}))
@@ -183,7 +185,7 @@ def run_cell_job(context: dict, spec: dict) -> dict:
             "recoveries": res.recoveries, "recoveries_by_cause": by_cause, "recovery_list": recs,
             "elapsed": res.elapsed, "tip_error": p.get("tip_error", math.nan), "flat": p.get("flat"),
             "slip": p.get("slip"), "folded": p.get("folded"), "released": p.get("released"),
-            "laid_fraction": watch.laid, "planned_laid_fraction": planned_laid,
+            "laid_fraction": watch.laid, "touching_fraction": watch.touching, "planned_laid_fraction": planned_laid,
             "planned_finger_height": end.get("finger_height_m"), "goal_reached": end.get("goal_reached"),
             "engine": context["engine"], "model_error": spec["model_error"]}
 

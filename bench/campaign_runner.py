@@ -411,16 +411,31 @@ def write_summary(out: Path, args, identity: dict, summary: dict, stats: RunStat
     return p
 
 
-def laid_fraction(strip) -> float:
-    """Fraction of the free length lying on the tray (segments with both ends in contact), from the
-    engine interface's ``s`` and ``contact_mask``."""
+def _free_contact(strip):
     s = np.asarray(strip.s, dtype=float)
     m = np.asarray(strip.contact_mask, dtype=bool)[: s.size]
-    if s.size < 2 or m.size < s.size:
+    return (s, m) if s.size >= 2 and m.size == s.size else (None, None)
+
+
+def laid_fraction(strip) -> float:
+    """Fraction of the free length laid down: from the tip to the last node on the tray (the
+    lift-off line; the plan's laid length l), from the engine interface's ``s`` and
+    ``contact_mask``. A curled tip that rises off the tray still counts as laid (it lies behind the
+    lift-off line), which ``touching_fraction`` does not."""
+    s, m = _free_contact(strip)
+    if s is None:
         return math.nan
-    seg = np.diff(s)
+    on = np.flatnonzero(m)
+    return float((s[on[-1]] - s[0]) / max(s[-1] - s[0], 1e-12)) if on.size else 0.0
+
+
+def touching_fraction(strip) -> float:
+    """Fraction of the free length touching the tray (segments with both ends in contact)."""
+    s, m = _free_contact(strip)
+    if s is None:
+        return math.nan
     both = m[:-1] & m[1:]
-    return float(seg[both].sum() / max(s[-1] - s[0], 1e-12))
+    return float(np.diff(s)[both].sum() / max(s[-1] - s[0], 1e-12))
 
 
 def recovery_cause(text: str) -> str:

@@ -64,7 +64,7 @@ def follow(job, model_error, substeps: int = 4, true_job=None, compensate: bool 
 
 def run_open_loop(context: dict, spec: dict) -> dict:
     """The runner's entry: one job open loop, its row."""
-    from bench.campaign_runner import laid_fraction
+    from bench.campaign_runner import laid_fraction, touching_fraction
     from cell.config import RecoveryConfig
     from drivers.sim.model_error import ModelError
     from planning.job import job_from_dict
@@ -76,7 +76,8 @@ def run_open_loop(context: dict, spec: dict) -> dict:
     base = {"engine": context["engine"], "model_error": spec["model_error"], "length_error": spec["length_error"]}
     try:
         plan, s, held, t_plan = follow(planned, me, true_job=job, compensate=context["compensate"],
-                                       engine=context["engine"], on_release=lambda st: laid.append(laid_fraction(st)))
+                                       engine=context["engine"],
+                                       on_release=lambda st: laid.append((laid_fraction(st), touching_fraction(st))))
     except PlanningError as e:
         return {"ok": False, "success": False, "state": "NO_PLAN", "tip": math.nan, "why": str(e), **base}
     tip = abs(s.tip_offset(job.target.x))
@@ -85,7 +86,7 @@ def run_open_loop(context: dict, spec: dict) -> dict:
     return {"ok": bool(ok), "success": bool(ok), "state": "PLACED" if ok else "MISSED", "tip": tip,
             "slip": float(held), "rel": float(s.release_slip), "flat": bool(s.is_flat()), "fold": bool(s.folded()),
             "goal": bool(end.get("goal_reached", False)), "plan_s": t_plan,
-            "laid_fraction": laid[0] if laid else math.nan,
+            "laid_fraction": laid[0][0] if laid else math.nan, "touching_fraction": laid[0][1] if laid else math.nan,
             "planned_laid_fraction": float(end.get("laid_length_m", math.nan)) / planned.dlo.free_length,
             **base}
 

@@ -174,9 +174,14 @@ def test_laid_fraction_and_recovery_causes():
     s = np.linspace(0.0, 0.2, 21)
     mask = np.zeros(21, bool)
     mask[:11] = True                           # the first 10 segments (0.1 m of 0.2 m) on the tray
-    assert cr.laid_fraction(SimpleNamespace(s=s, contact_mask=mask)) == pytest.approx(0.5)
-    mask[12] = True                            # a lone node in contact is no length on the tray
-    assert cr.laid_fraction(SimpleNamespace(s=s, contact_mask=mask)) == pytest.approx(0.5)
+    strip = SimpleNamespace(s=s, contact_mask=mask)
+    assert cr.laid_fraction(strip) == pytest.approx(0.5) and cr.touching_fraction(strip) == pytest.approx(0.5)
+    mask[:3] = False                           # a curled tip rises off the tray: laid still, not touching
+    assert cr.laid_fraction(strip) == pytest.approx(0.5) and cr.touching_fraction(strip) == pytest.approx(0.35)
+    mask[12] = True                            # the lift-off line at a lone node in contact
+    assert cr.laid_fraction(strip) == pytest.approx(0.6) and cr.touching_fraction(strip) == pytest.approx(0.35)
+    mask[:] = False                            # hanging in the air
+    assert cr.laid_fraction(strip) == 0.0 and cr.touching_fraction(strip) == 0.0
     from cell.supervisor import Event, State, Transition
     trs = [Transition(1.0, State.PLAN, Event.ENTER_TRANSPORT, State.TRANSPORT, "planned"),
            Transition(5.0, State.TIP_ROLL, Event.DIVERGED, State.RECOVER,
