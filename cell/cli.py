@@ -17,6 +17,7 @@ from planning.validate import ConfigError
 COMMANDS: dict[str, tuple[str, str]] = {
     "plan": ("cell.commands.plan", "plan a placement job: elastica stages I-III, JSON and plot"),
     "run": ("cell.commands.run", "run a placement job on the cell (or --dry-run on the mocks)"),
+    "measure": ("cell.commands.measure", "measure the held strip's bending stiffness on the cell (cantilever sag)"),
     "replay": ("cell.commands.replay", "re-run perception and decisions on a recorded session MCAP"),
     "calibrate": ("vision.commands.calibrate", "camera intrinsics from board images"),
     "register": ("vision.commands.register", "register the tray or the camera in the robot base frame"),

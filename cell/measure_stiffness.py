@@ -52,6 +52,7 @@ class MeasurePlan:
     mirrored: list                       # per view
     lowest_clamp: float                  # m, lowest finger exit point along the sampled path
     view_margin_px: float                # the views' envelopes' smallest distance to the image border
+    clutter_px: int = 0                  # strip-coloured blob pixels behind the views' envelopes
 
 
 @dataclass
@@ -76,7 +77,8 @@ class StiffnessMeasurement:
                 "mirrored": [bool(v.mirrored) for v in self.views],
                 **({} if self.plan is None else {"height": self.plan.height, "centre": self.plan.centre,
                                                  "lowest_clamp": self.plan.lowest_clamp,
-                                                 "view_margin_px": self.plan.view_margin_px}),
+                                                 "view_margin_px": self.plan.view_margin_px,
+                                                 "clutter_px": self.plan.clutter_px}),
                 **self.extra}
 
 
@@ -110,14 +112,12 @@ def view_clamps(x: float, height: float) -> list[tuple[tuple[float, float, float
     return [((x, height, 0.0), False), ((x, height, math.pi), False)]
 
 
-def measuring_height(job, L_f: float, camera, margin_px: float = VIEW_MARGIN_PX) -> float:
-    """The clamp height: the job's start height where it is allowed, else the nearest allowed one.
-    Allowed: the whole free length hanging straight down stays ``job.clearance`` plus a thickness
-    above the tray, and a strip curled up CURL_RISE L_f above the clamp stays in the image."""
+def height_range(job, L_f: float, camera, margin_px: float = VIEW_MARGIN_PX) -> tuple[float, float]:
+    """The clamp heights allowed: the whole free length hanging straight down stays
+    ``job.clearance`` plus a thickness above the tray, and a strip curled up CURL_RISE L_f above
+    the clamp stays in the image (on the image's vertical through the start)."""
     p = job.plane
-    start_y = job.start.z - p.z
     lo = job.surface.height + job.clearance + job.dlo.thickness + L_f
-    # the highest clamp whose curl allowance stays in view, on the image's vertical through the start
     x0 = (job.start.x - p.x) * math.cos(p.yaw) + (job.start.y - p.y) * math.sin(p.yaw)
     hi = None
     for y in np.linspace(lo + 0.5, lo, 201):            # from 0.5 m above the lowest, downwards
@@ -127,31 +127,61 @@ def measuring_height(job, L_f: float, camera, margin_px: float = VIEW_MARGIN_PX)
     if hi is None:
         raise MeasureError(f"no measuring height: a {L_f * 1e3:.0f} mm strip hanging {job.clearance * 1e3:.0f} mm "
                            f"above the tray (clamp at {lo:.3f} m) is not in the camera's view")
-    return float(min(max(start_y, lo), hi))
+    return float(lo), hi
+
+
+def measuring_height(job, L_f: float, camera, margin_px: float = VIEW_MARGIN_PX) -> float:
+    """The preferred clamp height: the job's start height where it is allowed, else the nearest."""
+    lo, hi = height_range(job, L_f, camera, margin_px)
+    return float(min(max(job.start.z - job.plane.z, lo), hi))
+
+
+def busy_mask(image, dlo, camera, clamp) -> np.ndarray:
+    """Where the background holds something of about the strip's colour and thicker than it (food-
+    coloured clutter): a strip seen in front of it cannot be told from it. Bool (H, W)."""
+    import cv2
+    img = np.asarray(image)
+    c = np.asarray(dlo.color_bgr, float)
+    mpp = camera.metres_per_pixel(np.asarray(clamp[:2], dtype=float))
+    k = int(2 * round(1.25 * max(2.0, dlo.thickness / mpp)) + 1)
+    loose = cv2.inRange(img, np.clip(c - 70, 0, 255), np.clip(c + 70, 0, 255))
+    loose = cv2.morphologyEx((loose > 0).astype(np.uint8), cv2.MORPH_CLOSE,
+                             cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    return cv2.morphologyEx(loose, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
 
 
 def plan_measurement(job, L_f: float, geometry, kin, camera, q_from, *, margin_px: float = VIEW_MARGIN_PX,
-                     tilt_step: float = TILT_STEP) -> MeasurePlan:
+                     tilt_step: float = TILT_STEP, busy: np.ndarray | None = None) -> MeasurePlan:
     """The waypoints (joints) of the measurement from ``q_from`` and back, checked before any motion.
 
-    The views' centre is the plane x that keeps both views' envelopes farthest inside the image
-    among those the arm reaches; each waypoint's IK is seeded by the previous one and must not
+    The clamp (x, height) is the one with the least strip-coloured clutter (``busy``, a frame's
+    ``busy_mask``) behind both views' envelopes, then the job's start height, then the widest
+    margin to the image border, among those the arm reaches; each waypoint's IK is seeded by the previous one and must not
     jump (a configuration change would swing the strip anywhere)."""
-    y = measuring_height(job, L_f, camera, margin_px)
-    # the plane x range the image covers at that height
-    v = camera.project(np.array([[0.0, y]]))[0, 1]
-    xr = camera.pixel_to_plane(np.array([[margin_px, v], [camera.width - 1 - margin_px, v]]))[:, 0]
+    lo, hi = height_range(job, L_f, camera, margin_px)
+    pref = min(max(job.start.z - job.plane.z, lo), hi)
     cands = []
-    for c in np.linspace(min(xr), max(xr), 61):
-        m = min(_margin_px(camera, view_envelope(cl, L_f)) for cl, _ in view_clamps(c, y))
-        if m >= margin_px:
-            cands.append((m, float(c)))
+    for y in sorted({pref, *np.linspace(lo, hi, 5).tolist()}):
+        # the plane x range the image covers at that height
+        v = camera.project(np.array([[0.0, y]]))[0, 1]
+        xr = camera.pixel_to_plane(np.array([[margin_px, v], [camera.width - 1 - margin_px, v]]))[:, 0]
+        for c in np.linspace(min(xr), max(xr), 41):
+            m = min(_margin_px(camera, view_envelope(cl, L_f)) for cl, _ in view_clamps(c, y))
+            if m < margin_px:
+                continue
+            clutter = 0
+            if busy is not None:
+                for cl, _ in view_clamps(c, y):
+                    x0, y0, x1, y1 = envelope_box_px(camera, cl, L_f, 0.0)
+                    clutter += int(busy[y0:y1, x0:x1].sum())
+            # the least clutter behind the views, then the preferred height, then the widest margin
+            cands.append((clutter, abs(y - pref) > 1e-9, -m, float(c), float(y)))
     if not cands:
-        raise MeasureError(f"no measuring pose: both {L_f * 1e3:.0f} mm cantilevers (at {y:.3f} m) do not fit "
-                           f"in the camera's view together (fix: a wider view or a shorter strip)")
-    cands.sort(reverse=True)
+        raise MeasureError(f"no measuring pose: both {L_f * 1e3:.0f} mm cantilevers do not fit in the camera's "
+                           f"view together (fix: a wider view or a shorter strip)")
+    cands.sort()
     why = ""
-    for m, c in cands[:12]:
+    for clutter, _, m, c, y in cands[:12]:
         try:
             wps, lowest = _waypoints(job, L_f, geometry, kin, np.asarray(q_from, dtype=float), c, y, tilt_step)
         except MeasureError as e:
@@ -159,7 +189,8 @@ def plan_measurement(job, L_f: float, geometry, kin, camera, q_from, *, margin_p
             continue
         vc = view_clamps(c, y)
         return MeasurePlan(height=y, centre=c, waypoints=wps, clamps=[cl for cl, _ in vc],
-                           mirrored=[mi for _, mi in vc], lowest_clamp=lowest, view_margin_px=m)
+                           mirrored=[mi for _, mi in vc], lowest_clamp=lowest, view_margin_px=-m,
+                           clutter_px=clutter)
     raise MeasureError(f"no measuring pose the arm reaches safely: {why}")
 
 
@@ -168,7 +199,7 @@ def _waypoints(job, L_f, geometry, kin, q0, c, y, tilt_step):
     poses = []                                   # (label, (x, y, phi), view)
 
     def tilt(x, a, b, label):
-        n = max(1, int(math.ceil(abs(b - a) / tilt_step - 1e-9)))
+        n = max(1, math.ceil(abs(b - a) / tilt_step - 1e-9))
         for i in range(1, n + 1):
             poses.append((label, (x, y, a + (b - a) * i / n), None))
 
@@ -217,8 +248,8 @@ def envelope_box_px(camera, clamp, L_f: float, pad_px: float = 8.0):
     """(x0, y0, x1, y1) pixel box around the view's envelope and the fingers."""
     px = camera.project(view_envelope(clamp, L_f))
     (x0, y0), (x1, y1) = px.min(0) - pad_px, px.max(0) + pad_px
-    return (max(0, int(x0)), max(0, int(y0)), min(camera.width, int(math.ceil(x1))),
-            min(camera.height, int(math.ceil(y1))))
+    return (max(0, int(x0)), max(0, int(y0)), min(camera.width, math.ceil(x1)),
+            min(camera.height, math.ceil(y1)))
 
 
 def strip_mask(image, segmenter, camera, clamp, dlo, L_f: float) -> np.ndarray:
@@ -337,9 +368,18 @@ def measure(cell, *, L_f: float | None = None, length: float | None = None, hold
         raise MeasureError("the cell has no camera model or geometry")
     st = cell.loop.last_state
     q_from = np.asarray(st.q if st is not None else cell.streamer.js.q, dtype=float)
-    plan = plan_measurement(job, L_f, geo, cell.p.kin, camera, q_from)
+    busy = None
+    t_look = cell.clock.now() + 0.5
+    while busy is None and cell.clock.now() < t_look:       # a look at the background first
+        cell._tick()
+        frame = cell._new_frame() if not cell.realtime else cell._latest_frame_rt()
+        if frame is not None:
+            busy = busy_mask(frame.image, dlo, camera, tuple(cell._gripper_pose_in_plane()))
+        elif cell.realtime:
+            _time.sleep(0.01)
+    plan = plan_measurement(job, L_f, geo, cell.p.kin, camera, q_from, busy=busy)
     cell._event("stiffness_plan", height=plan.height, centre=plan.centre, lowest_clamp=plan.lowest_clamp,
-                view_margin_px=plan.view_margin_px, clamps=[list(c) for c in plan.clamps], L_f=L_f)
+                view_margin_px=plan.view_margin_px, clutter_px=plan.clutter_px, clamps=[list(c) for c in plan.clamps], L_f=L_f)
     segm = _segmenter(cell, job)
     pts: dict[int, list] = {0: [], 1: []}
     clamps: dict[int, list] = {0: [], 1: []}
