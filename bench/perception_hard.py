@@ -97,8 +97,9 @@ def main() -> int:
 
         seg = YoloSegmenter(Path(a.models) / "segmenter.pt", precision=a.precision)
     P = pl.Perception(None, cam, seg, regressor=rg.load(Path(a.models) / "regressor.pt", threads=1), threads=1)
-    limits = {k: getattr(pl, k) for k in ("MASK_EXPLAINED_MIN", "BAND_COVERED_MIN", "GRIPPER_GAP_MAX_FRAC", "END_GAP_MAX")}
-    off = {"MASK_EXPLAINED_MIN": 0.0, "BAND_COVERED_MIN": 0.0, "GRIPPER_GAP_MAX_FRAC": math.inf, "END_GAP_MAX": math.inf}
+    off = {"MASK_EXPLAINED_MIN": 0.0, "BAND_COVERED_MIN": 0.0, "GRIPPER_GAP_MAX_FRAC": math.inf, "END_GAP_MAX": math.inf,
+           "END_GAP_SOFT": math.inf}
+    limits = {k: getattr(pl, k) for k in off}
     faults = [f for f in a.faults.split(",") if f]
     if set(faults) - set(FAULTS):
         ap.error(f"--faults: unknown {sorted(set(faults) - set(FAULTS))} (use {', '.join(FAULTS)})")

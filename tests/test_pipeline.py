@@ -321,7 +321,7 @@ def _limits_off(monkeypatch):
     from vision import pipeline as pl
 
     for k, v in (("MASK_EXPLAINED_MIN", 0.0), ("BAND_COVERED_MIN", 0.0), ("GRIPPER_GAP_MAX_FRAC", math.inf),
-                 ("END_GAP_MAX", math.inf)):
+                 ("END_GAP_MAX", math.inf), ("END_GAP_SOFT", math.inf)):
         monkeypatch.setattr(pl, k, v)
 
 

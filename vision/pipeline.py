@@ -42,9 +42,14 @@ BAND_COVERED_MIN = 0.85       # ... of the estimated centreline (outside the fin
 # the mask must reach the fingers (a look-alike elsewhere does not), though a shadow or the fingers
 # themselves may hide the last stretch: within this fraction of the free length plus the thickness
 GRIPPER_GAP_MAX_FRAC = 0.15
-# clean and live-style renders: the estimate's gripper end within 3.8 mm of the fingers on every
-# confident frame; a fit pulled onto a look-alike leaves them by 7-25 mm
-END_GAP_MAX = 0.005           # m
+# the estimate's gripper end at the planned fingers: within 3.8 mm on every confident frame of the
+# clean and live-style renders, but up to 17 mm in a dry run's loop (the robot is not exactly at
+# the planned node); a fit pulled onto a look-alike leaves them by 7-25 mm. So: never beyond
+# END_GAP_MAX, and not beyond END_GAP_SOFT where the mask does not reach the fingers either (more
+# than FINGER_GAP_SOFT beyond the thickness; the loop's masks reach them within 1.5 mm)
+END_GAP_MAX = 0.015           # m
+END_GAP_SOFT = 0.005          # m
+FINGER_GAP_SOFT = 0.004       # m
 
 
 # the longest camera time a mask is carried to the next frame without the segmenter, and the
@@ -78,6 +83,9 @@ def unexplained(xp: Explained, thickness: float, free_length: float) -> list[str
         out.append(f"the mask ends {xp.gripper_gap * 1000:.0f} mm from the fingers")
     if xp.end_gap > END_GAP_MAX:
         out.append(f"the estimate's gripper end {xp.end_gap * 1000:.0f} mm from the fingers")
+    elif xp.end_gap > END_GAP_SOFT and xp.gripper_gap > FINGER_GAP_SOFT + thickness:
+        out.append(f"the estimate's gripper end {xp.end_gap * 1000:.0f} mm from the fingers and the mask "
+                   f"{xp.gripper_gap * 1000:.0f} mm (not the held strip?)")
     return out
 
 
