@@ -79,8 +79,8 @@ def hanging_shape(dlo, surface, curl: float, gripper, gravity_scale: float = 1.0
 
 
 def _across(shape_xy, gripper) -> np.ndarray:
-    """Signed distance of each point from the line through the gripper along its tangent (> 0 on
-    the tangent's right, where a hanging tip of positive curl is NOT: a positive curl swings it left)."""
+    """Signed distance of each point from the line through the gripper along its tangent, > 0 on
+    the tangent's right (plane +x for a vertical gripper; a positive curl swings the tip to < 0)."""
     g = np.asarray(gripper, dtype=float)
     t = np.array([math.cos(g[2]), math.sin(g[2])])
     d = np.asarray(shape_xy, dtype=float)[:, :2] - g[:2]

@@ -144,9 +144,9 @@ def default_cases(bound: float = 0.3, resolution: float = 0.03, bow: float = 0.0
     return cases
 
 
-def _compare(strip, node, L_f_plan: float) -> float:
-    """Largest distance between the strip's free part and the planned shape at the same arclength
-    fraction (the planned strip may be a press margin shorter than the true one)."""
+def _compare(strip, node) -> tuple[float, float]:
+    """(absolute, about the tip): the largest distance between the strip's free part and the planned
+    shape at the same arclength fraction (the planned strip may be a press margin shorter)."""
     sh = np.asarray(node.shape, dtype=float)
     u_plan = np.linspace(0.0, 1.0, len(sh))
     p = strip.shape()
@@ -189,7 +189,7 @@ def follow_case(job, plan, case: Case, *, substeps: int = 4, gravity_scale: floa
         p = strip.shape()
         if not math.isfinite(touch_off):
             touch_off = float(p[0, 0] - np.asarray(n.shape)[0, 0])
-        errors.append(_compare(strip, n, job.dlo.free_length)[1])
+        errors.append(_compare(strip, n)[1])
         idx.append(i)
         b_plan = bow_of(n.shape)
         if n.stage == 2 and wrong < 0 and abs(b_plan) > BOW_VISIBLE and bow_of(p[:, :2]) * b_plan <= 0.0:

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from _cell_util import JOBS
 
 from cell import curl as C
 from cell.config import RecoveryConfig
@@ -17,8 +18,6 @@ from planning import continuation as K
 from planning import frames
 from planning.job import load_job
 from planning.planner import Planner, PlannerSettings, PlanningError
-
-from _cell_util import JOBS
 
 
 def _cell_plan(job, geometry=None):
@@ -70,7 +69,7 @@ def test_a_plan_that_cannot_guarantee_its_bow_is_refused(default):
 
 
 def test_the_turned_tool_is_the_same_path_with_the_last_joint_turned_by_pi(default):
-    job, pj, plan = default
+    _, pj, plan = default
     geo = dataclasses.replace(frames.CellGeometry(), tool_turned=True)
     g = [0.01, 0.2, 1.3]
     a, b = frames.plane_T_tcp(g, frames.CellGeometry()), frames.plane_T_tcp(g, geo)

@@ -376,7 +376,7 @@ def test_heavy_curved_cantilever_matches_an_independent_bvp(curl, grad, phi_g, s
     dev = np.max(np.hypot(p[:, 0] - g[0] - np.interp(sim.s, s, x), p[:, 1] - g[1] - np.interp(sim.s, s, y)))
     assert dev < 2e-4 * sim.Lf, f"{dev / sim.Lf:.2e} L_f"
     # gravity matters here: the unloaded strip is far from it
-    s0, x0, y0, _ = _integrated_rest_shape(me, sim, g)
+    _, x0, y0, _ = _integrated_rest_shape(me, sim, g)
     assert np.hypot(x0[0] - g[0] - x[0], y0[0] - g[1] - y[0]) > 10 * dev
 
 
