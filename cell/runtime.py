@@ -1060,7 +1060,7 @@ class CellRun:
             if dec is not None and dec.verdict is Verdict.RECOVER:
                 self.sup.fire(Event.DIVERGED, dec.reason)
                 return
-            slipped = self._slip_seen(stage)
+            slipped = self._slip_seen(stage) if dec is not None else ""     # new frames only
             if slipped and self.recoveries < self.cfg.recovery.max_recoveries:
                 self.sup.fire(Event.DIVERGED, slipped)
                 return
