@@ -37,8 +37,10 @@ ROOT = Path(__file__).resolve().parents[1]
 HZ = WIRE_WATCHDOG_HZ            # the wire dry run's watchdog (a loaded 2-core host stalls past 100 ms)
 REST = 1e-3                      # rad/s
 MOVING = 0.2                     # rad/s on joint 0
-# the simulator's own lag behind the wall clock on a loaded host, on top of the watchdog period
-SIM_LAG = 0.4
+# wall-clock slack on top of the watchdog period: a starved simulator's clock stalls (its controller
+# time is the judge of the watchdog, and is checked tightly: see _watchdog_stop_ctl_time)
+SIM_LAG = 2.0
+CTL_SLACK = 0.05                 # controller s: status read before the signal, a cycle or two
 OPTS = {"priority": None, "lock_memory": False, "start_timeout": 45.0, "v_max": np.full(6, 0.5),
         "a_max": np.full(6, 2.0), "stale_limit": 150}
 
@@ -60,6 +62,15 @@ def _moving(sim, limits=None, hz=HZ) -> ControlProcess:
     moving = wait_until(lambda: abs(cp.state().dq[0]) > MOVING or bool(cp.fault()), 15.0)
     assert moving and not cp.fault(), f"the arm did not start moving: {cp.fault()!r} {sim.status()['events'][-4:]}"
     return cp
+
+
+def _watchdog_stop_ctl_time(status: dict) -> float | None:
+    """Controller time of the 'program stopped: watchdog timeout' event in a status, if any."""
+    for e in status["events"]:
+        t, _, text = e.partition(" ")
+        if text == "program stopped: watchdog timeout":
+            return float(t)
+    return None
 
 
 def _stopped_and_rest(sim, t0: float, timeout: float):
@@ -84,15 +95,21 @@ def _stopped_and_rest(sim, t0: float, timeout: float):
 def test_a_dead_or_hung_child_mid_motion_is_stopped_by_the_controllers_watchdog(sim, sig):
     cp = _moving(sim)
     try:
-        assert sim.status()["runtime_state"] == "PLAYING"
+        before = sim.status()
+        assert before["runtime_state"] == "PLAYING", before
         t0 = time.monotonic()
         os.kill(cp.pid, sig)
         limit = 1.0 / HZ + SIM_LAG
         stopped, rest, st = _stopped_and_rest(sim, t0, limit + 2.0)
         assert stopped is not None, f"the controller never stopped the program: {st['events'][-4:]}"
         assert st["reason"] == "watchdog timeout", f"stopped for another reason: {st['reason']!r}"
-        assert stopped <= limit, f"program stopped {stopped:.3f} s after the signal (watchdog {1 / HZ:.2f} s)"
-        assert rest is not None and rest <= limit, f"arm at rest only after {rest} s"
+        assert stopped <= limit, f"program stopped {stopped:.3f} s (wall) after the signal"
+        assert rest is not None and rest <= limit, f"arm at rest only after {rest} s (wall)"
+        # on the controller's own clock: within the watchdog period of the last kick
+        t_ctl = _watchdog_stop_ctl_time(st)
+        assert t_ctl is not None, st["events"][-4:]
+        assert t_ctl - before["t"] <= 1.0 / HZ + CTL_SLACK, \
+            f"stopped {t_ctl - before['t']:.3f} s (controller time) after the signal, watchdog {1 / HZ:.2f} s"
         if sig == signal.SIGKILL:
             assert wait_until(lambda: "control process died (SIGKILL)" in cp.fault(), 5.0), cp.fault()
         else:
