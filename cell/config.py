@@ -86,6 +86,9 @@ class RecoveryConfig:
     # from a wrong observation
     observe_frames: int = 5
     observe_s: float = 1.5
+    # LOAD measures the held strip's EI from its cantilever sag (cell/measure_stiffness.py) and
+    # PLAN plans with it (the plan's forces scale with EI); the session records both EIs
+    measure_stiffness: bool = False
 
     def touch_lift(self, free_length: float) -> float:
         """m: how far above the first stage II node the transport ends (PlannerSettings.touch_lift)."""
@@ -313,6 +316,7 @@ def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
         stale_limit=r.num("stale_limit", dr.stale_limit, gt=0.0),
         observe_frames=r.integer("observe_frames", dr.observe_frames, ge=1, le=100),
         observe_s=r.num("observe_s", dr.observe_s, gt=0.0, le=30.0),
+        measure_stiffness=r.boolean("measure_stiffness", dr.measure_stiffness),
     )
     se = f.sub("session", {})
     se.unknown(set(SessionConfig.__dataclass_fields__))

@@ -37,6 +37,7 @@ JUMP_MAX = 1.2                   # rad, a joint move larger than this between wa
 CURL_RISE = 0.25                 # of L_f: how far above the clamp a curled cantilever's tip may rise (envelope)
 VIEW_MARGIN_PX = 12.0
 PATH_SAMPLES = 12                # FK samples per joint move for the clearance check
+MERGE_TOL = 0.12                 # rad: a joint move may replace the fine chain of tilts it stays this close to
 
 
 class MeasureError(RuntimeError):
@@ -216,7 +217,25 @@ def _waypoints(job, L_f, geometry, kin, q0, c, y, tilt_step):
     P0 = plane_T_base @ kin.fk(q0)
     # the load pose itself may hang the strip lower (LOAD put it there): not below it on the way
     floor0 = min(floor, float(P0[1, 3] + geometry.gripper.tcp_depth * P0[1, 2]) - 1e-6)
-    for i, (label, g, view) in enumerate(poses + [("back to the load pose", None, None)]):
+    def segment(q, qn, label, fl):
+        """The sampled joint path q -> qn inside the workspace, the finger exit point above ``fl``;
+        returns the lowest exit point."""
+        low = math.inf
+        for s_ in np.linspace(0.0, 1.0, PATH_SAMPLES + 1)[1:]:
+            T = kin.fk(q + s_ * (qn - q))
+            if np.any(T[:3, 3] < ws[:3]) or np.any(T[:3, 3] > ws[3:]):
+                raise MeasureError(f"{label}: the TCP leaves the workspace box")
+            P = plane_T_base @ T
+            exit_y = float(P[1, 3] + geometry.gripper.tcp_depth * P[1, 2])   # TCP z points into the strip
+            low = min(low, exit_y)
+            if exit_y < fl - 1e-9:
+                raise MeasureError(f"{label}: the finger exit point passes {exit_y:.3f} m, the strip's free "
+                                   f"length could reach the tray (needs {floor:.3f} m)")
+        return low
+
+    allp = poses + [("back to the load pose", None, None)]
+    last = len(allp) - 1
+    for i, (label, g, view) in enumerate(allp):
         if g is None:
             qn = q0
         else:
@@ -228,19 +247,31 @@ def _waypoints(job, L_f, geometry, kin, q0, c, y, tilt_step):
         jump = float(np.max(np.abs(qn - q)))
         if jump > JUMP_MAX:
             raise MeasureError(f"{label}: a joint would turn {jump:.2f} rad (a change of arm configuration)")
-        for s in np.linspace(0.0, 1.0, PATH_SAMPLES + 1)[1:]:
-            T = kin.fk(q + s * (qn - q))
-            if np.any(T[:3, 3] < ws[:3]) or np.any(T[:3, 3] > ws[3:]):
-                raise MeasureError(f"{label}: the TCP leaves the workspace box")
-            P = plane_T_base @ T
-            exit_y = float(P[1, 3] + geometry.gripper.tcp_depth * P[1, 2])   # TCP z points into the strip
-            lowest = min(lowest, exit_y)
-            if exit_y < (floor0 if i in (0, len(poses)) else floor) - 1e-9:
-                raise MeasureError(f"{label}: the finger exit point passes {exit_y:.3f} m, the strip's free "
-                                   f"length could reach the tray (needs {floor:.3f} m)")
+        lowest = min(lowest, segment(q, qn, label, floor0 if i in (0, last) else floor))
         out.append((label, qn, view))
         q = qn
-    return out, float(lowest)
+    # rest-to-rest moves cost time: between the poses that must be reached (the views, the first
+    # and last hanging ones, the load pose) one joint move where it stays within MERGE_TOL of the
+    # fine chain of in-plane poses (and passes the same checks), the fine chain where it does not
+    must = [0] + [i for i, (_, _, v) in enumerate(out) if v is not None] + [last - 1, last]
+    merged, j, qa = [], -1, q0
+    for k in sorted(set(must)):
+        qk = out[k][1]
+        chain = [qa] + [out[m][1] for m in range(j + 1, k + 1)]
+        seg = np.cumsum([0.0] + [float(np.linalg.norm(chain[m + 1] - chain[m])) for m in range(len(chain) - 1)])
+        ok = len(chain) > 2
+        if ok:
+            frac = seg / max(seg[-1], 1e-12)
+            dev = max(float(np.max(np.abs(chain[m] - (qa + frac[m] * (qk - qa))))) for m in range(len(chain)))
+            ok = dev < MERGE_TOL
+        if ok:
+            try:
+                segment(qa, qk, out[k][0], floor0 if k in (0, last) or j < 0 else floor)
+            except MeasureError:
+                ok = False
+        merged += [out[k]] if ok else out[j + 1:k + 1]
+        j, qa = k, qk
+    return merged, float(lowest)
 
 
 # ---------------------------------------------------------------------- perception of one frame
@@ -433,6 +464,23 @@ def with_measured_EI(job, m: StiffnessMeasurement):
     return dataclasses.replace(job, dlo=dataclasses.replace(job.dlo, EI=float(m.fit.EI)))
 
 
+def at_load(cell) -> str:
+    """LOAD's measurement (``recovery.measure_stiffness``): the job plans with the measured EI from
+    here on; a measurement that cannot be made (MeasureError, a failed fit) leaves the profile's
+    EI and says so. Faults (the gate, the link) propagate. Returns the note for LOAD's cause."""
+    EI0 = float(cell.job.dlo.EI)
+    try:
+        m = measure(cell)
+    except (MeasureError, ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
+        cell._event("stiffness_failed", reason=f"{type(e).__name__}: {e}", planned_with="profile", EI_planned=EI0)
+        return f"; stiffness not measured ({e}): planned with the profile's EI {EI0:.3g} N m^2"
+    cell._stiffness = m
+    cell.job = with_measured_EI(cell.job, m)
+    cell._event("stiffness_measured", **m.to_dict(), planned_with="measured", EI_planned=float(m.fit.EI))
+    return (f"; EI measured {m.fit.EI:.3g} N m^2 +- {100 * m.fit.EI_rel_sigma:.1f} % (profile {EI0:.3g}, "
+            f"load ratio {m.fit.load_ratio:.3g}): planned with it")
+
+
 @dataclass
 class MeasureRunResult:
     measurement: StiffnessMeasurement | None
@@ -459,6 +507,8 @@ def run_measurement(cell, **kw) -> MeasureRunResult:
             step()
         if cell.sup.state is not State.PLAN:
             reason = cell.sup.reason()
+        elif getattr(cell, "_stiffness", None) is not None:    # LOAD measured it (recovery.measure_stiffness)
+            m = cell._stiffness
         else:
             try:
                 m = measure(cell, **kw)
@@ -485,7 +535,8 @@ def run_measurement(cell, **kw) -> MeasureRunResult:
                 th.join(timeout=2.0)
         cell._log_state(force=True)
     if m is not None:
-        cell._event("stiffness_measured", **m.to_dict())
+        if getattr(cell, "_stiffness", None) is not m:
+            cell._event("stiffness_measured", **m.to_dict())
     else:
         cell._event("stiffness_failed", reason=reason)
     return MeasureRunResult(measurement=m, state=cell.sup.state.value, reason=reason,

@@ -721,6 +721,9 @@ class CellRun:
         self._event("length_measured", planned=L_f, measured=measured, planned_now=self.job.dlo.free_length,
                     corrected=measured is not None and abs(measured - L_f) > self.cfg.recovery.length_tolerance * L_f)
         cause += self._pick_bow()
+        if self.cfg.recovery.measure_stiffness:     # EI from the cantilever sag: PLAN plans with it
+            from cell.measure_stiffness import at_load
+            cause += at_load(self)
         self.sup.fire(Event.LOADED, cause)
 
     def _pick_bow(self) -> str:
