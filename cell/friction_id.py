@@ -31,6 +31,7 @@ class TipSample:
     planned_tip_x: float    # m, where the plan pins it
     psi: float              # rad, planned contact force direction
     normal_angle: float = math.pi / 2
+    error: float = math.nan  # the closed loop's accuracy error of that frame (nan: not decided)
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,7 @@ class Slip:
     angles: tuple                # rad, |psi - alpha| at the frames where the tip moved
     signed_angle_onset: float    # rad, psi - alpha at the onset frame
     samples: int = 0
+    error_before: float = math.nan   # accuracy error of the last decided frame before the onset
 
 
 @dataclass(frozen=True)
@@ -88,17 +90,26 @@ def find_slip(samples, min_slip: float = MIN_SLIP, confirm: int = CONFIRM,
     if onset > 0 and abs(dev[onset - 1]) >= step_moving and np.sign(dev[onset - 1]) == np.sign(dev[onset]):
         moving.insert(0, onset - 1)
     angles = tuple(abs(_angle(ss[i])) for i in moving)
+    before = [s.error for s in ss[:moving[0]] if math.isfinite(s.error)]
     return Slip(distance=float(dev[-1]), onset_t=float(ss[onset].t), angles=angles,
-                signed_angle_onset=_angle(ss[onset]), samples=len(ss))
+                signed_angle_onset=_angle(ss[onset]), samples=len(ss),
+                error_before=before[-1] if before else math.nan)
 
 
-def identify(slip: Slip, mu_job: float, safety: float = SAFETY, mu_floor: float = 0.02) -> FrictionId:
+def identify(slip: Slip, mu_job: float, safety: float = SAFETY, mu_floor: float = 0.02,
+             eps: float = math.inf) -> FrictionId:
     """The friction a slip shows: mu_true < tan(the smallest force angle at which the tip moved);
     the re-plan's mu is ``safety`` times that (never above the job's, never below ``mu_floor``:
-    a slip at a nearly normal force is not friction, see ``reason``)."""
+    a slip at a nearly normal force is not friction, see ``reason``). The planned force is the
+    true one only while the strip follows the plan: a slip that began after the shape had left
+    it (the last decided frame before the motion over ``eps``: another bow, a push) shows nothing."""
     if not slip.angles:
         raise ValueError("identify: the slip has no moving frame")
     a = float(min(slip.angles))
+    if math.isfinite(slip.error_before) and slip.error_before > eps:
+        return FrictionId(mu_job=float(mu_job), mu_upper=math.inf, mu=float(mu_job), angle=a, slip=slip.distance,
+                          reason=f"the shape had left the plan (accuracy error {slip.error_before:.1f} > eps "
+                                 f"{eps:.1f}) before the tip moved: the planned force is not the strip's")
     upper = math.tan(a)
     mu = min(float(mu_job), safety * upper)
     reason = ""

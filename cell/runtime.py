@@ -567,7 +567,7 @@ class CellRun:
             elif dec.verdict is Verdict.UNUSABLE:
                 self._event("estimate_rejected", frame=int(frame.index), reason=dec.reason)
             if dec.verdict is not Verdict.STALE:
-                self._note_tip(frame, node, est)
+                self._note_tip(frame, node, est, dec.error)
         self._record_estimate(frame, node, est, dec, latency)
         return dec
 
@@ -1158,7 +1158,7 @@ class CellRun:
                                f"{time.perf_counter() - t0:.2f} s{friction}")
 
     # ------------------------------------------------------------------ recovery: slip, bow, laid tip
-    def _note_tip(self, frame, node, est) -> None:
+    def _note_tip(self, frame, node, est, error: float = math.nan) -> None:
         """An estimate of the held strip on the tray: the observed tip against the planned one with
         the planned contact force direction (cell/friction_id.py). Perception's doubts about the
         fingers' end do not matter for the tip: a fit that explains the mask to 2 mm counts."""
@@ -1170,7 +1170,8 @@ class CellRun:
             return
         self.__dict__.setdefault("_tips", []).append(TipSample(
             t=float(frame.t), stage=int(node.stage), tip_x=float(base[0]), planned_tip_x=float(node.base[0]),
-            psi=float(node.psi), normal_angle=float(self.job.surface.normal_angle)))
+            psi=float(node.psi), normal_angle=float(self.job.surface.normal_angle),
+            error=float(error) if error is not None else math.nan))
 
     def _slip_seen(self, stage: int) -> str:
         """The tip moving along the tray while the gripper holds it (stages II/III): a slip."""
@@ -1194,10 +1195,10 @@ class CellRun:
         if slip is None:
             return ""
         surf = self.job.surface
-        fid = identify(slip, surf.mu)
+        fid = identify(slip, surf.mu, eps=self.closed.params.eps)
         self._event("friction_identified", recovery=self.recoveries, **fid.to_json(),
                     onset_t=slip.onset_t, angles_deg=[math.degrees(a) for a in slip.angles],
-                    signed_angle_onset_deg=math.degrees(slip.signed_angle_onset))
+                    signed_angle_onset_deg=math.degrees(slip.signed_angle_onset), error_before=slip.error_before)
         if fid.reason or fid.mu >= surf.mu:
             return ""
         scale = fid.mu / surf.mu

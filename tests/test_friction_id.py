@@ -1,6 +1,7 @@
 """cell/friction_id.py: the friction a slip seen in the shape shows (against a Coulomb oracle)."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -72,3 +73,14 @@ def test_motion_against_the_tangential_force_is_a_push():
 def test_the_slip_direction_follows_the_force():
     fid = identify(find_slip(coulomb_track(0.1, -np.linspace(0.0, 25.0, 120))), mu_job=0.5)
     assert not fid.reason and 0.1 < fid.mu_upper < 0.125
+
+
+def test_a_slip_after_the_shape_left_the_plan_shows_no_friction():
+    # the strip took another shape (error over eps) and only then did the tip move: the planned
+    # force direction is not the strip's, so the job's friction stands
+    s = coulomb_track(0.1, np.linspace(0.0, 25.0, 120))
+    s = [dataclasses.replace(x, error=20.0 if i > 10 else 1.0) for i, x in enumerate(s)]
+    fid = identify(find_slip(s), mu_job=0.5, eps=8.0)
+    assert "left the plan" in fid.reason and fid.mu == 0.5
+    ok = [dataclasses.replace(x, error=1.0) for x in s]
+    assert not identify(find_slip(ok), mu_job=0.5, eps=8.0).reason
