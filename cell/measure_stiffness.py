@@ -37,6 +37,7 @@ JUMP_MAX = 1.2                   # rad, a joint move larger than this between wa
 CURL_RISE = 0.25                 # of L_f: how far above the clamp a curled cantilever's tip may rise (envelope)
 VIEW_MARGIN_PX = 12.0
 PATH_SAMPLES = 12                # FK samples per joint move for the clearance check
+BUSY_COLOUR_DIST = 65.0          # BGR distance from the strip's colour that counts as a look-alike blob
 MERGE_TOL = 0.12                 # rad: a joint move may replace the fine chain of tilts it stays this close to
 
 
@@ -145,8 +146,11 @@ def busy_mask(image, dlo, camera, clamp) -> np.ndarray:
     c = np.asarray(dlo.color_bgr, float)
     mpp = camera.metres_per_pixel(np.asarray(clamp[:2], dtype=float))
     k = int(2 * round(1.25 * max(2.0, dlo.thickness / mpp)) + 1)
-    loose = cv2.inRange(img, np.clip(c - 70, 0, 255), np.clip(c + 70, 0, 255))
-    loose = cv2.morphologyEx((loose > 0).astype(np.uint8), cv2.MORPH_CLOSE,
+    # looser than the strip's mask (a blob's noisy rim passes the strip's tolerance in specks),
+    # closed (a textured blob's holes would leave a lace after the opening), then opened by a disc
+    # 2.5 strip thicknesses across: what is left is thicker than the strip
+    near = np.linalg.norm(img.astype(float) - c, axis=2) <= BUSY_COLOUR_DIST
+    loose = cv2.morphologyEx(near.astype(np.uint8), cv2.MORPH_CLOSE,
                              cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
     return cv2.morphologyEx(loose, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
 
@@ -310,13 +314,7 @@ def strip_mask(image, segmenter, camera, clamp, dlo, L_f: float) -> np.ndarray:
     mpp = camera.metres_per_pixel(np.asarray(clamp[:2], dtype=float))
     t_px = max(2.0, dlo.thickness / mpp)
     k = int(2 * round(1.25 * t_px) + 1)            # a disc 2.5 strip thicknesses across: no strip holds it
-    # blobs of a colour near the strip's (looser than the mask's: a blob's noisy rim passes the
-    # strip's tolerance in specks) over the whole frame, closed (a textured blob's holes would
-    # leave a lace after the opening), opened by that disc: what is left is thicker than the strip
-    loose = cv2.inRange(img, np.clip(c - 70, 0, 255), np.clip(c + 70, 0, 255))
-    loose = cv2.morphologyEx((loose > 0).astype(np.uint8), cv2.MORPH_CLOSE,
-                             cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
-    blob = cv2.morphologyEx(loose, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    blob = busy_mask(img, dlo, camera, clamp).astype(np.uint8)
     if blob.any():
         blob = cv2.dilate(blob, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
         m = m & (1 - blob)
@@ -326,6 +324,43 @@ def strip_mask(image, segmenter, camera, clamp, dlo, L_f: float) -> np.ndarray:
     if mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any():
         raise ValueError("mask touches the image edge (strip cut by the frame)")
     return mask
+
+
+def centred(points: np.ndarray, mask: np.ndarray, reach_px: float) -> np.ndarray:
+    """Centreline pixels (N, 2) moved along their local normal to the middle of the mask's run
+    across the strip there. A skeleton of a band an even number of pixels wide runs along one of
+    its two middle rows (skimage thins from one side): up to half a pixel off, always the same
+    way, which a stiff strip's few-mm sag reads as stiffness. The run's ends are pixel edges, so
+    its middle is unbiased."""
+    p = np.asarray(points, dtype=float)
+    if len(p) < 3:
+        return p
+    t = np.gradient(p, axis=0)
+    t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-9)
+    n = np.c_[-t[:, 1], t[:, 0]]
+    steps = np.arange(-reach_px, reach_px + 1e-9, 0.05)
+    q = p[:, None, :] + steps[None, :, None] * n[:, None, :]
+    ij = np.rint(q).astype(int)
+    H, W = mask.shape
+    inside = (ij[..., 0] >= 0) & (ij[..., 0] < W) & (ij[..., 1] >= 0) & (ij[..., 1] < H)
+    on = np.zeros(inside.shape, bool)
+    on[inside] = mask[ij[..., 1][inside], ij[..., 0][inside]]
+    out = p.copy()
+    mid = len(steps) // 2
+    for k in range(len(p)):
+        row = on[k]
+        if not row[mid]:
+            continue
+        lo = mid
+        while lo > 0 and row[lo - 1]:
+            lo -= 1
+        hi = mid
+        while hi < len(row) - 1 and row[hi + 1]:
+            hi += 1
+        if lo == 0 or hi == len(row) - 1:
+            continue                         # the run reaches past the search: not across the strip
+        out[k] = p[k] + 0.5 * (steps[lo] + steps[hi]) * n[k]
+    return out
 
 
 def sag_points(image, segmenter, camera, clamp, dlo, L_f: float) -> np.ndarray:
@@ -353,7 +388,7 @@ def sag_points(image, segmenter, camera, clamp, dlo, L_f: float) -> np.ndarray:
             cl = medial_axis.centreline(part, gripper_px=g_px)
         except medial_axis.MedialAxisError:
             continue
-        xy = camera.pixel_to_plane(cl.points)
+        xy = camera.pixel_to_plane(centred(cl.points, part, 2.0 * cl.thickness_px + 2.0))
         if not np.all(np.isfinite(xy)):
             raise ValueError("centreline does not meet the placement plane (camera model)")
         if cl.thickness_px * mpp > 2.0 * dlo.thickness:

@@ -48,14 +48,7 @@ def _measure(tmp_path, EI_true: float, scale: float, curl: float = 0.0, session=
     return res, q0, q_end, parts
 
 
-@pytest.mark.parametrize("EI_true, scale", [
-    (1e-3, 1.6),
-    # measured +18 % here: the seen centreline lies within 0.2 mm (mean) of the true strip, but
-    # biased ~0.2 mm against the kinematic clamp, and at 3e-2 the whole sag is 16 mm, so the fit
-    # (clamp pose fixed) reads the offset as stiffness (+12 % per 0.2 mm on the rod's own shape)
-    pytest.param(3e-2, 0.7, marks=pytest.mark.xfail(reason="a 0.2 mm perception offset reads as +12-18 % EI "
-                                                           "on a stiff strip", strict=False)),
-])
+@pytest.mark.parametrize("EI_true, scale", [(1e-3, 1.6), (3e-2, 0.7)])
 def test_measured_EI_within_15_percent_of_the_mocks_true_strip(tmp_path, EI_true, scale):
     t0 = time.perf_counter()
     res, q0, q_end, _ = _measure(tmp_path, EI_true, scale)
