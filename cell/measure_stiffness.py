@@ -86,12 +86,13 @@ class StiffnessMeasurement:
 
 # ---------------------------------------------------------------------- geometry (pure)
 def view_envelope(clamp, L_f: float) -> np.ndarray:
-    """Corners of the box a cantilever of free length ``L_f`` from ``clamp`` can occupy: from the
-    clamp out along the strip direction by L_f, from L_f below (meat-soft: hangs) to CURL_RISE L_f
+    """Corners of the box a cantilever of free length ``L_f`` from ``clamp`` can occupy: from
+    CURL_RISE L_f behind the clamp to L_f out along the strip direction, from L_f below (meat-soft: hangs) to CURL_RISE L_f
     above (a stiff strip curled upward)."""
     x, y, phi = clamp
     out = -math.cos(phi)                         # the strip sticks out against its clamp tangent
-    xs = (x, x + out * L_f)
+    # a meat-soft strip curls over right past the fingers and hangs a little behind them
+    xs = (x - out * CURL_RISE * L_f, x + out * L_f)
     ys = (y - L_f, y + CURL_RISE * L_f)
     return np.array([[a, b] for a in xs for b in ys])
 
@@ -296,20 +297,21 @@ def strip_mask(image, segmenter, camera, clamp, dlo, L_f: float) -> np.ndarray:
     H, W = img.shape[:2]
     box = envelope_box_px(camera, clamp, L_f)
     x0, y0, x1, y1 = box
-    raw = None
+    c = np.asarray(dlo.color_bgr, float)
+    # the strip's colour in the window; the segmenter (trained on hanging and lying strips, it may
+    # not know one sticking out sideways, or take a look-alike for it) only trims it where its
+    # mask holds most of those pixels
+    raw = np.zeros((H, W), bool)
+    raw[y0:y1, x0:x1] = cv2.inRange(img, np.clip(c - 40, 0, 255), np.clip(c + 40, 0, 255))[y0:y1, x0:x1] > 0
+    seg = None
     if segmenter is not None and getattr(segmenter, "takes_roi", False):
         seg = segmenter.segment(img, roi=box, whole_if_empty=False)
-        if seg.n_instances >= 1 and np.any(seg.mask):
-            raw = np.asarray(seg.mask, bool)
     elif segmenter is not None and not hasattr(segmenter, "color_bgr"):
         seg = segmenter.segment(img)
-        if seg.n_instances >= 1 and np.any(seg.mask):
-            raw = np.asarray(seg.mask, bool)
-    c = np.asarray(dlo.color_bgr, float)
-    if raw is None:
-        # the model may not know a strip sticking out sideways: its colour in the window
-        raw = np.zeros((H, W), bool)
-        raw[y0:y1, x0:x1] = cv2.inRange(img, np.clip(c - 40, 0, 255), np.clip(c + 40, 0, 255))[y0:y1, x0:x1] > 0
+    if seg is not None and seg.n_instances >= 1 and np.any(seg.mask) and raw.any():
+        near = cv2.dilate(np.asarray(seg.mask, np.uint8), np.ones((5, 5), np.uint8)) > 0
+        if (raw & near).sum() >= 0.5 * raw.sum():
+            raw &= near
     m = cv2.morphologyEx(raw.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     mpp = camera.metres_per_pixel(np.asarray(clamp[:2], dtype=float))
     t_px = max(2.0, dlo.thickness / mpp)
