@@ -274,7 +274,7 @@ def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
         home_speed=c.num("home_speed", dc.home_speed, gt=0.0, le=3.0),
         rest_speed=c.num("rest_speed", dc.rest_speed, gt=0.0),
         plan_speed=c.num("plan_speed", dc.plan_speed, gt=0.0, le=0.25),
-        watchdog_hz=c.num("watchdog_hz", dc.watchdog_hz, ge=2.0, le=500.0),
+        watchdog_hz=c.num("watchdog_hz", dc.watchdog_hz, ge=2.0, le=125.0),   # >= 4 control cycles
         contact_speed_scale=c.num("contact_speed_scale", dc.contact_speed_scale, gt=0.0, le=1.0),
     )
     p = f.sub("perception", {})

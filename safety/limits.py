@@ -108,7 +108,8 @@ TABLE: tuple[LimitSpec, ...] = (
               note="dry run only (DeadlineMonitor); refused on a real robot"),
     LimitSpec("check_links", "bool", True, None, None, looser="",
               note="false refused on a real robot (cell.config)"),
-    LimitSpec("watchdog_hz", "Hz", 10.0, 2.0, HW.control_hz, HW.control_hz, "the controller's 500 Hz cycle",
+    LimitSpec("watchdog_hz", "Hz", 10.0, 2.0, HW.control_hz / 4, HW.control_hz,
+              "the controller's 500 Hz cycle (a watchdog period of at least 4 of its cycles)",
               looser="down", note="Limits.watchdog_hz: the controller watchdog the control child arms; "
                                   "also control.watchdog_hz"),
 )

@@ -36,7 +36,7 @@ ROWS = {
     "camera_timeout": (0.5, 0.0, False, 2.0, "up", lambda L: L.camera_timeout),
     "max_missed": (10, 0, True, 100, "up", lambda L: L.max_missed),
     "miss_window": (1.0, 0.0, False, 10.0, "down", lambda L: L.miss_window),
-    "watchdog_hz": (10.0, 2.0, True, 500.0, "down", lambda L: L.watchdog_hz),
+    "watchdog_hz": (10.0, 2.0, True, 125.0, "down", lambda L: L.watchdog_hz),
 }
 SPECIAL = {"workspace", "keep_out", "check_links"}
 
