@@ -1235,7 +1235,10 @@ class CellRun:
         if est is None or node is None or int(node.stage) not in (2, 3) or base is None or not _finite(base) \
                 or int(getattr(est, "stage", 0) or 0) not in (2, 3):
             return ""
-        d = float(base[0]) - float(node.base[0])
+        # a curled strip's tip touches down meta.touch_offset from the plan's pinned tip on purpose
+        # (the plan aims the gripper against it, _touch_job): that is where it should lie
+        aim = float((self.plan.meta or {}).get("touch_offset", 0.0) or 0.0) if self.plan is not None else 0.0
+        d = float(base[0]) - (float(node.base[0]) + aim)
         if abs(d) <= TIP_TOLERANCE:
             return ""
         self._event("tip_off", recovery=self.recoveries, offset=d, tolerance=TIP_TOLERANCE, stage=int(node.stage))
