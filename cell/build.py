@@ -142,7 +142,12 @@ def wire_robot(cfg: CellConfig, kin, src: str = "", geometry=None, simulated: bo
     v = np.minimum(np.asarray(kin.v_max) * c.speed_scale, 0.5 * tcp / WIRE_LEVER)
     acc = np.minimum(np.asarray(kin.a_max) * c.speed_scale, 4.0 * v)    # full speed within 0.25 s
     cp = ControlProcess(dict(cfg.robot), dict(cfg.limits or {}), period=1.0 / c.rate_hz, v_max=v, a_max=acc,
-                        lookahead=c.lookahead, gain=c.gain, priority=None, lock_memory=False,
+                        lookahead=c.lookahead, gain=c.gain,
+                        # the lab cell's child takes SCHED_FIFO where permitted (drivers/rt.py says why
+                        # not otherwise) and locks its memory: a normal-priority child was seen silent
+                        # for ~150 ms on a loaded host, past a 10 Hz watchdog. The loopback simulator
+                        # and the mock arm are Python on the same cores: FIFO there would starve them
+                        priority=None if simulated else 80, lock_memory=not simulated,
                         stale_limit=max(stale, WIRE_STALE_CYCLES) if simulated else stale,
                         flange_T_tcp=kin.flange_T_tcp, geometry=geometry,
                         watchdog_hz=min(c.watchdog_hz, WIRE_WATCHDOG_HZ) if simulated else c.watchdog_hz)
