@@ -27,9 +27,10 @@ Rest (natural) curvature, in the placement plane with kappa = dphi/ds and s = 0 
 so the unloaded strip turns by ``rest_curvature`` from tip to end; positive curls
 counter-clockwise in the plane (seen with plane x to the right, y up). Real food is never
 straight and nobody knows the sign before it touches (DESIGN §5: the touch is a pitchfork
-decided by it). ``initial_bow`` is the amplitude of a half-sine offset of the hanging strip
-at the first reset (an imperfection of the starting shape, which picks a branch where the
-rest curvature is zero).
+decided by it). ``initial_bow`` b is a stress-free out-of-straightness of the free part,
+w(s) = b sin^2(pi s / L_f) along the tangent's left normal (zero at the tip and the clamp and
+level at the clamp, so the fingers do not undo it): the column imperfection that picks a
+branch where the rest curvature is zero. Both engines build it into the rest shape.
 """
 from __future__ import annotations
 

@@ -27,8 +27,8 @@ Model (placement plane (x, y) = MuJoCo world (x, z); gravity along -z; the plane
   clamp and the first segment's middle (2 EI / ds_f, as a clamped discrete rod has it).
 - the rest shape is built into the body orientations (the plugin's reference configuration): the
   natural curvature ``model_error.rest_kappa(s, L)`` integrated over each joint's midpoint cell,
-  plus ``initial_bow`` as a half-sine out-of-straightness of the free part (w(s) = b sin(pi s / L_f)
-  along the clamp tangent's left normal, tip and clamp on the axis). Both are stress-free, so an
+  plus ``initial_bow`` as an out-of-straightness of the free part (w(s) = b sin^2(pi s / L_f)
+  along the clamp tangent's left normal, tip and clamp on the axis, level at the clamp). Both are stress-free, so an
   unloaded held strip keeps them (the grasped segment is straightened by the fingers).
 - contact: a sphere of radius ``NODE_RADIUS`` at every node collides with the tray plane, which lies
   that radius below ``surface.height`` so that a node touching the tray sits on it, as the planner's
@@ -184,7 +184,8 @@ class MujocoStrip:
         cum = np.concatenate([[0.0], np.cumsum(0.5 * (k0[1:] + k0[:-1]) * np.diff(fine))])
         turn = np.interp(mid, fine, cum) - float(np.interp(self.Lf, fine, cum))
         b = float(me.initial_bow)
-        bow = np.where(mid < self.Lf, np.arctan(b * math.pi / self.Lf * np.cos(math.pi * mid / self.Lf)), 0.0)
+        # w = b sin^2(pi s / L_f) (ModelError's definition): w' = b (pi / L_f) sin(2 pi s / L_f)
+        bow = np.where(mid < self.Lf, np.arctan(b * math.pi / self.Lf * np.sin(2.0 * math.pi * mid / self.Lf)), 0.0)
         # the grasped segment is rigid and lies along the exit tangent (the fingers straighten it),
         # so the exit joint's rest turn is the half cell [L_f - ds/2, L_f] alone
         return np.where(mid < self.Lf, turn + bow, 0.0)
