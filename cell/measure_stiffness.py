@@ -30,7 +30,7 @@ import numpy as np
 
 from planning import frames
 from planning import heavy as hv
-from planning.stiffness import SagView, StiffnessFit, fit_stiffness
+from planning.stiffness import SagView, StiffnessFit, _dist_to_polyline, fit_stiffness, model_centreline
 
 TILT_STEP = math.radians(15.0)   # in-plane tilt per waypoint: joint moves between close poses stay near the plane path
 JUMP_MAX = 1.2                   # rad, a joint move larger than this between waypoints is a configuration change
@@ -38,6 +38,7 @@ CURL_RISE = 0.25                 # of L_f: how far above the clamp a curled cant
 VIEW_MARGIN_PX = 12.0
 PATH_SAMPLES = 12                # FK samples per joint move for the clearance check
 BUSY_COLOUR_DIST = 65.0          # BGR distance from the strip's colour that counts as a look-alike blob
+OUTLIER_M = 0.003                # m from the fitted rod: a point farther is not on the strip (refit without it)
 MERGE_TOL = 0.12                 # rad: a joint move may replace the fine chain of tilts it stays this close to
 
 
@@ -492,8 +493,24 @@ def measure(cell, *, L_f: float | None = None, length: float | None = None, hold
                              mirrored=plan.mirrored[i]))
     w = hv.weight_per_length(dlo)
     fit = fit_stiffness(views, w=w, L_f=L_f, length=length)
+    dropped = 0
+    for _ in range(2):
+        # a look-alike stick of the strip's colour in the window is a piece too: points farther than
+        # OUTLIER_M from the fitted rod are dropped and the rest fitted again
+        keep_views, n_drop = [], 0
+        for v in views:
+            model = model_centreline(v.clamp, EI=fit.EI, w=w, L_f=L_f, length=length,
+                                     curl=-fit.curl if v.mirrored else fit.curl)
+            ok = _dist_to_polyline(v.points, model) <= OUTLIER_M
+            n_drop += int((~ok).sum())
+            keep_views.append(dataclasses.replace(v, points=v.points[ok]))
+        if n_drop == 0 or any(len(v.points) < 0.5 * len(o.points) for v, o in zip(keep_views, views)):
+            break
+        views, dropped = keep_views, dropped + n_drop
+        fit = fit_stiffness(views, w=w, L_f=L_f, length=length)
     return StiffnessMeasurement(fit=fit, views=views, frames=used, rejected=rejected, w=w, L_f=L_f,
-                                length=length, plan=plan, EI_profile=float(dlo.EI))
+                                length=length, plan=plan, EI_profile=float(dlo.EI),
+                                extra={"outliers_dropped": dropped})
 
 
 def with_measured_EI(job, m: StiffnessMeasurement):
