@@ -73,6 +73,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from drivers.sim import outcome
 from drivers.sim.model_error import ModelError
 from planning.job import DLO, Surface
 
@@ -496,11 +497,8 @@ class MujocoStrip:
         return np.array([tot[0], tot[2]])
 
     def is_flat(self, tol: float = 1e-3) -> bool:
-        p = self.nodes()
         n = self.N + 1 if self.held else self.M + 1
-        th = self.seg_angles()[: n - 1]
-        level = np.abs(np.sin(th)) <= max(tol / max(self.ds[0], 1e-9), 0.05)
-        return bool(np.all(np.abs(p[:n, 1] - self.h) <= tol) and np.all(level) and not self.folded())
+        return outcome.is_flat(self.nodes()[:n], self.seg_angles()[: n - 1], self.h, self.ds[0], tol, self.folded())
 
     def folded(self) -> bool:
         return any(k.startswith("fold") for k in self._latched)
@@ -654,30 +652,12 @@ class MujocoStrip:
             self._latched.discard(key)
 
     def fold_checks(self) -> dict[str, tuple[bool, float, float]]:
-        """Each fold test -> (active, s where, measure): parts far apart along the strip closer than
-        its thickness, a crease tighter than half the thickness, the laid part doubling back."""
-        p = self.nodes()
+        """Each fold test -> (active, s where, measure): the judge's ``drivers.sim.outcome.fold_checks``."""
         n = self.N + 1 if self.held else self.M + 1
-        p, s, t = p[:n], self.s_nodes[:n], float(self.dlo.thickness)
-        out = {}
-        i, j = np.triu_indices(n, 1)
-        far = (s[j] - s[i]) > 2.0 * t + 1.5 * self.ds[0]
-        i, j = i[far], j[far]
-        d2 = np.sum((p[i] - p[j]) ** 2, axis=1)
-        close = np.flatnonzero(d2 < (0.9 * t) ** 2)
-        out["fold_overlap"] = ((True, float(s[i[close[0]]]), float(np.sqrt(d2[close[0]]))) if close.size
-                               else (False, 0.0, 0.0))
-        kap = np.abs(self.curvature()[: n - 2])
-        c = int(np.argmax(kap)) if kap.size else 0
-        out["fold_kink"] = (bool(kap.size and kap[c] > 2.0 / t), float(s[c + 1]) if kap.size else 0.0,
-                            float(kap[c]) if kap.size else 0.0)
-        on = p[:, 1] <= self.h + CONTACT_TOL
-        seg_on = on[:-1] & on[1:]
-        cth = np.cos(self.seg_angles()[: n - 1])
-        dirs = np.sign(cth[seg_on & (np.abs(cth) > 0.2)])
-        rev = bool(dirs.size and np.any(dirs != dirs[0]))
-        out["fold_under"] = (rev, float(s[int(np.argmax(seg_on))]) if rev else 0.0, 0.0)
-        return out
+        s = self.s_nodes[:n]
+        return outcome.fold_checks(self.nodes()[:n], s, self.seg_angles()[: n - 1], self.curvature()[: n - 2],
+                                   float(self.dlo.thickness), self.h, CONTACT_TOL,
+                                   outcome.far_pairs(s, float(self.dlo.thickness), self.ds[0]))
 
     def _check_events(self, t: float) -> None:
         self.t = t

@@ -40,6 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import LinAlgError, cho_factor, cho_solve, eigh
 
+from drivers.sim import outcome
 from drivers.sim.model_error import ModelError
 from planning.job import DLO, Surface
 
@@ -270,10 +271,8 @@ class SimStrip:
 
     def is_flat(self, tol: float = 1e-3) -> bool:
         """Every node of the strip within ``tol`` of the tray, no fold, tangents level."""
-        p = self.nodes()
         n = self.N + 1 if self.held else self.M + 1
-        level = np.abs(np.sin(self.theta[: n - 1])) <= max(tol / max(self.ds[0], 1e-9), 0.05)
-        return bool(np.all(np.abs(p[:n, 1] - self.h) <= tol) and np.all(level) and not self.folded())
+        return outcome.is_flat(self.nodes()[:n], self.theta[: n - 1], self.h, self.ds[0], tol, self.folded())
 
     def folded(self) -> bool:
         return any(k.startswith("fold") for k in self._latched)
@@ -681,47 +680,17 @@ class SimStrip:
             self._latched.discard(key)
 
     def _far_pairs(self, n: int):
-        """Node pairs (i < j) of the first n nodes farther apart along s than a U-turn of the
-        strip's thickness could bring together without it passing through itself."""
         cache = self.__dict__.setdefault("_far_cache", {})
         if n not in cache:
-            s = self.s_nodes[:n]
-            i, j = np.triu_indices(n, 1)
-            keep = (s[j] - s[i]) > 2.0 * self.dlo.thickness + 1.5 * self.ds[0]
-            cache[n] = (i[keep], j[keep])
+            cache[n] = outcome.far_pairs(self.s_nodes[:n], self.dlo.thickness, self.ds[0])
         return cache[n]
 
     def fold_checks(self) -> dict[str, tuple[bool, float, float]]:
-        """Each fold test -> (active, s where, measure)."""
-        p = self.nodes()
+        """Each fold test -> (active, s where, measure): ``drivers.sim.outcome.fold_checks``."""
         n = self.N + 1 if self.held else self.M + 1
-        p = p[:n]
-        s = self.s_nodes[:n]
-        t = self.dlo.thickness
-        out = {}
-        # self-overlap: parts of the strip far apart along s but closer than its thickness
-        far = self._far_pairs(n)
-        i, j = far
-        d2 = (p[i, 0] - p[j, 0]) ** 2 + (p[i, 1] - p[j, 1]) ** 2
-        close = np.flatnonzero(d2 < (0.9 * t) ** 2)
-        if close.size:
-            c = close[0]
-            out["fold_overlap"] = (True, float(s[i[c]]), float(np.sqrt(d2[c])))
-        else:
-            out["fold_overlap"] = (False, 0.0, 0.0)
-        # kink: bent tighter than the strip's half thickness (food creases there)
-        kap = np.abs(self.curvature()[: n - 2])
-        j = int(np.argmax(kap)) if kap.size else 0
-        out["fold_kink"] = (bool(kap.size and kap[j] > 2.0 / t), float(s[j + 1]) if kap.size else 0.0,
-                            float(kap[j]) if kap.size else 0.0)
-        # folded under: the part lying on the tray doubles back on itself
-        on = p[:, 1] <= self.h + CONTACT_TOL
-        seg_on = on[:-1] & on[1:]
-        cth = np.cos(self.theta[: n - 1])
-        dirs = np.sign(cth[seg_on & (np.abs(cth) > 0.2)])
-        rev = bool(dirs.size and np.any(dirs != dirs[0]))
-        out["fold_under"] = (rev, float(s[int(np.argmax(seg_on))]) if rev else 0.0, 0.0)
-        return out
+        return outcome.fold_checks(self.nodes()[:n], self.s_nodes[:n], self.theta[: n - 1],
+                                   self.curvature()[: n - 2], self.dlo.thickness, self.h, CONTACT_TOL,
+                                   self._far_pairs(n))
 
     def _check_events(self, t: float) -> None:
         self.t = t
