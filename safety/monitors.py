@@ -10,6 +10,7 @@ runtime_state, connected); loop_stats on LoopStats (``missed``, ``over_2x``).
 from __future__ import annotations
 
 import collections
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -156,9 +157,10 @@ class ForceMonitor:
     def check(self, now, robot_state, camera_t=None, loop_stats=None) -> Trip | None:
         if robot_state is None or getattr(robot_state, "tcp_force", None) is None:
             return None
-        f = np.asarray(robot_state.tcp_force, dtype=float)
-        mag = float(np.linalg.norm(f[:3]))
-        if not np.isfinite(mag):
+        # scalar arithmetic, no array: the control child runs this every 2 ms cycle
+        f = robot_state.tcp_force
+        mag = math.sqrt(float(f[0]) ** 2 + float(f[1]) ** 2 + float(f[2]) ** 2)
+        if not math.isfinite(mag):
             return Trip("collision", "TCP force reading is not finite", now)
         if mag > self.limit:
             self._count += 1
