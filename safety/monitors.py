@@ -13,8 +13,6 @@ import collections
 import math
 from dataclasses import dataclass
 
-import numpy as np
-
 # UR safety modes (RTDE) in which the arm may move: NORMAL, REDUCED.
 _MOVING_MODES = (1, 2)
 _MODE_NAMES = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
