@@ -11,6 +11,7 @@ Rows are indexed by ik with k = ik * K_STEP (the planner's grid, ik >= 1).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -121,3 +122,129 @@ def table(direction: str) -> KTable:
     return KTable(ks=ks, x=x, y=y, phi=phi, kappa=kappa, c_pc=cpc, si_ratio=t["si"], dw=w[1] - w[0],
                   xyphi=np.ascontiguousarray(np.stack([x, y, phi], axis=-1)),
                   kappa_max=np.maximum.accumulate(np.abs(kappa), axis=1))
+
+
+def _grid_s(L_f: float, n: int = 101) -> np.ndarray:
+    return np.linspace(0.0, L_f, n)
+
+
+def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref: float | None = -1.7832):
+    """The search's evaluation of stage II (``a`` = phi(0)) or III (``a`` = l) configurations in one
+    pass: ``(codes, finger heights, gripper (N, 3))``, the same values, bit for bit, as
+    ``constraints.batch_codes(setup, stages.stage2/3(setup, a, k, Lt), tol, tcp_offset, q1_ref,
+    with_fingers=True)`` and that batch's ``gripper`` (tests/test_elastica.py compares them on
+    random grids of every bundled job; planning.planner uses this unless PlannerSettings.fast_eval
+    is off).
+
+    Why it is cheaper: the shape stays three (N, 101) arrays (no Batch, no per-node frame rows);
+    the finger outline's lowest corner without the (N, 3, 4, 2) polygon; c_PC's conservative
+    rounding only for off-grid k; and a check that can no longer change a configuration's code
+    (an earlier one failed: the code is the first failing check) is skipped for it: the strip in
+    the fingers (N x 100 points), the TCP and reach envelope run on the configurations still OK.
+    """
+    from planning import constraints as C
+    from planning import elastica, stability
+    from planning.stages import _local, _base_T_tray
+    a, k, Lt = np.broadcast_arrays(np.atleast_1d(np.asarray(a, dtype=float)),
+                                   np.atleast_1d(np.asarray(k, dtype=float)),
+                                   np.atleast_1d(np.asarray(Lt, dtype=float)))
+    a, k, Lt = a.astype(float), k.astype(float), Lt.astype(float)
+    n = len(k)
+    job, geom = setup.job, setup.geometry
+    L_f, h = setup.L_f, setup.h
+    s = _grid_s(L_f)
+    if stage == 2:
+        phi0 = a
+        w = s[None, :] / Lt[:, None]
+        lx, ly, lp = _local(setup, k, w, True)
+        ang = phi0[:, None]
+        c, sn = np.cos(ang), np.sin(ang)
+        rx, ry = c * lx - sn * ly, sn * lx + c * ly
+        X = setup.x_tip + Lt[:, None] * rx
+        Y = h + Lt[:, None] * ry
+        P = phi0[:, None] + lp
+        psi = np.asarray(elastica.psi_from_tip(k, setup.s0_frac, 1.0, phi0), dtype=float)
+        susp = np.full(n, L_f)
+    else:
+        l = a
+        s2 = s[None, :]
+        flat = s2 <= l[:, None]
+        w = np.maximum(s2 - l[:, None], 0.0) / Lt[:, None]
+        lx, ly, lp = _local(setup, k, w, True)
+        c, sn = np.cos(setup.phi_flat), np.sin(setup.phi_flat)
+        rx, ry = c * lx - sn * ly, sn * lx + c * ly
+        x_lift = setup.x_tip + setup.sign * l
+        X = np.where(flat, setup.x_tip + setup.sign * s2, x_lift[:, None] + Lt[:, None] * rx)
+        Y = np.where(flat, h, h + Lt[:, None] * ry)
+        P = np.where(flat, setup.phi_flat, setup.phi_flat + lp)
+        psi = np.asarray(elastica.psi_from_tip(k, setup.s0_frac, 1.0, setup.phi_flat), dtype=float)
+        susp = L_f - l
+    gx, gy, gp = X[:, -1].copy(), Y[:, -1].copy(), P[:, -1].copy()
+    code = np.zeros(n, dtype=np.int8)
+
+    def mark(bad, cd):
+        code[(code == C.OK) & bad] = cd
+
+    d = np.remainder(psi - job.surface.normal_angle + np.pi, 2 * np.pi) - np.pi
+    mark((np.abs(d) > math.atan(job.surface.mu) - tol.friction_margin + 1e-12) | (np.cos(d) <= 0), C.FRICTION)
+    tab = table(setup.direction)
+    rows = tab.row(k)
+    off = np.abs(k - tab.ks[rows]) > 1e-9
+    cpc = tab.c_pc[rows]
+    if off.any():
+        cpc = np.where(off, stability.c_pc_conservative(k), cpc)
+    mark(~(susp < cpc * Lt), C.STABILITY)
+    si = tab.si_ratio[np.minimum(rows + off.astype(int), len(tab.ks) - 1)]
+    mark(~(susp < si * Lt), C.SELF_INTERSECTION)
+    mark(P.max(axis=1) - P.min(axis=1) > tol.max_turn + 1e-9, C.SELF_INTERSECTION)
+    r_min = tol.bend_radius_factor * job.dlo.thickness
+    kap = tab.max_curvature(k, susp / Lt) / Lt
+    mark(kap * r_min * (1.0 + 1e-4) > 1.0, C.BEND)
+    mark(Y.min(axis=1) < h - 0.5 * C.PEN_TOL, C.PENETRATION)
+    g = np.stack([gx, gy, gp], axis=-1)
+    depth = h - (gy - susp * np.sin(gp))
+    need = C.anchor_need(L_f, C.straight_offset(g, X[:, 0], susp), gp, tol)
+    mark((need > 0.0) & (depth < need + C.SEARCH_MARGIN), C.ANCHOR)
+    lam = elastica.force_magnitude(job.dlo.EI, k, Lt)
+    mark(~(lam <= job.dlo.contact_force_limit * (1.0 - 1e-6)), C.FORCE)
+    # the fingers' lowest corner: constraints._outline's 12 corners, y only
+    gg = geom.gripper
+    thk = job.dlo.thickness
+    ty, ny = np.sin(gp), np.cos(gp)          # t = (cos, sin), n = (-sin, cos): y components
+    b0, b1 = 0.5 * thk, 0.5 * thk + gg.finger_width
+    fl, bl, br = gg.finger_length, gg.body_length, gg.body_radius
+    ab = np.array([[0, b0], [fl, b0], [fl, b1], [0, b1], [0, -b0], [fl, -b0], [fl, -b1], [0, -b1],
+                   [fl, -br], [fl + bl, -br], [fl + bl, br], [fl, br]], dtype=float)
+    low = (gy[:, None] + ab[None, :, 0] * ty[:, None] + ab[None, :, 1] * ny[:, None]).min(axis=1) - h
+    mark(low < job.clearance + C.SEARCH_MARGIN, C.FINGERS)
+    live = np.flatnonzero(code == C.OK)
+    if len(live):
+        shp = np.stack([X[live], Y[live], P[live]], axis=-1)
+        bad = np.zeros(n, dtype=bool)
+        bad[live] = C._strip_in_gripper(shp, gg, thk)
+        mark(bad, C.FINGERS)
+    lean = (gp - math.pi / 2) * setup.sign
+    mark((lean > tol.back_tilt + 1e-9) | (np.sin(gp) <= 0.0), C.TILT)
+    live = np.flatnonzero(code == C.OK)
+    if len(live):
+        gl = g[live]
+        t = np.stack([np.cos(gl[:, 2]), np.sin(gl[:, 2])], axis=-1)
+        pts = gl[:, :2] + gg.tcp_depth * t
+        bT = _base_T_tray(tuple(geom.base_T_tray))
+        p = setup.job.plane
+        yaw = np.full(len(live), p.yaw)
+        ex = np.stack([np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)], axis=-1)
+        ey = np.array([0.0, 0.0, 1.0])
+        origin = np.tile(setup.plane_frame(), (len(live), 1))[:, :3]
+        p_tray = origin + pts[:, 0:1] * ex + pts[:, 1:2] * ey
+        z_tray = -(t[:, 0:1] * ex + t[:, 1:2] * ey)
+        pb = p_tray @ bT[:3, :3].T + bT[:3, 3]
+        zb = z_tray @ bT[:3, :3].T
+        box = np.asarray(geom.workspace, dtype=float)
+        bad = np.zeros(n, dtype=bool)
+        bad[live] = np.any(pb < box[:3], axis=1) | np.any(pb > box[3:], axis=1)
+        mark(bad, C.WORKSPACE)
+        bad[:] = False
+        bad[live] = ~C.reach_envelope(pb, zb, tcp_offset, tol.reach_margin, 2.0 * tol.wrist_margin, q1_ref)
+        mark(bad, C.REACH)
+    return code, low, g

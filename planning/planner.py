@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from planning import constraints as C
+from planning import fasteval
 from planning import stages as S
 from planning.frames import CellGeometry
 from planning.job import Job
@@ -86,6 +87,11 @@ class PlannerSettings:
     # Off: only the found path's edges are checked (densely, with local detours and re-searches);
     # the same ends on the bundled jobs and the sweep in ~2/3 of the time (bench/planning.py).
     eager_edges: bool = False
+    # Stage II/III grid nodes and the smoothing's dense checks evaluated by fasteval.codes23 (one
+    # pass from (phi(0) or l, k, L~) to codes; the same values bit for bit as stages.stage2/3 +
+    # constraints.batch_codes, tests/test_elastica.py). Off: the reference path (bench/planning.py's
+    # baseline, the plan-JSON equivalence test).
+    fast_eval: bool = True
     out_step: float = 0.005       # m: gripper travel between output nodes
     out_rot: float = math.radians(3.0)
     # m: the transport runs this much higher and ends above the first stage II node, from which
@@ -145,14 +151,18 @@ class _Search:
         new = [k for k in keys if k not in self.info]
         if not new:
             return
-        b = self.configs(new)
-        codes, fh = C.batch_codes(self.p.setup, b, self.p.settings.tol, self.p.tcp_offset, with_fingers=True)
-        g = b.gripper
+        codes, fh, g = self.codes(new)
         blocked = self.blocked
         for k, c, x, y, ph, f in zip(new, codes.tolist(), g[:, 0].tolist(), g[:, 1].tolist(), g[:, 2].tolist(),
                                      fh.tolist()):
             self.info[k] = (C.REACH if k in blocked else c, x, y, ph, f)
         self.evaluated += len(new)
+
+    def codes(self, keys: list):
+        """(codes, finger heights, gripper poses (N, 3)) of the keys' configurations."""
+        b = self.configs(keys)
+        codes, fh = C.batch_codes(self.p.setup, b, self.p.settings.tol, self.p.tcp_offset, with_fingers=True)
+        return codes, fh, b.gripper
 
     def run(self, starts: list[tuple], start_g: list[float], budget: int | None = None) -> list:
         self.evaluate(starts)
@@ -323,6 +333,25 @@ class _Stage23(_Search):
         inv = np.empty_like(order)
         inv[order] = np.arange(len(order))
         return _take(b, inv)
+
+    def codes(self, keys: list):
+        if not self.p.settings.fast_eval:
+            return super().codes(keys)
+        arr = np.asarray(keys, dtype=float)
+        parts = []
+        for st in (2, 3):
+            idx = np.flatnonzero(arr[:, 0] == st)
+            if len(idx):
+                sub = arr[idx]
+                a = self.phi0(sub[:, 1]) if st == 2 else sub[:, 1] * self.dl
+                parts.append((idx, fasteval.codes23(self.p.setup, st, a, sub[:, 2] * self.p.settings.dk,
+                                                    sub[:, 3] * self.dLt, self.p.settings.tol, self.p.tcp_offset)))
+        if len(parts) == 1:
+            return parts[0][1]
+        code, fh, g = np.empty(len(arr), dtype=np.int8), np.empty(len(arr)), np.empty((len(arr), 3))
+        for idx, (c, f, gg) in parts:
+            code[idx], fh[idx], g[idx] = c, f, gg
+        return code, fh, g
 
     def _batch(self, arr) -> S.Batch:
         k = arr[:, 2] * self.p.settings.dk
@@ -851,6 +880,10 @@ class Planner:
             scale = np.array([a_scale, s.dk, s.dLt * L])
 
             def valid(pts, per_point=False, stage=stage):
+                if s.fast_eval:
+                    ok = fasteval.codes23(self.setup, stage, pts[:, 0], pts[:, 1], pts[:, 2], s.tol,
+                                          self.tcp_offset)[0] == C.OK
+                    return ok if per_point else bool(np.all(ok))
                 b = self._fast(stage, pts[:, 0], pts[:, 1], pts[:, 2])
                 ok = C.batch_codes(self.setup, b, s.tol, self.tcp_offset) == C.OK
                 return ok if per_point else bool(np.all(ok))

@@ -129,3 +129,72 @@ def test_vectorised_broadcast_matches_scalar():
     one = E.shape(0.7, 0.1, 0.8, s[0], 0.0, 0.0, 1.0)
     assert np.allclose(sh.x[1], one.x) and np.allclose(sh.phi[1], one.phi)
     assert sh.xyphi().shape == (2, 7, 3)
+
+
+# ---------------------------------------------------------------- the planner's fast path
+
+def _reference_codes(setup, stage, a, k, Lt, tol, tcp_offset):
+    from planning import constraints as C
+    from planning import stages as S
+    b = S.stage2(setup, a, k, Lt) if stage == 2 else S.stage3(setup, a, k, Lt)
+    codes, fh = C.batch_codes(setup, b, tol, tcp_offset, with_fingers=True)
+    return codes, fh, b.gripper
+
+
+def test_codes23_matches_stage_builders_and_batch_codes():
+    """fasteval.codes23 is the reference evaluation (stage2/stage3 + batch_codes) bit for bit: on
+    grid and off-grid k (the smoothing's interpolated points), both stages and rolling directions,
+    batches of one to a few hundred, with every code represented in the mix."""
+    from pathlib import Path
+
+    from planning import constraints as C
+    from planning import fasteval
+    from planning.job import load_job
+    from planning.planner import Planner
+    rng = np.random.default_rng(5)
+    seen = set()
+    for name in ("default", "salmon_left"):        # rightward and leftward
+        pl = Planner(load_job(Path(__file__).resolve().parents[1] / "config/jobs" / f"{name}.yaml"))
+        st_, tol = pl.setup, pl.settings.tol
+        for stage in (2, 3):
+            for n in (1, 9, 200):
+                k = rng.integers(1, 197, n) * 0.005
+                k[: n // 3] += rng.uniform(0.0, 0.005, n // 3)          # off the grid
+                Lt = rng.integers(5, 250, n) * 0.004
+                a = (math.pi / 2 - st_.sign * rng.uniform(0.0, math.pi / 2, n)) if stage == 2 \
+                    else rng.uniform(0.0, 0.9 * st_.L_f, n)
+                ref = _reference_codes(st_, stage, a, k, Lt, tol, pl.tcp_offset)
+                got = fasteval.codes23(st_, stage, a, k, Lt, tol, pl.tcp_offset)
+                np.testing.assert_array_equal(got[0], ref[0])
+                np.testing.assert_array_equal(got[1], ref[1])
+                np.testing.assert_array_equal(got[2], ref[2])
+                seen.update(int(c) for c in ref[0])
+    assert {C.OK, C.FRICTION, C.STABILITY, C.SELF_INTERSECTION, C.FINGERS, C.ANCHOR, C.TILT} <= seen
+
+
+def test_fast_eval_plans_and_replans_identical_to_reference():
+    """The default job's plan and two re-plans (stage II and III states off the plan) with the
+    fast path are the reference path's, JSON for JSON (planning time aside)."""
+    import json
+    from pathlib import Path
+
+    from planning.job import load_job
+    from planning.plan import ObservedState
+    from planning.planner import Planner, PlannerSettings
+
+    def doc(plan):
+        d = plan.to_json()
+        d["meta"] = {k: v for k, v in d["meta"].items() if k != "planning_time_s"}
+        return json.dumps(d, sort_keys=True)
+    job = load_job(Path(__file__).resolve().parents[1] / "config/jobs/default.yaml")
+    out = []
+    for fast in (False, True):
+        pl = Planner(job, settings=PlannerSettings(fast_eval=fast))
+        plan = pl.plan()
+        docs = [doc(plan)]
+        for stage, i in ((2, 5), (3, 10)):
+            obs = ObservedState.from_node(plan.stage_nodes(stage)[i])
+            obs.k, obs.Ltilde = obs.k + 0.004, obs.Ltilde * 1.01
+            docs.append(doc(pl.replan(obs)))
+        out.append(docs)
+    assert out[0] == out[1]
