@@ -190,19 +190,52 @@ class Frame:
     info: dict
 
 
+def randomized_camera(rng, spec, xyphi: np.ndarray, size: tuple[int, int], cut_edge: bool = False):
+    """The randomised scene's webcam (vision.randomize.CameraSpec) framing the strip and gripper."""
+    from vision.randomize import scene_camera
+
+    x, y = xyphi[:, 0], xyphi[:, 1]
+    xmin, xmax = min(x.min(), -0.05) - 0.02, max(x.max(), 0.05) + 0.02
+    ymin, ymax = -0.03, y.max() + 0.08
+    sx, sy = rng.uniform(-0.1, 0.1, 2) * (xmax - xmin)
+    zoom = rng.uniform(0.5, 0.8) if cut_edge else 1.0
+    cx, cy, hw, hh = 0.5 * (xmin + xmax) + sx, 0.5 * (ymin + ymax) + sy, 0.5 * (xmax - xmin) * zoom, \
+        0.5 * (ymax - ymin) * zoom
+    return scene_camera(spec, (cx - hw, cx + hw, cy - hh, cy + hh), width=size[0], height=size[1])
+
+
 def render_frame(rng: np.random.Generator, profiles: list[DLO], size=(320, 240), n_strips: int = 1,
-                 stage: int | None = None, cut_edge: bool = False) -> Frame:
-    """One frame with ``n_strips`` strips (0: the gripper alone over the tray); masks from the renderer."""
+                 stage: int | None = None, cut_edge: bool = False, scene_spec=None) -> Frame:
+    """One frame with ``n_strips`` strips (0: the gripper alone over the tray); masks from the renderer.
+
+    ``scene_spec`` (a ``vision.randomize.RandomScene``): the frame's food look, light, background,
+    tray, clutter, camera and optics come from it instead of ``random_style``/``random_camera``.
+    """
     from drivers.sim.render import SceneRenderer
 
     dlo = jitter_dlo(profiles[int(rng.integers(len(profiles)))], rng)
+    if scene_spec is not None:
+        from vision.randomize import scene_dlo, scene_style
+
+        dlo = scene_dlo(scene_spec, dlo)
     shape = sample_strip_shape(rng, dlo.free_length, x_tip=rng.uniform(-0.06, 0.06), stage=stage)
-    cam = random_camera(rng, shape.xyphi, size, cut_edge=cut_edge)
-    scene = SceneRenderer(cam, dlo, tray=random_tray(rng, shape.xyphi[0, 0]), style=random_style(rng),
+    if scene_spec is None:
+        cam = random_camera(rng, shape.xyphi, size, cut_edge=cut_edge)
+        style = random_style(rng)
+    else:
+        cam = randomized_camera(rng, scene_spec.camera, shape.xyphi, size, cut_edge=cut_edge)
+        style = scene_style(scene_spec)
+    scene = SceneRenderer(cam, dlo, tray=random_tray(rng, shape.xyphi[0, 0]), style=style,
                           rng=np.random.default_rng(int(rng.integers(2 ** 31))))
     photo = int(rng.integers(2 ** 31))     # the same lighting and noise draws for every layer of this frame
     info = {"profile": dlo.name, "stage": shape.stage, "direction": shape.direction,
             "fx": round(float(cam.K[0, 0]), 2), "instances": 0}
+    if scene_spec is not None:
+        from vision.randomize import strip_px
+
+        info.update(scene_split=scene_spec.split, scene_seed=scene_spec.seed, texture=scene_spec.food.texture,
+                    background=scene_spec.background, tray=scene_spec.tray, light=scene_spec.light.kind,
+                    strip_px=round(strip_px(cam, dlo.thickness, shape.xyphi), 1))
     if n_strips == 0:
         img, mask = scene.render(None, shape.gripper, rng=np.random.default_rng(photo))
         return Frame(img, [], info)
@@ -211,6 +244,8 @@ def render_frame(rng: np.random.Generator, profiles: list[DLO], size=(320, 240),
     if n_strips >= 2:
         # a second strip and gripper beside the first in the same scene: paste what it changes
         dlo2 = jitter_dlo(profiles[int(rng.integers(len(profiles)))], rng)
+        if scene_spec is not None:
+            dlo2 = dataclasses.replace(dlo2, color_bgr=dlo.color_bgr, thickness=dlo.thickness)
         shift = rng.choice([-1.0, 1.0]) * rng.uniform(0.05, 0.09)
         shape2 = sample_strip_shape(rng, dlo2.free_length, x_tip=shape.xyphi[0, 0] + shift)
         scene.dlo = dlo2
@@ -318,8 +353,18 @@ def write_data_yaml(out: Path) -> None:
 
 
 def generate(out: Path, n: int, seed: int = 0, val_fraction: float = 0.15, size=(320, 240),
-             p_two: float = 0.08, p_empty: float = 0.05, p_cut: float = 0.04, progress: bool = True) -> dict:
-    """Render ``n`` frames into ``out`` (YOLO-seg layout); deterministic for a seed."""
+             p_two: float = 0.08, p_empty: float = 0.05, p_cut: float = 0.04, progress: bool = True,
+             randomize: str | None = None, p_plain: float = 0.0) -> dict:
+    """Render ``n`` frames into ``out`` (YOLO-seg layout); deterministic for a seed.
+
+    ``randomize`` ('train' or 'holdout'): each frame's scene is ``vision.randomize.draw_scene``
+    of (seed, frame) in that split, except a ``p_plain`` share kept in the old random style
+    (so a fine-tune keeps seeing the scenes the shipped model was trained on).
+    """
+    if randomize is not None:
+        from vision.randomize import _check_split
+
+        _check_split(randomize)
     _layout(out)
     profiles = food_profiles()
     rng = np.random.default_rng(seed)
@@ -336,7 +381,13 @@ def generate(out: Path, n: int, seed: int = 0, val_fraction: float = 0.15, size=
         r = rng.random()
         n_strips = 0 if r < p_empty else 2 if r < p_empty + p_two else 1
         cut = n_strips == 1 and rng.random() < p_cut
-        fr = render_frame(np.random.default_rng([seed, i]), profiles, size=size, n_strips=n_strips, cut_edge=cut)
+        spec = None
+        if randomize is not None and rng.random() >= p_plain:
+            from vision.randomize import draw_scene
+
+            spec = draw_scene(seed * 1_000_003 + i, randomize)
+        fr = render_frame(np.random.default_rng([seed, i]), profiles, size=size, n_strips=n_strips, cut_edge=cut,
+                          scene_spec=spec)
         name = f"{i:06d}"
         cv2.imwrite(str(out / "images" / split / f"{name}.png"), fr.image)
         lines = frame_labels(fr.masks, size[0], size[1])
@@ -348,7 +399,8 @@ def generate(out: Path, n: int, seed: int = 0, val_fraction: float = 0.15, size=
     write_data_yaml(out)
     meta = {"generator": "vision.frame_dataset", "seed": seed, "n_synthetic": n, "n_val": n_val,
             "size": list(size), "p_two": p_two, "p_empty": p_empty, "p_cut": p_cut,
-            "profiles": [p.name for p in profiles], "render_s": round(time.time() - t0, 1)}
+            "profiles": [p.name for p in profiles], "render_s": round(time.time() - t0, 1),
+            "randomize": randomize, "p_plain": p_plain if randomize else None}
     _update_meta(out, meta)
     return meta
 
@@ -418,6 +470,10 @@ def configure_parser(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--real", default=None, help="folder of real labelled frames (images/, labels/) to merge")
     parser.add_argument("--real-repeat", type=int, default=3, help="copies of each real train frame")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset folder")
+    parser.add_argument("--randomize", default=None, choices=("train", "holdout"),
+                        help="domain-randomised scenes (vision.randomize) from this split")
+    parser.add_argument("--p-plain", type=float, default=0.0,
+                        help="with --randomize: share of frames kept in the old random style")
 
 
 def run(args) -> int:
@@ -442,8 +498,12 @@ def run(args) -> int:
             (out / f).unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
     if args.n > 0:
+        p_plain = getattr(args, "p_plain", 0.0)
+        if not 0.0 <= p_plain <= 1.0:
+            raise ConfigError(f"--p-plain: must be in [0, 1], got {p_plain}")
         meta = generate(out, args.n, seed=args.seed, val_fraction=args.val_fraction,
-                        size=(args.width, args.height), p_two=args.p_two, p_empty=args.p_empty)
+                        size=(args.width, args.height), p_two=args.p_two, p_empty=args.p_empty,
+                        randomize=getattr(args, "randomize", None), p_plain=p_plain)
         print(f"frames: {args.n} synthetic ({meta['n_val']} val) in {meta['render_s']} s -> {out}")
     if args.real:
         info = merge_real(out, Path(args.real), repeat=args.real_repeat, seed=args.seed)

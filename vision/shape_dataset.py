@@ -284,11 +284,43 @@ def _progress(it, total, desc, quiet):
     return tqdm(it, total=total, desc=desc, unit="img", mininterval=1.0)
 
 
+def node_region(nodes, margin: float = 0.03) -> tuple[float, float, float, float]:
+    """(xmin, xmax, ymin, ymax) in the plane around every node's strip and gripper."""
+    pts = np.concatenate([np.asarray(n.shape)[:, :2] for _, n in nodes])
+    xmin, ymin = pts.min(0) - margin
+    xmax, ymax = pts.max(0) + margin
+    return float(xmin), float(xmax), float(min(ymin, -0.02)), float(ymax + 0.03)
+
+
+def randomized_frame(job: Job, node, scene_seed: int, split: str):
+    """(job with the scene's strip colour and thickness, RenderStyle, scene summary) for one frame."""
+    from vision import randomize as rz
+
+    spec = rz.draw_scene(scene_seed, split, job.dlo.color_bgr)
+    job2 = dataclasses.replace(job, dlo=rz.scene_dlo(spec, job.dlo))
+    summary = {"split": split, "seed": int(scene_seed), "texture": spec.food.texture,
+               "background": spec.background, "tray": spec.tray, "light": spec.light.kind,
+               "blur_px": round(spec.optics.blur_sigma, 2), "motion_px": round(spec.optics.motion_px, 2),
+               "noise": round(spec.optics.noise_sigma, 2), "jpeg": spec.optics.jpeg_quality,
+               "from_profile_colour": spec.food.from_profile}
+    return job2, rz.scene_style(spec), summary
+
+
 def generate_shapes(out: str | Path, n: int, seed: int = 0, jobs: list[Job] | None = None,
                     width: int = 640, height: int = 480, quiet: bool = False, paths: int = 0,
-                    clean: bool = False) -> dict:
-    """Dataset 1: rendered frames of valid planner nodes (``paths`` > 0: along planned paths)."""
+                    clean: bool = False, randomize: str | None = None) -> dict:
+    """Dataset 1: rendered frames of valid planner nodes (``paths`` > 0: along planned paths).
+
+    ``randomize`` ('train' | 'holdout'): the folder's one camera comes from
+    ``vision.randomize.draw_scene(seed, split)`` (distance, focal length, tilt, distortion) and
+    each frame's food look, light, background, tray, clutter and optics from
+    ``draw_scene(seed * 1000003 + i, split)``; each label then also carries ``scene`` (the
+    families drawn) and ``strip_px`` (the strip's width in pixels), and its ``thickness`` and
+    ``color_bgr`` are the rendered strip's.
+    """
     out = Path(out)
+    if randomize is not None and clean:
+        raise ConfigError("--clean and --randomize exclude each other (fix: drop one)")
     rng = np.random.default_rng(seed)
     jobs = jobs or default_jobs()
     t0 = time.perf_counter()
@@ -299,7 +331,12 @@ def generate_shapes(out: str | Path, n: int, seed: int = 0, jobs: list[Job] | No
     else:
         nodes = sample_nodes(jobs, n, rng)
         path_of = [None] * len(nodes)
-    cam = dataset_camera(nodes, width, height)
+    if randomize is None:
+        cam = dataset_camera(nodes, width, height)
+    else:
+        from vision import randomize as rz
+
+        cam = rz.scene_camera(rz.draw_scene(seed, randomize).camera, node_region(nodes), width, height)
     (out / "images").mkdir(parents=True, exist_ok=True)
     cam.to_yaml(out / "camera.yaml")
     style = None
@@ -309,15 +346,24 @@ def generate_shapes(out: str | Path, n: int, seed: int = 0, jobs: list[Job] | No
         style = RenderStyle.clean()
     labels = []
     for i, (job, node) in _progress(enumerate(nodes), len(nodes), "shapes", quiet):
+        scene = None
+        if randomize is not None:
+            job, style, scene = randomized_frame(job, node, seed * 1_000_003 + i, randomize)
         img, _ = render(cam, job, node, np.random.default_rng(seed * 1_000_003 + i), style=style)
         name = f"images/{i:06d}.png"
         cv2.imwrite(str(out / name), img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
         d = label_of(job, node, name)
         if path_of[i] is not None:
             d["path"] = int(path_of[i])
+        if scene is not None:
+            from vision.randomize import strip_px
+
+            d["scene"] = scene
+            d["strip_px"] = round(strip_px(cam, job.dlo.thickness, np.asarray(node.shape)), 2)
         labels.append(d)
     _write_labels(out / "labels.jsonl", labels)
     meta = {"kind": "shapes", "n": len(labels), "seed": seed, "paths": int(paths), "clean": bool(clean),
+            "randomize": randomize, "renderer": "drivers.sim.render",
             "source": "planning.planner paths" if paths > 0 else "valid grid nodes",
             "seconds": round(time.perf_counter() - t0, 1)}
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
@@ -372,7 +418,8 @@ def analytic_skeleton(job: Job, node, spec, rng, base_noise=(0.0005, 0.01), line
 
 def generate_skeleton(out: str | Path, n: int, seed: int = 0, jobs: list[Job] | None = None,
                       size: int = 64, line_px: float = 1.5, width: int = 640, height: int = 480,
-                      base_noise=(0.0005, 0.01), quiet: bool = False, source: str = "render") -> dict:
+                      base_noise=(0.0005, 0.01), quiet: bool = False, source: str = "render",
+                      randomize: str | None = None) -> dict:
     """Dataset 2: the noise-reduced skeleton images of valid nodes (frames not kept).
 
     ``source="render"``: each node is rendered and goes through the medial axis (what the
@@ -388,6 +435,8 @@ def generate_skeleton(out: str | Path, n: int, seed: int = 0, jobs: list[Job] | 
     t0 = time.perf_counter()
     nodes = sample_nodes(jobs, n, rng)
     cam = dataset_camera(nodes, width, height)
+    if randomize is not None and source != "render":
+        raise ConfigError("--randomize needs --source render (the analytic skeletons have no image)")
     (out / "images").mkdir(parents=True, exist_ok=True)
     cam.to_yaml(out / "camera.yaml")
     (out / "meta.json").write_text(json.dumps({"kind": "skeleton", "n": None, "seed": seed, "size": size,
@@ -399,9 +448,21 @@ def generate_skeleton(out: str | Path, n: int, seed: int = 0, jobs: list[Job] | 
             if source == "analytic":
                 img = analytic_skeleton(job, node, spec, r, base_noise)
             else:
-                _, mask = render(cam, job, node, r, image=False)
+                fcam, style = cam, None
+                if randomize is not None:
+                    # a camera and a look per frame: the regressor's input is in plane metres, so the
+                    # folder's camera.yaml only names the default one; what varies is the mask it comes from
+                    from vision import randomize as rz
+
+                    job, style, _ = randomized_frame(job, node, seed * 1_000_003 + i, randomize)
+                    fcam = rz.scene_camera(rz.draw_scene(seed * 1_000_003 + i, randomize).camera,
+                                           node_region([(job, node)]), width, height)
+                _, mask = render(fcam, job, node, r, image=False, style=style)
+                if randomize is not None:
+                    # the segmenter's polygon has no holes: fill them as the pipeline's mask would be
+                    mask = _fill_holes(mask)
                 try:
-                    img = skeleton_from_mask(mask, cam, job, node, spec, r, base_noise)
+                    img = skeleton_from_mask(mask, fcam, job, node, spec, r, base_noise)
                 except MedialAxisError:
                     skipped += 1
                     continue
@@ -410,10 +471,19 @@ def generate_skeleton(out: str | Path, n: int, seed: int = 0, jobs: list[Job] | 
             labels.append(label_of(job, node, name))
             f.write(json.dumps(labels[-1]) + "\n")
             f.flush()
-    meta = {"kind": "skeleton", "source": source, "n": len(labels), "skipped": skipped, "seed": seed, "size": size,
+    meta = {"kind": "skeleton", "source": source, "randomize": randomize, "n": len(labels), "skipped": skipped,
+            "seed": seed, "size": size,
             "line_px": line_px, "base_noise": list(base_noise), "seconds": round(time.perf_counter() - t0, 1)}
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
     return meta
+
+
+def _fill_holes(mask: np.ndarray) -> np.ndarray:
+    m = mask.astype(np.uint8)
+    cs, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    out = np.zeros_like(m)
+    cv2.drawContours(out, cs, -1, 1, -1)
+    return (out > 0) | mask.astype(bool)
 
 
 def dataset_kind(folder: str | Path) -> str:

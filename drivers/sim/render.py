@@ -47,6 +47,19 @@ class RenderStyle:
     finger_bgr: tuple[int, int, int] = (150, 150, 155)
     draw_tray: bool = True
     draw_gripper: bool = True
+    # domain randomisation (vision.randomize); the defaults draw the scene as before, with the same draws
+    texture_family: str = "sines"          # sines | plain | stripes | marbling | speckle | holes | fat_edges
+    #                                        | skin | fibres | mottled | crust
+    second_bgr: tuple[int, int, int] = (200, 215, 235)   # fat / skin / vein / speck colour
+    pattern_scale: float = 1.0             # pattern period relative to the strip thickness
+    pattern_amount: float = 0.6            # pattern strength (0..1)
+    specular: float = 0.0                  # glints along the strip's crown (0: matte)
+    light_tint: tuple[float, float, float] = (1.0, 1.0, 1.0)   # per-channel light gain (coloured light)
+    background_family: str = "flat"        # flat | gradient | noise | checker | wood | fabric | tiles
+    background2_bgr: tuple[int, int, int] = (60, 60, 60)
+    tray_family: str = "plain"             # plain | brushed | dark | coloured | board | parchment
+    motion_blur: tuple[float, float] = (0.0, 0.0)   # (length px, angle rad)
+    jpeg_quality: int = 0                  # 0: no compression
 
     @classmethod
     def clean(cls) -> RenderStyle:
@@ -107,6 +120,8 @@ class SceneRenderer:
         self._tex = (self.rng.uniform(20.0, 120.0, n), self.rng.uniform(0, 2 * np.pi, n),
                      self.rng.uniform(0.3, 1.0, n))
         self.background = self._static_layer()
+        # image-space food patterns: one draw per scene, only for the families that need it
+        self._pattern_seed = int(self.rng.integers(2 ** 31)) if self.style.texture_family in _IMAGE_PATTERNS else 0
 
     # -- static layer ---------------------------------------------------------------
     def _static_layer(self) -> np.ndarray:
@@ -117,6 +132,8 @@ class SceneRenderer:
             base = base + rng.integers(-st.background_jitter, st.background_jitter + 1, 3)
         img = np.empty((H, W, 3), np.uint8)
         img[:] = np.clip(base, 0, 255).astype(np.uint8)
+        if st.background_family != "flat":
+            img = _background_pattern(st.background_family, base, st.background2_bgr, (H, W), rng)
         lo, hi = st.clutter
         for _ in range(int(rng.integers(lo, hi + 1)) if hi > 0 else 0):
             self._clutter_shape(img, rng)
@@ -154,6 +171,8 @@ class SceneRenderer:
         top_face = np.array([[x0, top, far], [x1, top, far], [x1, top, near], [x0, top, near]])
         front = np.array([[x0, top, near], [x1, top, near], [x1, bot, near], [x0, bot, near]])
         c = np.array(self.style.tray_bgr, float)
+        textured = self.style.tray_family in _TRAY_TEXTURES
+        area = np.zeros(img.shape[:2], np.uint8) if textured else None
         for face, shade in ((top_face, 1.0), (front, 0.75)):
             if np.any(self.camera.to_camera(face)[:, 2] <= 1e-6):
                 continue
@@ -162,13 +181,20 @@ class SceneRenderer:
                 continue
             cv2.fillConvexPoly(img, _fixed(px), tuple(float(v) for v in np.clip(c * shade, 0, 255)),
                                cv2.LINE_AA, _SHIFT)
+            if textured:
+                cv2.fillConvexPoly(area, _fixed(px), 1, cv2.LINE_8, _SHIFT)
+        if textured and area.any():
+            field = _TRAY_TEXTURES[self.style.tray_family](area.shape, self.rng)
+            sel = area > 0
+            img[sel] = np.clip(img[sel].astype(np.float32) * field[sel][:, None], 0, 255).astype(np.uint8)
 
     # -- per frame ------------------------------------------------------------------
-    def _strip_quads(self, xyphi: np.ndarray, half: float):
-        """Projected quads (n-1, 4, 2) of the band |offset| <= half around the centreline."""
+    def _strip_quads(self, xyphi: np.ndarray, half: float, lo: float | None = None):
+        """Projected quads (n-1, 4, 2) of the band |offset| <= half around the centreline
+        (``lo`` given: the band lo <= offset <= half, one side only)."""
         n = np.column_stack([-np.sin(xyphi[:, 2]), np.cos(xyphi[:, 2])])
         left = xyphi[:, :2] + half * n
-        right = xyphi[:, :2] - half * n
+        right = xyphi[:, :2] - half * n if lo is None else xyphi[:, :2] + lo * n
         pts = np.vstack([left, right])
         px = self.camera.project(pts)
         ok_pt = (self.camera.depth(pts) > 1e-6) & np.all(np.isfinite(px), axis=1) \
@@ -192,15 +218,60 @@ class SceneRenderer:
         base = np.array(self.dlo.color_bgr, float)
         outer, ok_o = self._strip_quads(xyphi, 0.5 * t)
         inner, ok_i = self._strip_quads(xyphi, 0.3 * t) if st.edge_shade > 0 else (outer, ok_o)
+        fam = st.texture_family
+        second = np.array(st.second_bgr, float)
+        if fam == "stripes":       # bands across the strip, period a few thicknesses
+            period = max(1e-4, 3.0 * st.pattern_scale * t)
+            band = (np.sin(2 * np.pi * s_mid / period + freq[0]) > 0).astype(float) * st.pattern_amount
+        else:
+            band = np.zeros(len(s_mid))
+        own = np.zeros(mask.shape, np.uint8) if fam in _IMAGE_PATTERNS else None
         for i in range(len(outer)):
             if not ok_o[i]:
                 continue
             col = np.clip(base * (1.0 + st.texture * f[i]), 0, 255)
+            col = (1.0 - band[i]) * col + band[i] * second
             q = _fixed(outer[i])
             cv2.fillConvexPoly(mask, q, 255, cv2.LINE_8, _SHIFT)
+            if own is not None:
+                cv2.fillConvexPoly(own, q, 1, cv2.LINE_8, _SHIFT)
             cv2.fillConvexPoly(img, q, tuple(float(v) for v in col * (1.0 - st.edge_shade)), cv2.LINE_8, _SHIFT)
             if st.edge_shade > 0 and ok_i[i]:
                 cv2.fillConvexPoly(img, _fixed(inner[i]), tuple(float(v) for v in col), cv2.LINE_8, _SHIFT)
+        if fam in ("fat_edges", "skin", "crust"):
+            w = (0.1 + 0.3 * st.pattern_amount) * t
+            sides = (1.0,) if fam == "skin" else (1.0, -1.0)
+            for sgn in sides:
+                self._band(img, xyphi, sgn, 0.5 * t - w, 0.5 * t, second)
+        if fam == "fibres":
+            for j, off in enumerate(np.linspace(-0.35, 0.35, 5) * t):
+                self._band(img, xyphi, 1.0, off - 0.03 * t, off + 0.03 * t, second * (0.9 + 0.05 * j))
+        if st.specular > 0:
+            self._glints(img, xyphi, s_mid, t, base)
+        if own is not None and own.any():
+            _IMAGE_PATTERNS[fam](img, mask, own, self.background, st, np.random.default_rng(self._pattern_seed))
+
+    def _band(self, img, xyphi, sgn: float, lo: float, hi: float, color) -> None:
+        """Paint the band lo <= offset <= hi on side ``sgn`` of the centreline (the mask is unchanged)."""
+        if sgn < 0:
+            xyphi = xyphi.copy()
+            xyphi[:, 2] += np.pi       # the normal flips: the other side
+        quads, ok = self._strip_quads(xyphi, hi, lo)
+        c = tuple(float(v) for v in np.clip(color, 0, 255))
+        for q, good in zip(quads, ok):
+            if good:
+                cv2.fillConvexPoly(img, _fixed(q), c, cv2.LINE_8, _SHIFT)
+
+    def _glints(self, img, xyphi, s_mid, t, base) -> None:
+        """Specular highlights: short bright patches on the crown, where the light catches the surface."""
+        st = self.style
+        freq, phase, _ = self._tex
+        on = np.sin(0.5 * freq[1] * s_mid + phase[1]) > 0.35
+        quads, ok = self._strip_quads(xyphi, 0.12 * t, -0.06 * t)
+        col = np.clip((1.0 - st.specular) * base + st.specular * 255.0, 0, 255)
+        for q, good, lit in zip(quads, ok, on):
+            if good and lit:
+                cv2.fillConvexPoly(img, _fixed(q), tuple(float(v) for v in col), cv2.LINE_8, _SHIFT)
 
     def _gripper_polys(self, gripper_xyphi) -> list[tuple[np.ndarray, tuple]]:
         x, y, phi = (float(v) for v in gripper_xyphi)
@@ -255,19 +326,27 @@ class SceneRenderer:
             out *= field[..., None]
         elif gain != 1.0:
             out *= gain
+        if st.light_tint != (1.0, 1.0, 1.0):
+            out *= np.asarray(st.light_tint, np.float32)[None, None, :]
         if off:
             out += off
         lo, hi = st.blur_sigma
         sigma = float(rng.uniform(lo, hi)) if hi > lo else float(lo)
         if sigma > 0.05:
             out = cv2.GaussianBlur(out, (0, 0), sigma)
+        if st.motion_blur[0] >= 1.0:
+            out = cv2.filter2D(out, -1, _motion_kernel(*st.motion_blur))
         lo, hi = st.noise_sigma
         ns = float(rng.uniform(lo, hi)) if hi > lo else float(lo)
         if ns > 0:
             out += self._noise(rng, out.shape) * np.float32(ns)
         out += 0.5
         np.clip(out, 0, 255, out=out)
-        return out.astype(np.uint8)
+        out = out.astype(np.uint8)
+        if st.jpeg_quality > 0:
+            ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(st.jpeg_quality)])
+            out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        return out
 
     def render(self, strip_xyphi, gripper_xyphi=None, rng: np.random.Generator | None = None
                ) -> tuple[np.ndarray, np.ndarray]:
@@ -279,6 +358,165 @@ class SceneRenderer:
         if self.style.draw_gripper and gripper_xyphi is not None:
             self._draw_gripper(img, mask, gripper_xyphi)
         return self._photometric(img, rng), mask > 0
+
+
+# ----------------------------------------------------------------------------- randomised appearance
+# Pure helpers of the domain-randomised styles (vision.randomize): fields in [0, 2] multiply colours.
+
+def _smooth_noise(shape, sigma: float, rng) -> np.ndarray:
+    """Zero-mean, unit-std Gaussian noise low-passed at ``sigma`` px (drawn at a coarse grid and resized)."""
+    H, W = shape
+    step = max(1, int(sigma / 2))
+    small = rng.standard_normal((max(2, H // step + 2), max(2, W // step + 2))).astype(np.float32)
+    small = cv2.GaussianBlur(small, (0, 0), max(0.5, sigma / step))
+    f = cv2.resize(small, (W + step * 2, H + step * 2), interpolation=cv2.INTER_LINEAR)[:H, :W]
+    return (f - f.mean()) / max(float(f.std()), 1e-6)
+
+
+def _background_pattern(family: str, base, second, shape, rng) -> np.ndarray:
+    H, W = shape
+    a = np.asarray(base, np.float32)
+    b = np.asarray(second, np.float32)
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    if family == "gradient":
+        ang = float(rng.uniform(0, 2 * np.pi))
+        u = (np.cos(ang) * xx + np.sin(ang) * yy)
+        w = ((u - u.min()) / max(float(np.ptp(u)), 1.0))[..., None]
+    elif family == "noise":
+        w = np.clip(0.5 + 0.25 * _smooth_noise(shape, float(rng.uniform(3, 30)), rng), 0, 1)[..., None]
+    elif family == "checker":
+        c = float(rng.uniform(12, 60))
+        w = (((xx // c) + (yy // c)) % 2)[..., None]
+    elif family == "wood":
+        period = float(rng.uniform(6, 25))
+        warp = 6.0 * _smooth_noise(shape, 20.0, rng)
+        w = (0.5 + 0.5 * np.sin(2 * np.pi * (yy + warp) / period))[..., None] * 0.6
+    elif family == "fabric":    # a woven cross-hatch
+        p = float(rng.uniform(3, 9))
+        w = (0.5 + 0.25 * np.sin(2 * np.pi * xx / p) * np.sin(2 * np.pi * yy / p)
+             + 0.1 * _smooth_noise(shape, 1.5, rng))[..., None]
+    elif family == "tiles":     # square tiles with grout lines
+        c = float(rng.uniform(25, 80))
+        g = max(1.0, c * 0.06)
+        w = (((xx % c) < g) | ((yy % c) < g)).astype(np.float32)[..., None]
+    else:
+        raise ValueError(f"background_family: unknown {family!r}")
+    img = (1.0 - w) * a + w * b
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _brushed(shape, rng):
+    n = rng.standard_normal((shape[0], 1)).astype(np.float32)
+    return 1.0 + 0.08 * np.repeat(n, shape[1], axis=1)     # brushed steel: streaks along the tray
+
+
+def _board(shape, rng):
+    H, W = shape
+    yy = np.mgrid[0:H, 0:W][0].astype(np.float32)
+    return 1.0 + 0.12 * np.sin(2 * np.pi * (yy + 8 * _smooth_noise(shape, 25.0, rng)) / rng.uniform(4, 12))
+
+
+def _parchment(shape, rng):
+    return 1.0 + 0.05 * _smooth_noise(shape, 2.0, rng) + 0.04 * _smooth_noise(shape, 15.0, rng)
+
+
+_TRAY_TEXTURES = {"brushed": _brushed, "board": _board, "parchment": _parchment}
+
+
+def _width_px(own: np.ndarray) -> float:
+    """The strip's mean width in px: area over half the perimeter."""
+    area = float(own.sum())
+    cs, _ = cv2.findContours(own, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    per = sum(cv2.arcLength(c, True) for c in cs)
+    return max(1.0, 2.0 * area / max(per, 1.0))
+
+
+def _mix_in(img, sel, color, weight) -> None:
+    """img[sel] <- (1 - weight) img + weight color (weight per selected pixel or scalar)."""
+    w = np.asarray(weight, np.float32)
+    w = w[..., None] if w.ndim else w
+    img[sel] = np.clip((1.0 - w) * img[sel].astype(np.float32) + w * np.asarray(color, np.float32),
+                       0, 255).astype(np.uint8)
+
+
+def _bbox(own: np.ndarray, pad: int):
+    ys, xs = np.nonzero(own)
+    H, W = own.shape
+    return (slice(max(0, ys.min() - pad), min(H, ys.max() + pad + 1)),
+            slice(max(0, xs.min() - pad), min(W, xs.max() + pad + 1)))
+
+
+def _pat_marbling(img, mask, own, background, st, rng) -> None:
+    """Fat veins: the zero set of a smooth noise field, a vein's width set by the amount."""
+    box = _bbox(own, 2)
+    wpx = _width_px(own)
+    n = _smooth_noise(own[box].shape, max(1.0, 0.5 * st.pattern_scale * wpx), rng)
+    vein = np.clip(1.0 - np.abs(n) / (0.15 + 0.35 * st.pattern_amount), 0.0, 1.0)
+    sel = own[box] > 0
+    sub = img[box]
+    _mix_in(sub, sel, st.second_bgr, vein[sel] * 0.9)
+
+
+def _pat_speckle(img, mask, own, background, st, rng) -> None:
+    box = _bbox(own, 2)
+    sel = own[box] > 0
+    dots = rng.random(sel.shape) < 0.02 + 0.08 * st.pattern_amount
+    if st.pattern_scale > 2.0:
+        dots = cv2.dilate(dots.astype(np.uint8), np.ones((2, 2), np.uint8)) > 0
+    sub = img[box]
+    _mix_in(sub, sel & dots, st.second_bgr, 0.85)
+
+
+def _pat_mottled(img, mask, own, background, st, rng) -> None:
+    """Large blotches of the second colour and bright flecks."""
+    box = _bbox(own, 2)
+    wpx = _width_px(own)
+    sel = own[box] > 0
+    n = _smooth_noise(sel.shape, max(1.5, 1.5 * st.pattern_scale * wpx), rng)
+    w = np.clip(0.5 + 0.4 * n, 0, 1) * st.pattern_amount
+    sub = img[box]
+    _mix_in(sub, sel, st.second_bgr, w[sel])
+    flecks = sel & (rng.random(sel.shape) < 0.03)
+    _mix_in(sub, flecks, (235, 240, 245), 0.7)
+
+
+def _pat_crust(img, mask, own, background, st, rng) -> None:
+    box = _bbox(own, 2)
+    sel = own[box] > 0
+    sub = img[box]
+    _mix_in(sub, sel & (rng.random(sel.shape) < 0.05 + 0.1 * st.pattern_amount), st.second_bgr, 0.8)
+
+
+def _pat_holes(img, mask, own, background, st, rng) -> None:
+    """Small holes through the strip: the background shows through and they leave the label."""
+    ys, xs = np.nonzero(own)
+    wpx = _width_px(own)
+    if wpx < 5.0:
+        return          # a hole narrower than a pixel or two would not show
+    n = int(min(40, max(1, st.pattern_amount * len(ys) / (wpx * wpx) * 0.3)))
+    hole = np.zeros(own.shape, np.uint8)
+    for j in rng.choice(len(ys), size=min(n, len(ys)), replace=False):
+        ax = (max(1, int(rng.uniform(0.1, 0.25) * wpx)), max(1, int(rng.uniform(0.1, 0.25) * wpx)))
+        cv2.ellipse(hole, (int(xs[j]), int(ys[j])), ax, float(rng.uniform(0, 180)), 0, 360, 1, -1)
+    sel = (hole > 0) & (own > 0)
+    # keep the strip in one piece: a hole is only where the strip is well wider than it
+    inner = cv2.erode(own, np.ones((3, 3), np.uint8), iterations=max(1, int(0.15 * wpx))) > 0
+    sel &= inner
+    img[sel] = background[sel]
+    mask[sel] = 0
+
+
+_IMAGE_PATTERNS = {"marbling": _pat_marbling, "speckle": _pat_speckle, "mottled": _pat_mottled,
+                   "crust": _pat_crust, "holes": _pat_holes}
+
+
+def _motion_kernel(length: float, angle: float) -> np.ndarray:
+    n = int(np.ceil(length)) | 1
+    k = np.zeros((n, n), np.float32)
+    c = (n - 1) / 2.0
+    d = np.array([np.cos(angle), np.sin(angle)]) * (length - 1) / 2.0
+    cv2.line(k, (int(round(c - d[0])), int(round(c - d[1]))), (int(round(c + d[0])), int(round(c + d[1]))), 1.0, 1)
+    return k / max(float(k.sum()), 1e-6)
 
 
 def _extras(extras, gripper_xyphi, tray, style, geometry):

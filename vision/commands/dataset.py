@@ -32,6 +32,9 @@ def configure(parser) -> None:
             p.add_argument("--paths", type=int, default=0,
                            help="the paper's protocol: N planned paths (planning.planner), --n shapes along them")
             p.add_argument("--clean", action="store_true", help="render without clutter, lighting or noise")
+        p.add_argument("--randomize", default=None, choices=("train", "holdout"),
+                       help="domain-randomised scenes (vision.randomize): the training families, or the "
+                            "held-out ones never drawn in training")
         p.add_argument("--overwrite", action="store_true", help="replace an existing dataset folder")
         p.add_argument("--quiet", action="store_true")
     try:
@@ -75,11 +78,12 @@ def run(args) -> int:
         if args.paths < 0:
             raise ConfigError(f"--paths: must be >= 0, got {args.paths}")
         meta = sd.generate_shapes(out, args.n, seed=args.seed, jobs=jobs, width=args.width, height=args.height,
-                                  quiet=args.quiet, paths=args.paths, clean=args.clean)
+                                  quiet=args.quiet, paths=args.paths, clean=args.clean, randomize=args.randomize)
     else:
         if not 16 <= args.size <= 256:
             raise ConfigError(f"--size: must be in [16, 256] px, got {args.size}")
         meta = sd.generate_skeleton(out, args.n, seed=args.seed, jobs=jobs, size=args.size, width=args.width,
-                                    height=args.height, quiet=args.quiet, source=args.source)
+                                    height=args.height, quiet=args.quiet, source=args.source,
+                                    randomize=args.randomize)
     print(f"dataset {args.kind}: {meta['n']} images in {meta['seconds']} s -> {out}")
     return 0
