@@ -43,15 +43,16 @@ class KTable:
         """Upper bound of max |kappa| L~ over w in [0, ratio] for any k between grid rows: the
         next sample at or beyond ``ratio`` and the larger of the two enclosing rows (the prefix
         maximum grows with w by construction, and with k since kappa_max = 8 k K(k) / L~)."""
-        kf = np.clip(np.asarray(k, dtype=float) / K_STEP - 1.0, 0.0, len(self.ks) - 1.0)
+        # (np.minimum/np.maximum: np.clip's values at a fraction of its call overhead)
+        kf = np.minimum(np.maximum(np.asarray(k, dtype=float) / K_STEP - 1.0, 0.0), len(self.ks) - 1.0)
         lo = np.floor(kf + 1e-9).astype(int)
         hi = np.minimum(np.ceil(kf - 1e-9).astype(int), len(self.ks) - 1)
-        j = np.clip(np.ceil(np.asarray(ratio, dtype=float) / self.dw).astype(int), 0, N_W - 1)
+        j = np.minimum(np.maximum(np.ceil(np.asarray(ratio, dtype=float) / self.dw).astype(int), 0), N_W - 1)
         return np.maximum(self.kappa_max[lo, j], self.kappa_max[np.maximum(hi, lo), j])
 
     def row(self, k) -> np.ndarray:
         """Row index of grid values k (rounded to the grid)."""
-        return np.clip(np.rint(np.asarray(k) / K_STEP).astype(int) - 1, 0, len(self.ks) - 1)
+        return np.minimum(np.maximum(np.rint(np.asarray(k) / K_STEP).astype(int) - 1, 0), len(self.ks) - 1)
 
     def sample(self, rows, ratio, n: int = 101):
         """Tip-local unit-period (x, y, phi) at w = ratio * i / (n - 1): arrays (N, n)."""
@@ -124,8 +125,35 @@ def table(direction: str) -> KTable:
                   kappa_max=np.maximum.accumulate(np.abs(kappa), axis=1))
 
 
+@lru_cache(maxsize=64)
 def _grid_s(L_f: float, n: int = 101) -> np.ndarray:
-    return np.linspace(0.0, L_f, n)
+    """The stage builders' arclength samples (stages._s_grid), made once per free length."""
+    s = np.linspace(0.0, L_f, n)
+    s.flags.writeable = False
+    return s
+
+
+def _local(tab: KTable, k, w):
+    """stages._local(fast=True) on the interleaved table: the same gathers and blends (bit for
+    bit), np.clip's values by np.minimum/np.maximum, the between-rows blend only for off-grid k."""
+    nk = len(tab.ks)
+    kf = np.minimum(np.maximum(np.asarray(k, dtype=float) / K_STEP - 1.0, 0.0), nk - 1.0)
+    r0 = np.minimum(kf.astype(int), nk - 2)
+    tk = kf - r0
+    tk[tk < 1e-9] = 0.0
+    f = np.minimum(np.maximum(w / tab.dw, 0.0), N_W - 1 - 1e-9)
+    j = f.astype(int)
+    t = (f - j)[..., None]
+    flat = tab.xyphi.reshape(-1, 3)
+    idx = r0[:, None] * N_W + j
+    out = np.take(flat, idx, axis=0)
+    out += (np.take(flat, idx + 1, axis=0) - out) * t
+    if tk.any():
+        idx += N_W
+        hi = np.take(flat, idx, axis=0)
+        hi += (np.take(flat, idx + 1, axis=0) - hi) * t
+        out += (hi - out) * tk[:, None, None]
+    return out[..., 0], out[..., 1], out[..., 2]
 
 
 def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref: float | None = -1.7832):
@@ -144,7 +172,7 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
     """
     from planning import constraints as C
     from planning import elastica, stability
-    from planning.stages import _local, _base_T_tray
+    from planning.stages import _base_T_tray
     a, k, Lt = np.broadcast_arrays(np.atleast_1d(np.asarray(a, dtype=float)),
                                    np.atleast_1d(np.asarray(k, dtype=float)),
                                    np.atleast_1d(np.asarray(Lt, dtype=float)))
@@ -153,10 +181,11 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
     job, geom = setup.job, setup.geometry
     L_f, h = setup.L_f, setup.h
     s = _grid_s(L_f)
+    tab = table(setup.direction)
     if stage == 2:
         phi0 = a
         w = s[None, :] / Lt[:, None]
-        lx, ly, lp = _local(setup, k, w, True)
+        lx, ly, lp = _local(tab, k, w)
         ang = phi0[:, None]
         c, sn = np.cos(ang), np.sin(ang)
         rx, ry = c * lx - sn * ly, sn * lx + c * ly
@@ -170,7 +199,7 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
         s2 = s[None, :]
         flat = s2 <= l[:, None]
         w = np.maximum(s2 - l[:, None], 0.0) / Lt[:, None]
-        lx, ly, lp = _local(setup, k, w, True)
+        lx, ly, lp = _local(tab, k, w)
         c, sn = np.cos(setup.phi_flat), np.sin(setup.phi_flat)
         rx, ry = c * lx - sn * ly, sn * lx + c * ly
         x_lift = setup.x_tip + setup.sign * l
@@ -187,7 +216,6 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
 
     d = np.remainder(psi - job.surface.normal_angle + np.pi, 2 * np.pi) - np.pi
     mark((np.abs(d) > math.atan(job.surface.mu) - tol.friction_margin + 1e-12) | (np.cos(d) <= 0), C.FRICTION)
-    tab = table(setup.direction)
     rows = tab.row(k)
     off = np.abs(k - tab.ks[rows]) > 1e-9
     cpc = tab.c_pc[rows]
