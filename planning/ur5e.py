@@ -15,6 +15,7 @@ seed (fast, continuous along a path), and the closed-form 8-branch solution
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,6 +30,8 @@ ALPHA = np.array([np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0])
 ROBOTIQ_2F85_TCP_Z = 0.174
 
 TWO_PI = 2.0 * np.pi
+_EYE6 = np.eye(6)
+_EYE6.flags.writeable = False
 
 
 def flange_T_tcp_for(gripper=None, fingertip_z: float = ROBOTIQ_2F85_TCP_Z) -> np.ndarray:
@@ -193,7 +196,7 @@ class UR5e:
 
     def within_limits(self, q) -> bool:
         q = np.asarray(q, dtype=float)
-        return bool(np.all(np.isfinite(q)) and np.all(q >= self.q_min) and np.all(q <= self.q_max))
+        return bool(np.isfinite(q).all() and (q >= self.q_min).all() and (q <= self.q_max).all())
 
     # -- inverse kinematics ------------------------------------------------
     def _dls(self, target: pin.SE3, q0: np.ndarray, tol: float, max_iter: int,
@@ -202,12 +205,13 @@ class UR5e:
         q = q0.copy()
         model, data, fid = self.model, self.data, self.tcp_frame
         err_n = np.inf
-        eye = np.eye(6)
+        eye = _EYE6
         best_n, best_it = np.inf, 0
         for it in range(1, max_iter + 1):
             pin.framesForwardKinematics(model, data, q)
-            err = pin.log6(data.oMf[fid].actInv(target)).vector
-            err_n = float(np.linalg.norm(err))
+            M = data.oMf[fid].actInv(target)
+            err = pin.log6(M).vector
+            err_n = math.sqrt(float(err.dot(err)))        # np.linalg.norm's own formula for a vector
             if err_n < tol:
                 return q, it, err_n
             if err_n < 0.9 * best_n:
@@ -216,14 +220,14 @@ class UR5e:
                 return None, it, err_n          # stalled (unreachable or stuck at a singularity)
             J = pin.computeFrameJacobian(model, data, q, fid, pin.ReferenceFrame.LOCAL)
             # Right Jacobian of log keeps the step exact for large rotation errors.
-            J = pin.Jlog6(data.oMf[fid].actInv(target)) @ J
+            J = pin.Jlog6(M) @ J
             lam = damping * damping * (1.0 + err_n)
             dq = J.T @ np.linalg.solve(J @ J.T + lam * eye, err)
-            step = np.max(np.abs(dq))
+            step = np.abs(dq).max()
             if step > 0.5:                      # trust region: stay on the seed's branch
                 dq *= 0.5 / step
             q = q + dq
-            if not np.all(np.isfinite(q)):
+            if not np.isfinite(q).all():
                 return None, it, np.inf
         return None, max_iter, err_n
 
