@@ -63,6 +63,28 @@ def test_pinned_clamped_column_buckles_at_the_euler_load():
     assert abs(sim.tip_position()[0] - tip0[0]) < 2e-3
 
 
+def test_a_pinned_tip_loaded_inside_the_cone_stays_put_under_a_moving_clamp():
+    # the column of the Euler test pressed 20 mm (about k = 0.35), then its clamp carried 10 mm
+    # sideways over 10 updates (~0.8 s simulated) with the tray's force at most 0.42 mu: Coulomb
+    # friction holds the tip. Measured 0.18 mm (the contact sphere rolling as the tip turns); with
+    # integrator="implicitfast" the same run slides 30 mm (the module doc: its velocity update
+    # leaves the contacts that noslip had stopped moving), the stage II creep this test guards
+    mu = 0.5
+    sim = MujocoStrip(STEAK, _surface(mu), ModelError.none(), N)
+    tilt, y0 = 0.01, sim.Lf + 1e-4
+    sim.reset([0.0, y0, math.pi / 2 + tilt])
+    for dy in np.linspace(0.0, -0.02, 6)[1:]:
+        sim.update([0.0, y0 + dy, math.pi / 2 + tilt])
+    x0, t0, ratio = sim.tip_position()[0], sim.data.time, []
+    for dx in np.linspace(0.0, 0.01, 11)[1:]:
+        sim.update([dx, y0 - 0.02, math.pi / 2 + tilt])
+        fx, fy = sim.tray_force()
+        ratio.append(abs(fx) / fy)
+    assert max(ratio) < 0.5 * mu                    # well inside the cone: nothing may slide
+    assert sim.data.time - t0 > 0.5
+    assert abs(sim.tip_position()[0] - x0) < 5e-4, f"slid {(sim.tip_position()[0] - x0) * 1e3:.2f} mm"
+
+
 def _elastica_through(tip, gripper, Lf, phi0_guess):
     """The closed-form pinned-clamped elastica (planning.elastica; inflection at the pinned tip) from
     the tip position to the gripper pose (x, y, phi): (direction, phi0, k, Ltilde), by least squares

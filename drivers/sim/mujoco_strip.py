@@ -46,10 +46,18 @@ Model (placement plane (x, y) = MuJoCo world (x, z); gravity along -z; the plane
   stiff damped slide at the finger exit gives the grip 0.05 mm under ~100 EI / L_f^2: without it an
   inextensible column teleported into the tray has no way to shorten but to whip sideways.
   ``release`` hands the strip to the free model (the fingers open).
-- dynamics: implicit-in-damping integration (implicitfast, Newton solver: PGS left a pressed column
-  jittering) with joint damping at ``damping_ratio`` of critical for the first clamped-free bending
-  mode (2 zeta (EI / ds) / omega_1; default 1: at 0.2 the bass fillet's pressed strip jumped 42 mm
-  at stage II k ~ 0.36, with or without gravity). ``update(g, t)`` moves the clamp over
+- dynamics: MuJoCo's ``discrete`` integrator (Newton solver: PGS left a pressed column jittering)
+  with joint damping at ``damping_ratio`` of critical for the first clamped-free bending mode
+  (2 zeta (EI / ds) / omega_1; default 1: at 0.2 the bass fillet's pressed strip jumped 42 mm at
+  stage II k ~ 0.36). Why ``discrete`` and not ``implicitfast``: this damping is large against the
+  light segments' inertia, and implicitfast solves the contacts (and the noslip pass) with the mass
+  matrix M but then updates the velocity with M + h D, so the friction impulse that stopped a
+  contact in the solve no longer stops it after the step: a tip pinned under a buckled column slid
+  at force ratios 0.03-0.2 of mu = 0.5 (1 mm per step at 40-60 N normal, 1-6 N tangential; 41 mm by
+  the default plan's node 9). ``discrete`` solves the constraints in the metric M + h D of the
+  velocity update, and the same nodes slide 0.0-0.1 mm (tests: a pinned tip under a clamp moved
+  10 mm sideways slides 0.18 mm, 30 mm with implicitfast). Noslip is still needed: without it the
+  soft friction creeps (108 mm by node 9). ``update(g, t)`` moves the clamp over
   max(t - t_prev, the move at ``max_speed`` / ``max_turn_rate``) of simulated time, then steps with
   the clamp still until no node moves faster than ``settle_speed`` for three 10-step chunks in a row
   (``settle_time`` at most): the rod is quasi-static, this strip is dynamic and is made quasi-static by
@@ -80,6 +88,7 @@ from planning.job import DLO, Surface
 MUJOCO_VERSION = "3.17.0"      # pyproject.toml pins the same
 SLIP_RESOLUTION = 5e-5         # m: a contact node must move this far from where it touched to count as slip
 CONTACT_TOL = 2e-4             # m: a node this close to the tray (centreline) counts as touching (geometric)
+INTEGRATORS = ("discrete", "implicitfast", "Euler")   # MJCF names; RK4 diverges at this damping
 NODE_RADIUS = 2.5e-4           # m: the contact spheres (a node turning by a rolls r a along the tray)
 
 
@@ -121,7 +130,8 @@ class MujocoStrip:
                  n_segments: int = 40, *, gripper=None, slip_event_threshold: float = 5e-4,
                  timestep: float = 1e-3, max_speed: float = 0.05, max_turn_rate: float = 1.0,
                  settle_speed: float = 5e-4, settle_time: float = 1.5, incline: float = 0.0,
-                 noslip_iterations: int = 20, solver: int = 2, damping_ratio: float = 1.0):
+                 noslip_iterations: int = 20, solver: int = 2, damping_ratio: float = 1.0,
+                 integrator: str = "discrete"):
         import mujoco
         if n_segments < 4:
             raise ValueError(f"n_segments must be >= 4, got {n_segments}")
@@ -151,6 +161,11 @@ class MujocoStrip:
         self.incline = float(incline)
         self.noslip_iterations = int(noslip_iterations)
         self.solver = int(solver)        # mjtSolver: 2 Newton (PGS leaves a pressed column jittering)
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"integrator must be one of {', '.join(INTEGRATORS)}, got {integrator!r}")
+        # "discrete" solves the contacts in the metric the velocity update uses (module doc: the
+        # pinned tip slid at force ratios far inside the cone under implicitfast)
+        self.integrator = integrator
         self.damping_ratio = float(damping_ratio)
         self.slip_event_threshold = float(slip_event_threshold)
         self.rest_angle = self._rest_angles()        # segment tangent angles (tip first) relative to the clamp
@@ -273,7 +288,7 @@ class MujocoStrip:
       </instance>
     </plugin>
   </extension>
-  <option timestep="{dt}" integrator="implicitfast" cone="elliptic"
+  <option timestep="{dt}" integrator="{self.integrator}" cone="elliptic"
           solver="{("PGS", "CG", "Newton")[self.solver]}" jacobian="dense"
           noslip_iterations="{self.noslip_iterations}" gravity="{_fmt(gvec)}"/>
   <size memory="20M"/>
