@@ -26,6 +26,7 @@ they disagree, so perception never depends on the CPU silently.
 from __future__ import annotations
 
 import hashlib
+import os
 import json
 import platform
 import re
@@ -226,7 +227,7 @@ def checked(int8_path: Path, session8, session32, conf: float = 0.25) -> GraphCh
         pass
     res = check(session8, session32, calibration_inputs(n=N_CHECK), conf)
     try:
-        part = note.with_suffix(".part")
+        part = note.with_suffix(f".{os.getpid()}.part")   # two processes never share a part file
         part.write_text(json.dumps(asdict(res)))
         part.replace(note)
     except OSError:
