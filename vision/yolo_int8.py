@@ -26,8 +26,8 @@ they disagree, so perception never depends on the CPU silently.
 from __future__ import annotations
 
 import hashlib
-import os
 import json
+import os
 import platform
 import re
 from dataclasses import asdict, dataclass
