@@ -16,7 +16,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from planning.job import PlanePose
 
@@ -48,18 +47,86 @@ class CellGeometry:
     tool_turned: bool = False
 
 
+# Rotation vector <-> matrix in plain numpy: scipy.spatial.transform costs ~0.13 s of CPU to import,
+# which every `dlo-cell plan` process paid; tests/test_ur5e.py checks both against scipy (1e-12).
+
+def rotvec_to_matrix(rv) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of rotation vectors (..., 3): through the unit quaternion
+    (a Taylor series for the half-angle sine below 1e-3 rad), as scipy does."""
+    r = np.asarray(rv, dtype=float)
+    ang = np.sqrt(np.sum(r * r, axis=-1))[..., None]
+    small = ang <= 1e-3
+    a2 = ang * ang
+    scale = np.where(small, 0.5 - a2 / 48 + a2 * a2 / 3840, np.sin(ang / 2) / (ang + small))
+    x, y, z = (r * scale)[..., 0], (r * scale)[..., 1], (r * scale)[..., 2]
+    w = np.cos(ang / 2)[..., 0]
+    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
+    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
+    m = [x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw),
+         2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw),
+         2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2]
+    return np.stack(m, axis=-1).reshape(r.shape[:-1] + (3, 3))
+
+
+def matrix_to_rotvec(R) -> np.ndarray:
+    """Rotation vectors (..., 3), angle in [0, pi], of rotation matrices (..., 3, 3): through the
+    unit quaternion from the largest of trace and diagonal (Shepperd), as scipy does."""
+    m = np.asarray(R, dtype=float)
+    shp = m.shape[:-2]
+    m = m.reshape(-1, 3, 3)
+    n = len(m)
+    if np.any(np.linalg.det(m) <= 0):
+        raise ValueError("matrix_to_rotvec: a matrix with a non-positive determinant is no rotation")
+    # scipy's projection of a matrix that is not orthogonal (to its tolerance) onto the nearest rotation
+    gram = m @ np.swapaxes(m, -1, -2)
+    bad = ~np.all(np.abs(gram - np.eye(3)) <= 1e-12 + 1e-5 * np.eye(3), axis=(-2, -1))
+    if bad.any():
+        m = m.copy()
+        U, _, Vt = np.linalg.svd(m[bad], full_matrices=False)
+        m[bad] = U @ Vt
+    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    dec = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2], tr], axis=1)
+    choice = np.argmax(dec, axis=1)
+    q = np.empty((n, 4))
+    for i in range(3):
+        sel = choice == i
+        if sel.any():
+            j, k = (i + 1) % 3, (i + 2) % 3
+            ms = m[sel]
+            q[sel, i] = 1.0 - tr[sel] + 2.0 * ms[:, i, i]
+            q[sel, j] = ms[:, j, i] + ms[:, i, j]
+            q[sel, k] = ms[:, k, i] + ms[:, i, k]
+            q[sel, 3] = ms[:, k, j] - ms[:, j, k]
+    sel = choice == 3
+    if sel.any():
+        ms = m[sel]
+        q[sel, 0] = ms[:, 2, 1] - ms[:, 1, 2]
+        q[sel, 1] = ms[:, 0, 2] - ms[:, 2, 0]
+        q[sel, 2] = ms[:, 1, 0] - ms[:, 0, 1]
+        q[sel, 3] = 1.0 + tr[sel]
+    q /= np.sqrt(np.sum(q * q, axis=1))[:, None]
+    q[q[:, 3] < 0] *= -1.0
+    v = np.sqrt(np.sum(q[:, :3] * q[:, :3], axis=1))
+    ang = 2.0 * np.arctan2(v, q[:, 3])
+    small = ang <= 1e-3
+    a2 = ang * ang
+    scale = np.where(small, 2.0 + a2 / 12.0 + 7.0 * a2 * a2 / 2880.0,
+                     ang / np.sin(0.5 * np.where(small, 1.0, ang)))
+    return (scale[:, None] * q[:, :3]).reshape(shp + (3,))
+
+
 def pose_to_matrix(pose) -> np.ndarray:
     """[x, y, z, rx, ry, rz] (rotation vector) -> 4x4 homogeneous matrix."""
     p = np.asarray(pose, dtype=float)
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(p[3:6]).as_matrix()
+    T[:3, :3] = rotvec_to_matrix(p[3:6])
     T[:3, 3] = p[:3]
     return T
 
 
 def matrix_to_pose(T) -> np.ndarray:
     T = np.asarray(T, dtype=float)
-    return np.concatenate([T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_rotvec()])
+    return np.concatenate([T[:3, 3], matrix_to_rotvec(T[:3, :3])])
 
 
 def tray_T_plane(plane: PlanePose) -> np.ndarray:

@@ -236,7 +236,6 @@ def stage3(setup: Setup, l, k, Lt, fast: bool = True) -> Batch:
 def tcp_poses(setup: Setup, batch: Batch) -> np.ndarray:
     """UR TCP poses (N, 6) in the robot base frame for the batch's gripper poses (vectorised
     ``frames.tcp_pose``: the same frames, one rotation conversion for the whole batch)."""
-    from scipy.spatial.transform import Rotation
     g = batch.gripper
     n = len(g)
     t = np.stack([np.cos(g[:, 2]), np.sin(g[:, 2]), np.zeros(n)], axis=-1)
@@ -255,7 +254,7 @@ def tcp_poses(setup: Setup, batch: Batch) -> np.ndarray:
     bT = _base_T_tray(tuple(setup.geometry.base_T_tray))
     R = bT[:3, :3] @ R_tp @ R_pt
     p = (bT[:3, :3] @ (np.einsum("nij,nj->ni", R_tp, p_pt) + batch.frame[:, :3]).T).T + bT[:3, 3]
-    return np.concatenate([p, Rotation.from_matrix(R).as_rotvec()], axis=1)
+    return np.concatenate([p, frames.matrix_to_rotvec(R)], axis=1)
 
 
 def tcp_positions_axes(setup: Setup, batch: Batch) -> tuple[np.ndarray, np.ndarray]:

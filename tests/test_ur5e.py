@@ -224,3 +224,25 @@ def test_reach_precheck_rejects_far_poses(kin):
         _, valid = kin.ik_analytic(T)
         assert not kin.maybe_reachable(T)          # beyond reach / inside the base cylinder
         assert not valid.any() and kin.ik(T, kin.HOME_Q) is None
+
+
+def test_frames_rotation_conversions_are_scipys():
+    """planning.frames' numpy rotation vector <-> matrix (the plan path no longer imports
+    scipy.spatial) give scipy's values: random, tiny (Taylor branch), near-pi and slightly
+    non-orthogonal (scipy's SVD projection) inputs, batched and single."""
+    from planning import frames as F
+    rng = np.random.default_rng(2)
+    ax = rng.normal(0, 1, (50, 3))
+    ax /= np.linalg.norm(ax, axis=1)[:, None]
+    rv = np.concatenate([rng.normal(0, 1.2, (300, 3)), rng.normal(0, 1e-4, (30, 3)), np.zeros((1, 3)),
+                         ax * (np.pi - rng.uniform(0, 1e-7, (50, 1)))])
+    R = Rotation.from_rotvec(rv).as_matrix()
+    np.testing.assert_allclose(F.rotvec_to_matrix(rv), R, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(F.rotvec_to_matrix(rv[7]), R[7], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(F.matrix_to_rotvec(R), Rotation.from_matrix(R).as_rotvec(), rtol=0, atol=1e-12)
+    Rn = R[:20] + rng.normal(0, 1e-8, (20, 3, 3))
+    np.testing.assert_allclose(F.matrix_to_rotvec(Rn), Rotation.from_matrix(Rn).as_rotvec(), rtol=0, atol=1e-12)
+    T = F.pose_to_matrix([0.1, 0.2, 0.3, *rv[3]])
+    np.testing.assert_allclose(F.matrix_to_pose(T), [0.1, 0.2, 0.3, *rv[3]], atol=1e-12)
+    with pytest.raises(ValueError):
+        F.matrix_to_rotvec(-np.eye(3))
