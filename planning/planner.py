@@ -361,6 +361,15 @@ class _Stage23(_Search):
         return S.stage3(self.p.setup, arr[:, 1] * self.dl, k, Lt)
 
     def neighbours(self, key) -> list:
+        # a key's neighbours are fixed for the search: kept, since the re-searches after a lazy
+        # repair and the goal test ask for the same keys again (callers never modify the list)
+        memo = self.__dict__.setdefault("_nbr_memo", {})
+        hit = memo.get(key)
+        if hit is None:
+            hit = memo[key] = self._neighbours(key)
+        return hit
+
+    def _neighbours(self, key) -> list:
         st, i, ik, iL = key
         a = np.array([i, ik, iL]) + self.off[st]
         lim = self.n_phi if st == 2 else self.n_l
@@ -397,13 +406,18 @@ class _Stage23(_Search):
         di = np.abs(kb[:, 1] - a[1]) * np.where(kb[:, 0] == 2, self.dphi * self.p.setup.L_f, self.dl)
         return dg + s.r_rot * dr + self.eta * np.where(same, di, 0.0) + 1e-5
 
-    def heuristic(self, keys, ib) -> np.ndarray:
-        kb = np.asarray(keys)
-        fh = np.array([x[4] for x in ib])
-        down = np.maximum(fh - self.c_goal, 0.0)
-        rot = np.where(kb[:, 0] == 2, (self.n_phi - kb[:, 1]) * self.dphi * self.p.setup.L_f * self.eta, 0.0)
-        roll = self.eta * self.dl * np.where(kb[:, 0] == 2, self.n_l, self.n_l - kb[:, 1])
-        return rot + roll + down
+    def heuristic(self, keys, ib) -> list:
+        # per key in Python floats: the numpy expression's IEEE operations in the same order
+        # (a few dozen keys per call, where building the arrays cost more than the arithmetic)
+        a_rot, a_roll, L_f, cg = self.dphi, self.eta * self.dl, self.p.setup.L_f, self.c_goal
+        out = []
+        for k, x in zip(keys, ib):
+            down = max(x[4] - cg, 0.0)
+            if k[0] == 2:
+                out.append((self.n_phi - k[1]) * a_rot * L_f * self.eta + a_roll * self.n_l + down)
+            else:
+                out.append(0.0 + a_roll * (self.n_l - k[1]) + down)
+        return out
 
     def remember(self, path: list) -> None:
         """Keep a returned path: a later search that reaches any of its nodes continues along it."""
