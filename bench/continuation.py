@@ -1,14 +1,17 @@
 """Does the strip take the planned bow? Every bundled job's stage II against rest curvatures.
 
     .venv/bin/python bench/continuation.py [--curls -0.3 -0.1 0 0.1 0.3] [--engine rod|mujoco]
-                                          [--jobs config/jobs/*.yaml] [--mirror]
+                                          [--jobs config/jobs/*.yaml] [--mirror] [--turn] [--bow-mm 1.0]
 
 Each job is planned as the cell plans it (LOAD's hanging length less the press margin, the
 touch lift), then its gripper poses are driven into a strip with each natural curl (gravity on,
 the nominal strip otherwise) by planning/continuation.py: the largest shape deviation from the
 planned stage II shapes (mm) and the tip's slide while held (mm). ``--mirror``: as the cell does
 with the curl LOAD measures (cell/curl.py): a curl that disagrees with the plan's bow is seen
-mirrored (the wrist turned by pi). The curl 0 row has a 1 mm initial bow of either sign.
+mirrored (the wrist turned by pi). The curl 0 row has an initial bow of either sign (``--bow-mm``).
+``--turn``: as the cell's recovery does with a strip that picks the other bow at the touch
+(cell/runtime.py ``_unpress``): a case that bows the other way before its tip slides is run
+again mirrored; ``turned`` says whether that kept the bow (planning/continuation.py ``turn``).
 Printed figures only; the judge is the engine named.
 """
 from __future__ import annotations
@@ -40,26 +43,31 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", nargs="+", default=sorted(str(p) for p in (ROOT / "config" / "jobs").glob("*.yaml")))
     ap.add_argument("--mirror", action="store_true", help="mirror a curl that disagrees with the plan's bow")
     ap.add_argument("--stage3", action="store_true", help="compare the stage III shapes too")
+    ap.add_argument("--turn", action="store_true", help="re-run a wrong bow mirrored (the cell's wrist turn)")
+    ap.add_argument("--bow-mm", type=float, default=1.0, help="the straight rows' initial bow, mm")
     args = ap.parse_args(argv)
     from planning import continuation as cont
     from planning.job import load_job
     print(f"judge: {args.engine}; {'mirrored to agree' if args.mirror else 'as drawn'}")
     print(f"{'job':16s} {'bow':>3s} {'curl':>18s} {'touch_mm':>8s} {'err_mm':>7s} {'slide_mm':>8s} {'wrong_at':>8s} "
-          f"{'bow_ok':>6s} {'s':>5s}")
+          f"{'bow_ok':>6s} {'turned':>6s} {'s':>5s}")
     for path in args.jobs:
         job = load_job(Path(path))
         pj, plan = cell_plan(job)
         bow = cont.planned_bow(plan)
         for curl in args.curls:
-            cases = [cont.Case(f"{curl:+.2f}", curl)] if curl else [cont.Case("+bow", 0.0, 0.001),
-                                                                    cont.Case("-bow", 0.0, -0.001)]
+            b = args.bow_mm * 1e-3
+            cases = [cont.Case(f"{curl:+.2f}", curl)] if curl else [cont.Case(f"bow {b * 1e3:+.2f} mm", 0.0, b),
+                                                                    cont.Case(f"bow {-b * 1e3:+.2f} mm", 0.0, -b)]
             for c in cases:
                 if args.mirror and c.rest_curvature * bow < 0:
                     c = cont.mirrored(c)
                 t0 = time.perf_counter()
-                r = cont.follow_case(pj, plan, c, engine=args.engine, true_job=job, stage3=args.stage3)
+                r = cont.check(pj, plan, [c], turn=args.turn, engine=args.engine, true_job=job,
+                               stage3=args.stage3).results[0]
+                turned = "-" if r.after_turn is None else "y" if r.turn_ok else "n"
                 print(f"{job.name:16s} {bow:+3d} {c.label:>18s} {r.touch_offset * 1e3:8.1f} {r.max_error * 1e3:7.1f} "
-                      f"{r.slide * 1e3:8.1f} {r.wrong_bow:8d} {'y' if r.branch_ok else 'n':>6s} "
+                      f"{r.slide * 1e3:8.1f} {r.wrong_bow:8d} {'y' if r.branch_ok else 'n':>6s} {turned:>6s} "
                       f"{time.perf_counter() - t0:5.2f}")
                 sys.stdout.flush()
     return 0

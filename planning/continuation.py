@@ -16,6 +16,18 @@ and the tip does not slide. The plan is guaranteed its bow only when every case 
 - a nearly straight strip: curl 0 with a small initial bow of either sign, and the smallest
   curl LOAD cannot resolve, of either sign.
 
+A strip straighter than LOAD resolves takes the bow its own imperfection favours: no gripper
+path at the touch was found that beats an opposing 0.25-2 mm bow quasi-statically (tilts, clamp
+turns, sideways steps, drags, a low-load pre-bend; bench/touch_bow.py), because with the tip stuck
+the strip's fixed imperfection acts from the first contact while any imposed asymmetry grows with
+the press. The choice is deterministic, though, and the touch amplifies it (a 0.25 mm bow is a
+visible 8 mm bow 1 mm into the press), so the cell uses the touch as its curl sensor: a strip seen
+on the other bow at the touch is lifted, touched again, and if it picks that bow again (its own
+choice, not a push) the wrist turns by pi, which mirrors its imperfection (cell/runtime.py
+``_unpress``). ``turn=True`` checks exactly that: a case that bows the other way before its tip
+slides is followed again mirrored, and the plan guarantees its bow when that keeps it
+(``CaseResult.guaranteed``).
+
 ``require`` raises ``PlanningError`` naming the case that fails. The check costs one rod run
 per case (tens of ms each; ``ContinuationReport.seconds``): it is run after ``Planner.plan()``,
 never inside the search.
@@ -52,6 +64,7 @@ class CaseResult:
     tol: float = 0.01
     wrong_bow: int = -1   # plan index of the first stage II node where the strip bowed the other way (-1: none)
     touch_offset: float = 0.0   # m: where the tip touched down, along the plane's x, less the planned touch
+    after_turn: CaseResult | None = None   # the same strip through the turned tool (turn=True, wrong bow only)
 
     @property
     def max_error(self) -> float:
@@ -61,6 +74,18 @@ class CaseResult:
     def branch_ok(self) -> bool:
         """The strip took the planned bow at every stage II node and its tip did not slide."""
         return bool(self.errors) and self.wrong_bow < 0 and self.slide <= SLIDE_TOL
+
+    @property
+    def turn_ok(self) -> bool:
+        """It took the other bow before its tip slid (the cell sees it, lifts it and turns the wrist)
+        and, mirrored, it keeps the planned bow."""
+        return (self.wrong_bow >= 0 and self.slide <= SLIDE_TOL and self.after_turn is not None
+                and self.after_turn.branch_ok)
+
+    @property
+    def guaranteed(self) -> bool:
+        """The planned bow is the outcome: at once, or after the cell's turn of the wrist."""
+        return self.branch_ok or self.turn_ok
 
     @property
     def shape_ok(self) -> bool:
@@ -74,7 +99,9 @@ class CaseResult:
         return {"label": self.case.label, "rest_curvature": self.case.rest_curvature,
                 "initial_bow": self.case.initial_bow, "max_error": self.max_error, "slide": self.slide,
                 "worst_node": self.worst_node, "wrong_bow": self.wrong_bow, "touch_offset": self.touch_offset,
-                "branch_ok": self.branch_ok, "ok": self.ok, "seconds": self.seconds}
+                "branch_ok": self.branch_ok, "ok": self.ok, "seconds": self.seconds,
+                "guaranteed": self.guaranteed,
+                "after_turn": None if self.after_turn is None else self.after_turn.to_json()}
 
 
 @dataclass(frozen=True)
@@ -91,16 +118,22 @@ class ContinuationReport:
         return all(r.branch_ok for r in self.results)
 
     @property
+    def guaranteed(self) -> bool:
+        return all(r.guaranteed for r in self.results)
+
+    @property
     def failed(self) -> list:
         return [r for r in self.results if not r.ok]
 
     def summary(self) -> str:
         parts = [f"{r.case.label}: {r.max_error * 1e3:.1f} mm, slide {r.slide * 1e3:.1f} mm"
-                 f"{'' if r.branch_ok else ' (wrong bow)'}" for r in self.results]
+                 f"{'' if r.branch_ok else ' (wrong bow, kept after the turn)' if r.turn_ok else ' (wrong bow)'}"
+                 for r in self.results]
         return "; ".join(parts)
 
     def to_json(self) -> dict:
-        return {"ok": self.ok, "branch_ok": self.branch_ok, "seconds": self.seconds, "cases": [r.to_json() for r in self.results]}
+        return {"ok": self.ok, "branch_ok": self.branch_ok, "guaranteed": self.guaranteed, "seconds": self.seconds,
+                "cases": [r.to_json() for r in self.results]}
 
 
 def bow_of(shape_xy) -> float:
@@ -130,7 +163,8 @@ def planned_bow(plan) -> int:
 def default_cases(bound: float = 0.3, resolution: float = 0.03, bow: float = 0.001, agree: int = 0) -> list[Case]:
     """The strips a plan must survive. ``agree`` = 0: both curl signs up to ``bound``; +1/-1: the
     cell mirrors the strip so that a resolved curl has that sign, so the other sign is checked only
-    below ``resolution`` (what LOAD cannot tell from straight)."""
+    below ``resolution`` (what LOAD cannot tell from straight), there also with an initial bow
+    against the curl (an initial bow > 0 bows like a curl < 0)."""
     cases = []
     for sign in (1, -1):
         if agree == 0 or sign == agree:
@@ -139,6 +173,9 @@ def default_cases(bound: float = 0.3, resolution: float = 0.03, bow: float = 0.0
                 cases.append(Case(f"curl {sign * resolution:+.2f}", sign * resolution))
         else:
             cases.append(Case(f"curl {sign * resolution:+.2f}", sign * resolution))
+    if agree:
+        cases.append(Case(f"curl {agree * resolution:+.2f}, bow {agree * bow * 1e3:+.1f} mm",
+                          agree * resolution, agree * bow))
     cases += [Case(f"straight, bow {bow * 1e3:+.1f} mm", 0.0, bow),
               Case(f"straight, bow {-bow * 1e3:+.1f} mm", 0.0, -bow)]
     return cases
@@ -201,23 +238,33 @@ def follow_case(job, plan, case: Case, *, substeps: int = 4, gravity_scale: floa
                       touch_off)
 
 
-def check(job, plan, cases=None, **kw) -> ContinuationReport:
-    """Every case of ``cases`` (``default_cases()`` when None) through the plan's stage II."""
+def check(job, plan, cases=None, turn: bool = False, **kw) -> ContinuationReport:
+    """Every case of ``cases`` (``default_cases()`` when None) through the plan's stage II; with
+    ``turn``, a case that bows the other way before its tip slides is followed again mirrored (the
+    cell's wrist turn, module doc)."""
     t0 = time.perf_counter()
     cases = default_cases() if cases is None else cases
-    results = [follow_case(job, plan, c, **kw) for c in cases]
+    results = []
+    for c in cases:
+        r = follow_case(job, plan, c, **kw)
+        if turn and r.wrong_bow >= 0 and r.slide <= SLIDE_TOL:
+            r = replace(r, after_turn=follow_case(job, plan, mirrored(c), **kw))
+        results.append(r)
     return ContinuationReport(results, time.perf_counter() - t0)
 
 
-def require(job, plan, cases=None, shape: bool = False, **kw) -> ContinuationReport:
+def require(job, plan, cases=None, shape: bool = False, turn: bool = False, **kw) -> ContinuationReport:
     """``check``, raising ``PlanningError`` when the plan cannot guarantee its bow (some case bows
-    the other way or slides; with ``shape``, also when one lands farther than its tolerance)."""
+    the other way or slides, or with ``turn`` does so also through the turned tool; with ``shape``,
+    also when one lands farther than its tolerance)."""
     from planning.planner import PlanningError
     kw.setdefault("fail_fast", True)
-    rep = check(job, plan, cases, **kw)
-    bad = [r for r in rep.results if not (r.ok if shape else r.branch_ok)]
+    rep = check(job, plan, cases, turn=turn, **kw)
+    bad = [r for r in rep.results if not ((r.ok or (r.turn_ok and r.after_turn.shape_ok)) if shape else r.guaranteed)]
     if bad:
         b = bad[0]
+        if b.after_turn is not None:
+            b = b.after_turn                   # it bowed the other way, and turned it still fails
         what = ("bows the other way" if b.wrong_bow >= 0 else
                 f"slides {b.slide * 1e3:.1f} mm" if b.slide > SLIDE_TOL else
                 f"lands {b.max_error * 1e3:.1f} mm off the planned shape (tolerance {b.tol * 1e3:.0f} mm)")

@@ -45,26 +45,70 @@ def test_planned_bow_is_the_curl_of_the_rolling_side(default):
 
 def test_the_curl_decides_the_bow_at_the_touch(default):
     job, pj, plan = default
-    agree = K.follow_case(pj, plan, K.Case("agree", 0.1), true_job=job, fail_fast=True)
+    # the opposing curl, then (turn=True) the same strip through the turned tool: the agreeing curl
+    rep = K.check(pj, plan, [K.Case("oppose", -0.1)], turn=True, true_job=job, fail_fast=True)
+    oppose = rep.results[0]
+    agree = oppose.after_turn
+    assert agree is not None and agree.case.rest_curvature == pytest.approx(0.1)
     assert agree.branch_ok and agree.slide < 1e-4, agree.to_json()
     # the curled strip is not the straight plan's elastica: about its tip it stays off by roughly
     # what its tip hung off the gripper's vertical (8 mm here), the other bow is off by 10 cm
     assert agree.max_error < 0.015
     # the hanging tip touches down off the gripper's vertical: a positive curl swings it to -x
     assert -0.012 < agree.touch_offset < -0.005
-    oppose = K.follow_case(pj, plan, K.Case("oppose", -0.1), true_job=job, fail_fast=True)
     first2 = min(i for i, n in enumerate(plan.nodes) if n.stage == 2)
     assert not oppose.branch_ok and first2 <= oppose.wrong_bow <= first2 + 2, oppose.to_json()
+    # it bows the other way before its tip slides, so the turn that mirrors it guarantees the bow
+    assert oppose.slide <= K.SLIDE_TOL and oppose.turn_ok and rep.guaranteed and not rep.branch_ok
+
+
+def test_a_nearly_straight_strip_takes_the_bow_its_imperfection_picks(default):
+    """Below what LOAD resolves nothing at the touch overcame the strip's own imperfection
+    (bench/touch_bow.py), but it decides deterministically and early: a 0.5 mm stress-free bow
+    against the plan bows the other way at the second stage II node with no slide, the mirrored
+    strip (the wrist turned) keeps the planned bow through stage II."""
+    job, pj, plan = default
+    first2 = min(i for i, n in enumerate(plan.nodes) if n.stage == 2)
+    rep = K.check(pj, plan, [K.Case("straight, opposing 0.5 mm", 0.0, 0.0005)], turn=True, true_job=job,
+                  fail_fast=True)
+    r = rep.results[0]
+    assert 0 <= r.wrong_bow - first2 <= 2 and r.slide <= K.SLIDE_TOL, r.to_json()
+    assert r.after_turn.branch_ok and r.after_turn.slide < 1e-4 and rep.guaranteed, r.after_turn.to_json()
+    assert "kept after the turn" in rep.summary() and rep.to_json()["guaranteed"] is True
+
+
+def _result(case, wrong=-1, slide=0.0, after=None):
+    return K.CaseResult(case, [0.001], slide, 30, 0.0, 0.01, wrong, 0.0, after)
+
+
+def test_the_turn_guarantees_only_a_wrong_bow_seen_before_a_slide_and_kept_when_mirrored(default, monkeypatch):
+    """The verdict logic on synthetic rod results (the rod's own behaviour is tested above)."""
+    _, pj, plan = default
+    c = K.Case("c", -0.02)
+    kept = _result(K.mirrored(c))
+    assert _result(c).guaranteed and not _result(c).turn_ok
+    assert _result(c, 28, 0.0, kept).guaranteed
+    assert not _result(c, 28, 0.004, kept).guaranteed            # it slid before the cell could see it
+    assert not _result(c, 28, 0.0, _result(K.mirrored(c), 29)).guaranteed   # turned, it flips again
+    assert not _result(c, 28, 0.0, None).guaranteed
+    outcomes = {c.label: _result(c, 28), K.mirrored(c).label: _result(K.mirrored(c), 29)}
+    monkeypatch.setattr(K, "follow_case", lambda job, plan, case, **kw: outcomes[case.label])
+    with pytest.raises(PlanningError, match=r"c \(mirrored\) bows the other way"):
+        K.require(pj, plan, [c], turn=True)
+    rep = K.check(pj, plan, [c], turn=False)
+    assert rep.results[0].after_turn is None and not rep.guaranteed
 
 
 def test_a_plan_that_cannot_guarantee_its_bow_is_refused(default):
     job, pj, plan = default
     with pytest.raises(PlanningError, match="cannot guarantee its stage II bow.*other way"):
-        K.require(pj, plan, [K.Case("curl +0.10", 0.1), K.Case("curl -0.10", -0.1)], true_job=job)
+        K.require(pj, plan, [K.Case("curl -0.10", -0.1)], true_job=job)     # (fail-fast: a few nodes)
     rep = K.require(pj, plan, [K.Case("curl +0.30", 0.3)], true_job=job)
     assert rep.branch_ok and rep.seconds > 0.0
     # turned to agree, a plan meets its sign up to the bound and what LOAD cannot resolve of either sign
-    assert sorted(c.rest_curvature for c in K.default_cases(agree=1)) == [-0.03, 0.0, 0.0, 0.03, 0.3]
+    assert sorted(c.rest_curvature for c in K.default_cases(agree=1)) == [-0.03, 0.0, 0.0, 0.03, 0.03, 0.3]
+    # the unresolved agreeing curl is also checked with an initial bow against it
+    assert [c.initial_bow for c in K.default_cases(agree=-1) if c.rest_curvature == -0.03] == [0.0, -0.001]
     assert sorted(c.rest_curvature for c in K.default_cases()) == [-0.3, 0.0, 0.0, 0.3]
 
 
