@@ -173,15 +173,22 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
     from planning import constraints as C
     from planning import elastica, stability
     from planning.stages import _base_T_tray
-    a, k, Lt = np.broadcast_arrays(np.atleast_1d(np.asarray(a, dtype=float)),
-                                   np.atleast_1d(np.asarray(k, dtype=float)),
-                                   np.atleast_1d(np.asarray(Lt, dtype=float)))
-    a, k, Lt = a.astype(float), k.astype(float), Lt.astype(float)
+    if not all(isinstance(v, np.ndarray) and v.dtype == np.float64 and v.ndim == 1 for v in (a, k, Lt)) \
+            or not len(a) == len(k) == len(Lt):
+        a, k, Lt = np.broadcast_arrays(np.atleast_1d(np.asarray(a, dtype=float)),
+                                       np.atleast_1d(np.asarray(k, dtype=float)),
+                                       np.atleast_1d(np.asarray(Lt, dtype=float)))
+        a, k, Lt = a.astype(float), k.astype(float), Lt.astype(float)
     n = len(k)
     job, geom = setup.job, setup.geometry
     L_f, h = setup.L_f, setup.h
     s = _grid_s(L_f)
     tab = table(setup.direction)
+    rows = tab.row(k)
+    # theta(0) and 4 K(m) per grid row: elastica's own expressions on the table's k, so a k that is
+    # the grid value bit for bit takes them from there (a search node always is)
+    theta0, k4 = _row_consts(setup.direction, setup.s0_frac)
+    on_grid = bool(np.all(k == tab.ks[rows]))
     if stage == 2:
         phi0 = a
         w = s[None, :] / Lt[:, None]
@@ -192,7 +199,8 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
         X = setup.x_tip + Lt[:, None] * rx
         Y = h + Lt[:, None] * ry
         P = phi0[:, None] + lp
-        psi = np.asarray(elastica.psi_from_tip(k, setup.s0_frac, 1.0, phi0), dtype=float)
+        psi = phi0 - theta0[rows] if on_grid else \
+            np.asarray(elastica.psi_from_tip(k, setup.s0_frac, 1.0, phi0), dtype=float)
         susp = np.full(n, L_f)
     else:
         l = a
@@ -206,58 +214,61 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
         X = np.where(flat, setup.x_tip + setup.sign * s2, x_lift[:, None] + Lt[:, None] * rx)
         Y = np.where(flat, h, h + Lt[:, None] * ry)
         P = np.where(flat, setup.phi_flat, setup.phi_flat + lp)
-        psi = np.asarray(elastica.psi_from_tip(k, setup.s0_frac, 1.0, setup.phi_flat), dtype=float)
+        psi = np.asarray(setup.phi_flat, dtype=float) - theta0[rows] if on_grid else \
+            np.asarray(elastica.psi_from_tip(k, setup.s0_frac, 1.0, setup.phi_flat), dtype=float)
         susp = L_f - l
     gx, gy, gp = X[:, -1].copy(), Y[:, -1].copy(), P[:, -1].copy()
-    code = np.zeros(n, dtype=np.int8)
-
-    def mark(bad, cd):
-        code[(code == C.OK) & bad] = cd
-
+    # batch_codes' checks in its order; a configuration's code is the first that fails, so the
+    # masks are laid down last to first
     d = np.remainder(psi - job.surface.normal_angle + np.pi, 2 * np.pi) - np.pi
-    mark((np.abs(d) > math.atan(job.surface.mu) - tol.friction_margin + 1e-12) | (np.cos(d) <= 0), C.FRICTION)
-    rows = tab.row(k)
+    bad_fr = (np.abs(d) > math.atan(job.surface.mu) - tol.friction_margin + 1e-12) | (np.cos(d) <= 0)
     off = np.abs(k - tab.ks[rows]) > 1e-9
     cpc = tab.c_pc[rows]
     if off.any():
         cpc = np.where(off, stability.c_pc_conservative(k), cpc)
-    mark(~(susp < cpc * Lt), C.STABILITY)
+    bad_st = ~(susp < cpc * Lt)
     si = tab.si_ratio[np.minimum(rows + off.astype(int), len(tab.ks) - 1)]
-    mark(~(susp < si * Lt), C.SELF_INTERSECTION)
-    mark(P.max(axis=1) - P.min(axis=1) > tol.max_turn + 1e-9, C.SELF_INTERSECTION)
+    bad_si = ~(susp < si * Lt)
+    bad_turn = P.max(axis=1) - P.min(axis=1) > tol.max_turn + 1e-9
     r_min = tol.bend_radius_factor * job.dlo.thickness
     kap = tab.max_curvature(k, susp / Lt) / Lt
-    mark(kap * r_min * (1.0 + 1e-4) > 1.0, C.BEND)
-    mark(Y.min(axis=1) < h - 0.5 * C.PEN_TOL, C.PENETRATION)
-    g = np.stack([gx, gy, gp], axis=-1)
+    bad_bend = kap * r_min * (1.0 + 1e-4) > 1.0
+    bad_pen = Y.min(axis=1) < h - 0.5 * C.PEN_TOL
     depth = h - (gy - susp * np.sin(gp))
-    need = C.anchor_need(L_f, C.straight_offset(g, X[:, 0], susp), gp, tol)
-    mark((need > 0.0) & (depth < need + C.SEARCH_MARGIN), C.ANCHOR)
-    lam = elastica.force_magnitude(job.dlo.EI, k, Lt)
-    mark(~(lam <= job.dlo.contact_force_limit * (1.0 - 1e-6)), C.FORCE)
+    need = C.anchor_need(L_f, gx - susp * np.cos(gp) - X[:, 0], gp, tol)      # C.straight_offset
+    bad_anchor = (need > 0.0) & (depth < need + C.SEARCH_MARGIN)
+    if on_grid:
+        sg = k4[rows] / Lt                                                    # elastica.sigma
+        lam = np.asarray(job.dlo.EI, dtype=float) * sg ** 2                   # elastica.force_magnitude
+    else:
+        lam = elastica.force_magnitude(job.dlo.EI, k, Lt)
+    bad_force = ~(lam <= job.dlo.contact_force_limit * (1.0 - 1e-6))
     # the fingers' lowest corner: constraints._outline's 12 corners, y only
     gg = geom.gripper
     thk = job.dlo.thickness
     ty, ny = np.sin(gp), np.cos(gp)          # t = (cos, sin), n = (-sin, cos): y components
-    b0, b1 = 0.5 * thk, 0.5 * thk + gg.finger_width
-    fl, bl, br = gg.finger_length, gg.body_length, gg.body_radius
-    ab = np.array([[0, b0], [fl, b0], [fl, b1], [0, b1], [0, -b0], [fl, -b0], [fl, -b1], [0, -b1],
-                   [fl, -br], [fl + bl, -br], [fl + bl, br], [fl, br]], dtype=float)
-    low = (gy[:, None] + ab[None, :, 0] * ty[:, None] + ab[None, :, 1] * ny[:, None]).min(axis=1) - h
-    mark(low < job.clearance + C.SEARCH_MARGIN, C.FINGERS)
-    live = np.flatnonzero(code == C.OK)
-    if len(live):
-        shp = np.stack([X[live], Y[live], P[live]], axis=-1)
-        bad = np.zeros(n, dtype=bool)
-        bad[live] = C._strip_in_gripper(shp, gg, thk)
-        mark(bad, C.FINGERS)
+    low = (gy[:, None] + _corners(gg, thk, 0) * ty[:, None] + _corners(gg, thk, 1) * ny[:, None]).min(axis=1) - h
+    bad_low = low < job.clearance + C.SEARCH_MARGIN
+    code = np.zeros(n, dtype=np.int8)
+    for cd, bad in ((C.FINGERS, bad_low), (C.FORCE, bad_force), (C.ANCHOR, bad_anchor), (C.PENETRATION, bad_pen),
+                    (C.BEND, bad_bend), (C.SELF_INTERSECTION, bad_turn), (C.SELF_INTERSECTION, bad_si),
+                    (C.STABILITY, bad_st), (C.FRICTION, bad_fr)):
+        np.copyto(code, cd, where=bad)
     lean = (gp - math.pi / 2) * setup.sign
-    mark((lean > tol.back_tilt + 1e-9) | (np.sin(gp) <= 0.0), C.TILT)
+    bad_tilt = (lean > tol.back_tilt + 1e-9) | (np.sin(gp) <= 0.0)
     live = np.flatnonzero(code == C.OK)
     if len(live):
-        gl = g[live]
-        t = np.stack([np.cos(gl[:, 2]), np.sin(gl[:, 2])], axis=-1)
-        pts = gl[:, :2] + gg.tcp_depth * t
+        later = np.zeros(len(live), dtype=np.int8)
+        np.copyto(later, C.TILT, where=bad_tilt[live])
+        shp = np.stack([X[live], Y[live], P[live]], axis=-1)
+        np.copyto(later, C.FINGERS, where=C._strip_in_gripper(shp, gg, thk))
+        code[live] = later
+        live = live[later == C.OK]
+    else:
+        np.copyto(code, C.TILT, where=bad_tilt & (code == C.OK))
+    if len(live):
+        t = np.stack([np.cos(gp[live]), np.sin(gp[live])], axis=-1)
+        pts = np.stack([gx[live], gy[live]], axis=-1) + gg.tcp_depth * t
         bT = _base_T_tray(tuple(geom.base_T_tray))
         p = setup.job.plane
         yaw = np.full(len(live), p.yaw)
@@ -269,10 +280,32 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
         pb = p_tray @ bT[:3, :3].T + bT[:3, 3]
         zb = z_tray @ bT[:3, :3].T
         box = np.asarray(geom.workspace, dtype=float)
-        bad = np.zeros(n, dtype=bool)
-        bad[live] = np.any(pb < box[:3], axis=1) | np.any(pb > box[3:], axis=1)
-        mark(bad, C.WORKSPACE)
-        bad[:] = False
-        bad[live] = ~C.reach_envelope(pb, zb, tcp_offset, tol.reach_margin, 2.0 * tol.wrist_margin, q1_ref)
-        mark(bad, C.REACH)
-    return code, low, g
+        later = np.zeros(len(live), dtype=np.int8)
+        np.copyto(later, C.REACH, where=~C.reach_envelope(pb, zb, tcp_offset, tol.reach_margin,
+                                                           2.0 * tol.wrist_margin, q1_ref))
+        np.copyto(later, C.WORKSPACE, where=np.any(pb < box[:3], axis=1) | np.any(pb > box[3:], axis=1))
+        code[live] = later
+    return code, low, np.stack([gx, gy, gp], axis=-1)
+
+
+@lru_cache(maxsize=8)
+def _row_consts(direction: str, s0_frac: float):
+    """Per table row: theta(0) of the inflection-tip elastica (k, s0_frac, L~ = 1) and 4 K(k^2)."""
+    ks = table(direction).ks
+    th = np.asarray(elastica.theta(ks, s0_frac, 1.0, 0.0), dtype=float)
+    k4 = 4.0 * elastica.special.ellipk(elastica._m(ks))
+    th.flags.writeable = False
+    k4.flags.writeable = False
+    return th, k4
+
+
+@lru_cache(maxsize=16)
+def _corners(gg, thickness: float, col: int) -> np.ndarray:
+    """constraints._outline's corner offsets (along t: col 0, along n: col 1), pads then body."""
+    b0, b1 = 0.5 * thickness, 0.5 * thickness + gg.finger_width
+    fl, bl, br = gg.finger_length, gg.body_length, gg.body_radius
+    ab = np.array([[0, b0], [fl, b0], [fl, b1], [0, b1], [0, -b0], [fl, -b0], [fl, -b1], [0, -b1],
+                   [fl, -br], [fl + bl, -br], [fl + bl, br], [fl, br]], dtype=float)
+    out = np.ascontiguousarray(ab[:, col])[None, :]
+    out.flags.writeable = False
+    return out

@@ -157,9 +157,9 @@ def test_codes23_matches_stage_builders_and_batch_codes():
         pl = Planner(load_job(Path(__file__).resolve().parents[1] / "config/jobs" / f"{name}.yaml"))
         st_, tol = pl.setup, pl.settings.tol
         for stage in (2, 3):
-            for n in (1, 9, 200):
-                k = rng.integers(1, 197, n) * 0.005
-                k[: n // 3] += rng.uniform(0.0, 0.005, n // 3)          # off the grid
+            for n, n_off in ((1, 0), (9, 3), (200, 60), (200, 0)):
+                k = rng.integers(1, 197, n) * 0.005                     # the search's grid k
+                k[:n_off] += rng.uniform(0.0, 0.005, n_off)             # the smoothing's, off the grid
                 Lt = rng.integers(5, 250, n) * 0.004
                 a = (math.pi / 2 - st_.sign * rng.uniform(0.0, math.pi / 2, n)) if stage == 2 \
                     else rng.uniform(0.0, 0.9 * st_.L_f, n)
