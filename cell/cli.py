@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("cell.commands.run", "run a placement job on the cell (or --dry-run on the mocks)"),
     "measure": ("cell.commands.measure", "measure the held strip's bending stiffness on the cell (cantilever sag)"),
     "replay": ("cell.commands.replay", "re-run perception and decisions on a recorded session MCAP"),
+    "adapt": ("cell.commands.adapt", "learn the job's appearance (strip vs scene colours) from a session's LOAD frames"),
     "calibrate": ("vision.commands.calibrate", "camera intrinsics from board images"),
     "register": ("vision.commands.register", "register the tray or the camera in the robot base frame"),
     "dataset": ("vision.commands.dataset", "generate the synthetic and camera-like datasets"),

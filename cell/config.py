@@ -57,6 +57,9 @@ class PerceptionConfig:
     # they are loaded (vision.model_files.verified); a model left out is checked against what
     # else records it (the regressor: thresholds.yaml's model_sha256)
     model_sha256: dict = field(default_factory=dict)
+    # LOAD learns the job's appearance from the hanging strip (vision/adapt_load.py): a second
+    # opinion where the segmenter sees no usable strip
+    adapt: bool = True
 
 
 @dataclass(frozen=True)
@@ -279,7 +282,7 @@ def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
     )
     p = f.sub("perception", {})
     p.unknown({"models_dir", "thresholds", "eps", "n_frames", "max_age", "min_confidence", "elastica_min_k",
-               "segment_window", "segmenter_precision", "model_sha256"})
+               "segment_window", "segmenter_precision", "model_sha256", "adapt"})
     from vision.model_files import ABSENT, FILES, expected_hashes
     pins = p.sub("model_sha256", {})
     pins.unknown(set(FILES))
@@ -302,6 +305,7 @@ def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
         segment_window=p.boolean("segment_window", True),
         segmenter_precision=p.string("segmenter_precision", "int8", choices=("int8", "fp32", "auto")),
         model_sha256=model_sha256,
+        adapt=p.boolean("adapt", True),
     )
     r = f.sub("recovery", {})
     r.unknown(set(RecoveryConfig.__dataclass_fields__))

@@ -122,6 +122,8 @@ def replay(data: SessionData, perception, *, realtime: bool = False, on_frame=No
     # that job from then on, and so does the replay
     lengths = sorted((t, float(m["planned_now"])) for t, m in data.topic("/cell/events")
                      if m is not None and m.get("kind") == "length_measured" and m.get("planned_now") is not None)
+    from vision.adapt_load import recorded
+    adapted = recorded(data)
     params = session_loop_params(data)
     loop = ClosedLoop(params)
     images = {}
@@ -150,6 +152,8 @@ def replay(data: SessionData, perception, *, realtime: bool = False, on_frame=No
             delay = (t - t0) - (time.monotonic() - wall0)
             if delay > 0:
                 time.sleep(delay)
+        while adapted and adapted[0][0] <= t and hasattr(perception, "set_appearance"):
+            perception.set_appearance(adapted.pop(0)[1])     # the appearance LOAD installed, when it did
         while lengths and lengths[0][0] < t:      # LOAD perceives its frames, then re-plans
             Lf = lengths.pop(0)[1]
             job = dataclasses.replace(job0, dlo=dataclasses.replace(job0.dlo, length=Lf + job0.dlo.grasp_length))

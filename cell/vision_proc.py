@@ -16,6 +16,7 @@ import multiprocessing as mp
 import os
 import pickle
 import threading
+import time
 
 
 def _child(conn, models_dir, camera_doc, threads, segment_window=True, segmenter_precision="int8", thresholds=None,
@@ -45,6 +46,17 @@ def _child(conn, models_dir, camera_doc, threads, segment_window=True, segmenter
             # nothing to flush: skip the interpreter's teardown (torch's takes over a second)
             conn.close()
             os._exit(0)
+        if isinstance(msg[0], str) and msg[0] == "appearance":     # VisionProcess.set_appearance
+            try:
+                perception.set_appearance(msg[1])
+                reply = ("ok", None)
+            except Exception as e:  # noqa: BLE001 -- a bad model leaves the child as it was
+                reply = ("error", f"{type(e).__name__}: {e}")
+            try:
+                conn.send(reply)
+            except (OSError, BrokenPipeError):
+                return
+            continue
         image, t, index, node_doc, job_doc = msg
         key = repr(job_doc)
         if key not in jobs:
@@ -65,7 +77,10 @@ class VisionProcess:
 
     def __init__(self, models_dir, camera_model, threads: int | None = 1, ready_timeout: float = 120.0,
                  segment_window: bool = True, segmenter_precision: str = "int8", thresholds=None,
-                 model_sha256: dict | None = None, model_sha256_source: str = ""):
+                 model_sha256: dict | None = None, model_sha256_source: str = "", wait: bool = True):
+        """``wait=False``: return once the child is started; ``wait_ready()`` waits for it (the
+        owner starts its other parts meanwhile: the child's imports and model loads take tens of
+        seconds on a loaded host)."""
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_child, args=(child, None if models_dir is None else str(models_dir),
@@ -78,9 +93,19 @@ class VisionProcess:
         child.close()
         self._lock = threading.Lock()
         self._closed = False
-        # wait until the child has loaded and warmed the networks: its imports and first inferences
-        # take seconds, which the first live frame (LOAD's length) must not wait for
-        ok = self._conn.poll(ready_timeout)
+        self._ready = False
+        self._ready_timeout, self._t_start = float(ready_timeout), time.monotonic()
+        if wait:
+            self.wait_ready()
+
+    def wait_ready(self) -> None:
+        """Wait until the child has loaded and warmed the networks (RuntimeError if it did not
+        within ``ready_timeout`` of its start): its imports and first inferences take seconds,
+        which the first live frame (LOAD's length) must not wait for."""
+        if self._ready:
+            return
+        ready_timeout = self._ready_timeout
+        ok = self._conn.poll(max(0.0, self._t_start + ready_timeout - time.monotonic()))
         try:
             kind, why = self._conn.recv() if ok else ("failed", f"not ready within {ready_timeout:.0f} s")
         except (EOFError, OSError):
@@ -88,6 +113,7 @@ class VisionProcess:
         if kind != "ready":
             self.close(timeout=1.0)
             raise RuntimeError(f"vision process: {why}")
+        self._ready = True
 
     def process(self, frame, node, job):
         from planning.job import job_to_dict
@@ -105,6 +131,19 @@ class VisionProcess:
         if kind == "error":
             raise RuntimeError(out)
         return out
+
+    def set_appearance(self, model_doc: dict) -> None:
+        """Perception.set_appearance in the child (vision.adapt.AppearanceModel.to_dict())."""
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("vision process closed")
+            try:
+                self._conn.send(("appearance", dict(model_doc)))
+                kind, out = self._conn.recv()
+            except (EOFError, OSError) as e:
+                raise RuntimeError(f"vision process gone ({type(e).__name__})") from None
+        if kind == "error":
+            raise RuntimeError(out)
 
     def close(self, timeout: float = 5.0) -> None:
         """Ask the child to exit after the request in flight (if any) has its reply; kill it if it

@@ -114,6 +114,13 @@ class ColorSegmenter:
     min_area_px: int = 30
     edge_margin: int = 1
 
+    def classify(self, img: np.ndarray) -> np.ndarray:
+        """(H, W) uint8, 1 where a pixel of the BGR image ``img`` is strip-coloured."""
+        import cv2
+
+        c = np.asarray(self.color_bgr, float)
+        return (cv2.inRange(img, np.clip(c - self.tol, 0, 255), np.clip(c + self.tol, 0, 255)) > 0).astype(np.uint8)
+
     def segment(self, image: np.ndarray, hint_px: np.ndarray | None = None, hint_radius: float = 0.0) -> SegResult:
         """``hint_px``: where the strip is expected (the planned shape in pixels); components
         farther than ``hint_radius`` from it are background of the strip's colour (clutter)."""
@@ -137,10 +144,7 @@ class ColorSegmenter:
                 return SegResult(np.zeros((H, W), bool), None, 0.0, 0, "no strip in view (the plan is out of view)")
             img = img[oy:y1, ox:x1]
             hint_px = hp - (ox, oy)
-        c = np.asarray(self.color_bgr, float)
-        m = cv2.inRange(img, np.clip(c - self.tol, 0, 255), np.clip(c + self.tol, 0, 255))
-        m = (m > 0).astype(np.uint8)
-        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+        m = cv2.morphologyEx(self.classify(img), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
         # texture and shaded edges break one strip into pieces a few pixels apart: join them
         # for the labelling only (the mask keeps the thresholded pixels)
         joined = cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7)))
@@ -434,7 +438,7 @@ class Perception:
                  gripper_anchor: bool = True, color_fallback: bool = True, segment_window: bool = True,
                  segmenter_precision: str = "int8", model_sha256: dict | None = None,
                  model_sha256_source: str = "", segment_every: int = 1, refine_nfev: int = 12,
-                 refine_polish: int = 3, window_margin: float = WINDOW_MARGIN):
+                 refine_polish: int = 3, window_margin: float = WINDOW_MARGIN, appearance=None):
         # model_sha256: {"regressor": sha, "segmenter": sha} each file must have before it is loaded
         # (vision.model_files.verified); "absent": that model was not used, and is not loaded now
         from vision.model_files import ABSENT, verified
@@ -481,6 +485,35 @@ class Perception:
         self._track = None            # (estimate xy, plan xy, detection score, frame time, job key, frames tracked)
         self.refine_nfev, self.refine_polish = int(refine_nfev), int(refine_polish)
         self.window_margin = float(window_margin)
+        # the job's appearance learned in this cell (vision.adapt): a second opinion on a frame the
+        # segmenter gives no usable estimate for. None: the models folder's appearance-*.json
+        self._appearance: dict = {}
+        self._adapted: dict = {}
+        if appearance is None and self.models_dir is not None:
+            from vision.adapt import AppearanceModel
+            appearance = [AppearanceModel.load(p) for p in sorted(self.models_dir.glob("appearance-*.json"))]
+        for m in ([appearance] if hasattr(appearance, "lut") else list(appearance or [])):
+            self.set_appearance(m)
+
+    def set_appearance(self, model) -> None:
+        """Use ``model`` (vision.adapt.AppearanceModel, or its to_dict) for its strip from now on;
+        one that did not separate the strip from the scene where it was learned is kept, unused."""
+        from vision.adapt import AdaptedSegmenter, AppearanceModel
+
+        if isinstance(model, dict):
+            model = AppearanceModel.from_dict(model)
+        self._appearance[model.dlo] = model
+        self._adapted[model.dlo] = AdaptedSegmenter(model)
+
+    def appearance_for(self, job):
+        """The adapted segmenter for ``job``'s strip (a model learned for its profile, else one for
+        any strip), or None."""
+        name = getattr(job.dlo, "name", "")
+        for key in (name, ""):
+            m = self._appearance.get(key)
+            if m is not None and m.applies_to(job):
+                return self._adapted[key]
+        return None
 
     def warm_up(self, n: int = 2) -> float:
         """Run the networks ``n`` times on a noise frame of the camera's size, so the first live
@@ -562,6 +595,9 @@ class Perception:
     def _hinted_color(self, segm: ColorSegmenter, image, node, job) -> SegResult:
         """The colour segmenter cannot tell the strip from food-coloured clutter: look near the plan."""
         hint, r = self._corridor(node, job)
+        if hasattr(segm, "max_width_px"):     # vision.adapt.AdaptedSegmenter: wider than the strip is not it
+            shp = np.asarray(node.shape, float)
+            segm.max_width_px = THICK_MAX * job.dlo.thickness / self.camera.metres_per_pixel(shp[50, :2])
         return segm.segment(np.asarray(image), hint_px=hint, hint_radius=r)
 
     def process(self, frame, planned_node, job) -> Estimate:
@@ -570,23 +606,41 @@ class Perception:
         fi = int(getattr(frame, "index", -1))
         tm: dict = {}
         t_all = time.perf_counter()
-        try:
-            est = self._process(image, planned_node, job, tm, ft, fi)
-        except (medial_axis.MedialAxisError, FloatingPointError, ValueError, np.linalg.LinAlgError) as e:
-            est = failed(f"characterization failed: {e}", planned_node, tm, ft, fi)
+        est = self._guarded(image, planned_node, job, tm, ft, fi)
+        adapted = self.appearance_for(job) if planned_node is not None and image is not None else None
+        if adapted is not None and not est.ok:
+            # the models give nothing usable (a food or light they never saw): the appearance this
+            # cell learned segments the frame instead, judged by the same checks
+            tm2: dict = {}
+            est2 = self._guarded(image, planned_node, job, tm2, ft, fi, force=adapted)
+            if est2.ok:
+                tm = {**{f"{k}_models": v for k, v in tm.items()}, **tm2}
+                est = est2
+            tm["adapted"] = 1.0 if est2.ok else 0.0
+            est.timings = tm
         tm["total"] = time.perf_counter() - t_all
         est.timings = tm
         return est
 
-    def _process(self, image, node, job, tm, ft, fi) -> Estimate:
+    def _guarded(self, image, node, job, tm, ft, fi, force=None) -> Estimate:
+        try:
+            return self._process(image, node, job, tm, ft, fi, force)
+        except (medial_axis.MedialAxisError, FloatingPointError, ValueError, np.linalg.LinAlgError) as e:
+            return failed(f"characterization failed: {e}", node, tm, ft, fi)
+
+    def _process(self, image, node, job, tm, ft, fi, force=None) -> Estimate:
+        """``force``: this ColorSegmenter (near the plan) instead of the cell's segmenter."""
         t = time.perf_counter()
         if image is None or not hasattr(image, "shape") or np.asarray(image).size == 0:
             tm["segment"] = time.perf_counter() - t
             return failed("empty frame", node, tm, ft, fi)
-        segm = self.segmenter_for(job)
-        tracked = self._tracked(image, node, job, ft)
-        self._track = None             # kept again below only by a frame that ends confident
-        if tracked is not None:
+        segm = force if force is not None else self.segmenter_for(job)
+        tracked = self._tracked(image, node, job, ft) if force is None else None
+        if force is None:
+            self._track = None         # kept again below only by a frame that ends confident
+        if force is not None:
+            seg = self._hinted_color(force, image, node, job)
+        elif tracked is not None:
             seg = tracked
             tm["tracked"] = 1.0
         elif isinstance(segm, ColorSegmenter) and self._segmenter is None:

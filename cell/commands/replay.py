@@ -82,8 +82,10 @@ def _perception(data, args):
         expect = {k: v for k, v in recorded.items() if v is not None and (not accept or v == ABSENT)}
     src = f"{name} provenance.hashes"
     try:
+        # appearance=[]: only the appearance the session recorded (cell.replay installs it), never a folder's
         perception = Perception(models, session_camera(data), threads=1, segment_window=window,
-                                segmenter_precision=precision, model_sha256=expect, model_sha256_source=src)
+                                segmenter_precision=precision, model_sha256=expect, model_sha256_source=src,
+                                appearance=[])
     except ConfigError as e:
         # one line, with the way out
         raise ConfigError(f"{str(e).split(' (fix:')[0]} (fix: --models DIR holding the session's models, or "
