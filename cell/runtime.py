@@ -712,6 +712,10 @@ class CellRun:
         if not gs.object_detected:
             self.sup.fire(Event.LOAD_FAILED, f"no object detected (pos {gs.pos}, status {gs.object_status})")
             return
+        # the job's appearance from the strip hanging at the stage-I node (vision/adapt_load.py),
+        # before the length: a food the models never saw then still segments
+        from vision.adapt_load import at_load as adapt_at_load
+        adapted = adapt_at_load(self)
         # hanging length from vision: the strip seen against the straight stage-I node
         measured = self._measure_length()
         self._loaded_length, self._slip_run = measured, 0
@@ -720,7 +724,7 @@ class CellRun:
         # replay reads planned_now: perception sees this job from here on
         self._event("length_measured", planned=L_f, measured=measured, planned_now=self.job.dlo.free_length,
                     corrected=measured is not None and abs(measured - L_f) > self.cfg.recovery.length_tolerance * L_f)
-        cause += self._pick_bow()
+        cause += adapted + self._pick_bow()
         if self.cfg.recovery.measure_stiffness:     # EI from the cantilever sag: PLAN plans with it
             from cell.measure_stiffness import at_load
             cause += at_load(self)
