@@ -374,7 +374,8 @@ class _Stage23(_Search):
         a = np.array([i, ik, iL]) + self.off[st]
         lim = self.n_phi if st == 2 else self.n_l
         m = (a[:, 0] <= lim) & (a[:, 1] >= 1) & (a[:, 1] <= self.n_k) & (a[:, 2] >= 1) & (a[:, 2] <= self.n_L)
-        out = [(st, *t) for t in a[m].tolist()]
+        a = a[m]
+        out = list(zip([st] * len(a), *a.T.tolist()))
         if st == 2 and i == self.n_phi:
             out.append((3, 0, ik, iL))
         return out
@@ -950,7 +951,7 @@ class Planner:
                 r = memo[key] = self.check_node(n)
             if r:
                 return i, r
-        T = [_pose_matrix(n.tcp) for n in nodes]
+        T = list(_pose_matrices([n.tcp for n in nodes]))
         seeds = [np.asarray(q_start, dtype=float)]
         if not pinned and hasattr(self.kin, "ik_analytic"):
             sols, ok = self.kin.ik_analytic(T[0])
@@ -1078,6 +1079,17 @@ def _boundaries(nodes: list) -> dict:
         last1 = len(st) - 1 - st[::-1].index(1)
         out["stage1_end"] = out["touch"] = last1
     return out
+
+
+def _pose_matrices(poses) -> np.ndarray:
+    """(N, 4, 4) of UR poses (N, 6): frames.pose_to_matrix for all at once (the same values)."""
+    from planning.frames import rotvec_to_matrix
+    p = np.asarray(poses, dtype=float).reshape(-1, 6)
+    T = np.zeros((len(p), 4, 4))
+    T[:, :3, :3] = rotvec_to_matrix(p[:, 3:6])
+    T[:, :3, 3] = p[:, :3]
+    T[:, 3, 3] = 1.0
+    return T
 
 
 def _pose_matrix(pose) -> np.ndarray:

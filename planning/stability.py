@@ -18,6 +18,7 @@ integration of the linearised Euler-Lagrange equations
 """
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
@@ -105,6 +106,12 @@ def c_pc(k) -> np.ndarray:
 def c_pc_conservative(k) -> np.ndarray:
     """c_PC(k) from the grid table, rounded towards the safe side (c_PC decreases with k)."""
     ks, cs = _table()
+    if isinstance(k, (float, int)) and not isinstance(k, bool):
+        # one node (the exact per-node checks and margins): the same arithmetic in Python floats
+        kf = float(k)
+        if kf > float(ks[-1]) + 1e-12:
+            return np.float64(np.nan)
+        return cs[min(max(math.ceil(kf / K_STEP - 1e-9) - 1, 0), len(ks) - 1)]
     k = np.asarray(k, dtype=float)
     i = np.clip(np.ceil(k / K_STEP - 1e-9).astype(int) - 1, 0, len(ks) - 1)
     out = cs[i]
