@@ -19,7 +19,7 @@ demo: $(STAMP)
 	$(BIN)/dlo-cell run config/jobs/default.yaml --dry-run --config config/demo.yaml --log runs/demo.mcap
 
 test: $(STAMP)
-	$(BIN)/python tests/run_suite.py --durations=30
+	$(BIN)/python tests/run_suite.py --workers auto --durations=30
 
 bench: $(STAMP)
 	$(BIN)/python bench/planning.py

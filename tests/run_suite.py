@@ -1,6 +1,6 @@
 """``make test``: the pytest suite, with a named report (and one second chance) for a hard crash.
 
-    .venv/bin/python tests/run_suite.py [pytest arguments]      (from the repository root)
+    .venv/bin/python tests/run_suite.py [--workers N|auto] [pytest arguments]   (from the repository root)
 
 A native abort or segfault inside the test interpreter (ur_rtde's, torch's or another extension's
 threads) kills pytest with no summary; CI then shows only the end of a stack dump. This runs
@@ -8,6 +8,13 @@ pytest in a child with a progress trace (tests/_suite_trace.py) and, if the chil
 says which test was running and runs that test and every test not yet run once more in a fresh
 interpreter. The crash is reported either way; the exit code is the second run's (0 only if
 everything it ran passed). Test failures are never re-run: pytest's own exit code is returned.
+
+``--workers N`` (``auto``: one per CPU, at most 4) runs the suite in two phases: the tests not
+marked ``serial`` on N pytest-xdist workers (one file per worker at a time, so module fixtures are
+built once), then the ``serial`` ones (wall-clock bound: they get the CPU to themselves,
+tests/conftest.py says which) in one interpreter. A worker that dies in a test is named and that
+test runs once more in a fresh interpreter. Without pytest-xdist, or with one CPU, it is the
+single run above.
 """
 from __future__ import annotations
 
@@ -18,18 +25,21 @@ import sys
 import tempfile
 from pathlib import Path
 
-def _read(trace: Path) -> tuple[list[str], list[str], set[str]]:
-    collected, started, done = [], [], set()
+
+def _read(trace: Path) -> tuple[list[str], list[str], set[str], list[str]]:
+    collected, started, done, crashed = {}, [], set(), {}
     if trace.exists():
         for line in trace.read_text().splitlines():
             kind, _, nodeid = line.partition(" ")
             if kind == "collected":
-                collected.append(nodeid)
+                collected[nodeid] = None        # xdist: each worker reports the whole list
             elif kind == "start":
                 started.append(nodeid)
             elif kind == "done":
                 done.add(nodeid)
-    return collected, started, done
+            elif kind == "crashed":
+                crashed[nodeid] = None
+    return list(collected), started, done, list(crashed)
 
 
 def _signal_name(rc: int) -> str | None:
@@ -51,34 +61,96 @@ def _pytest(args: list[str], trace: Path) -> int:
     return subprocess.call([sys.executable, "-m", "pytest", "-p", "_suite_trace", *args], env=env)
 
 
-def main(argv: list[str]) -> int:
-    with tempfile.TemporaryDirectory(prefix="dlo-cell-tests-") as tmp:
-        trace = Path(tmp) / "trace"
-        rc = _pytest(argv, trace)
-        sig = _signal_name(rc)
-        if sig is None:
-            return rc
-        collected, started, done = _read(trace)
+def _once_more(nodeids: list[str], trace: Path, tmp: str) -> int | None:
+    """``nodeids`` in a fresh interpreter: its exit code, or None when it died again."""
+    args_file = Path(tmp) / "rest.args"
+    args_file.write_text("\n".join(nodeids) + "\n")
+    rc = _pytest([f"@{args_file}"], trace)
+    sig = _signal_name(rc)
+    if sig is not None:
+        _, started, _, _ = _read(trace)
+        print(f"run_suite: died again by {sig} while running "
+              f"{started[-1] if started else '(before the first test)'}", flush=True)
+        return None
+    return rc
+
+
+def _run(argv: list[str], tmp: str, label: str) -> int:
+    trace = Path(tmp) / f"trace-{label}"
+    rc = _pytest(argv, trace)
+    collected, started, done, crashed = _read(trace)
+    sig = _signal_name(rc)
+    if sig is not None:
         running = started[-1] if started else "(before the first test)"
         print(f"\nrun_suite: the test interpreter died by {sig} while running {running} "
               f"({len(done)} of {len(collected)} tests had finished)", flush=True)
         rest = [n for n in collected if n not in done]
         if not rest:
             return 1
-        args_file = Path(tmp) / "rest.args"
-        args_file.write_text("\n".join(rest) + "\n")
         print(f"run_suite: running that test and the {len(rest) - 1} not yet run once more, "
               f"in a fresh interpreter", flush=True)
-        rc2 = _pytest([f"@{args_file}"], trace)
-        sig2 = _signal_name(rc2)
-        if sig2 is not None:
-            _, started2, _ = _read(trace)
-            print(f"run_suite: died again by {sig2} while running "
-                  f"{started2[-1] if started2 else '(before the first test)'}", flush=True)
+        rc2 = _once_more(rest, trace, tmp)
+        if rc2 is None:
             return 1
         print(f"run_suite: the second run exited {rc2}; the first run's {sig} in {running} is "
               f"a crash to investigate (not a test failure)", flush=True)
         return rc2
+    if crashed:
+        print(f"\nrun_suite: a test worker died in {', '.join(crashed)}; running "
+              f"{'it' if len(crashed) == 1 else 'them'} once more, in a fresh interpreter", flush=True)
+        rc2 = _once_more(crashed, trace, tmp)
+        if rc2 is None:
+            return 1
+        print(f"run_suite: the second run exited {rc2}; the worker's death is a crash to "
+              f"investigate (not a test failure)", flush=True)
+        return _combine(rc, rc2)
+    return rc
+
+
+def _combine(*rcs: int) -> int:
+    """One exit code for several pytest runs: the first failure's, else 0 (5, nothing collected,
+    only when every run collected nothing)."""
+    bad = [rc for rc in rcs if rc not in (0, 5)]
+    if bad:
+        return bad[0]
+    return 5 if all(rc == 5 for rc in rcs) else 0
+
+
+def _workers(argv: list[str]) -> tuple[int, list[str]]:
+    if "--workers" not in argv:
+        return 1, argv
+    i = argv.index("--workers")
+    if i + 1 >= len(argv):
+        print("run_suite: --workers needs a value: a number or auto", file=sys.stderr)
+        raise SystemExit(2)
+    value, rest = argv[i + 1], argv[:i] + argv[i + 2:]
+    if value == "auto":
+        return max(1, min(4, os.cpu_count() or 1)), rest
+    if not value.isdigit() or int(value) < 1:
+        print(f"run_suite: --workers {value!r}: give a number of workers >= 1 or auto", file=sys.stderr)
+        raise SystemExit(2)
+    return int(value), rest
+
+
+def _have_xdist() -> bool:
+    try:
+        import xdist  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def main(argv: list[str]) -> int:
+    workers, argv = _workers(argv)
+    with tempfile.TemporaryDirectory(prefix="dlo-cell-tests-") as tmp:
+        if workers <= 1 or not _have_xdist():
+            return _run(argv, tmp, "all")
+        print(f"run_suite: {workers} workers for the tests not marked serial, then the serial ones "
+              f"alone", flush=True)
+        a = _run(["-n", str(workers), "--dist", "loadfile", "-m", "not serial", *argv], tmp, "parallel")
+        print("run_suite: the serial tests (wall-clock bound), alone", flush=True)
+        b = _run(["-m", "serial", *argv], tmp, "serial")
+        return _combine(a, b)
 
 
 if __name__ == "__main__":
