@@ -8,10 +8,12 @@ printed separately), and CPU time of this process (what a shared host does not i
 Targets (issue 13 item 5): a bundled job's whole plan <= 0.3 s, re-plan from stage II/III
 p90 <= 30 ms, ``dlo-cell plan`` as a process <= 1.5 s.
 
-The baseline runs in the same process, interleaved job by job: the planner with the former
-settings (``eager_edges``: every multi-cell move's midpoint checked during the search), and
-``dlo-cell plan`` as a process with the table cache off (DLO_CELL_CACHE=off: the tables built in
-the process, as before planning/tablecache.py). ``--no-baseline`` skips it.
+The baseline runs in the same process, interleaved job by job: the planner on the reference
+evaluation path (``PlannerSettings(fast_eval=False)``: stages.stage2/3 + constraints.batch_codes
+instead of fasteval.codes23), whose plans and re-plans must be the fast path's, JSON for JSON (the
+count of differing ones is printed); and ``dlo-cell plan`` as a process with the table cache off
+(DLO_CELL_CACHE=off: the tables built in the process, as before planning/tablecache.py).
+``--no-baseline`` skips it.
 """
 from __future__ import annotations
 
@@ -21,6 +23,7 @@ import os
 import statistics
 import sys
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -59,6 +62,14 @@ def sweep_jobs(n: int, seed: int = 7) -> list:
     return jobs
 
 
+def plan_doc(plan) -> str:
+    """A plan's JSON without its planning time (what the fast and the reference path must share)."""
+    import json
+    d = plan.to_json()
+    d["meta"] = {k: v for k, v in d["meta"].items() if k != "planning_time_s"}
+    return json.dumps(d, sort_keys=True)
+
+
 def timed_plan(job, settings=None):
     planner = Planner(job, settings=settings)
     t, c = time.perf_counter(), time.process_time()
@@ -80,10 +91,10 @@ def replans(planner, plan, n: int, rng) -> list[float]:
             obs.Ltilde *= float(1 + rng.normal(0, 0.02))
             t, c = time.perf_counter(), time.process_time()
             try:
-                planner.replan(obs)
-                out.append((stage, time.perf_counter() - t, "", time.process_time() - c))
+                r = planner.replan(obs)
+                out.append((stage, time.perf_counter() - t, "", time.process_time() - c, r))
             except PlanningError as e:
-                out.append((stage, time.perf_counter() - t, str(e), time.process_time() - c))
+                out.append((stage, time.perf_counter() - t, str(e), time.process_time() - c, None))
     return out
 
 
@@ -160,7 +171,6 @@ def main(argv=None) -> int:
     if a.bend_factor is not None:
         from planning.constraints import Tolerances
         settings = PlannerSettings(tol=Tolerances(bend_radius_factor=a.bend_factor))
-    rng = np.random.default_rng(1)
     root = Path(__file__).resolve().parents[1]
     if a.ceiling:
         for p in sorted((root / "config/jobs").glob("*.yaml")):
@@ -182,7 +192,9 @@ def main(argv=None) -> int:
               f"for a core; cpu = this process's CPU time)")
     except OSError:
         pass
-    base_settings = None if a.no_baseline else dataclasses.replace(settings or PlannerSettings(), eager_edges=True)
+    base_settings = None if a.no_baseline else dataclasses.replace(settings or PlannerSettings(), fast_eval=False)
+    differ = compared = 0
+    fast_b = {2: [], 3: [], "cpu2": [], "cpu3": []}    # the fast path's re-plans of the bundled jobs
     base = {"plan": [], "plan_cpu": [], 2: [], 3: [], "cpu2": [], "cpu3": []}
     times, cpus, rtimes, rcpus = [], [], {2: [], 3: []}, {2: [], 3: []}
     fails = relaxed = 0
@@ -191,19 +203,29 @@ def main(argv=None) -> int:
     jobs = [(p.stem, load_job(p)) for p in bundled] + [(j.name, j) for j in sweep_jobs(a.jobs)]
     print(f"{'job':14s} {'L':>5s} {'mu':>5s} {'dir':5s} {'wall':>7s} {'cpu':>6s} {'nodes':>6s} {'I/II/III':>10s} {'exp':>9s} "
           f"{'l end':>6s} {'replan II/III med (ms)':>22s}")
-    brng = np.random.default_rng(1)
     bundled_names = {p.stem for p in bundled}
     for name, job in jobs:
+        bdocs = None
         if base_settings is not None:
-            bp, bplan, (bdt, bdc), _ = timed_plan(job, base_settings)
-            if bplan is not None and name in bundled_names:
-                base["plan"].append(bdt)
-                base["plan_cpu"].append(bdc)
-                for st, t_, e_, c_ in replans(bp, bplan, a.replans, brng):
-                    if not e_:
-                        base[st].append(t_)
-                        base[f"cpu{st}"].append(c_)
+            bp, bplan, (bdt, bdc), berr = timed_plan(job, base_settings)
+            bdocs = [plan_doc(bplan) if bplan is not None else berr]
+            if bplan is not None:
+                brp = replans(bp, bplan, a.replans, np.random.default_rng(zlib.crc32(name.encode())))
+                bdocs += [plan_doc(x[4]) if x[4] is not None else x[2] for x in brp]
+                if name in bundled_names:
+                    base["plan"].append(bdt)
+                    base["plan_cpu"].append(bdc)
+                    for st, t_, e_, c_, _ in brp:
+                        if not e_:
+                            base[st].append(t_)
+                            base[f"cpu{st}"].append(c_)
         planner, plan, (dt, dc), err = timed_plan(job, settings)
+        rp = [] if plan is None else replans(planner, plan, a.replans, np.random.default_rng(zlib.crc32(name.encode())))
+        if bdocs is not None:
+            docs = [plan_doc(plan) if plan is not None else err]
+            docs += [plan_doc(x[4]) if x[4] is not None else x[2] for x in rp]
+            compared += len(bdocs)
+            differ += sum(x != y for x, y in zip(bdocs, docs)) + abs(len(bdocs) - len(docs))
         if plan is None:
             fails += 1
             print(f"{name:14s} {job.dlo.length:5.2f} {job.surface.mu:5.2f} {job.direction:5s} {dt:7.3f} {dc:6.3f} "
@@ -216,12 +238,14 @@ def main(argv=None) -> int:
         cpus.append(dc)
         per = plan.meta["nodes_per_stage"]
         ex = plan.meta["search"]["expansions"]
-        rp = replans(planner, plan, a.replans, rng)
         med = {}
         for st in (2, 3):
             v = [x[1] for x in rp if x[0] == st and not x[2]]
             rtimes[st] += v
             rcpus[st] += [x[3] for x in rp if x[0] == st and not x[2]]
+            if name in bundled_names:
+                fast_b[st] += v
+                fast_b[f"cpu{st}"] += [x[3] for x in rp if x[0] == st and not x[2]]
             med[st] = 1e3 * statistics.median(v) if v else float("nan")
         nfail = sum(1 for x in rp if x[2])
         print(f"{name:14s} {job.dlo.length:5.2f} {job.surface.mu:5.2f} {job.direction:5s} {dt:7.3f} {dc:6.3f} "
@@ -230,6 +254,8 @@ def main(argv=None) -> int:
               f"{med[2]:9.0f} / {med[3]:5.0f}" + (f"  ({nfail} replan failures)" if nfail else "")
               + ("" if plan.meta.get("goal", "").startswith("fingers") else f"  [{plan.meta['goal']}]"))
     print()
+    if base_settings is not None:
+        print(f"fast path vs reference: {differ} of {compared} plans and re-plans differ (JSON, planning time aside)")
     if times:
         print(f"plans: {len(times)} planned, {fails} failed; wall median {statistics.median(times):.3f} s, "
               f"p90 {np.percentile(times, 90):.3f} s, max {max(times):.3f} s; cpu median "
@@ -239,10 +265,15 @@ def main(argv=None) -> int:
         line = (f"bundled jobs' whole plan: wall median {statistics.median(w):.3f} s, max {max(w):.3f} s; "
                 f"cpu median {statistics.median(c):.3f} s, max {max(c):.3f} s (target <= 0.3 s)")
         if base["plan"]:
-            line += (f"; baseline (eager edge checks) wall median {statistics.median(base['plan']):.3f} s, "
+            line += (f"; baseline (reference evaluation) wall median {statistics.median(base['plan']):.3f} s, "
                      f"cpu median {statistics.median(base['plan_cpu']):.3f} s")
         print(line)
     for st in (2, 3):
+        if fast_b[st]:
+            print(f"re-plan from stage {'II' if st == 2 else 'III'} (bundled jobs): {len(fast_b[st])} runs, "
+                  f"median {1e3 * statistics.median(fast_b[st]):.0f} ms, p90 {1e3 * np.percentile(fast_b[st], 90):.0f} ms, "
+                  f"cpu median {1e3 * statistics.median(fast_b[f'cpu{st}']):.0f} ms, "
+                  f"p90 {1e3 * np.percentile(fast_b[f'cpu{st}'], 90):.0f} ms (target p90 <= 30 ms)")
         if base[st]:
             print(f"baseline re-plan from stage {'II' if st == 2 else 'III'} (bundled jobs): {len(base[st])} runs, "
                   f"median {1e3 * statistics.median(base[st]):.0f} ms, p90 {1e3 * np.percentile(base[st], 90):.0f} ms, "
