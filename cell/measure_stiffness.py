@@ -39,6 +39,7 @@ VIEW_MARGIN_PX = 12.0
 PATH_SAMPLES = 12                # FK samples per joint move for the clearance check
 BUSY_COLOUR_DIST = 65.0          # BGR distance from the strip's colour that counts as a look-alike blob
 OUTLIER_M = 0.003                # m from the fitted rod: a point farther is not on the strip (refit without it)
+CLAMP_PX_SIGMA = 0.25           # px: the seen centreline's bias against the kinematic clamp (<= 0.07 mm on the mock)
 MERGE_TOL = 0.12                 # rad: a joint move may replace the fine chain of tilts it stays this close to
 
 
@@ -490,9 +491,13 @@ def measure(cell, *, L_f: float | None = None, length: float | None = None, hold
             raise MeasureError(f"the {'first' if i == 0 else 'second'} cantilever was not seen ({why})")
         cl = np.mean(np.asarray(clamps[i]), axis=0)
         views.append(SagView(clamp=tuple(float(v) for v in cl), points=np.concatenate(pts[i]),
-                             mirrored=plan.mirrored[i]))
+                             mirrored=plan.mirrored[i],
+                             frame=np.concatenate([np.full(len(p), k) for k, p in enumerate(pts[i])])))
     w = hv.weight_per_length(dlo)
-    fit = fit_stiffness(views, w=w, L_f=L_f, length=length)
+    # the clamp's doubt in the image: the centreline's sub-pixel bias left next to the fingers
+    mpp = camera.metres_per_pixel(np.asarray(views[0].clamp[:2], dtype=float))
+    csig = (CLAMP_PX_SIGMA * mpp, CLAMP_PX_SIGMA * mpp, 0.0)
+    fit = fit_stiffness(views, w=w, L_f=L_f, length=length, clamp_sigma=csig)
     dropped = 0
     for _ in range(2):
         # a look-alike stick of the strip's colour in the window is a piece too: points farther than
@@ -503,11 +508,11 @@ def measure(cell, *, L_f: float | None = None, length: float | None = None, hold
                                      curl=-fit.curl if v.mirrored else fit.curl)
             ok = _dist_to_polyline(v.points, model) <= OUTLIER_M
             n_drop += int((~ok).sum())
-            keep_views.append(dataclasses.replace(v, points=v.points[ok]))
+            keep_views.append(dataclasses.replace(v, points=v.points[ok], frame=v.frame[ok]))
         if n_drop == 0 or any(len(v.points) < 0.5 * len(o.points) for v, o in zip(keep_views, views)):
             break
         views, dropped = keep_views, dropped + n_drop
-        fit = fit_stiffness(views, w=w, L_f=L_f, length=length)
+        fit = fit_stiffness(views, w=w, L_f=L_f, length=length, clamp_sigma=csig)
     return StiffnessMeasurement(fit=fit, views=views, frames=used, rejected=rejected, w=w, L_f=L_f,
                                 length=length, plan=plan, EI_profile=float(dlo.EI),
                                 extra={"outliers_dropped": dropped})

@@ -112,10 +112,21 @@ class SimWorld:
         self.strip.t = t
         self.mirrored = not self.mirrored
 
+    def _continuous(self, g: np.ndarray) -> np.ndarray:
+        """``g`` with its angle unwrapped against the strip's clamp angle: atan2 jumps by 2 pi where
+        the fingers turn past pointing along -x, and a strip clamp told to turn by -2 pi winds a soft
+        strip once round the fingers (the tilt through hanging to the second stiffness view did)."""
+        ref = getattr(self.strip, "gripper", None)
+        if ref is None or not np.isfinite(ref[2]):
+            return g
+        g = np.array(g, dtype=float)
+        g[2] = ref[2] + (g[2] - ref[2] + math.pi) % (2.0 * math.pi) - math.pi
+        return g
+
     def sync(self) -> None:
         with self._lock:
             if self.grasped and not self.released:
-                g = self.gripper_in_plane()
+                g = self._continuous(self.gripper_in_plane())
                 self.gripper_pose = g
                 self.strip.update(g, self.clock.now())
 
@@ -130,7 +141,7 @@ class SimWorld:
     def _follow(self, step: float, turn: float) -> None:
         if not self.grasped or self.released:
             return
-        g = self.gripper_in_plane()
+        g = self._continuous(self.gripper_in_plane())
         last = self.gripper_pose
         now = self.clock.now()
         if self._tool_reversed() != self.mirrored and not np.any(self.strip.contact_mask):
