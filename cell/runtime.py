@@ -938,8 +938,9 @@ class CellRun:
     def _bow_ok(self, plan, job) -> bool:
         """The continuation check (planning/continuation.py) for the curl LOAD measured: a measured
         curl (agreeing after the turn) must give the planned bow, or the plan is refused; a strip
-        too straight to tell is checked with a small imperfection of either sign and, where the plan
-        cannot guarantee its bow for it, the session says so (nothing guarantees it yet)."""
+        too straight to tell is checked with a small imperfection of either sign, through the
+        recovery's wrist turn where it bows the other way (``_unpress``: a strip that picks the other
+        bow twice is turned); where even that cannot guarantee the bow, the session says so."""
         from cell import curl as C
         from planning import continuation as K
         dec = getattr(self, "_bow_decision", None)
@@ -953,12 +954,12 @@ class CellRun:
         cases = ([K.Case(f"measured curl {dec.curl_in_plane:+.3f} rad", dec.curl_in_plane)] if resolved else
                  [K.Case(f"straight, bow {b * 1e3:+.1f} mm", 0.0, b) for b in (C.STRAIGHT_BOW, -C.STRAIGHT_BOW)])
         try:
-            rep = K.check(job, plan, cases, true_job=true_job, fail_fast=True)
+            rep = K.check(job, plan, cases, turn=not resolved, true_job=true_job, fail_fast=True)
         except (ValueError, ArithmeticError, RuntimeError) as e:
             self._event("bow_check", error=f"{type(e).__name__}: {e}")
             return True
         self._event("bow_check", **rep.to_json(), decision=None if dec is None else dec.action)
-        if rep.branch_ok:
+        if rep.branch_ok or (not resolved and rep.guaranteed):
             return True
         msg = f"the plan cannot guarantee its stage II bow ({rep.summary()})"
         if resolved:
@@ -1252,7 +1253,9 @@ class CellRun:
         """The strip took the other bow at the touch: lift it back to the straight hanging strip
         above the tip and re-plan the touch from there (re-planning from the observed state would
         start on the planned bow's branch: ObservedState has no phase). The second time in a row
-        the strip itself picks that bow (a natural curl against the plan's): FAULT, lifted, and say so."""
+        the strip itself picks that bow (its curl or imperfection against the plan's, too small for
+        LOAD to tell): the wrist turns by pi, which mirrors it into the planned bow
+        (planning/continuation.py checks that with ``turn``); a third time: FAULT, lifted, and say so."""
         from planning.frames import pose_to_matrix
         from planning.plan import ObservedState
         from planning.planner import PlanningError
@@ -1282,7 +1285,16 @@ class CellRun:
         self.streamer.goto(q, self.streamer.js.q)
         self._wait(lambda: not self.streamer.pending and self.streamer.finished(), 60.0, "un-press", vision=True)
         self._wait(self._at_rest, self.cfg.recovery.rest_timeout, "un-press: settle", vision=True)
-        if again:
+        turned = ""
+        if again and not what.startswith("the tip lies") and not getattr(self, "_bow_turned", False):
+            # the strip picked the other bow twice: its own imperfection decides (a strip too straight
+            # for LOAD to tell; planning/continuation.py), so turning the wrist by pi mirrors it into
+            # the planned bow. Once: a strip that bows the other way through the turned tool too FAULTs.
+            planner = self._turn_for_bow(node, q)
+            if planner is None:
+                return
+            turned = "; the wrist turned by pi (the strip mirrored)"
+        elif again:
             self.sup.fire(Event.PLAN_FAILED, f"recovery: {what} again after a re-touch (its natural curl opposes "
                                              f"the plan's bow); lifted back to hanging (fix: the other rolling "
                                              f"direction or the strip turned over)")
@@ -1297,8 +1309,44 @@ class CellRun:
             return
         self._event("replanned", recovery=self.recoveries, observed=dataclasses.asdict(obs),
                     seconds=time.perf_counter() - t0, nodes=len(plan.nodes), source="unpress")
-        self._start_plan(plan, f"recovery {self.recoveries}: {what}; lifted back to hanging and re-planned "
-                               f"the touch ({len(plan.nodes)} nodes){friction}")
+        self._start_plan(plan, f"recovery {self.recoveries}: {what}; lifted back to hanging{turned} and "
+                               f"re-planned the touch ({len(plan.nodes)} nodes){friction}")
+
+    def _turn_for_bow(self, node, q):
+        """Turn the wrist by pi at the hanging pose above the tip (the last joint alone) and make
+        every plan from here on for the turned tool (as LOAD's ``_pick_bow`` does for a measured
+        curl). Returns the new planner, or None after firing PLAN_FAILED when the turn is out of reach."""
+        from cell import curl as C
+        from planning.frames import pose_to_matrix
+        geo = self.p.geometry or self.cfg.geometry
+        if geo is None:
+            self.sup.fire(Event.PLAN_FAILED, "recovery: the strip picks the other bow; no cell geometry to turn the tool")
+            return None
+        kin = self.p.kin
+        T = pose_to_matrix(node.tcp) @ np.diag([-1.0, -1.0, 1.0, 1.0])   # the TCP turned about its z
+        cands = []
+        for turn in (math.pi, -math.pi):
+            seed = np.asarray(q, dtype=float) + np.array([0.0, 0.0, 0.0, 0.0, 0.0, turn])
+            qt = kin.ik(T, seed)
+            if qt is not None and np.max(np.abs(np.asarray(qt) - seed)) < 1e-3:
+                cands.append(np.asarray(qt, dtype=float))
+        if not cands:
+            self.sup.fire(Event.PLAN_FAILED, "recovery: the strip picks the other bow; the wrist turn by pi is out "
+                                             "of reach above the tip")
+            return None
+        qt = min(cands, key=lambda c: float(np.max(np.abs(c - np.asarray(kin.HOME_Q)))))
+        self.streamer.goto(qt, self.streamer.js.q)
+        self._wait(lambda: not self.streamer.pending and self.streamer.finished(), 60.0, "wrist turn", vision=True)
+        self._wait(self._at_rest, self.cfg.recovery.rest_timeout, "wrist turn: settle", vision=True)
+        geo = dataclasses.replace(geo, tool_turned=not geo.tool_turned)
+        self.p.geometry = geo
+        self.p.planner_factory = C.turned_factory(self.p.planner_factory, geo)
+        self._bow_turned = True
+        self._touch_offset = -float(getattr(self, "_touch_offset", 0.0) or 0.0)
+        self.planner = self.p.planner_factory(self._touch_job())
+        self._event("bow_turn", recovery=self.recoveries, tool_turned=bool(geo.tool_turned),
+                    touch_offset=self._touch_offset)
+        return self.planner
 
     def _check_laid(self) -> None:
         """After the retreat: the laid strip's tip seen at rest against the job's target."""
