@@ -87,7 +87,7 @@ def run(args) -> int:
             raise ConfigError(f"--check-bow: a curl in (0, 3] rad, got {args.check_bow:g}")
         cases = K.default_cases(bound=args.check_bow, agree=C.expected_bow(job.direction))
         try:
-            rep = K.require(job, plan, cases)
+            rep = K.require(job, plan, cases, turn=True)     # the cell turns a strip that picks the other bow
         except PlanningError as e:
             print(f"dlo-cell plan: no plan: {e}", file=sys.stderr)
             return 1
