@@ -711,20 +711,29 @@ class Planner:
         return dataclasses.replace(node, stage=1, base=shape[0, 0].tolist(), gripper=shape[0, -1].tolist(),
                                    tcp=tcp.tolist(), q=None, shape=shape[0].copy())
 
-    def _check_edges(self, srch: _Search, keys: list, raw: np.ndarray, scale, valid, cfg=None):
+    def _check_edges(self, srch: _Search, keys: list, raw: np.ndarray, scale, valid, cfg=None, memo=None):
         """Lazy edge validation: densify each grid edge of the path. A bad multi-cell edge is first
         replaced by unit steps through valid nodes (a tiny local search); if none exists it is
         blocked and the caller searches again. Returns the (possibly refined) points."""
         # all edges densified and checked in one batch; only failing ones are handled one by one
         dense, owner = [], []
+        edge_ok = np.ones(max(len(raw) - 1, 0), dtype=bool)
+        todo = []
         for i in range(len(raw) - 1):
+            mk = (raw[i].tobytes(), raw[i + 1].tobytes())
+            if memo is not None and mk in memo:
+                edge_ok[i] = memo[mk]
+                continue
+            todo.append((i, mk))
             d = _resample(raw[i:i + 2], 0.5 * scale)[1:-1]
             dense.append(d)
             owner += [i] * len(d)
-        edge_ok = np.ones(max(len(raw) - 1, 0), dtype=bool)
         if owner:
             ok = valid(np.concatenate(dense), per_point=True)
             np.logical_and.at(edge_ok, np.asarray(owner), ok)
+        if memo is not None:
+            for i, mk in todo:
+                memo[mk] = bool(edge_ok[i])
         pts = [raw[0]]
         for i in range(len(raw) - 1):
             if edge_ok[i]:
@@ -903,9 +912,14 @@ class Planner:
                 ok = C.batch_codes(self.setup, b, s.tol, self.tcp_offset) == C.OK
                 return ok if per_point else bool(np.all(ok))
 
+            # a straight segment's verdict depends on its two ends only (geometry, this search's tip
+            # and tolerances): kept on the search, a re-plan's smoothing asks for most of them again
+            memo = srch.__dict__.setdefault("segment_ok", {}).setdefault(stage, {})
+            if len(memo) > 50000:
+                memo.clear()
             seg = self._check_edges(srch, [keys[i] for i in idx], seg, scale, valid,
-                                    cfg=lambda k: np.array(srch.cfg(k)[1:]))
-            pts = _shortcut(seg, scale, valid)
+                                    cfg=lambda k: np.array(srch.cfg(k)[1:]), memo=memo)
+            pts = _shortcut(seg, scale, valid, memo=memo)
             dense = _resample(pts, 0.5 * scale)
             b = self._fast(stage, dense[:, 0], dense[:, 1], dense[:, 2])
             keep = _pick_by_gripper(b.gripper, s.out_step, s.out_rot)
@@ -1097,7 +1111,7 @@ def _pose_matrix(pose) -> np.ndarray:
     return pose_to_matrix(pose)
 
 
-def _shortcut(pts: np.ndarray, scale: np.ndarray, valid) -> np.ndarray:
+def _shortcut(pts: np.ndarray, scale: np.ndarray, valid, memo: dict | None = None) -> np.ndarray:
     """Greedy shortcutting: from each kept point jump to the farthest point reachable by a straight,
     densely checked segment (steps <= half a grid cell). The farthest jump is found by doubling
     then bisection, so the dense checks stay O(n log n) points; edges of ``pts`` are valid."""
@@ -1107,7 +1121,13 @@ def _shortcut(pts: np.ndarray, scale: np.ndarray, valid) -> np.ndarray:
     i, n = 0, len(pts) - 1
 
     def ok(a, b):
-        return valid(_resample(np.array([pts[a], pts[b]]), 0.5 * scale))
+        if memo is None:
+            return valid(_resample(np.array([pts[a], pts[b]]), 0.5 * scale))
+        mk = (pts[a].tobytes(), pts[b].tobytes())
+        r = memo.get(mk)
+        if r is None:
+            r = memo[mk] = valid(_resample(np.array([pts[a], pts[b]]), 0.5 * scale))
+        return r
 
     while i < n:
         good, step = i + 1, 2
