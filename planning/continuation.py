@@ -126,10 +126,14 @@ class ContinuationReport:
         return [r for r in self.results if not r.ok]
 
     def summary(self) -> str:
-        parts = [f"{r.case.label}: {r.max_error * 1e3:.1f} mm, slide {r.slide * 1e3:.1f} mm"
-                 f"{'' if r.branch_ok else ' (wrong bow, kept after the turn)' if r.turn_ok else ' (wrong bow)'}"
-                 for r in self.results]
-        return "; ".join(parts)
+        def one(r):
+            if r.turn_ok:        # the figures of the turned strip, the one the cell goes on with
+                a = r.after_turn
+                return (f"{r.case.label}: the other bow at node {r.wrong_bow} (slide {r.slide * 1e3:.1f} mm), "
+                        f"turned {a.max_error * 1e3:.1f} mm, slide {a.slide * 1e3:.1f} mm")
+            return (f"{r.case.label}: {r.max_error * 1e3:.1f} mm, slide {r.slide * 1e3:.1f} mm"
+                    f"{'' if r.branch_ok else ' (wrong bow)'}")
+        return "; ".join(one(r) for r in self.results)
 
     def to_json(self) -> dict:
         return {"ok": self.ok, "branch_ok": self.branch_ok, "guaranteed": self.guaranteed, "seconds": self.seconds,

@@ -74,7 +74,7 @@ def test_a_nearly_straight_strip_takes_the_bow_its_imperfection_picks(default):
     r = rep.results[0]
     assert 0 <= r.wrong_bow - first2 <= 2 and r.slide <= K.SLIDE_TOL, r.to_json()
     assert r.after_turn.branch_ok and r.after_turn.slide < 1e-4 and rep.guaranteed, r.after_turn.to_json()
-    assert "kept after the turn" in rep.summary() and rep.to_json()["guaranteed"] is True
+    assert "the other bow at node" in rep.summary() and rep.to_json()["guaranteed"] is True
 
 
 def _result(case, wrong=-1, slide=0.0, after=None):
