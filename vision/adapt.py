@@ -287,7 +287,8 @@ def band_seed(image: np.ndarray, shape_xy: np.ndarray, camera, thickness: float,
     if not 0.3 <= strip.sum() / max(1, band.sum()) <= 3.0:
         return None
     k = np.ones((3, 3), np.uint8)
-    core = cv2.erode(strip.astype(np.uint8), k).astype(bool)
+    # the strip's own pixels: its core (a half-resolution cut is a pixel coarser at the edges)
+    core = cv2.erode(strip.astype(np.uint8), k, iterations=2 if half else 1).astype(bool)
     bg = ~cv2.dilate(strip.astype(np.uint8), k, iterations=max(2, int(round(0.5 * w)))).astype(bool)
     return Seed((x0, y0, x1, y1), core if core.sum() >= 20 else strip, bg)
 
@@ -366,8 +367,9 @@ class AdaptedSegmenter(ColorSegmenter):
         if w >= 3:
             # a thing of the strip's colour much wider than the strip (a patch of the same food on
             # the table, a bowl) is no strip, joined to it or not: what a disk wider than the strip
-            # fits into goes, with a pixel's margin
+            # fits into goes, with a margin of half the strip's width (its blurred rim)
             k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (w, w))
-            blob = cv2.dilate(cv2.morphologyEx(m, cv2.MORPH_OPEN, k), np.ones((3, 3), np.uint8))
+            rim = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (w // 2 * 2 + 1,) * 2)
+            blob = cv2.dilate(cv2.morphologyEx(m, cv2.MORPH_OPEN, k), rim)
             m &= 1 - blob
         return m
