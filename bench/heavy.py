@@ -3,8 +3,15 @@ by the previous node, for strips from the stiff mock-up to meat-soft, against th
 evaluated on the same nodes in the same process.
 
     .venv/bin/python bench/heavy.py [--nodes 40] [--n 100]
+    .venv/bin/python bench/heavy.py --threshold [--job config/jobs/default.yaml]
 
-Prints p50/p95 per node and the clamp residual; nothing is asserted.
+Prints p50/p95 per node and the clamp residual; nothing is asserted. ``--threshold``: where the
+gravity-free plan stops being the strip's shape. The job is planned once (its shapes do not depend
+on EI), then the simulated rod (drivers/sim/strip.py, gravity on, via planning.continuation.follow_case)
+is driven through the plan's stage II and III gripper poses at load ratios from 0.1 to 1000, and
+the largest deviation of the rod from the planned shapes (about the tip) is printed per load ratio:
+the judge is the rod, which shares no code with the planner. planning/heavy.py
+GRAVITY_FREE_MAX_LOAD_RATIO comes from this table.
 """
 from __future__ import annotations
 
@@ -27,8 +34,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--nodes", type=int, default=40)
     ap.add_argument("--n", type=int, default=100, help="RK4 steps per arc")
+    ap.add_argument("--threshold", action="store_true", help="the gravity-free plan against the rod over load ratios")
+    ap.add_argument("--job", default=str(Path(__file__).resolve().parent.parent / "config" / "jobs" / "default.yaml"))
     a = ap.parse_args(argv)
-    steak = load_dlo_profile("steak")
+    if a.threshold:
+        return threshold(a.job)
+    steak = load_dlo_profile("stiff_mockup")       # the steak's geometry, the mock-up's EI first
     Lf = steak.free_length
     w = hv.weight_per_length(steak)
     path = [(math.pi / 2 * (1 - t) + 0.4 * t, 0.3, Lf / (0.05 + 0.6 * t)) for t in np.linspace(0.05, 1, a.nodes)]
@@ -73,6 +84,40 @@ def main(argv=None) -> int:
         print(f"forward map, EI {EI:.1e} (load ratio {w * Lf ** 3 / EI:7.1f}): {len(path)} nodes in one batch "
               f"{dt * 1e3:.1f} ms; {int(above.sum())}/{len(path)} stay above the tray; the weight moves the "
               f"clamp by up to {np.max(moved) * 1e3:.1f} mm")
+    return 0
+
+
+def threshold(job_path: str) -> int:
+    import dataclasses
+
+    from planning import continuation as K
+    from planning.job import load_job
+    from planning.planner import Planner
+    job = load_job(job_path)
+    t0 = time.perf_counter()
+    plan = Planner(job).plan()
+    w = hv.weight_per_length(job.dlo)
+    Lf = job.dlo.free_length
+    n2 = sum(1 for n in plan.nodes if n.stage == 2)
+    n3 = sum(1 for n in plan.nodes if n.stage == 3)
+    print(f"{job.name}: planned in {time.perf_counter() - t0:.1f} s ({n2} stage II, {n3} stage III nodes); "
+          f"w {w:.2f} N/m, L_f {Lf * 1e3:.0f} mm; the rod (40 segments, gravity on) through the plan")
+    print(f"{'load ratio':>10} {'EI':>9} {'stage II max':>12} {'stage III max':>13} {'tip slide':>9} {'bow':>5}")
+    from cell.curl import expected_bow
+    # a strip curled the way the plan bows (the cell turns the wrist so that a resolved curl agrees,
+    # cell/curl.py): the touch's pitchfork is LOAD's business, not gravity's
+    case = K.Case("agreeing curl", 0.1 * expected_bow(job.direction))
+    print(f"case: rest curvature {case.rest_curvature:+.2f} rad (agrees with the planned bow)")
+    for lr in (0.1, 0.3, 1.0, 3.0, 10.0, 20.0, 30.0, 50.0, 100.0, 300.0, 1000.0):
+        EI = w * Lf ** 3 / lr
+        tj = dataclasses.replace(job, dlo=dataclasses.replace(job.dlo, EI=EI))
+        r = K.follow_case(job, plan, case, true_job=tj, stage3=True)
+        st = [n.stage for n in plan.nodes if n.stage >= 2]
+        st = st[:len(r.errors)]
+        e2 = max((e for e, s_ in zip(r.errors, st) if s_ == 2), default=math.nan)
+        e3 = max((e for e, s_ in zip(r.errors, st) if s_ == 3), default=math.nan)
+        print(f"{lr:10.3g} {EI:9.2e} {e2 * 1e3:10.1f} mm {e3 * 1e3:11.1f} mm {r.slide * 1e3:7.1f} mm "
+              f"{'kept' if r.wrong_bow < 0 else 'other':>5}", flush=True)
     return 0
 
 

@@ -51,6 +51,37 @@ def load_ratio(dlo, gravity: float = G) -> float:
     return weight_per_length(dlo, gravity) * dlo.free_length ** 3 / float(dlo.EI)
 
 
+# The largest load ratio w L_f^3 / EI at which the gravity-free plan is still the strip's shape.
+# Decided from the rod (bench/heavy.py --threshold): the default job planned once (its shapes do
+# not depend on EI) and the simulated rod, gravity on, driven through its stage II and III poses;
+# see GRAVITY_FREE_EVIDENCE. The planner refuses a strip beyond it (``gravity_free_refusal``)
+# rather than plan shapes the strip does not take; the heavy model for such strips is this module.
+GRAVITY_FREE_MAX_LOAD_RATIO = 30.0
+GRAVITY_FREE_EVIDENCE = ("bench/heavy.py --threshold: the rod's deviation from the gravity-free plan; "
+                         "the mock cell placed the default job at load ratio 28 and faulted at 100 (issue 17)")
+
+
+def gravity_meta(dlo, gravity: float = G) -> dict:
+    """What the plan meta says about gravity: the strip's load ratio, the model planned with and
+    the threshold it was chosen by."""
+    lr = load_ratio(dlo, gravity)
+    return {"load_ratio": lr, "model": "gravity-free" if lr <= GRAVITY_FREE_MAX_LOAD_RATIO else "heavy",
+            "gravity_free_max_load_ratio": GRAVITY_FREE_MAX_LOAD_RATIO, "threshold_source": GRAVITY_FREE_EVIDENCE,
+            "EI": float(dlo.EI), "EI_source": getattr(dlo, "source", "")}
+
+
+def gravity_free_refusal(dlo, gravity: float = G) -> str | None:
+    """Why the gravity-free planner must not plan this strip (one line), or None."""
+    lr = load_ratio(dlo, gravity)
+    if lr <= GRAVITY_FREE_MAX_LOAD_RATIO:
+        return None
+    return (f"dlo.EI: {dlo.EI:.3g} N m^2 gives a load ratio w L_f^3/EI of {lr:.0f}, beyond the "
+            f"{GRAVITY_FREE_MAX_LOAD_RATIO:g} the gravity-free planner handles (the strip sags off its "
+            f"planned shapes) (fix: plan a strip at least {lr / GRAVITY_FREE_MAX_LOAD_RATIO:.3g}x stiffer, e.g. the "
+            f"silicone mock-up config/dlo/stiff_mockup.yaml, or set dlo.EI to the strip's measured EI "
+            f"from `dlo-cell measure JOB`)")
+
+
 @dataclass(frozen=True)
 class HeavyArc:
     """Samples of one heavy arc from s_a to L_f (arrays (..., M))."""

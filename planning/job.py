@@ -38,6 +38,9 @@ class DLO:
     # about its own thickness, the default contact length.
     crush_pressure: float | None = None
     contact_length: float | None = None      # m; None: the thickness
+    # where EI and density come from (a citation, a measurement, a mock-up); a job that sets them
+    # inline says so here
+    source: str = ""
 
     @property
     def contact_area(self) -> float:
@@ -134,7 +137,7 @@ class Job:
 
 def _dlo_from(f: Fields) -> DLO:
     f.unknown({"name", "length", "EI", "width", "thickness", "grasp_length", "color_bgr", "density",
-               "max_contact_force", "crush_pressure", "contact_length"})
+               "max_contact_force", "crush_pressure", "contact_length", "source"})
     length = f.num("length", gt=0.0, le=2.0)
     grasp = f.num("grasp_length", gt=0.0)
     if grasp >= 0.5 * length:
@@ -152,6 +155,7 @@ def _dlo_from(f: Fields) -> DLO:
         max_contact_force=f.num("max_contact_force", gt=0.0) if f.has("max_contact_force") else None,
         crush_pressure=f.num("crush_pressure", gt=0.0, le=1e8) if f.has("crush_pressure") else None,
         contact_length=f.num("contact_length", gt=0.0, le=length) if f.has("contact_length") else None,
+        source=f.string("source", ""),
     )
 
 
@@ -171,6 +175,9 @@ def job_from_dict(doc: dict, source: str = "") -> Job:
     if d.has("profile"):
         base = load_dlo_profile(d.string("profile"), src).to_json()
         over = {k: v for k, v in d.data.items() if k != "profile"}
+        if ({"EI", "density"} & set(over)) and "source" not in over:
+            # the profile's citation is not the number the job uses
+            over["source"] = f"{', '.join(sorted({'EI', 'density'} & set(over)))} set in the job"
         base.update(over)
         dlo = _dlo_from(Fields(base, "dlo", src))
     else:

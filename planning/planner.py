@@ -518,6 +518,10 @@ class Planner:
     # ------------------------------------------------------------------ internals
     def _plan(self, obs: ObservedState, replan: bool) -> Plan:
         t0 = time.perf_counter()
+        from planning import heavy as _hv            # issue 17: no gravity-free plan for a soft strip
+        why = _hv.gravity_free_refusal(self.job.dlo)
+        if why is not None:
+            raise PlanningError(why)
         self.observed_code = None
         if obs.base is not None and obs.stage in (2, 3):
             self.setup = S.Setup(self.job, self.geometry, tip_x=float(obs.base[0]))
@@ -591,6 +595,7 @@ class Planner:
             "goal": getattr(self, "goal_note", ""),
             "end": self._end_meta(nodes),
             "stage_boundaries": _boundaries(nodes),
+            "gravity": _hv.gravity_meta(self.job.dlo),
         }
         self._last_nodes = nodes
         return Plan(job=self.job, nodes=nodes, direction=self.job.direction, meta=meta)

@@ -18,7 +18,7 @@ from planning import heavy as hv
 from planning.job import Surface, load_dlo_profile
 from planning.stability import c_pc
 
-STEAK = load_dlo_profile("steak")
+STEAK = load_dlo_profile("stiff_mockup")   # the steak-shaped stiff mock-up (the food profile is meat-soft)
 LF = 0.18
 EI = 0.02
 
@@ -129,3 +129,35 @@ def test_load_ratio_of_the_profiles():
     r = hv.load_ratio(STEAK)
     assert r == pytest.approx(hv.weight_per_length(STEAK) * STEAK.free_length ** 3 / STEAK.EI)
     assert 0.1 < r < 5.0          # the bundled stiff mock-up: gravity is a perturbation
+
+
+def test_food_profiles_cite_their_numbers_and_the_bundled_jobs_plan_the_mockup():
+    """Item 4: the food profiles carry the foods' own EI (meat-soft, past the gravity-free planner)
+    with a source; the bundled jobs say they plan the silicone mock-up; the planner refuses a food
+    profile in one line naming the load ratio and the fix, before any search."""
+    from pathlib import Path
+
+    from planning.job import job_from_dict, load_job
+    from planning.planner import Planner, PlanningError
+    for name in ("steak", "salmon", "bass_fillet", "yellow_cheese"):
+        d = load_dlo_profile(name)
+        assert d.source and "E " in d.source, name
+        assert 1e-6 < d.EI < 1e-3 and 900 < d.density < 1200, name
+        assert hv.load_ratio(d) > hv.GRAVITY_FREE_MAX_LOAD_RATIO, name
+        assert hv.gravity_free_refusal(d) is not None
+    assert hv.load_ratio(load_dlo_profile("stiff_mockup")) < 1.0
+    for p in sorted((Path(__file__).resolve().parent.parent / "config" / "jobs").glob("*.yaml")):
+        j = load_job(p)
+        assert "mock-up" in j.dlo.source and hv.gravity_free_refusal(j.dlo) is None, p.name
+    doc = {"dlo": {"profile": "steak"}, "plane": {"x": -0.08}, "start": {"x": -0.16, "y": 0.06, "z": 0.3},
+           "target": {"x": 0.0}}
+    soft = job_from_dict(doc)
+    with pytest.raises(PlanningError) as e:
+        Planner(soft).plan()
+    msg = str(e.value)
+    assert "\n" not in msg and "load ratio" in msg and f"{hv.load_ratio(soft.dlo):.0f}" in msg and "fix:" in msg
+    # a job setting EI inline says so (the profile's citation is not its number)
+    doc["dlo"]["EI"] = 0.05
+    assert job_from_dict(doc).dlo.source == "EI set in the job"
+    m = hv.gravity_meta(job_from_dict(doc).dlo)
+    assert m["model"] == "gravity-free" and m["gravity_free_max_load_ratio"] == hv.GRAVITY_FREE_MAX_LOAD_RATIO

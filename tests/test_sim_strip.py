@@ -13,7 +13,7 @@ from planning import elastica as el
 from planning.job import Surface, load_dlo_profile
 from planning.validate import ConfigError
 
-STEAK = load_dlo_profile("steak")
+STEAK = load_dlo_profile("stiff_mockup")   # the steak-shaped stiff mock-up (the food profile is meat-soft)
 # c_PC(k) reference values (DESIGN.md §4), independent of the planner's implementation
 C_PC = {0.5: 0.9524, 0.7: 0.9416}
 

@@ -1,7 +1,12 @@
-# Silicone bass-fillet mock-up: thin and pale (rho*A*g*L^3/EI ~ 1.1).
+# A thin raw sea-bass fillet strip (6 mm x 45 mm), pale. EI = E I with I = 8.1e-10 m^4 and E = 20 kPa:
+# white fish muscle is softer than salmon (it gapes and flakes along its myocommata); 20 kPa, an
+# estimate of that order -- measure it (`dlo-cell measure JOB`). Load ratio ~ 700: past the
+# gravity-free planner; the bundled job plans the silicone mock-up's EI (0.015).
 name: bass_fillet
 length: 0.18
-EI: 0.015
+EI: 1.6e-5
+# density: fish muscle 1050-1080 kg/m^3
+source: "EI 1.6e-5 = E 20 kPa (raw white fish, an estimate below salmon's) x I of 45 x 6 mm; density fish muscle"
 width: 0.045
 thickness: 0.006
 grasp_length: 0.02

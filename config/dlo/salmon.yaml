@@ -1,7 +1,13 @@
-# Silicone salmon-fillet mock-up (rho*A*g*L^3/EI ~ 1.1).
+# A raw Atlantic salmon fillet strip (10 mm x 50 mm). EI = E I with I = 4.17e-9 m^4 and E = 30 kPa:
+# raw salmon muscle is softer than beef (the crush tests below break it at a few newtons over
+# 1.2 cm^2, their initial slope tens of kPa per unit strain); 30 kPa, an estimate of that order --
+# measure it (`dlo-cell measure JOB`). Load ratio ~ 330: past the gravity-free planner; the bundled
+# job plans the silicone mock-up's EI (0.05).
 name: salmon
 length: 0.22
-EI: 0.05
+EI: 1.25e-4
+# density: fish muscle 1050-1080 kg/m^3, a fatty salmon fillet toward the low end
+source: "EI 1.25e-4 = E 30 kPa (raw salmon, order of the crush tests' slope) x I of 50 x 10 mm; density fish muscle"
 width: 0.05
 thickness: 0.010
 grasp_length: 0.02
