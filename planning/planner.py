@@ -87,6 +87,19 @@ class PlannerSettings:
     # Off: only the found path's edges are checked (densely, with local detours and re-searches);
     # the same ends on the bundled jobs and the sweep in ~2/3 of the time (bench/planning.py).
     eager_edges: bool = False
+    # Stage III to the end (issue 13 item 3). The valid stage III set splits in two: tall arcs (the
+    # suspended part spans most of a half period of L~, the strip curls up and back into the
+    # fingers: high contact force, ~EI / L~^2, and the fingers stay high) and low arcs (suspended
+    # < ~0.35 L~: the fingers can ride at the clearance the whole way, the force is 10-100x lower,
+    # the strip leaves the fingers at a lower tilt). Stage II joins both up to ~60 deg of tip roll.
+    # With low_arc > 0 the search prefers arcs whose suspended length is below low_arc L~ (a
+    # heuristic penalty of low_arc_weight L_f per unit of the excess ratio) and stage III may
+    # shorten L~ by the far moves below in one l step (the low arcs' L~ shrinks ~10x over the
+    # roll); when that finds no better end the plain search's plan is kept (Planner._plan_anchored).
+    low_arc: float = 0.4
+    low_arc_weight: float = 1.0
+    low_arc_Lt_moves: tuple = (-6, -8, -11, -16, -22, -32, -45)
+    low_arc_expansions: int = 600
     # Stage II/III grid nodes and the smoothing's dense checks evaluated by fasteval.codes23 (one
     # pass from (phi(0) or l, k, L~) to codes; the same values bit for bit as stages.stage2/3 +
     # constraints.batch_codes, tests/test_elastica.py). Off: the reference path (bench/planning.py's
@@ -310,6 +323,10 @@ class _Stage23(_Search):
         lm3 = max(lm, int(math.ceil(s.dl / (0.9 * s.dLt))) + 1)
         off3 = np.array(list(itertools.product((0, 1), range(-km, km + 1), range(-lm3, lm + 1))))
         self.off[3] = off3[np.any(off3 != 0, axis=1)]
+        self.low_arc = s.low_arc
+        if self.low_arc > 0.0:
+            far = np.array(list(itertools.product((1,), range(-km, km + 1), s.low_arc_Lt_moves)))
+            self.off[3] = np.concatenate([self.off[3], far])
         self.c_goal = planner.job.clearance + s.goal_tol * L
         self.eta = s.eta
         self.known: dict = {}        # key -> (a path this search returned, index): re-plans splice onto it
@@ -418,6 +435,11 @@ class _Stage23(_Search):
                 out.append((self.n_phi - k[1]) * a_rot * L_f * self.eta + a_roll * self.n_l + down)
             else:
                 out.append(0.0 + a_roll * (self.n_l - k[1]) + down)
+        if self.low_arc > 0.0:      # prefer the low arcs (PlannerSettings.low_arc)
+            w, dl, dLt = self.p.settings.low_arc_weight * L_f, self.dl, self.dLt
+            for j, k in enumerate(keys):
+                susp = L_f - (k[1] * dl if k[0] == 3 else 0.0)
+                out[j] += w * max(susp / (k[3] * dLt) - self.low_arc, 0.0)
         return out
 
     def remember(self, path: list) -> None:
@@ -491,7 +513,44 @@ class Planner:
     # ------------------------------------------------------------------ public
     def plan(self) -> Plan:
         s = self.job.start
-        return self._plan_anchored(ObservedState(stage=1, gripper=(s.x, s.y, s.z, s.yaw)), replan=False)
+        obs = ObservedState(stage=1, gripper=(s.x, s.y, s.z, s.yaw))
+        if self.settings.low_arc <= 0.0:
+            return self._plan_anchored(obs, replan=False)
+        return self._plan_low_arc(obs)
+
+    def _plan_low_arc(self, obs: ObservedState) -> Plan:
+        """Plan preferring the low stage III arcs (PlannerSettings.low_arc); when that plan does
+        not end in the goal band, plan once more without the preference and keep the better end
+        (in the band first, then the most laid, then the lower fingers). Re-plans go on with the
+        strategy kept."""
+        low, err = None, None
+        try:
+            low = self._plan_anchored(obs, replan=False)
+        except PlanningError as e:
+            err = e
+        if low is not None and low.meta["end"]["goal_reached"]:
+            low.meta["stage3_strategy"] = "low arc"
+            return low
+        kept = (self.settings, getattr(self, "_s23_cache", None), getattr(self, "_last_nodes", None))
+        self.settings = dataclasses.replace(self.settings, low_arc=0.0)
+        self._s23_cache = None
+        try:
+            plain = self._plan_anchored(obs, replan=False)
+        except PlanningError:
+            if low is None:
+                raise
+            plain = None
+
+        def rank(p):
+            e = p.meta["end"]
+            return (e["goal_reached"], round(e["laid_length_m"], 6), -e["finger_height_m"])
+        if plain is None or (low is not None and rank(low) > rank(plain)):
+            self.settings, self._s23_cache, self._last_nodes = kept
+            low.meta["stage3_strategy"] = "low arc"
+            return low
+        plain.meta["stage3_strategy"] = ("tall arc (the low-arc search " +
+                                         (f"failed: {err})" if low is None else "ended lower in rank)"))
+        return plain
 
     def replan(self, observed: ObservedState) -> Plan:
         return self._plan_anchored(observed, replan=True)
@@ -820,7 +879,8 @@ class Planner:
         # A previous plan with this tip found the band out of reach: aim straight for the level it
         # reached instead of exhausting the search budget again (re-plans stay fast).
         srch.c_goal = max(band, srch.relaxed[1]) if getattr(srch, "relaxed", None) else band
-        path = srch.run(starts, g0, budget=self.settings.goal_expansions)
+        path = srch.run(starts, g0, budget=self.settings.low_arc_expansions if srch.low_arc > 0.0
+                        else self.settings.goal_expansions)
         if path:
             path = path + list(srch.known_suffix(path[-1]) or (path[-1],))[1:]
         end = path[-1] if path else None
