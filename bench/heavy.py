@@ -104,11 +104,12 @@ def threshold(job_path: str) -> int:
           f"w {w:.2f} N/m, L_f {Lf * 1e3:.0f} mm; the rod (40 segments, gravity on) through the plan")
     print(f"{'load ratio':>10} {'EI':>9} {'stage II max':>12} {'stage III max':>13} {'tip slide':>9} {'bow':>5}")
     from cell.curl import expected_bow
-    # a strip curled the way the plan bows (the cell turns the wrist so that a resolved curl agrees,
-    # cell/curl.py): the touch's pitchfork is LOAD's business, not gravity's
-    case = K.Case("agreeing curl", 0.1 * expected_bow(job.direction))
+    # a strip curled the way the plan bows, by the least curl LOAD resolves (cell/curl.py turns the
+    # wrist so that a resolved curl agrees): the touch's pitchfork is LOAD's business, not gravity's,
+    # and a larger curl is itself a deviation from the plan (0.1 rad: 8 mm at load ratio 0.1)
+    case = K.Case("agreeing curl", 0.03 * expected_bow(job.direction))
     print(f"case: rest curvature {case.rest_curvature:+.2f} rad (agrees with the planned bow)")
-    for lr in (0.1, 0.3, 1.0, 3.0, 10.0, 20.0, 30.0, 50.0, 100.0, 300.0, 1000.0):
+    for lr in (0.1, 1.0, 10.0, 20.0, 30.0, 50.0, 100.0, 200.0, 500.0):
         EI = w * Lf ** 3 / lr
         tj = dataclasses.replace(job, dlo=dataclasses.replace(job.dlo, EI=EI))
         r = K.follow_case(job, plan, case, true_job=tj, stage3=True)

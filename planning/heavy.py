@@ -57,8 +57,11 @@ def load_ratio(dlo, gravity: float = G) -> float:
 # see GRAVITY_FREE_EVIDENCE. The planner refuses a strip beyond it (``gravity_free_refusal``)
 # rather than plan shapes the strip does not take; the heavy model for such strips is this module.
 GRAVITY_FREE_MAX_LOAD_RATIO = 30.0
-GRAVITY_FREE_EVIDENCE = ("bench/heavy.py --threshold: the rod's deviation from the gravity-free plan; "
-                         "the mock cell placed the default job at load ratio 28 and faulted at 100 (issue 17)")
+GRAVITY_FREE_EVIDENCE = ("bench/heavy.py --threshold (default job, the rod with a 0.03 rad curl that agrees "
+                         "with the plan's bow): the rod's largest deviation from the planned stage II shapes "
+                         "2.7 mm at load ratio 0.1, 1.7-2.8 mm up to 30, 4.7 mm at 50, 7.4 at 100, 11 at 200, "
+                         "28 at 500 (the other bow); the tip slides 1.5-2.4 mm up to 30, 3.5 at 50, 7.8 at 100. "
+                         "The mock cell placed the default job at 28 and faulted at 100 (issue 17)")
 
 
 def gravity_meta(dlo, gravity: float = G) -> dict:

@@ -2,8 +2,8 @@
 
 Measures the held strip's bending stiffness on the cell (cell/measure_stiffness.py): connect,
 home and load as `dlo-cell run` does, hold the strip as a cantilever one way and the other in
-front of the camera, fit EI and the natural curl to the sag. Prints EI +- 1 sigma, the curl and
-the load ratio; the session records ``stiffness_measured``. The arm ends at the load pose with
+front of the camera, fit EI and the natural curl to the sag. Prints EI +- 1 sigma (the scatter
+between frames, a block jackknife, and the clamp pose's doubt), the curl and the load ratio; the session records ``stiffness_measured``. The arm ends at the load pose with
 the strip held. Exit status: 0 measured, 1 not measured (the reason is printed), 2 bad input.
 """
 from __future__ import annotations
@@ -100,7 +100,8 @@ def run(args) -> int:
     curl = (f"curl {f.curl:+.3f} +- {f.curl_sigma:.3f} rad" if f.curl_resolved
             else f"curl unresolved (load ratio {f.load_ratio:.0f} >= {f.CURL_RESOLVED_BELOW:.0f}: the strip hangs "
                  f"too soft to show it)")
-    print(f"EI {f.EI:.4g} N m^2 +- {100 * f.EI_rel_sigma:.1f} % (profile {m.EI_profile:.4g}); {curl}; "
+    print(f"EI {f.EI:.4g} N m^2 +- {100 * f.EI_rel_sigma:.1f} % (1 sigma: frames {100 * f.EI_sigma_frames:.1f} %, "
+          f"clamp {100 * f.EI_sigma_clamp:.1f} %; profile {m.EI_profile:.4g}); {curl}; "
           f"load ratio w L_f^3/EI {f.load_ratio:.3g} (w {m.w:.3g} N/m, L_f {m.L_f * 1e3:.1f} mm); "
           f"fit rms {f.rms * 1e3:.2f} mm over {f.n_points} points from {len(m.frames)} frames "
           f"({len(m.rejected)} unusable)\nsession: {where}")
