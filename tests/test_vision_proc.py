@@ -56,3 +56,26 @@ def test_a_bad_models_folder_fails_at_start_with_the_reason(tmp_path):
     (tmp_path / "regressor.pt").write_bytes(b"\x00garbage" * 100)
     with pytest.raises(RuntimeError, match="vision process: .*regressor"):
         VisionProcess(tmp_path, CAM, threads=1, ready_timeout=120.0)
+
+
+def test_the_child_takes_the_appearance_learned_in_the_parent(proc):
+    """At LOAD the parent learns the strip's appearance (vision/adapt_load.py); the child's
+    perception then segments a food the models never saw with it."""
+    import dataclasses
+
+    from drivers.sim.render import SceneRenderer
+    from vision.adapt import learn
+
+    green = dataclasses.replace(JOB.dlo, color_bgr=(60, 125, 45))
+    r = SceneRenderer(CAM, green, tray=(JOB.surface.height, (-1.0, 1.0)), rng=np.random.default_rng(5))
+    imgs = [r.render(NODE.shape, NODE.gripper, np.random.default_rng(s))[0] for s in (10, 11, 12)]
+    model = learn(imgs[:2], [NODE.shape] * 2, CAM, JOB.dlo, grippers=[NODE.gripper] * 2)
+    assert model.ok, model.note
+    fr = Frame(image=imgs[2], t=3.0, index=3)
+    before = proc.process(fr, NODE, JOB)
+    with pytest.raises(RuntimeError, match="schema"):
+        proc.set_appearance({"schema": 99})       # a bad model leaves the child as it was
+    proc.set_appearance(model.to_dict())
+    after = proc.process(fr, NODE, JOB)
+    assert not before.ok and after.ok, (before.reason, after.reason)
+    assert after.timings.get("adapted") == 1.0 and after.errors["shape"] < 0.003
