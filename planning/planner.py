@@ -577,16 +577,16 @@ class Planner:
     # ------------------------------------------------------------------ internals
     def _plan(self, obs: ObservedState, replan: bool) -> Plan:
         t0 = time.perf_counter()
-        from planning import heavy as _hv            # issue 17: no gravity-free plan for a soft strip
-        why = _hv.gravity_free_refusal(self.job.dlo)
-        if why is not None:
-            raise PlanningError(why)
         self.observed_code = None
         if obs.base is not None and obs.stage in (2, 3):
             self.setup = S.Setup(self.job, self.geometry, tip_x=float(obs.base[0]))
         else:
             self.setup = S.Setup(self.job, self.geometry)
         self._check_footprint()
+        from planning import heavy as _hv            # issue 17: no gravity-free plan for a soft strip
+        why = _hv.gravity_free_refusal(self.job.dlo)
+        if why is not None:
+            raise PlanningError(why)
         stats = {"expansions": {}, "evaluated": {}, "repairs": 0}
         q_start, pinned = self._ik_seed(obs, replan)
         s1 = _Stage1(self, np.asarray(obs.gripper, dtype=float), self.setup.touch_gripper_tray()) \
