@@ -100,6 +100,12 @@ class PlannerSettings:
     low_arc_weight: float = 1.0
     low_arc_Lt_moves: tuple = (-6, -8, -11, -16, -22, -32, -45)
     low_arc_expansions: int = 600
+    # Past the grid: stage III goes on in l steps of finish_dl x L (a fraction of the grid's
+    # 0.05 L), each to the valid (k, L~) with the fingers in the goal band nearest the previous
+    # one and a densely valid straight edge to it, until none is left: the plan ends as far
+    # rolled as the constraints allow, not at the last grid level. 0 switches it off.
+    finish_dl: float = 0.01
+    finish_max: int = 12
     # Stage II/III grid nodes and the smoothing's dense checks evaluated by fasteval.codes23 (one
     # pass from (phi(0) or l, k, L~) to codes; the same values bit for bit as stages.stage2/3 +
     # constraints.batch_codes, tests/test_elastica.py). Off: the reference path (bench/planning.py's
@@ -595,6 +601,7 @@ class Planner:
         s1_cache = None
         edge_rounds = 0
         round_ = 0
+        fin_cap = None
         while round_ <= self.settings.repair_rounds and edge_rounds <= self.settings.edge_rounds:
             stats["repairs"] = round_ + edge_rounds
             try:
@@ -607,6 +614,9 @@ class Planner:
                     cfgs1 = s1_cache
                 raw23, first = self._search23(s23, obs)
                 cfgs23 = self._smooth23(s23, raw23, first)
+                fin = self._finish3(cfgs23[-1], fin_cap)
+                fin_start = len(cfgs23)
+                cfgs23 = cfgs23 + fin
             except _EdgeBlocked as e:
                 last = (str(e), "a grid edge of the found path")
                 stats.setdefault("repair_reasons", []).append("edge")
@@ -627,7 +637,9 @@ class Planner:
             i, reason = bad
             last = (reason, _describe(nodes[i].stage, self._node_cfg(nodes[i])))
             stats.setdefault("repair_reasons", []).append(reason)
-            if nodes[i].stage == 1:
+            if i - len(nodes1) >= fin_start:
+                fin_cap = i - len(nodes1) - fin_start     # the finish stops before the node that failed
+            elif nodes[i].stage == 1:
                 cell = np.rint((np.asarray(cfgs1[i]) - s1.start) / s1.step).astype(int)
                 s1.block(tuple(cell + d) for d in itertools.product((-1, 0, 1), repeat=4))
                 s1_cache = None
@@ -909,6 +921,48 @@ class Planner:
             self.goal_end.update(finger_height_m=fh, blocked_by=why)
         srch.remember(path)
         return path, first
+
+    def _finish3(self, last: tuple, cap: int | None = None) -> list:
+        """Stage III configurations past the grid's last level (PlannerSettings.finish_dl): each
+        l step goes to the valid (k, L~) nearest the previous one (candidates: k within 0.03,
+        L~ from 0.6 to 1.05 times) with the fingers in the goal band and every point of the
+        straight edge to it valid (steps of half a grid cell). ``cap``: at most this many."""
+        s = self.settings
+        if last[0] != 3 or s.finish_dl <= 0.0 or (cap is not None and cap <= 0):
+            return []
+        L, st = self.job.dlo.length, self.setup
+        band = self.job.clearance + s.goal_tol * L
+        dl = s.finish_dl * L
+        scale = np.array([0.5 * s.dl * L, 0.5 * s.dk, 0.5 * s.dLt * L])
+        dk = np.linspace(-0.03, 0.03, 13)
+        rLt = np.geomspace(0.6, 1.05, 24)
+        out = []
+        cur = np.array(last[1:], dtype=float)
+        n_max = s.finish_max if cap is None else min(cap, s.finish_max)
+        while len(out) < n_max and cur[0] + dl < st.L_f - 1e-3:
+            K, R = np.meshgrid(dk, rLt)
+            k = np.clip(cur[1] + K.ravel(), s.dk, K_MAX)
+            Lt = cur[2] * R.ravel()
+            l = np.full(k.shape, cur[0] + dl)
+            b = S.stage3(st, l, k, Lt)
+            codes, fh = C.batch_codes(st, b, s.tol, self.tcp_offset, with_fingers=True)
+            ok = (codes == C.OK) & (fh <= band)
+            if not ok.any():
+                break
+            cand = np.stack([l, k, Lt], axis=1)[ok]
+            order = np.argsort(np.linalg.norm((cand - cur) / scale, axis=1))
+            nxt = None
+            for j in order[:6]:
+                seg = _resample(np.array([cur, cand[j]]), scale)[1:]
+                bs = S.stage3(st, seg[:, 0], seg[:, 1], seg[:, 2])
+                if np.all(C.batch_codes(st, bs, s.tol, self.tcp_offset) == C.OK):
+                    nxt = cand[j]
+                    break
+            if nxt is None:
+                break
+            out.append((3, *map(float, nxt)))
+            cur = nxt
+        return out
 
     def _snap(self, srch: _Stage23, stage: int, a: float, k: float, Lt: float) -> list:
         """Grid nodes around an observed configuration: the enclosing cell's corners first, then
