@@ -1290,7 +1290,7 @@ class CellRun:
             # the strip picked the other bow twice: its own imperfection decides (a strip too straight
             # for LOAD to tell; planning/continuation.py), so turning the wrist by pi mirrors it into
             # the planned bow. Once: a strip that bows the other way through the turned tool too FAULTs.
-            planner = self._turn_for_bow(node, q)
+            planner = self._turn_for_bow(planner, node, q)
             if planner is None:
                 return
             turned = "; the wrist turned by pi (the strip mirrored)"
@@ -1312,10 +1312,12 @@ class CellRun:
         self._start_plan(plan, f"recovery {self.recoveries}: {what}; lifted back to hanging{turned} and "
                                f"re-planned the touch ({len(plan.nodes)} nodes){friction}")
 
-    def _turn_for_bow(self, node, q):
+    def _turn_for_bow(self, planner, node, q):
         """Turn the wrist by pi at the hanging pose above the tip (the last joint alone) and make
         every plan from here on for the turned tool (as LOAD's ``_pick_bow`` does for a measured
-        curl). Returns the new planner, or None after firing PLAN_FAILED when the turn is out of reach."""
+        curl), aiming where ``planner`` aimed (the release compensation's target), the curled tip's
+        touch-down offset mirrored. Returns the new planner, or None after firing PLAN_FAILED when
+        the turn is out of reach."""
         from cell import curl as C
         from planning.frames import pose_to_matrix
         geo = self.p.geometry or self.cfg.geometry
@@ -1342,8 +1344,13 @@ class CellRun:
         self.p.geometry = geo
         self.p.planner_factory = C.turned_factory(self.p.planner_factory, geo)
         self._bow_turned = True
-        self._touch_offset = -float(getattr(self, "_touch_offset", 0.0) or 0.0)
-        self.planner = self.p.planner_factory(self._touch_job())
+        off = float(getattr(self, "_touch_offset", 0.0) or 0.0)
+        # the old aim holds the touch shift -off (_touch_job); the mirrored tip needs +off
+        shift = 2.0 * off if abs(off) >= C.TOUCH_SHIFT_MIN else 0.0
+        job = planner.job
+        self._touch_offset = -off
+        self.planner = self.p.planner_factory(dataclasses.replace(
+            job, target=dataclasses.replace(job.target, x=job.target.x + shift)))
         self._event("bow_turn", recovery=self.recoveries, tool_turned=bool(geo.tool_turned),
                     touch_offset=self._touch_offset)
         return self.planner
