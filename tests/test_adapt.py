@@ -184,3 +184,65 @@ def test_replay_installs_the_recorded_model_at_its_time(scene):
     got = recorded(Data())
     assert [t for t, _ in got] == [2.5]
     np.testing.assert_array_equal(got[0][1].lut, scene["model"].lut)
+
+
+class _Cell:
+    """What vision.adapt_load.at_load uses of cell.runtime's CellRun, recording what it does."""
+
+    def __init__(self, scene, models_dir, images, adapt=True):
+        from types import SimpleNamespace
+
+        from drivers.camera import Frame
+
+        self.cfg = SimpleNamespace(perception=SimpleNamespace(adapt=adapt, models_dir=models_dir))
+        self.installed, self.events, self.recorded = [], [], []
+        self.p = SimpleNamespace(camera_model=scene["cam"], perception=SimpleNamespace(set_appearance=self.installed.append))
+        self._start_node, self.job, self.realtime = scene["load_node"], scene["job"], False
+        self._frames = [Frame(image=img, t=0.1 * (i + 1), index=40 + i) for i, img in enumerate(images)]
+        self._t = 0.0
+        self.clock = SimpleNamespace(now=lambda: self._t)
+
+    def _tick(self):
+        self._t += 0.05
+
+    def _new_frame(self):
+        return self._frames.pop(0) if self._frames else None      # a new frame each tick
+
+    def _perceive(self, frame, node):
+        return None, 0.0
+
+    def _record_estimate(self, frame, node, est, dec, dt):
+        self.recorded.append(int(frame.index))
+
+    def _encode(self, image):
+        return b"", image
+
+    def _event(self, kind, **kw):
+        self.events.append((kind, kw))
+
+
+def test_at_load_records_installs_and_says_why_not(scene, tmp_path):
+    from vision.adapt_load import EVENT, FAILED, at_load
+
+    # a models folder's file is recorded first (replay installs what the session says), then LOAD's
+    scene["model"].save(ad.default_path(tmp_path, "salmon"))
+    cell = _Cell(scene, tmp_path, scene["load"])
+    note = at_load(cell)
+    assert "appearance learned from 2 frames" in note
+    assert [k for k, _ in cell.events] == [EVENT, EVENT]
+    assert cell.events[0][1]["file"].endswith("appearance-salmon.json")
+    assert cell.events[1][1]["frames"] == [40, 41] and cell.events[1][1]["used"]
+    assert cell.recorded == [40, 41]                 # the frames learned from are in the session
+    assert len(cell.installed) == 1 and cell.installed[0] == cell.events[1][1]["model"]
+    # no frame at LOAD: nothing installed, and the session says so
+    cell = _Cell(scene, None, [])
+    assert "not learned" in at_load(cell) and cell.events[-1][0] == FAILED and not cell.installed
+    # perception.adapt false: nothing learned
+    cell = _Cell(scene, None, scene["load"], adapt=False)
+    assert at_load(cell) == "" and not cell.events and not cell.installed
+    # frames of a scene the strip's colour: learned, not used, and why
+    flat = [np.full_like(img, 100) for img in scene["load"]]
+    cell = _Cell(scene, None, flat)
+    note = at_load(cell)
+    assert not cell.installed and cell.events[-1][0] in (EVENT, FAILED)
+    assert "not" in note
