@@ -33,6 +33,11 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 FOODS = ("steak", "salmon", "bass_fillet", "yellow_cheese")
+# EI (N m^2) the campaign plans, per food: the silicone mock-ups' that the bundled jobs state inline
+# (config/jobs/*.yaml). The food profiles now carry the foods' own EI (issue 17), 100-1000x softer,
+# past the gravity-free planner (planning/heavy.py); a campaign over those would grade the planner
+# outside its regime, not the placement
+MOCKUP_EI = {"steak": 0.08, "salmon": 0.05, "bass_fillet": 0.015, "yellow_cheese": 0.010}
 ENTRY = "bench.campaign:run_cell_job"
 
 
@@ -40,7 +45,7 @@ def random_job_doc(rng: np.random.Generator, i: int) -> dict:
     """The job document (planning.job.job_from_dict) of campaign job ``i``, drawn from ``rng``."""
     from planning.job import load_dlo_profile
     food = FOODS[i % len(FOODS)]
-    dlo = load_dlo_profile(food)
+    dlo = dataclasses.replace(load_dlo_profile(food), EI=MOCKUP_EI[food])
     L_f = dlo.free_length
     direction = "right" if rng.random() < 0.5 else "left"
     s = 1.0 if direction == "right" else -1.0
@@ -56,7 +61,7 @@ def random_job_doc(rng: np.random.Generator, i: int) -> dict:
         # the contact force as the bundled jobs state it: the profiles' EI is a stiff mock-up's
         # (issue 17) and at that EI no plan keeps under the food's crush force, so the jobs take the
         # force the mock-up takes (FORCE_FACTOR EI / L_f^2, config/jobs/default.yaml says why)
-        "dlo": {"profile": food, "max_contact_force": round(FORCE_FACTOR * dlo.EI / L_f ** 2, 1)},
+        "dlo": {"profile": food, "EI": dlo.EI, "max_contact_force": round(FORCE_FACTOR * dlo.EI / L_f ** 2, 1)},
         "surface": {"height": 0.0, "mu_dlo_tray": float(rng.uniform(0.45, 0.8)), "mu_tray_table": 0.6},
         "plane": {"x": px, "y": py, "z": 0.0, "yaw": yaw},
         "start": {"x": sx, "y": sy + float(rng.uniform(-0.04, 0.04)), "z": L_f + float(rng.uniform(0.06, 0.12)),

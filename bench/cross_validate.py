@@ -2,7 +2,7 @@
 MuJoCo cable, node by node.
 
     .venv/bin/python bench/cross_validate.py [--jobs config/jobs/default.yaml ...] [--every 1]
-        [--substeps 2] [--rest-curvature 0.0] [--gravity 1.0] [--json OUT.json]
+        [--substeps 2] [--rest-curvature 0.0 | --curl-agree A] [--bow-agree B] [--gravity 1.0] [--json OUT.json]
 
 Each job is planned as bench/plan_follow.py plans it (planning.planner.Planner with the cell's touch
 lift), then, in each engine, the strip hangs straight below the transport's last pose, the gripper
@@ -12,6 +12,15 @@ the free part, mm, shapes compared at equal arclength), the tip's slide since th
 stage II nodes the bow: the signed distance of the mid-strip from the tip-gripper chord (mm, + to
 the chord's left). After the release: tip error, flat, folded. Nothing is tuned to agree and
 nothing is asserted: a disagreement is a finding (DESIGN §5: the touch is a pitchfork).
+
+``--curl-agree A`` gives each job's strip a rest curvature of magnitude A with the sign that bows it
+the plan's way (a positive curl bows a hanging strip right of its chord), as the cell leaves it
+after LOAD measured the curl and turned the wrist where it opposed (cell/curl.py): the bow is then
+decided by the strip, not by sub-millimetre imperfections at the touch. ``--bow-agree B`` (m)
+instead gives it a stress-free out-of-straightness (model_error.initial_bow) of B the plan's way:
+the same imperfection for both engines with hardly any change of the shapes. Without it (a perfectly
+straight strip) the bow at the first pressed node is a pitchfork that each engine resolves by its
+own imperfections (mujoco_strip's module doc).
 """
 from __future__ import annotations
 
@@ -111,6 +120,35 @@ def cross_validate(job, model_error, substeps=2, every=1, engines=ENGINES, max_n
     return plan, rows, after
 
 
+def planned_bow_sign(plan) -> float:
+    """+1 where the plan bows its stage II strip left of the tip-gripper chord, -1 right (last stage II node)."""
+    st2 = [n for n in plan.nodes if n.stage == 2]
+    return float(np.sign(bow(np.asarray(st2[-1].shape, dtype=float)[:, :2])))
+
+
+def agreeing_curl(plan, magnitude: float) -> float:
+    """Rest curvature (rad) of ``magnitude`` whose sign bows the strip the plan's way: a positive curl
+    turns the strip counter-clockwise from tip to end, so it hangs bowed right of its chord."""
+    return -planned_bow_sign(plan) * abs(float(magnitude))
+
+
+def summary(rows, after) -> dict:
+    """One line of the cross-validation table: worst shape distances and slides, bow agreement."""
+    st2 = [r for r in rows if r["stage"] == 2]
+    out = {"nodes": len(rows), "between_max_mm": max(r["between_mm"] for r in rows),
+           "between_st2_max_mm": max((r["between_mm"] for r in st2), default=float("nan")),
+           "bow_agree_st2": int(sum(np.sign(r["bow_rod_mm"]) == np.sign(r["bow_mujoco_mm"]) for r in st2)),
+           "bow_plan_st2": int(sum(np.sign(r["bow_mujoco_mm"]) == np.sign(r["bow_plan_mm"]) for r in st2)),
+           "n_st2": len(st2)}
+    for e in ENGINES:
+        out[f"to_plan_{e}_max_mm"] = max(r[f"to_plan_{e}_mm"] for r in rows)
+        out[f"slide_{e}_max_mm"] = max(r[f"slide_{e}_mm"] for r in rows)
+        a = after[e]
+        out[f"after_{e}"] = (f"tip {a['tip_error_mm']:+.1f} mm {'flat' if a['flat'] else 'NOT flat'}"
+                             f"{' FOLDED' if a['folded'] else ''}")
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--jobs", nargs="*", default=sorted(str(p) for p in (ROOT / "config" / "jobs").glob("*.yaml")))
@@ -118,19 +156,27 @@ def main(argv=None) -> int:
     ap.add_argument("--substeps", type=int, default=2)
     ap.add_argument("--nodes", type=int, default=None, help="only the first n stage II/III nodes")
     ap.add_argument("--rest-curvature", type=float, default=0.0, help="rad over the length (model_error)")
+    ap.add_argument("--curl-agree", type=float, default=None, metavar="A",
+                    help="rad: each job's rest curvature of magnitude A, signed to bow the plan's way")
+    ap.add_argument("--bow-agree", type=float, default=0.0, metavar="B",
+                    help="m: each job's initial bow (stress-free out-of-straightness) of B, signed the plan's way")
     ap.add_argument("--gravity", type=float, default=1.0, help="gravity_scale (model_error)")
     ap.add_argument("--damping-ratio", type=float, default=None, help="MujocoStrip damping_ratio (its default if unset)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     from drivers.sim.model_error import ModelError
     from planning.job import load_job
-    me = ModelError(gravity_scale=args.gravity, rest_curvature=args.rest_curvature)
-    report = []
+    report, table = [], []
     for path in args.jobs:
         job = load_job(path)
+        plan = plan_job(job)
+        curl = args.rest_curvature if args.curl_agree is None else agreeing_curl(plan, args.curl_agree)
+        b = planned_bow_sign(plan) * abs(args.bow_agree)     # initial_bow > 0 bows left of the chord
+        me = ModelError(gravity_scale=args.gravity, rest_curvature=curl, initial_bow=b)
         kw = {"mujoco": {} if args.damping_ratio is None else {"damping_ratio": args.damping_ratio}}
-        _, rows, after = cross_validate(job, me, args.substeps, args.every, max_nodes=args.nodes, engine_kw=kw)
-        print(f"\n== {job.name}  (gravity {args.gravity:g}, rest curvature {args.rest_curvature:+g} rad; "
+        _, rows, after = cross_validate(job, me, args.substeps, args.every, max_nodes=args.nodes, engine_kw=kw,
+                                        plan=plan)
+        print(f"\n== {job.name}  (gravity {args.gravity:g}, rest curvature {curl:+g} rad, initial bow {b * 1e3:+g} mm; "
               f"mm; bow + = left of the tip-gripper chord)")
         print(f"{'node':>4s} {'st':>2s} {'between':>7s} {'rod-plan':>8s} {'mj-plan':>7s} {'slide_rod':>9s} "
               f"{'slide_mj':>8s} {'bow_plan':>8s} {'bow_rod':>7s} {'bow_mj':>7s}")
@@ -146,8 +192,18 @@ def main(argv=None) -> int:
                      f"simulated s, {a['unsettled']} unsettled updates" if "steps" in a else "")
             print(f"after release [{e}]: tip {a['tip_error_mm']:+.1f} mm, flat {a['flat']}, folded {a['folded']}, "
                   f"slip while held {a['slip_held_mm']:.2f} mm, wall {a['wall_s']:.1f} s{extra}")
-        report.append({"job": job.name, "rows": rows, "after": after})
+        sm = summary(rows, after)
+        table.append((job.name, curl, sm))
+        report.append({"job": job.name, "rest_curvature": curl, "rows": rows, "after": after, "summary": sm})
         sys.stdout.flush()
+    print("\njob            curl  between(II/all)  rod-plan  mj-plan  slide rod/mj   bow II rod=mj  mj=plan  "
+          "after release rod | mujoco   (mm)")
+    for name, curl, sm in table:
+        print(f"{name:14s} {curl:+5.2f} {sm['between_st2_max_mm']:6.1f}/{sm['between_max_mm']:<6.1f} "
+              f"{sm['to_plan_rod_max_mm']:8.1f} {sm['to_plan_mujoco_max_mm']:8.1f} "
+              f"{sm['slide_rod_max_mm']:6.2f}/{sm['slide_mujoco_max_mm']:<6.2f} "
+              f"{sm['bow_agree_st2']:5d}/{sm['n_st2']:<3d} {sm['bow_plan_st2']:5d}/{sm['n_st2']:<3d} "
+              f"{sm['after_rod']} | {sm['after_mujoco']}")
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=1))
     return 0

@@ -15,9 +15,11 @@ from drivers.sim.engine import make_strip
 from drivers.sim.model_error import ModelError
 from drivers.sim.mujoco_strip import MUJOCO_VERSION, MujocoStrip
 from planning import elastica as el
-from planning.job import Surface, load_dlo_profile
+from planning.job import DLO, Surface
 
-STEAK = load_dlo_profile("steak")
+# the stiff silicone mock-up of a steak slice (config/dlo/stiff_mockup.yaml's numbers), fixed here so
+# that the oracles do not move with the food profiles
+STEAK = DLO("stiff_mockup", length=0.20, EI=0.08, width=0.06, thickness=0.006, grasp_length=0.02, density=1050.0)
 N = 20
 
 

@@ -33,11 +33,11 @@ Model (placement plane (x, y) = MuJoCo world (x, z); gravity along -z; the plane
 - contact: a sphere of radius ``NODE_RADIUS`` at every node collides with the tray plane, which lies
   that radius below ``surface.height`` so that a node touching the tray sits on it, as the planner's
   elastica (a line) does; condim 3, friction mu = min(mu1, mu2) on the elliptic cone, and the noslip
-  solver (without it a stuck tip creeps under a buckled column's load). The pyramidal cone was tried
+  solver (without it a stuck tip creeps under a buckled column's load). The tray's impedance is a
+  direct stiffness and overdamped damping (``_build`` says why: a softer tray levered the laid
+  part off the tray). The pyramidal cone was tried
   and dropped: its edges mix the normal with the light tangential direction, so the tray's normal
-  stiffness fell with mu (a high-mu tray let the column sink without load). The impedance is the one
-  that kept a pressed column calm (``contact_solref`` / ``contact_solimp``): ~0.9 mm of penetration
-  under a steak column's 50 N. The strip does not collide with itself: a fold is found
+  stiffness fell with mu (a high-mu tray let the column sink without load). The strip does not collide with itself: a fold is found
   geometrically (``fold_checks``), as the rod does.
 - the fingers: a body with three planar joints (x, z, rotation about y) whose position and velocity
   are prescribed every step (a heavy armature: the solver treats them as the arm), so the strip is
@@ -65,9 +65,14 @@ Model (placement plane (x, y) = MuJoCo world (x, z); gravity along -z; the plane
 
 Known differences from the rod (findings, not tuned away; bench/cross_validate.py measures them):
 a fresh contact has no friction until it carries load, so a tip dragged before it is pressed
-slides (the rod anchors a node the moment it touches); the tray's normal compliance (~0.9 mm under
-50 N); a pressed tip creeps along the tray at force ratios well inside the cone (0.1-1 mm over a
-few stage II nodes) and, underdamped, can let go and jump to another equilibrium.
+slides (the rod anchors a node the moment it touches); the tray's normal compliance (0.02-0.07 mm
+under 50-400 N); the grip slide and that compliance take up the first ~10 um of end shortening, so
+a perfectly straight strip buckles one node later than the rod, and its bow is decided there: at
+the touch the bow is a pitchfork that sub-mrad clamp angles against the tip-gripper chord decide
+(0.3-2.3 mrad where the hanging tip lands 0.4-0.6 mm beside the planned tip), and the two engines
+resolve it at different nodes. The engine itself has no handedness: a mirrored clamp path gives the
+mirrored bow to 0.1 mm. A strip curled or bowed the plan's way (the cell's LOAD turn) takes the
+planned bow in both.
 
 Slip is measured on the nodes: a contact node's slip is the farthest it has moved along the tray
 from where it touched down, summed over its contact episodes (a node that lifts off and lands again
@@ -89,6 +94,8 @@ MUJOCO_VERSION = "3.17.0"      # pyproject.toml pins the same
 SLIP_RESOLUTION = 5e-5         # m: a contact node must move this far from where it touched to count as slip
 CONTACT_TOL = 2e-4             # m: a node this close to the tray (centreline) counts as touching (geometric)
 INTEGRATORS = ("discrete", "implicitfast", "Euler")   # MJCF names; RK4 diverges at this damping
+CONTACT_STIFFNESS = 1e7        # 1/s^2: the tray's normal impedance (``_build`` says why)
+CONTACT_DAMPING = 1e5          # 1/s
 NODE_RADIUS = 2.5e-4           # m: the contact spheres (a node turning by a rolls r a along the tray)
 
 
@@ -128,7 +135,7 @@ class MujocoStrip:
 
     def __init__(self, dlo: DLO, surface: Surface, model_error: ModelError | None = None,
                  n_segments: int = 40, *, gripper=None, slip_event_threshold: float = 5e-4,
-                 timestep: float = 1e-3, max_speed: float = 0.05, max_turn_rate: float = 1.0,
+                 timestep: float = 5e-4, max_speed: float = 0.05, max_turn_rate: float = 1.0,
                  settle_speed: float = 5e-4, settle_time: float = 1.5, incline: float = 0.0,
                  noslip_iterations: int = 20, solver: int = 2, damping_ratio: float = 1.0,
                  integrator: str = "discrete"):
@@ -307,11 +314,15 @@ class MujocoStrip:
         # so that its explicit spring is stable at the step (dt k < 2 c) and relaxes in a few steps
         self.grip_stiffness = 100.0 * self.EI / self.Lf ** 2 / 5e-5
         self.grip_damping = self.grip_stiffness * self.timestep
-        # the tray's impedance, chosen on a pressed steak column (mu 0.5 and 1) and an incline: stiffer
-        # (0.002 s, d 0.99-0.999) bounces the pressed tip off the tray and whips it +-30-50 mm; softer
-        # (0.005 s, d 0.9-0.95) sinks it ~10 mm; this one carries the Euler load with ~0.9 mm of
-        # penetration and the tip within 0.6 mm of where it stood, and no creep on the incline
-        self.contact_solref = f"{3 * self.timestep} 1"
+        # the tray's impedance as a direct (negative solref) stiffness and damping, per unit of the
+        # contact's effective mass: k = 1e7 1/s^2, b = 1e5 1/s (16 x critical). The laid part must
+        # stay on the tray under the lift-off point's load (50-400 N on one node): a time-constant
+        # impedance (3 ms) sank that node 0.5-0.9 mm and levered the laid part and tip 0.5-1 mm off
+        # the tray, which then slid with the rolling contact (default plan: 58 mm by the end of
+        # stage III). This one sinks 0.02-0.07 mm; critically damped (b = 2 sqrt k) the pressed tip
+        # bounced off the tray (2 kN impacts) and jumped 1-2 mm per node; at timestep 1e-3 the loaded
+        # patch still slid 4.5 mm over the last stage III nodes, at 5e-4 0.3 mm (the default step)
+        self.contact_solref = f"-{CONTACT_STIFFNESS:g} -{CONTACT_DAMPING:g}"
         self.contact_solimp = "0.95 0.99 0.001 0.5 2"
         self._models = {}
         self._use(True)
