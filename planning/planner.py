@@ -222,15 +222,17 @@ class _Search:
             if expansions > (budget or self.p.settings.max_expansions) or (
                     expansions % 64 == 0 and time.perf_counter() - t_start > self.p.settings.time_limit):
                 break
-            nb = [n for n in self.neighbours(key) if n not in closed and (key, n) not in self.blocked_edges]
+            be = self.blocked_edges
+            nb = [n for n in self.neighbours(key) if n not in closed and (not be or (key, n) not in be)]
             self.evaluate(nb)
-            nb = [n for n in nb if self.info[n][0] == C.OK]
+            info = self.info
+            nb = [n for n in nb if info[n][0] == C.OK]
             if nb and self.p.settings.eager_edges:
                 nb = self.edge_filter(key, nb)
             if not nb:
                 continue
-            ib = [self.info[n] for n in nb]
-            cost = self.step_cost(key, ik, nb, ib)
+            ib = [info[n] for n in nb]
+            cost = self.step_cost(key, ik, nb, ib).tolist()
             hh = self.heuristic(nb, ib)
             gk = g[key]
             for n, c, hn in zip(nb, cost, hh):
@@ -422,13 +424,13 @@ class _Stage23(_Search):
 
     def step_cost(self, a, ia, keys, ib) -> np.ndarray:
         s = self.p.settings
-        gb = np.array([(x[1], x[2], x[3]) for x in ib])
+        gb = np.array([x[1:4] for x in ib])
         dg = np.hypot(gb[:, 0] - ia[1], gb[:, 1] - ia[2])
         dr = np.abs(np.remainder(gb[:, 2] - ia[3] + np.pi, 2 * np.pi) - np.pi)
-        kb = np.asarray(keys)
-        same = kb[:, 0] == a[0]
-        di = np.abs(kb[:, 1] - a[1]) * np.where(kb[:, 0] == 2, self.dphi * self.p.setup.L_f, self.dl)
-        return dg + s.r_rot * dr + self.eta * np.where(same, di, 0.0) + 1e-5
+        # the cell-index term per key in Python (an integer times a float, as numpy computes it)
+        eta, st_i, st_l = self.eta, self.dphi * self.p.setup.L_f, self.dl
+        di = [eta * (abs(k[1] - a[1]) * (st_i if k[0] == 2 else st_l)) if k[0] == a[0] else eta * 0.0 for k in keys]
+        return dg + s.r_rot * dr + np.array(di) + 1e-5
 
     def heuristic(self, keys, ib) -> list:
         # per key in Python floats: the numpy expression's IEEE operations in the same order
