@@ -36,6 +36,10 @@ SCENES = {
     "spinach": dict(job="salmon", color=(60, 125, 45), style=dict(texture=0.35, gain=(0.55, 0.7))),
     "beet": dict(job="steak", color=(110, 35, 120), style=dict(texture=0.25, gradient=0.45, blur_sigma=(0.5, 1.5))),
     "grey": dict(job="bass_fillet", color=(125, 128, 130), style=dict(texture=0.2, gain=(0.5, 0.6))),
+    # the profile's own salmon under a blue light (every channel of the frame scaled: B, G, R)
+    "bluelight": dict(job="salmon", color=None, tint=(1.45, 0.9, 0.5), style=dict(texture=0.2)),
+    # the profile's cheese under a dim red light
+    "dimred": dict(job="yellow_cheese", color=None, tint=(0.25, 0.35, 0.8), style=dict(texture=0.2)),
 }
 
 
@@ -47,11 +51,16 @@ def scene_frames(name: str, n: int, n_load: int, seed: int):
     load_node = sd.sample_nodes([job], 1, rng, stage_mix=(1.0, 0.0, 0.0))[0][1]
     nodes = [nd for _, nd in sd.sample_nodes([job], n, rng)]
     cam = sd.dataset_camera([(job, nd) for nd in nodes + [load_node]])
-    seen = dataclasses.replace(job.dlo, color_bgr=tuple(sc["color"]))
+    seen = dataclasses.replace(job.dlo, color_bgr=tuple(sc["color"] or job.dlo.color_bgr))
     style = RenderStyle().with_(**sc["style"])
     r = SceneRenderer(cam, seen, tray=(job.surface.height, (-1.0, 1.0)), style=style, rng=np.random.default_rng(seed))
-    load = [r.render(load_node.shape, load_node.gripper, np.random.default_rng(1000 + i))[0] for i in range(n_load)]
-    test = [r.render(nd.shape, nd.gripper, np.random.default_rng(i))[0] for i, nd in enumerate(nodes)]
+    tint = np.asarray(sc.get("tint", (1.0, 1.0, 1.0)), np.float32)
+
+    def lit(img):
+        return np.clip(img * tint, 0, 255).astype(np.uint8)
+
+    load = [lit(r.render(load_node.shape, load_node.gripper, np.random.default_rng(1000 + i))[0]) for i in range(n_load)]
+    test = [lit(r.render(nd.shape, nd.gripper, np.random.default_rng(i))[0]) for i, nd in enumerate(nodes)]
     return job, cam, load_node, load, nodes, test
 
 
@@ -93,7 +102,7 @@ def main() -> int:
                 e = p.process(img, nd, job)
                 res[k].append((e.ok, e.errors.get("shape", math.nan), e.timings.get("adapted", -1.0),
                                e.timings.get("total", math.nan)))
-        print(f"{name}: strip {SCENES[name]['color']} as {job.dlo.name} {tuple(job.dlo.color_bgr)}; model "
+        print(f"{name}: strip {SCENES[name]['color'] or 'as profiled'}, light {SCENES[name].get('tint', 'white')}, as {job.dlo.name} {tuple(job.dlo.color_bgr)}; model "
               f"{'ok' if model.ok else 'NOT USED'} ({model.note}; IoU {model.fit_iou:.2f}, scene taken "
               f"{100 * model.bg_false:.2f} %, learned in {t_learn * 1000:.0f} ms)")
         for k, rows in res.items():
