@@ -397,8 +397,12 @@ class CellRun:
         After a trip the loop streams nothing: the controller's own stop brings the arm to rest,
         and this only watches the state (False when the link is gone or the timeout passes)."""
         self.streamer.stop()
-        t_end = self.clock.now() + (timeout or self.cfg.recovery.rest_timeout)
-        while self.clock.now() < t_end:
+        limit = timeout or self.cfg.recovery.rest_timeout
+        t_end = self.clock.now() + limit
+        # wire: the window runs on the state stream's clock (see StreamWindow); the deadline above
+        # is only the lock-step clock's
+        window = StreamWindow(limit, time.monotonic()) if self.wire else None
+        while window.open(time.monotonic(), self._stream_t()) if window else self.clock.now() < t_end:
             if self.realtime:
                 time.sleep(0.005)
             else:
@@ -424,6 +428,11 @@ class CellRun:
             if self.streamer.idle() and self._at_rest():
                 return True
         return False
+
+    def _stream_t(self) -> float | None:
+        """The controller timestamp (host clock) of the newest state the control process published."""
+        st = self.loop.last_state
+        return None if st is None else float(st.t)
 
     # ------------------------------------------------------------------ vision
     def _planned_node(self, q_meas=None):
@@ -1614,6 +1623,38 @@ class CellRun:
 
 
 # ---------------------------------------------------------------------- wire mode
+class StreamWindow:
+    """How long to watch for the arm at rest after a stop, when the arm is seen through a state
+    stream (the control process's mailbox of what the controller sent).
+
+    The arm decelerates on the controller's clock; what the owner sees of it comes late by the
+    link's delay, the control process's own blocking calls (ur_rtde's servoStop waits for the
+    controller's answer: a 0.5 s delay both ways held the child ~1 s) and the host's scheduling.
+    Counted on the owner's wall clock, a stop that the controller finished in 0.1 s was still
+    "rest not confirmed" when those delays ate the window. So the window is ``limit`` seconds of
+    the stream's own time (controller timestamps on the host clock) after the stop was asked,
+    and it closes early only when the stream shows nothing new for ``limit`` seconds of wall
+    time (a dead link or child: nothing can confirm rest then). ``max_lag``: a stream that falls
+    further behind the wall clock than this is not followed (a backstop: the drivers map their
+    timestamps onto the host's monotonic clock, so the lag is the link's and the host's delay)."""
+
+    def __init__(self, limit: float, t_stop: float, max_lag: float | None = None):
+        self.limit, self.t_stop = float(limit), float(t_stop)
+        self.max_lag = 3.0 * self.limit if max_lag is None else float(max_lag)
+        self._last_t: float | None = None
+        self._last_new = float(t_stop)          # wall time the stream last showed a new state
+
+    def open(self, now: float, t_stream: float | None) -> bool:
+        """``now``: the wall clock (monotonic); ``t_stream``: the newest state's timestamp (None: none)."""
+        if t_stream is not None and (self._last_t is None or t_stream > self._last_t):
+            self._last_t, self._last_new = t_stream, now
+        if now - self._last_new >= self.limit:
+            return False                        # silent for the whole window: give up
+        if now - self.t_stop >= self.limit + self.max_lag:
+            return False
+        return self._last_t is None or self._last_t - self.t_stop < self.limit
+
+
 class WireRobot:
     """The arm as the owner sees it when the 500 Hz loop runs in a ``ControlProcess``: ``connect``
     starts the child (which builds and connects the real driver), ``state`` reads the mailbox."""
