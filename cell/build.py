@@ -225,27 +225,41 @@ def build_parts(job, cfg: CellConfig, *, realtime: bool = False, perception=None
     camera = make_camera(cfg.camera, clock, camera_model=camera_model, world=world, dlo=job.dlo, render=render,
                          source=src)
     vision_proc = None
+    if realtime and perception is None:
+        # the live estimates come from a child process (the GIL would starve the 500 Hz thread); it
+        # starts first and loads its models while the rest is built (waited for below): in series,
+        # the imports and the two model loads took 63 s of start-up at load 13 on this 2-core host
+        from cell.vision_proc import VisionProcess
+        thr = cfg.perception.thresholds if Path(cfg.perception.thresholds).is_file() else None
+        expect, expect_src = model_expectations(cfg)
+        vision_proc = VisionProcess(cfg.perception.models_dir, camera_model, threads=1, thresholds=thr,
+                                    model_sha256=expect, model_sha256_source=expect_src,
+                                    segment_window=cfg.perception.segment_window,
+                                    segmenter_precision=cfg.perception.segmenter_precision, wait=False)
     if perception is None:
+        from vision.model_files import ABSENT
         from vision.pipeline import Perception
         # the configured thresholds (not models_dir's own file): the logged exceeds and accuracy
         # errors then use the weights the loop decides with
         thr = cfg.perception.thresholds if Path(cfg.perception.thresholds).is_file() else None
         expect, expect_src = model_expectations(cfg)
-        perception = Perception(cfg.perception.models_dir, camera_model, threads=1, thresholds=thr,
-                                model_sha256=expect, model_sha256_source=expect_src,
-                                segment_window=cfg.perception.segment_window,
-                                segmenter_precision=cfg.perception.segmenter_precision)
-        if realtime:
-            # the live estimates come from a child process (the GIL would starve the 500 Hz thread);
-            # the in-process instance above only serves the checks (regressor hash, thresholds)
-            from cell.vision_proc import VisionProcess
-            try:
-                vision_proc = VisionProcess(cfg.perception.models_dir, camera_model, threads=1, thresholds=thr,
-                                            model_sha256=expect, model_sha256_source=expect_src,
-                                            segment_window=cfg.perception.segment_window,
-                                            segmenter_precision=cfg.perception.segmenter_precision)
-            except RuntimeError as e:
-                raise ConfigError(f"perception.models_dir: {e} (fix: rebuild the models, see models/*.md)") from None
+        # with a vision process this instance only serves the checks (regressor hash, thresholds):
+        # the segmenter is loaded (and its hash checked) in the child alone
+        try:
+            perception = Perception(cfg.perception.models_dir, camera_model, threads=1, thresholds=thr,
+                                    model_sha256={**expect, "segmenter": ABSENT} if vision_proc else expect,
+                                    model_sha256_source=expect_src,
+                                    segment_window=cfg.perception.segment_window,
+                                    segmenter_precision=cfg.perception.segmenter_precision)
+        except BaseException:
+            if vision_proc is not None:
+                vision_proc.close(timeout=1.0)
+            raise
+    if vision_proc is not None:
+        try:
+            vision_proc.wait_ready()       # closes the child if it failed
+        except RuntimeError as e:
+            raise ConfigError(f"perception.models_dir: {e} (fix: rebuild the models, see models/*.md)") from None
     thr_info = {}
     if loop is None:
         loop, thr_info = loop_params(cfg, perception)

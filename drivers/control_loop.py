@@ -237,6 +237,8 @@ class ControlLoop:
         return True
 
     def _kick(self) -> None:
+        if self._stop_in_flight():
+            return      # one call on the control interface at a time (the stop holds it)
         try:
             self.robot.kick_watchdog()
         except Exception:  # noqa: BLE001, S110 -- a refused kick (program stopped) shows in the state read
@@ -287,6 +289,13 @@ class ControlLoop:
         except Exception:  # noqa: BLE001, S110 -- best effort: the link may be what failed
             pass
 
+    def _stop_in_flight(self) -> bool:
+        """True while a stop sent from another thread waits for the controller (see control_process)."""
+        return False
+
+    def _finish_stop(self) -> None:
+        """Before the loop's last stop: let one still in flight end (the base loop sends none)."""
+
     # -- lock-step -----------------------------------------------------------------
     def run_for(self, seconds: float, until_done: bool = False) -> int:
         """Tick and advance the clock one period at a time (a SimClock advances; a WallClock waits)."""
@@ -330,6 +339,7 @@ class ControlLoop:
                     deadline += skipped * period
         finally:
             rt.exit_realtime(st)
+            self._finish_stop()
             try:
                 self.robot.servo_stop(self.stop_decel)
             except Exception:  # noqa: BLE001, S110 -- best effort on the way out

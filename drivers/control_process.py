@@ -217,6 +217,7 @@ class _MailboxLoop(ControlLoop):
             # The operator's reset (rare; it may block on a state read): clear the gate's latch
             # and the loop's fault, and hold where the arm is.
             self._resets = cmd[C_RESETS]
+            self._finish_stop()            # one call on the control interface at a time
             reset = getattr(self.robot, "reset", None)
             if reset is not None:
                 reset()
@@ -224,6 +225,33 @@ class _MailboxLoop(ControlLoop):
                 self.clear_fault()
             except ConnectionError as e:
                 self._halt(f"link lost: {e}")
+
+    def _stop_arm(self) -> None:
+        """servoStop, sent from a helper thread when the driver's stop blocks (ur_rtde waits for the
+        controller's answer with the GIL released: ~1 s over a link delayed 0.5 s each way, and
+        3 s and more on a loaded host once the watchdog had stopped the script). Sent from the
+        loop, the loop published nothing meanwhile, so the owner could not see the arm come to
+        rest ("rest not confirmed" with the arm at rest). The loop goes on reading and publishing
+        the state; it sends nothing else on the control interface while the stop is in flight
+        (no watchdog kicks: if the stop takes longer than the watchdog's period, the controller
+        stops the program, which stops the arm too)."""
+        inner = getattr(self.robot, "robot", self.robot)       # GatedRobot -> the driver
+        if not getattr(inner, "blocking_stop", False):
+            super()._stop_arm()
+            return
+        if self._stop_in_flight():
+            return
+        self._stopper = threading.Thread(target=super()._stop_arm, name="servo-stop", daemon=True)
+        self._stopper.start()
+
+    def _stop_in_flight(self) -> bool:
+        th = getattr(self, "_stopper", None)
+        return th is not None and th.is_alive()
+
+    def _finish_stop(self, timeout: float = 5.0) -> None:
+        th = getattr(self, "_stopper", None)
+        if th is not None:
+            th.join(timeout)
 
     def _halt(self, reason: str) -> None:
         if reason.startswith("ConnectionError: "):          # one wording for every lost-link path

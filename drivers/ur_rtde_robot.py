@@ -101,6 +101,10 @@ def _disconnect_quietly(iface) -> None:
 
 
 class URRTDERobot:
+    # servoStop waits for the controller's answer (seconds over a delayed link): the control
+    # process sends it from a helper thread so that its loop keeps publishing the state
+    blocking_stop = True
+
     def __init__(self, host: str, frequency: float = 500.0, flags: int = FLAGS["upload_script"],
                  ur_cap_port: int = 50002, rt_priority: int = 0, clock: Clock | None = None,
                  servo_speed: float = 0.5, servo_acc: float = 0.5, reconnect_attempts: int = 3,

@@ -251,3 +251,24 @@ def test_a_collision_force_trips_the_loops_check_within_its_samples_latches_the_
     robot.arm.external_force = None
     with pytest.raises(SafetyTrip, match="gate tripped"):
         gated.servo_j(robot.true_q + 0.01)
+
+
+def test_the_rest_window_after_a_stop_runs_on_the_state_streams_clock():
+    """cell.runtime.StreamWindow: a stream that comes late (a delayed link, a child blocked in
+    servoStop) still gets the whole window of its own time; a silent one closes it."""
+    from cell.runtime import StreamWindow
+    # a stream 1.5 s behind the wall clock: still open 4 s after the stop (only 2.5 s of stream time seen)
+    w = StreamWindow(3.0, t_stop=100.0)
+    for now in np.arange(100.0, 104.0, 0.01):
+        assert w.open(now, now - 1.5), f"closed at wall {now - 100:.2f} s with {now - 101.5:.2f} s of stream seen"
+    assert not w.open(104.6, 103.1), "open after 3.1 s of stream time past the stop"
+    # nothing new for the whole window: closed, whatever the stream's time says
+    w = StreamWindow(3.0, t_stop=100.0)
+    assert w.open(100.5, 99.0), "closed half a second after the stop"
+    assert w.open(103.4, 99.0), "closed before the stream was silent for the window"
+    assert not w.open(103.6, 99.0), "open after the stream was silent for 3.1 s"
+    # no state at all: the same, and the lag backstop holds against a stream on another clock
+    assert not StreamWindow(3.0, t_stop=100.0).open(103.1, None), "open with no state for 3.1 s"
+    w = StreamWindow(3.0, t_stop=100.0, max_lag=2.0)
+    assert w.open(104.9, 4.9), "closed before the backstop"
+    assert not w.open(105.1, 5.1), "a stream 100 s behind kept the window open past limit + max_lag"
