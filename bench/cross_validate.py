@@ -60,7 +60,7 @@ def bow(xy) -> float:
     return float((c[0] * (m[1] - a[1]) - c[1] * (m[0] - a[0])) / max(n, 1e-12))
 
 
-def drive(engine, job, plan, model_error, substeps, every=1, max_nodes=None, engine_kw=None):
+def drive(engine, job, plan, model_error, substeps, every=1, max_nodes=None, engine_kw=None, release=True):
     """Drive the plan into a strip of ``engine``: per recorded node (index, stage, free-part shape
     at 101 arclengths, tip x), the strip after release and the wall seconds."""
     from drivers.sim.engine import make_strip
@@ -82,17 +82,23 @@ def drive(engine, job, plan, model_error, substeps, every=1, max_nodes=None, eng
             out.append({"node": i, "stage": int(n.stage), "xy": resample(sh[:, :2], strip.s, s101),
                         "tip_x": float(sh[0, 0]), "slip": float(strip.slip_total)})
     held_slip = float(strip.slip_total)
-    strip.release()
+    cm = np.asarray(strip.contact_mask[: strip.N + 1], dtype=bool)
+    # what the fingers let go of: the bending energy stored in the strip and how much of it lies on the tray
+    strip.pre_release = {"bending_energy_mJ": float(strip.bending_energy()) * 1e3,
+                         "on_tray_fraction": float(np.mean(cm))}
+    if release:
+        strip.release()
     return out, strip, held_slip, time.perf_counter() - t0
 
 
 def cross_validate(job, model_error, substeps=2, every=1, engines=ENGINES, max_nodes=None, plan=None,
-                   engine_kw=None):
+                   engine_kw=None, release=True):
     """(plan, per-node rows, after-release summary per engine); ``max_nodes``: only the first stage
-    II/III nodes (then the release outcome is that of a strip let go mid-plan)."""
+    II/III nodes (then the release outcome is that of a strip let go mid-plan); ``release`` False:
+    the fingers stay closed and the summary is of the held strip."""
     plan = plan_job(job) if plan is None else plan
     nodes = [n for n in plan.nodes if n.stage >= 2]
-    runs = {e: drive(e, job, plan, model_error, substeps, every, max_nodes, engine_kw) for e in engines}
+    runs = {e: drive(e, job, plan, model_error, substeps, every, max_nodes, engine_kw, release) for e in engines}
     rows = []
     first = {e: runs[e][0][0]["tip_x"] for e in engines}
     for k, rec in enumerate(runs[engines[0]][0]):
@@ -111,7 +117,8 @@ def cross_validate(job, model_error, substeps=2, every=1, engines=ENGINES, max_n
     for e in engines:
         _, strip, held, wall = runs[e]
         after[e] = {"tip_error_mm": strip.tip_offset(job.target.x) * 1e3, "flat": bool(strip.is_flat()),
-                    "folded": bool(strip.folded()), "slip_held_mm": held * 1e3, "wall_s": wall}
+                    "folded": bool(strip.folded()), "slip_held_mm": held * 1e3, "wall_s": wall,
+                    "release_slip_mm": float(strip.release_slip) * 1e3, **strip.pre_release}
         if hasattr(strip, "cost"):
             c = strip.cost
             sim_s = c.steps * strip.timestep
@@ -191,7 +198,9 @@ def main(argv=None) -> int:
             extra = (f", {a['sim_s']:.1f} s simulated in {a['steps']} steps, {a['wall_per_sim_s']:.2f} s wall per "
                      f"simulated s, {a['unsettled']} unsettled updates" if "steps" in a else "")
             print(f"after release [{e}]: tip {a['tip_error_mm']:+.1f} mm, flat {a['flat']}, folded {a['folded']}, "
-                  f"slip while held {a['slip_held_mm']:.2f} mm, wall {a['wall_s']:.1f} s{extra}")
+                  f"slip while held {a['slip_held_mm']:.2f} mm, in release {a['release_slip_mm']:.2f} mm "
+                  f"(let go with {a['bending_energy_mJ']:.1f} mJ bent, {a['on_tray_fraction']:.2f} of the nodes "
+                  f"on the tray), wall {a['wall_s']:.1f} s{extra}")
         sm = summary(rows, after)
         table.append((job.name, curl, sm))
         report.append({"job": job.name, "rest_curvature": curl, "rows": rows, "after": after, "summary": sm})
