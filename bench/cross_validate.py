@@ -123,7 +123,7 @@ def cross_validate(job, model_error, substeps=2, every=1, engines=ENGINES, max_n
             c = strip.cost
             sim_s = c.steps * strip.timestep
             after[e].update(steps=c.steps, sim_s=sim_s, wall_per_sim_s=c.wall / max(sim_s, 1e-9),
-                            unsettled=c.unsettled)
+                            cpu_per_sim_s=getattr(c, "cpu", float("nan")) / max(sim_s, 1e-9), unsettled=c.unsettled)
     return plan, rows, after
 
 
@@ -196,7 +196,7 @@ def main(argv=None) -> int:
         print(f"stage II bow sign agrees at {same}/{len(st2)} nodes; max between {max(r['between_mm'] for r in rows):.1f} mm")
         for e, a in after.items():
             extra = (f", {a['sim_s']:.1f} s simulated in {a['steps']} steps, {a['wall_per_sim_s']:.2f} s wall per "
-                     f"simulated s, {a['unsettled']} unsettled updates" if "steps" in a else "")
+                     f"simulated s ({a['cpu_per_sim_s']:.2f} s of CPU), {a['unsettled']} unsettled updates" if "steps" in a else "")
             print(f"after release [{e}]: tip {a['tip_error_mm']:+.1f} mm, flat {a['flat']}, folded {a['folded']}, "
                   f"slip while held {a['slip_held_mm']:.2f} mm, in release {a['release_slip_mm']:.2f} mm "
                   f"(let go with {a['bending_energy_mJ']:.1f} mJ bent, {a['on_tray_fraction']:.2f} of the nodes "

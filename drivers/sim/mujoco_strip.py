@@ -114,6 +114,7 @@ class _Cost:
     settle_steps: int = 0
     updates: int = 0
     wall: float = 0.0
+    cpu: float = 0.0             # s of this process's CPU time in the updates (wall counts the host's load)
     last_settle: float = 0.0     # s of simulated time the last settle took
     unsettled: int = 0           # updates whose settle hit settle_time
     extra: dict = field(default_factory=dict)
@@ -623,7 +624,7 @@ class MujocoStrip:
         if not self.held:
             self.gripper = g.copy()
             return self.shape()
-        w0 = time.perf_counter()
+        w0, c0 = time.perf_counter(), time.process_time()
         start = self.gripper.copy()
         d = g - start
         before = self.nodes()
@@ -635,6 +636,7 @@ class MujocoStrip:
         self._settle()
         self.cost.updates += 1
         self.cost.wall += time.perf_counter() - w0
+        self.cost.cpu += time.process_time() - c0
         jump = float(np.max(np.linalg.norm(self.nodes() - before, axis=1)))
         if jump > 5.0 * (move + abs(d[2]) * self.Lf) + 0.5 * self.ds[0]:
             i = int(np.argmax(np.linalg.norm(self.nodes() - before, axis=1)))
