@@ -38,6 +38,12 @@ class LoopParams:
     # is a straight strip (k ~ 0.005) and its L~ and s0 are as unobservable as in stage II's first
     # nodes (a false alarm at every touch otherwise). Sessions recorded before the field: (2, 3)
     elastica_min_k_stages: tuple = (1, 2, 3)
+    # a planned arc that covers less than this fraction of its period L~ (the low stage II/III arcs,
+    # planning.planner PlannerSettings.low_arc) draws nearly the same shape over a wide range of
+    # L~: L~ is not observable there (default dry run: shape error 0.4-1.4 mm, tangent 0.01 rad,
+    # and L~ off by ~0.6 L, an elastica error of 0.6 = 50 of the weighted error), so the elastica
+    # term is left out as for a nearly straight node
+    elastica_min_q: float = 0.4
 
 
 @dataclass(frozen=True)
@@ -77,8 +83,12 @@ class ClosedLoop:
         """After a re-plan the reference changes: the count starts again."""
         self.run = 0
 
-    def weights_for(self, planned_k: float | None, planned_stage: int | None = None) -> dict:
+    def weights_for(self, planned_k: float | None, planned_stage: int | None = None,
+                    planned_q: float | None = None) -> dict:
         w = self.params.weights
+        if (planned_q is not None and math.isfinite(planned_q) and planned_stage in (2, 3)
+                and planned_q < self.params.elastica_min_q):
+            return {k: v for k, v in w.items() if k != "elastica"}
         if planned_stage is not None and int(planned_stage) not in self.params.elastica_min_k_stages:
             return w
         if planned_k is not None and math.isfinite(planned_k) and planned_k < self.params.elastica_min_k:
@@ -86,13 +96,14 @@ class ClosedLoop:
         return w
 
     def update(self, now: float, frame_t: float, errors: dict, confidence: float,
-               reason: str = "", planned_k: float | None = None, planned_stage: int | None = None) -> Decision:
+               reason: str = "", planned_k: float | None = None, planned_stage: int | None = None,
+               planned_q: float | None = None) -> Decision:
         p = self.params
         age = now - frame_t
         if not math.isfinite(frame_t) or age > p.max_age:
             d = Decision(frame_t, Verdict.STALE, math.nan, self.run, f"estimate {age:.3f} s old > {p.max_age} s")
         else:
-            e = accuracy_error(errors, self.weights_for(planned_k, planned_stage))
+            e = accuracy_error(errors, self.weights_for(planned_k, planned_stage, planned_q))
             conf = float(confidence) if confidence is not None else math.nan
             if not math.isfinite(e) or not math.isfinite(conf) or conf < p.min_confidence:
                 why = "error not finite" if not math.isfinite(e) else f"confidence {conf:.2f}"
@@ -108,3 +119,13 @@ class ClosedLoop:
                 d = Decision(frame_t, Verdict.OK, e, 0)
         self.decisions.append(d)
         return d
+
+
+def period_fraction(node) -> float:
+    """The part of its period L~ a planned node's free arc covers: (L_f - l) / L~, L_f the length
+    of the node's shape (nan without a period)."""
+    import numpy as np
+    sh = np.asarray(node.shape, dtype=float)
+    L_f = float(np.sum(np.hypot(np.diff(sh[:, 0]), np.diff(sh[:, 1]))))
+    Lt = float(node.Ltilde)
+    return (L_f - float(node.l)) / Lt if Lt > 0.0 else math.nan

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cell.closed_loop import ClosedLoop, LoopParams, Verdict
+from cell.closed_loop import ClosedLoop, LoopParams, Verdict, period_fraction
 from cell.session import SessionData
 
 
@@ -169,7 +169,8 @@ def replay(data: SessionData, perception, *, realtime: bool = False, on_frame=No
                 gen = g
             now = _f(logged.get("decided_at"))
             d = loop.update(now if math.isfinite(now) else t, t, dict(e.errors or {}), e.confidence, e.reason,
-                            planned_k=float(node.k), planned_stage=int(node.stage))
+                            planned_k=float(node.k), planned_stage=int(node.stage),
+                            planned_q=period_fraction(node))
             rv, re = d.verdict.value, d.error
         fr = FrameResult(t=t, frame=int(est.get("frame", -1)), stage=logged.get("stage"),
                          logged_error=_f(logged.get("weighted")), replay_error=_f(re), logged_verdict=verdict,

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cell.closed_loop import ClosedLoop, Decision, LoopParams, Verdict, accuracy_error
+from cell.closed_loop import ClosedLoop, Decision, LoopParams, Verdict, accuracy_error, period_fraction
 from cell.supervisor import PLACING, STAGE_EVENT, STAGE_STATE, Event, State, Supervisor, Transition
 from cell.tracking import PlanStreamer, paths_from_nodes
 
@@ -567,7 +567,8 @@ class CellRun:
         if act and node is not None:
             errors, conf, reason = self._est_fields(est)
             dec = self.closed.update(self.clock.now(), frame.t, errors, conf, reason,
-                                     planned_k=float(node.k), planned_stage=int(node.stage))
+                                     planned_k=float(node.k), planned_stage=int(node.stage),
+                                     planned_q=period_fraction(node))
             self._last_decision = dec
             if dec.verdict in (Verdict.OK, Verdict.HIGH, Verdict.RECOVER):
                 self._last_good_estimate_t = frame.t

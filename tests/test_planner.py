@@ -232,3 +232,50 @@ def test_cached_tables_equal_the_built_ones(tmp_path, monkeypatch):
     sh = elastica.shape(ks[rows][:, None], elastica.inflection_phase(1.0, "left"), 1.0, w[None, :])
     assert np.allclose(tab.x[rows], sh.x, atol=1e-12) and np.allclose(tab.phi[rows], sh.phi, atol=1e-12)
     assert np.allclose(cpc[rows], stability.conjugate_ratio(ks[rows]), atol=1e-9)
+
+
+@pytest.mark.parametrize("name", [p.stem for p in JOBS])
+def test_stage3_ends_low_and_far(plans, name):
+    """Issue 13 item 3: the low arcs carry the fingers down to the clearance (+ 5 mm at most) with
+    most of the strip laid, pressing less than the tall arcs' hundreds of newtons; the finish past
+    the grid's last l level keeps every node valid (checked above) and rolls further."""
+    planner, plan = plans[name]
+    job, end = planner.job, plan.meta["end"]
+    assert end["goal_reached"] and plan.meta["stage3_strategy"] == "low arc"
+    assert job.clearance - 1e-9 <= end["finger_height_m"] <= job.clearance + 0.005
+    assert end["laid_length_m"] >= 0.8 * job.dlo.free_length
+    assert end["max_contact_force_N"] <= job.dlo.contact_force_limit
+    s3 = plan.stage_nodes(3)
+    dl = planner.settings.dl * job.dlo.length
+    assert s3[-1].l > max(n.l for n in s3 if abs(n.l / dl - round(n.l / dl)) < 1e-6) - 1e-12
+
+
+def test_low_arc_off_is_the_plain_search():
+    """low_arc = 0 and finish_dl = 0 plan as before: the tall arcs, ending higher with less laid."""
+    from planning.planner import PlannerSettings
+    job = load_job("config/jobs/yellow_cheese.yaml")
+    plain = Planner(job, settings=PlannerSettings(low_arc=0.0, finish_dl=0.0)).plan()
+    low = Planner(job).plan()
+    assert "stage3_strategy" not in plain.meta
+    assert plain.meta["end"]["laid_length_m"] < low.meta["end"]["laid_length_m"]
+    assert plain.meta["end"]["finger_height_m"] > low.meta["end"]["finger_height_m"]
+    q = [(job.dlo.free_length - p.nodes[-1].l) / p.nodes[-1].Ltilde for p in (plain, low)]
+    assert q[0] > 0.4 > q[1]
+
+
+def test_closed_loop_leaves_out_the_elastica_term_on_low_arcs(plans):
+    """A low arc's L~ is not observable from its shape (the closed loop drops the elastica term
+    below elastica_min_q of a period); a tall arc and the touch keep it."""
+    from cell.closed_loop import ClosedLoop, LoopParams, Verdict, period_fraction
+    _, plan = plans["default"]
+    s3 = plan.stage_nodes(3)
+    q_end = period_fraction(s3[-1])
+    assert abs(q_end - (plan.job.dlo.free_length - s3[-1].l) / s3[-1].Ltilde) < 1e-3 and q_end < 0.4
+    loop = ClosedLoop(LoopParams(weights={"shape": 1000.0, "elastica": 10.0, "tangent": 50.0}, eps=5.0, n_frames=3))
+    ill = {"shape": 0.001, "elastica": 0.9, "tangent": 0.01}        # 1 + 9 + 0.5
+    d = loop.update(1.0, 1.0, ill, 0.9, planned_k=s3[-1].k, planned_stage=3, planned_q=q_end)
+    assert d.verdict is Verdict.OK and abs(d.error - 1.5) < 1e-9
+    d = loop.update(1.1, 1.1, ill, 0.9, planned_k=0.6, planned_stage=3, planned_q=0.8)
+    assert d.verdict is Verdict.HIGH and abs(d.error - 10.5) < 1e-9
+    d = loop.update(1.2, 1.2, ill, 0.9, planned_k=0.6, planned_stage=1, planned_q=0.1)   # not a stage II/III arc
+    assert abs(d.error - 10.5) < 1e-9
