@@ -175,11 +175,11 @@ def test_a_push_mid_stage_iii_is_lifted_and_touched_again(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_natural_curl_against_the_plan_ends_in_a_lifted_fault_that_names_it(tmp_path):
+def test_a_natural_curl_against_the_plan_is_turned_after_two_wrong_bows_and_placed(tmp_path):
     """(a, rest curvature) a curl of -0.008 rad, below what LOAD can tell from straight (so the
     wrist is not turned for it), takes the other bow at the touch. The cell lifts the strip and
-    touches again; the curl takes the other bow again, so it stops with the strip hanging and
-    says why (the accuracy error crossed eps on the second touch)."""
+    touches again; the curl takes the other bow again (its own choice, not a push), so the cell
+    turns the wrist by pi, which mirrors the curl into the planned bow, and places the strip."""
     res, ev, d = _run(tmp_path, sim={"model_error": {"rest_curvature": -0.008}})
     curl = _kinds(ev, "curl_measured")
     assert curl and not curl[0].get("tool_turned"), "LOAD turned the wrist: the curl was seen"
@@ -188,9 +188,9 @@ def test_a_natural_curl_against_the_plan_ends_in_a_lifted_fault_that_names_it(tm
     wb = _kinds(ev, "wrong_bow")
     assert [w["again"] for w in wb] == [False, True]
     assert all(w["observed_bow"] * w["planned_sign"] < 0 for w in wb)
-    assert [m["source"] for m in _kinds(ev, "replanned")] == ["unpress"]
-    assert res.state is State.FAULT and "natural curl" in res.reason and "lifted" in res.reason, res.reason
-    assert not res.placement["released"] and res.placement["slip"] < 0.001
-    # lifted: the strip hangs clear of the tray at the end
-    shape = d.topic("/sim/truth")[-1][1]["shape"]
-    assert min(p[1] for p in shape) > 0.002
+    assert [m["source"] for m in _kinds(ev, "replanned")] == ["unpress", "unpress"]
+    turn = _kinds(ev, "bow_turn")
+    assert len(turn) == 1 and turn[0]["tool_turned"], turn
+    assert res.state is State.DONE, res.reason
+    pl = res.placement
+    assert pl["success"] and pl["tip_error"] <= 0.003 and pl["slip"] < 0.001, pl
