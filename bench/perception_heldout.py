@@ -52,7 +52,20 @@ def figures(records: list[dict]) -> dict:
             "shape_mm_mean": round(float(sh.mean()), 3) if sh.size else None,
             "shape_mm_p95": round(float(np.quantile(sh, 0.95)), 3) if sh.size else None,
             "tangent_rad_mean": round(float(tg.mean()), 4) if tg.size else None,
-            "confident_over_10mm": int((sh > BAD_MM).sum())}
+            "confident_over_10mm": int((sh > BAD_MM).sum()), "reasons": _reasons(records)}
+
+
+def _reasons(records: list[dict], top: int = 6) -> dict:
+    """The commonest reasons a frame was not confident (the text before any number)."""
+    import re
+
+    counts: dict = {}
+    for r in records:
+        if r["confidence"] < 0.5 and r.get("reason"):
+            for part in r["reason"].split(";"):
+                key = re.split(r"[0-9]", part.strip(), maxsplit=1)[0].strip() or part.strip()[:30]
+                counts[key] = counts.get(key, 0) + 1
+    return dict(sorted(counts.items(), key=lambda kv: -kv[1])[:top])
 
 
 def perception_for(models: Path, folder: Path, segmenter: str, precision: str, threads: int):

@@ -138,3 +138,21 @@ def test_dataset_cli_rejects_a_bad_p_plain(tmp_path):
 
     assert cli(["dataset", "frames", "--out", str(tmp_path / "x"), "--n", "2", "--randomize", "train",
                 "--p-plain", "2"]) == 2
+
+
+def test_the_regressor_fine_tune_recipe_runs_in_small_form_on_randomised_skeletons(tmp_path):
+    """The CPU recipe end to end, tiny: randomised skeleton set -> fine-tune from the shipped regressor."""
+    from cell.cli import main as cli
+    from vision import regressor as rg
+    from vision import shape_dataset as sd
+
+    meta = sd.generate_skeleton(tmp_path / "skel", 4, seed=4, quiet=True, randomize="train")
+    assert meta["randomize"] == "train" and meta["n"] >= 2
+    out = tmp_path / "reg.pt"
+    assert cli(["train", "regressor", str(tmp_path / "skel"), "--val", str(tmp_path / "skel"), "--epochs", "1",
+                "--batch", "2", "--threads", "1", "--lr", "1e-4", "--init", "models/regressor.pt",
+                "--out", str(out), "--work", str(tmp_path / "work"), "--quiet"]) == 0
+    reg = rg.load(out)
+    assert reg.meta["init"].endswith("regressor.pt") and reg.arch == "resnet18s"
+    with pytest.raises(ConfigError, match="source render"):
+        sd.generate_skeleton(tmp_path / "bad", 2, randomize="train", source="analytic", quiet=True)
