@@ -156,3 +156,24 @@ def test_the_regressor_fine_tune_recipe_runs_in_small_form_on_randomised_skeleto
     assert reg.meta["init"].endswith("regressor.pt") and reg.arch == "resnet18s"
     with pytest.raises(ConfigError, match="source render"):
         sd.generate_skeleton(tmp_path / "bad", 2, randomize="train", source="analytic", quiet=True)
+
+
+def test_heldout_bench_figures_count_usable_frames_and_confident_frames_over_10_mm():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "perception_heldout.py"
+    spec = importlib.util.spec_from_file_location("perception_heldout", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+
+    def rec(conf, shape_m, reason=""):
+        return {"confidence": conf, "reason": reason, "refined": {"shape": shape_m, "tangent": 0.01}}
+
+    recs = [rec(0.9, 0.001), rec(0.6, 0.012), rec(0.2, 0.5, "no strip in view"),
+            rec(0.1, float("nan"), "mask 25 mm thick, the strip 8 mm; centreline 0.3 m long")]
+    f = bench.figures(recs)
+    assert f["frames"] == 4 and f["usable"] == 2 and f["usable_pct"] == 50.0
+    assert f["confident_over_10mm"] == 1 and f["shape_mm_mean"] == pytest.approx(6.5)
+    assert f["reasons"] == {"no strip in view": 1, "mask": 1, "centreline": 1}
+    assert bench.figures([])["usable"] == 0 and bench.figures([])["shape_mm_mean"] is None
