@@ -72,6 +72,16 @@ def _child(conn, models_dir, camera_doc, threads, segment_window=True, segmenter
             return
 
 
+def _cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of a process (Linux /proc), None where unreadable."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 class VisionProcess:
     """``process(frame, node, job)`` like Perception, computed in a child process."""
 
@@ -98,16 +108,37 @@ class VisionProcess:
         if wait:
             self.wait_ready()
 
-    def wait_ready(self) -> None:
-        """Wait until the child has loaded and warmed the networks (RuntimeError if it did not
-        within ``ready_timeout`` of its start): its imports and first inferences take seconds,
-        which the first live frame (LOAD's length) must not wait for."""
+    def wait_ready(self, stall_s: float = 60.0) -> None:
+        """Wait until the child has loaded and warmed the networks: its imports and first
+        inferences take seconds, which the first live frame (LOAD's length) must not wait for.
+
+        RuntimeError once the child has used ``ready_timeout`` s of CPU time, or used none for
+        ``stall_s`` s (hung), or exited. CPU time, not the wall clock: the start-up takes ~7 s of
+        the child's CPU time, 20 s wall at load 17 on this 2-core host and over 120 s beside two
+        busy loops at load 20, where a wall limit failed a child that was merely waiting for a
+        core (the wall clock where /proc is not readable)."""
         if self._ready:
             return
-        ready_timeout = self._ready_timeout
-        ok = self._conn.poll(max(0.0, self._t_start + ready_timeout - time.monotonic()))
+        ready_timeout, pid = self._ready_timeout, self._proc.pid
+        cpu_seen, progress_at = 0.0, time.monotonic()
+        why = None
+        while not self._conn.poll(0.25):
+            now, cpu = time.monotonic(), _cpu_seconds(pid)
+            if not self._proc.is_alive():
+                why = f"exited with code {self._proc.exitcode}"
+            elif cpu is None:
+                if now - self._t_start > ready_timeout:
+                    why = f"not ready within {ready_timeout:.0f} s"
+            elif cpu >= ready_timeout:
+                why = f"not ready after {cpu:.0f} s of its CPU time"
+            elif cpu > cpu_seen:
+                cpu_seen, progress_at = cpu, now
+            elif now - progress_at > stall_s:
+                why = f"not ready, and no CPU time used for {stall_s:.0f} s (hung after {cpu:.1f} s)"
+            if why is not None:
+                break
         try:
-            kind, why = self._conn.recv() if ok else ("failed", f"not ready within {ready_timeout:.0f} s")
+            kind, why = self._conn.recv() if why is None else ("failed", why)
         except (EOFError, OSError):
             kind, why = "failed", f"exited with code {self._proc.exitcode}"
         if kind != "ready":

@@ -32,7 +32,7 @@ from _wire_util import wait_until
 
 import drivers.ursim.process as ursim_process
 from cell import vision_proc
-from cell.build import WIRE_STALE_CYCLES
+from cell.build import WIRE_STALE_CYCLES, WIRE_WATCHDOG_HZ
 from cell.cli import main as cli_main
 from cell.session import has_footer, read_session
 from planning.ur5e import UR5e
@@ -92,7 +92,7 @@ class _SharedVision:
     def __call__(self, *a, **k):
         k = dict(k)
         wait = k.pop("wait", True)
-        if self.vp is None:
+        if self.vp is None or self.vp._closed:          # a run whose start failed closed it
             self.args = (a, k)
             self.vp = _RealVision(*a, wait=wait, **k)
         assert _key(a, k) == _key(*self.args), "build_parts asked for another vision process than the shared one"
@@ -319,7 +319,10 @@ def test_the_control_process_gates_at_the_controllers_tcp_and_publishes_the_tcp_
     sim = _real_start(None, tcp_offset=[0.0, 0.0, 0.174, 0.0, 0.0, 0.0], noisy=False, max_lifetime_s=60.0)
     # the stale-state limit the CLI gives the loopback simulator (its stream stalls on a loaded host;
     # the real controller's default of 25 cycles froze this test at load 20)
-    opts = {"priority": None, "lock_memory": False, "start_timeout": 45.0, "stale_limit": WIRE_STALE_CYCLES}
+    # and its watchdog frequency (a normal-priority child here stalls past 100 ms: at 10 Hz the
+    # controller stopped the program under load before the gate could trip)
+    opts = {"priority": None, "lock_memory": False, "start_timeout": 45.0, "stale_limit": WIRE_STALE_CYCLES,
+            "watchdog_hz": WIRE_WATCHDOG_HZ}
     try:
         wrong = flange_T_tcp_for(GripperGeometry(tcp_depth=0.03))      # 30 mm short of the controller's TCP
         with pytest.raises(ControlProcessError, match=r"controller's TCP is 30\.0 mm from the planner's"):
