@@ -108,7 +108,7 @@ def test_every_texture_family_renders_a_valid_image_with_the_strip_in_its_mask(f
     assert float(a.image[m].std()) > 0.0
     # holes leave the label; whatever family, most of the strip stays one connected piece
     import cv2
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8))
+    _, _, stats, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8))
     assert stats[1:, cv2.CC_STAT_AREA].max() >= 0.8 * m.sum()
 
 

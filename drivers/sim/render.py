@@ -344,7 +344,7 @@ class SceneRenderer:
         np.clip(out, 0, 255, out=out)
         out = out.astype(np.uint8)
         if st.jpeg_quality > 0:
-            ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(st.jpeg_quality)])
+            _, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(st.jpeg_quality)])
             out = cv2.imdecode(buf, cv2.IMREAD_COLOR)
         return out
 
