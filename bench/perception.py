@@ -127,7 +127,8 @@ def main() -> int:
     ap.add_argument("--variant", action="append", default=[], metavar="NAME:KEY=V,...",
                     help="with --yolo: also run this configuration on the same frames, interleaved "
                          "(keys: imgsz, precision, every (segment every N-th frame, a track between), "
-                         "nfev, polish, window, margin (the window's, a fraction of the free length)); e.g. --variant old:every=1 --variant track4:every=4")
+                         "nfev, polish, window, margin (the window's, a fraction of the free length), trackw (the carried "
+                         "seed's width, a fraction of the strip's)); e.g. --variant old:every=1 --variant track4:every=4")
     ap.add_argument("--live", metavar="DATASET_DIR",
                     help="the frames, plans and camera of a shapes dataset instead of clean renders")
     ap.add_argument("--session", metavar="SESSION.mcap",
@@ -166,7 +167,7 @@ def main() -> int:
     for spec in a.variant:
         name, _, kv = spec.partition(":")
         opts = dict(x.split("=", 1) for x in kv.split(",") if x)
-        bad = set(opts) - {"imgsz", "precision", "every", "nfev", "polish", "window", "margin"}
+        bad = set(opts) - {"imgsz", "precision", "every", "nfev", "polish", "window", "margin", "trackw"}
         if bad or not a.yolo:
             ap.error(f"--variant {spec}: unknown keys {sorted(bad)} (or no --yolo)")
         from vision.segment import YoloSegmenter
@@ -177,7 +178,8 @@ def main() -> int:
                                 segment_window=opts.get("window", "1") != "0",
                                 segment_every=int(opts.get("every", 1)), refine_nfev=int(opts.get("nfev", 12)),
                                 refine_polish=int(opts.get("polish", 3)),
-                                window_margin=float(opts.get("margin", 0.15)))
+                                window_margin=float(opts.get("margin", 0.15)),
+                                track_width=float(opts.get("trackw", 1.0)))
     for p in runs.values():
         for i in range(3):   # warm-up
             p.process(frames[i], nodes[i][1], nodes[i][0])
@@ -232,6 +234,15 @@ def main() -> int:
             tv = np.asarray(T[name]["total"])
             print(f"  {name} / this build: mean x{tv.mean() / t1.mean():.2f}, "
                   f"p95 x{np.quantile(tv, 0.95) / np.quantile(t1, 0.95):.2f}")
+            # equal? frame by frame, on the frames both are confident on
+            ev, eb = np.asarray(err[name]) * 1000, np.asarray(err["this build"]) * 1000
+            both = np.isfinite(ev) & np.isfinite(eb)
+            d = ev[both] - eb[both]
+            if len(d):
+                print(f"  {name} - this build, shape error frame by frame on {int(both.sum())} frames: mean "
+                      f"{d.mean():+.3f} mm, |d| p95 {np.quantile(np.abs(d), 0.95):.3f} mm, max {d.max():+.3f} mm; "
+                      f"confident only here {int((np.isfinite(ev) & ~np.isfinite(eb)).sum())}, only in this build "
+                      f"{int((~np.isfinite(ev) & np.isfinite(eb)).sum())}")
     if a.baseline:
         t1, t0 = np.asarray(T["this build"]["total"]), np.asarray(T["baseline"]["total"])
         print(f"  baseline / this build: mean x{t0.mean() / t1.mean():.2f}, "

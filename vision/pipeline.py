@@ -438,7 +438,8 @@ class Perception:
                  gripper_anchor: bool = True, color_fallback: bool = True, segment_window: bool = True,
                  segmenter_precision: str = "int8", model_sha256: dict | None = None,
                  model_sha256_source: str = "", segment_every: int = 1, refine_nfev: int = 12,
-                 refine_polish: int = 3, window_margin: float = WINDOW_MARGIN, appearance=None):
+                 refine_polish: int = 3, window_margin: float = WINDOW_MARGIN, appearance=None,
+                 track_width: float = 0.5):
         # model_sha256: {"regressor": sha, "segmenter": sha} each file must have before it is loaded
         # (vision.model_files.verified); "absent": that model was not used, and is not loaded now
         from vision.model_files import ABSENT, verified
@@ -483,6 +484,11 @@ class Perception:
         # one, and any frame the checks refuse makes the next one segment again (see _tracked)
         self.segment_every = max(1, int(segment_every))
         self._track = None            # (estimate xy, plan xy, detection score, frame time, job key, frames tracked)
+        # the carried seed's width, a fraction of the strip's: a seed as wide as the strip takes the
+        # background in where the strip moved off the plan's motion, and the colour redraw then
+        # holds it (session frames, every 2nd tracked: shape error 0.43 mm at 1.0, 0.38 at 0.5,
+        # 0.36 segmenting every frame; bench/perception.py --variant ...,trackw=)
+        self.track_width = float(track_width)
         self.refine_nfev, self.refine_polish = int(refine_nfev), int(refine_polish)
         self.window_margin = float(window_margin)
         # the job's appearance learned in this cell (vision.adapt): a second opinion on a frame the
@@ -583,7 +589,7 @@ class Perception:
         if not np.all(np.isfinite(px)) or img.ndim != 3 or int(img.max()) - int(img.min()) < 3:
             return None
         seed = np.zeros(img.shape[:2], np.uint8)
-        w = job.dlo.thickness / self.camera.metres_per_pixel(shp[len(shp) // 2])
+        w = self.track_width * job.dlo.thickness / self.camera.metres_per_pixel(shp[len(shp) // 2])
         cv2.polylines(seed, [np.round(px * 4).astype(np.int32).reshape(-1, 1, 2)], False, 1,
                       thickness=max(1, int(round(w))), shift=2)
         seed = seed.astype(bool)
