@@ -932,6 +932,28 @@ class Planner:
         s = self.settings
         if last[0] != 3 or s.finish_dl <= 0.0 or (cap is not None and cap <= 0):
             return []
+        # a function of the last grid configuration, the tip, the settings and the job: a re-plan
+        # that rejoins the known path ends at the same grid node and takes its finish from before
+        memo = self.__dict__.setdefault("_finish_memo", {})
+        mk = (tuple(last), cap, self.setup.x_tip, s)
+        if mk not in memo:
+            if len(memo) > 256:
+                memo.clear()
+            memo[mk] = self._finish3_search(last, cap)
+        return list(memo[mk])
+
+    def _codes3(self, l, k, Lt, with_fingers: bool = False):
+        """Stage III configurations' codes (and finger heights): fasteval.codes23, or the reference
+        stage builder + batch_codes with PlannerSettings.fast_eval off (the same values)."""
+        s = self.settings
+        if s.fast_eval:
+            code, fh, _ = fasteval.codes23(self.setup, 3, l, k, Lt, s.tol, self.tcp_offset)
+            return (code, fh) if with_fingers else code
+        return C.batch_codes(self.setup, S.stage3(self.setup, l, k, Lt), s.tol, self.tcp_offset,
+                             with_fingers=with_fingers)
+
+    def _finish3_search(self, last: tuple, cap: int | None) -> list:
+        s = self.settings
         L, st = self.job.dlo.length, self.setup
         band = self.job.clearance + s.goal_tol * L
         dl = s.finish_dl * L
@@ -946,8 +968,7 @@ class Planner:
             k = np.clip(cur[1] + K.ravel(), s.dk, K_MAX)
             Lt = cur[2] * R.ravel()
             l = np.full(k.shape, cur[0] + dl)
-            b = S.stage3(st, l, k, Lt)
-            codes, fh = C.batch_codes(st, b, s.tol, self.tcp_offset, with_fingers=True)
+            codes, fh = self._codes3(l, k, Lt, with_fingers=True)
             ok = (codes == C.OK) & (fh <= band)
             if not ok.any():
                 break
@@ -956,8 +977,7 @@ class Planner:
             nxt = None
             for j in order[:6]:
                 seg = _resample(np.array([cur, cand[j]]), scale)[1:]
-                bs = S.stage3(st, seg[:, 0], seg[:, 1], seg[:, 2])
-                if np.all(C.batch_codes(st, bs, s.tol, self.tcp_offset) == C.OK):
+                if np.all(self._codes3(seg[:, 0], seg[:, 1], seg[:, 2]) == C.OK):
                     nxt = cand[j]
                     break
             if nxt is None:
