@@ -20,11 +20,17 @@ from planning.job import load_job
 from planning.planner import Planner, PlannerSettings, PlanningError
 
 
+def _settings(pj, rc):
+    # the plain search's plan (low_arc 0): the check's physics and verdicts are tested on it. The
+    # low-arc plans roll stage II much further (P1's stage III strategy): there an agreeing curl
+    # keeps the bow but its tip slides 1.1-2.4 mm, so the check refuses them (B1's report)
+    return PlannerSettings(touch_lift=rc.touch_lift(pj.dlo.free_length), low_arc=0.0)
+
+
 def _cell_plan(job, geometry=None):
     rc = RecoveryConfig()
     pj, _ = planned_job_for_length(job, job.dlo.free_length, rc)
-    planner = Planner(pj, geometry, settings=PlannerSettings(touch_lift=rc.touch_lift(pj.dlo.free_length)))
-    return pj, planner.plan()
+    return pj, Planner(pj, geometry, settings=_settings(pj, rc)).plan()
 
 
 @pytest.fixture(scope="module")
@@ -119,8 +125,7 @@ def test_the_turned_tool_is_the_same_path_with_the_last_joint_turned_by_pi(defau
     a, b = frames.plane_T_tcp(g, frames.CellGeometry()), frames.plane_T_tcp(g, geo)
     np.testing.assert_allclose(b[:3, :3], a[:3, :3] @ np.diag([-1.0, -1.0, 1.0]), atol=1e-12)
     np.testing.assert_allclose(b[:3, 3], a[:3, 3])
-    turned = Planner(pj, geo, settings=PlannerSettings(touch_lift=RecoveryConfig().touch_lift(pj.dlo.free_length))
-                     ).plan()
+    turned = Planner(pj, geo, settings=_settings(pj, RecoveryConfig())).plan()
     assert len(turned.nodes) == len(plan.nodes)
     R = frames.pose_to_matrix(turned.nodes[-1].tcp)[:3, :3]      # the vectorised planner TCP is turned too
     np.testing.assert_allclose(R, frames.pose_to_matrix(plan.nodes[-1].tcp)[:3, :3] @ np.diag([-1.0, -1.0, 1.0]),
