@@ -173,8 +173,9 @@ def test_codes23_matches_stage_builders_and_batch_codes():
 
 
 def test_fast_eval_plans_and_replans_identical_to_reference():
-    """The default job's plan and two re-plans (stage II and III states off the plan) with the
-    fast path are the reference path's, JSON for JSON (planning time aside)."""
+    """A bundled job's plan and two re-plans (stage II and III states off the plan) with the
+    fast path are the reference path's, JSON for JSON (planning time aside; the smallest job:
+    bench/planning.py compares every bundled and sweep job's)."""
     import json
     from pathlib import Path
 
@@ -186,7 +187,7 @@ def test_fast_eval_plans_and_replans_identical_to_reference():
         d = plan.to_json()
         d["meta"] = {k: v for k, v in d["meta"].items() if k != "planning_time_s"}
         return json.dumps(d, sort_keys=True)
-    job = load_job(Path(__file__).resolve().parents[1] / "config/jobs/default.yaml")
+    job = load_job(Path(__file__).resolve().parents[1] / "config/jobs/yellow_cheese.yaml")
     out = []
     for fast in (False, True):
         pl = Planner(job, settings=PlannerSettings(fast_eval=fast))
