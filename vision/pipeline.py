@@ -612,30 +612,36 @@ class Perception:
         fi = int(getattr(frame, "index", -1))
         tm: dict = {}
         t_all = time.perf_counter()
-        est = self._guarded(image, planned_node, job, tm, ft, fi)
         adapted = self.appearance_for(job) if planned_node is not None and image is not None else None
+        est = self._guarded(image, planned_node, job, tm, ft, fi, whole_later=adapted is not None)
         if adapted is not None and not est.ok:
             # the models give nothing usable (a food or light they never saw): the appearance this
-            # cell learned segments the frame instead, judged by the same checks
+            # cell learned segments the frame instead, judged by the same checks; asked before the
+            # model's whole-frame pass (~4x its window's), which comes only if this fails too
             tm2: dict = {}
             est2 = self._guarded(image, planned_node, job, tm2, ft, fi, force=adapted)
             if est2.ok:
                 tm = {**{f"{k}_models": v for k, v in tm.items()}, **tm2}
                 est = est2
+            elif tm.get("whole_deferred"):
+                tm3: dict = {}
+                est = self._guarded(image, planned_node, job, tm3, ft, fi)
+                tm = {**{f"{k}_window": v for k, v in tm.items()}, **tm3}
             tm["adapted"] = 1.0 if est2.ok else 0.0
             est.timings = tm
         tm["total"] = time.perf_counter() - t_all
         est.timings = tm
         return est
 
-    def _guarded(self, image, node, job, tm, ft, fi, force=None) -> Estimate:
+    def _guarded(self, image, node, job, tm, ft, fi, force=None, whole_later=False) -> Estimate:
         try:
-            return self._process(image, node, job, tm, ft, fi, force)
+            return self._process(image, node, job, tm, ft, fi, force, whole_later)
         except (medial_axis.MedialAxisError, FloatingPointError, ValueError, np.linalg.LinAlgError) as e:
             return failed(f"characterization failed: {e}", node, tm, ft, fi)
 
-    def _process(self, image, node, job, tm, ft, fi, force=None) -> Estimate:
-        """``force``: this ColorSegmenter (near the plan) instead of the cell's segmenter."""
+    def _process(self, image, node, job, tm, ft, fi, force=None, whole_later=False) -> Estimate:
+        """``force``: this ColorSegmenter (near the plan) instead of the cell's segmenter;
+        ``whole_later``: a model that finds nothing in its window stops there (no whole-frame pass)."""
         t = time.perf_counter()
         if image is None or not hasattr(image, "shape") or np.asarray(image).size == 0:
             tm["segment"] = time.perf_counter() - t
@@ -664,8 +670,13 @@ class Perception:
                     alt = self._hinted_color(ColorSegmenter(tuple(job.dlo.color_bgr)), image, node, job)
                     if alt.n_instances == 1 and not alt.reason:
                         seg = alt
-                    elif getattr(seg, "roi", None) is not None:   # the window only: now the whole frame
-                        seg = segm.segment(img)
+                    elif getattr(seg, "roi", None) is not None and not whole_later:
+                        seg = segm.segment(img)          # the window only: now the whole frame
+                    elif getattr(seg, "roi", None) is not None:
+                        # the appearance learned here is asked before the whole frame (see process)
+                        tm["segment"] = time.perf_counter() - t
+                        tm["whole_deferred"] = 1.0
+                        return failed("no strip in the window", node, tm, ft, fi)
             except Exception as e:  # noqa: BLE001 - a model failing on one frame must not stop the cell
                 tm["segment"] = time.perf_counter() - t
                 return failed(f"segmenter failed: {type(e).__name__}: {str(e)[:60]}", node, tm, ft, fi)
