@@ -929,7 +929,12 @@ class CellRun:
         if self.cfg.recovery.release_compensation:
             plan, note = self._compensate_release(plan, job)
             cause += note
-        if not self._force_ok(plan) or not self._bow_ok(plan, job):
+        if not self._force_ok(plan):
+            return
+        if not self._bow_ok(plan, job, refuse=False):
+            if self._plain_fallback():
+                return self._plan()
+            self.sup.fire(Event.PLAN_FAILED, self._bow_refusal)
             return
         # where the curled tip will touch down relative to the plan's pinned tip (m, plane x): the
         # plan aims the gripper that much the other way (_touch_job)
@@ -945,7 +950,25 @@ class CellRun:
             return self.job
         return C.touch_shifted(self.job, off)
 
-    def _bow_ok(self, plan, job) -> bool:
+    def _plain_fallback(self) -> bool:
+        """Once: plan with the plain stage III search from here on (PlannerSettings.low_arc 0). The
+        low-arc plans roll stage II further, and a curled strip that keeps its bow there can still
+        slide past the non-slip bound (1.1-2.4 mm for the bundled jobs' agreeing 0.03-0.3 rad curls);
+        the plain plans keep it (0.0 mm). False when already plain."""
+        probe = self.p.planner_factory(self.job)
+        if getattr(self, "_plain_planner", False) or float(getattr(probe.settings, "low_arc", 0.0)) <= 0.0:
+            return False
+        inner = self.p.planner_factory
+
+        def plain(job):
+            p = inner(job)
+            return type(p)(job, p.geometry, p.kin, settings=dataclasses.replace(p.settings, low_arc=0.0))
+        self.p.planner_factory = plain
+        self._plain_planner = True
+        self._event("bow_fallback", reason=self._bow_refusal, planner="low_arc 0 (the plain stage III search)")
+        return True
+
+    def _bow_ok(self, plan, job, refuse: bool = True) -> bool:
         """The continuation check (planning/continuation.py) for the curl LOAD measured: a measured
         curl (agreeing after the turn) must give the planned bow, or the plan is refused; a strip
         too straight to tell is checked with a small imperfection of either sign, through the
@@ -973,7 +996,9 @@ class CellRun:
             return True
         msg = f"the plan cannot guarantee its stage II bow ({rep.summary()})"
         if resolved:
-            self.sup.fire(Event.PLAN_FAILED, msg)
+            self._bow_refusal = msg
+            if refuse:
+                self.sup.fire(Event.PLAN_FAILED, msg)
             return False
         if self.session is not None:
             self.session.log(self.clock.now(), "warning", msg + " -- the strip is too straight to pick its bow")
