@@ -34,7 +34,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from planning import elastica as el
 
@@ -175,6 +174,9 @@ def hanging(gripper, *, EI: float, w: float, L_f: float, kappa0=None, n: int = 1
         return integrate(0.0, 0.0, p0, k_tip, (0.0, 0.0), EI=EI, w=wi, L_f=L_f, kappa0=kappa0, n=n)
 
     def solve(p0, wi):
+        # imported here: scipy.optimize costs ~0.3 s of CPU in every `dlo-cell plan` process
+        from scipy.optimize import least_squares
+
         sol = least_squares(lambda z: [np.angle(np.exp(1j * (arc_from(z[0], wi).phi[-1] - gphi)))], [p0],
                             xtol=1e-13, ftol=1e-13, gtol=1e-13)
         return float(sol.x[0])
