@@ -150,6 +150,8 @@ class ControlLoop:
         self.done = False
         self.stale_cycles = 0           # periods since the state timestamp last advanced (loop clock)
         self._fresh_at = None           # loop-clock time the state timestamp last advanced
+        self._last_tick = None          # loop-clock time of the last state read
+        self._deferred = False          # the last cycle put off the stale decision (its own stall)
         self.rt_status: rt.RtStatus | None = None
         self._mailbox: collections.deque = collections.deque()
         self._next_deadline = None
@@ -203,7 +205,16 @@ class ControlLoop:
             self._fresh_at = now
         # rounded: on the lock-step clock k periods of float steps must read as k
         self.stale_cycles = round(max(0.0, now - self._fresh_at) / self.period)
-        if self.stale_cycles >= self.stale_limit > 0 and not self.fault:
+        # The loop's own stall is not the stream's: when this process was descheduled for half the
+        # limit or more, the state just read may predate the driver's receive thread catching up
+        # (it was descheduled too); a loaded host tripped "frozen" on streams that were not. One
+        # more cycle decides (a frozen stream stops one cycle later; never more than one is deferred,
+        # so a loop that stalls every cycle still stops a frozen stream).
+        own_stall = self._last_tick is not None and now - self._last_tick >= 0.5 * self.stale_limit * self.period
+        self._last_tick = now
+        defer = own_stall and not self._deferred
+        self._deferred = defer
+        if self.stale_cycles >= self.stale_limit > 0 and not self.fault and not defer:
             # Streaming blind is unsafe: stop the arm (commands still reach the controller).
             self._halt(f"state stream frozen: timestamp unchanged for {self.stale_cycles} cycles")
             self._stop_arm()
@@ -265,10 +276,15 @@ class ControlLoop:
         """The robot's own stop reason once a command was refused ("" if it does not show one).
 
         The controller halts the script (so servoJ is refused) up to a cycle before the
-        state stream shows the safety mode: wait up to ``refusal_grace`` on the loop's
-        clock for it. Off the hot path: this runs only after a refusal. A simulated clock
-        does not move while we wait, so it gets one re-read."""
-        deadline = self.clock.now() + self.refusal_grace
+        state stream shows the safety mode: wait for ``refusal_grace`` of the stream's own
+        time (controller timestamps) past the state current at the refusal, at most
+        ``stale_limit`` periods on the loop's clock. Counted on the loop's clock alone, a
+        loaded host's receive side lagged past it and a protective stop was reported as
+        "servo_j: refused by the controller". Off the hot path: this runs only after a
+        refusal. A simulated clock does not move while we wait, so it gets one re-read."""
+        now = self.clock.now()
+        t_ref = self.last_state.t if self.last_state is not None else -float("inf")
+        deadline = now + max(self.refusal_grace, self.stale_limit * self.period)
         simulated = getattr(self.clock, "is_simulated", False)
         while True:
             try:
@@ -279,7 +295,7 @@ class ControlLoop:
                 self.last_state = st
                 return st.reason or describe_stop(st.safety_mode, st.safety_status_bits, st.runtime_state,
                                                   st.connected)
-            if simulated or self.clock.now() >= deadline:
+            if simulated or st.t >= t_ref + self.refusal_grace or self.clock.now() >= deadline:
                 return ""
             time.sleep(0.0005)
 

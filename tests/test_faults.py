@@ -272,3 +272,23 @@ def test_the_rest_window_after_a_stop_runs_on_the_state_streams_clock():
     w = StreamWindow(3.0, t_stop=100.0, max_lag=2.0)
     assert w.open(104.9, 4.9), "closed before the backstop"
     assert not w.open(105.1, 5.1), "a stream 100 s behind kept the window open past limit + max_lag"
+
+
+def test_the_loops_own_stall_is_not_a_frozen_stream_but_a_frozen_stream_still_stops_one_cycle_later():
+    """The whole control process descheduled for 60 ms (a loaded host): the first state read after
+    it may predate the driver's receive side catching up. That cycle does not call the stream
+    frozen; the next one decides, on a stream that is really frozen and on one that moved on."""
+    clock, robot, loop = moving_cell()
+    robot.inject(Fault.FROZEN_STATE, duration=0.06)     # what the loop sees on its first read back
+    clock.advance(0.06)                                  # the loop did not run for 60 ms
+    loop.tick()
+    assert not loop.fault, f"the loop's own 60 ms stall was called a frozen stream: {loop.fault}"
+    loop.run_for(0.01)                                   # the stream moves on: no fault
+    assert not loop.fault, f"a stream that moved on after the loop's stall faulted: {loop.fault}"
+    robot.inject(Fault.FROZEN_STATE, duration=1.0)      # really frozen, and the loop stalls too
+    clock.advance(0.06)
+    loop.tick()
+    assert not loop.fault, "the first cycle after the loop's own stall decided"
+    clock.advance(STEP)
+    loop.tick()
+    assert "state stream frozen" in loop.fault, f"a frozen stream was not stopped one cycle later: {loop.fault!r}"

@@ -39,9 +39,9 @@ from planning.ur5e import UR5e
 
 JOB = "config/jobs/default.yaml"
 # rad/s: the arm is mid-motion above this joint speed. HOME's joint caps give it 0.125 rad/s on the
-# base joint (cell.build.wire_robot); beside two busy loops its stream came in bursts and the
-# simulated arm peaked at 0.09 rad/s
-MOVING = 0.05
+# base joint (cell.build.wire_robot), but a loop that overruns skips cycles and its trajectory
+# slows with it: beside two busy loops the simulated arm peaked at 0.09 and at 0.041 rad/s
+MOVING = 0.02
 REST = 1e-3            # rad/s: at rest below
 # s: from the simulated arm at rest to the run's FAULT: the owner's rest window (recovery.rest_timeout,
 # 3 s of the state stream's time, cell.runtime.StreamWindow) plus the end of the run
