@@ -359,6 +359,15 @@ class AdaptedSegmenter(ColorSegmenter):
         self.model = model
         self.max_width_px = 0.0     # > 0: regions wider than this are not the strip (set per frame)
 
+    def classify_window(self, image: np.ndarray, box) -> np.ndarray:
+        """The window classified with a margin of the widest strip around it: a patch of the strip's
+        colour that the window's border cuts is still seen as wide as it is."""
+        H, W = image.shape[:2]
+        x0, y0, x1, y1 = box
+        p = int(np.ceil(self.max_width_px)) + 2
+        a, b, c, d = max(0, x0 - p), max(0, y0 - p), min(W, x1 + p), min(H, y1 + p)
+        return self.classify(image[b:d, a:c])[y0 - b:y1 - b, x0 - a:x1 - a]
+
     def classify(self, img: np.ndarray) -> np.ndarray:
         import cv2
 

@@ -114,6 +114,11 @@ class ColorSegmenter:
     min_area_px: int = 30
     edge_margin: int = 1
 
+    def classify_window(self, image: np.ndarray, box) -> np.ndarray:
+        """``classify`` of the window ``box`` (x0, y0, x1, y1) of ``image``."""
+        x0, y0, x1, y1 = box
+        return self.classify(image[y0:y1, x0:x1])
+
     def classify(self, img: np.ndarray) -> np.ndarray:
         """(H, W) uint8, 1 where a pixel of the BGR image ``img`` is strip-coloured."""
         import cv2
@@ -134,6 +139,8 @@ class ColorSegmenter:
             return SegResult(np.zeros(img.shape[:2], bool), None, 0.0, 0, "empty frame: no contrast")
         H, W = img.shape[:2]
         ox = oy = 0
+        x1, y1 = W, H
+        full = img
         if hint_px is not None and hint_radius > 0:
             # only the corridor around the plan is searched: cheaper, and clutter elsewhere is ignored
             hp = np.asarray(hint_px, float)
@@ -144,7 +151,7 @@ class ColorSegmenter:
                 return SegResult(np.zeros((H, W), bool), None, 0.0, 0, "no strip in view (the plan is out of view)")
             img = img[oy:y1, ox:x1]
             hint_px = hp - (ox, oy)
-        m = cv2.morphologyEx(self.classify(img), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+        m = cv2.morphologyEx(self.classify_window(full, (ox, oy, x1, y1)), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
         # texture and shaded edges break one strip into pieces a few pixels apart: join them
         # for the labelling only (the mask keeps the thresholded pixels)
         joined = cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7)))
