@@ -116,7 +116,9 @@ def sample_strip_shape(rng: np.random.Generator, free_length: float, x_tip: floa
 # ----------------------------------------------------------------------------- scene
 
 def food_profiles() -> list[DLO]:
-    return [load_dlo_profile(p.stem) for p in sorted(DLO_DIR.glob("*.yaml"))]
+    # not the stiff silicone mock-up: it is the steak's look (colour, size) a second time, and
+    # would double the steak's share of every dataset and shift the seeded draws
+    return [load_dlo_profile(p.stem) for p in sorted(DLO_DIR.glob("*.yaml")) if p.stem != "stiff_mockup"]
 
 
 def jitter_dlo(dlo: DLO, rng) -> DLO:
