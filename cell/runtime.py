@@ -1250,20 +1250,21 @@ class CellRun:
         return f"; friction mu {surf.mu:g} -> {fid.mu:.3f} from a {slip.distance * 1e3:+.1f} mm slip"
 
     def _other_bow(self):
-        """At rest in stage II: the estimate of the strip on the other bow's branch when most frames
-        at rest fit it better than the planned branch and it bows to the other side; else None."""
+        """At rest in stage II: the estimate of the strip on the other bow's branch when in most
+        frames at rest the better of the two fits (from the planned node and from its mirror) bows
+        to the other side; else None. Which start a fit came from does not say where it ended: a
+        clean mask lets the fit from the planned node converge onto the other bow too."""
         from planning.replan_branch import bow, on_other_branch, planned_bow_sign
         views = getattr(self, "_rest_views", None) or []
         self._rest_views = []
         if not views or self.plan is None:
             return None
-        better = [o for p, o in views if o is not None and (p is None or o.rms < p.rms)]
-        if 2 * len(better) <= len(views):
-            return None
         sign = planned_bow_sign(self.plan.nodes)
-        better.sort(key=lambda e: bow(e.shape))
-        est = better[(len(better) - 1) // 2]
-        return est if on_other_branch(est.shape, sign) else None
+        best = [min(seen, key=lambda e: e.rms) for seen in ([e for e in v if e is not None] for v in views) if seen]
+        other = sorted((e for e in best if on_other_branch(e.shape, sign)), key=lambda e: bow(e.shape))
+        if 2 * len(other) <= len(views):
+            return None
+        return other[(len(other) - 1) // 2]
 
     def _tip_off(self, est) -> str:
         """At rest with the strip held on the tray: the observed tip farther than the placement
