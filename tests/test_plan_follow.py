@@ -65,7 +65,9 @@ def test_release_compensation_moves_the_target_against_the_predicted_shift():
     job = load_job(ROOT / "config" / "jobs" / "default.yaml")
     plan = Planner(job).plan()
     moved, comp = compensated_job(job, plan)
-    assert comp.applied and 1e-3 < abs(comp.offset) < 1e-2
+    # the low-arc stage III leaves the fingers at the clearance, so the predicted shift is small
+    # (about 0.6 mm for this job) but not nil: the move must still be applied, never beyond 1 cm
+    assert comp.applied and 1e-4 < abs(comp.offset) < 1e-2, comp
     assert moved.target.x == pytest.approx(job.target.x - comp.offset)
     # a prediction outside the plausible range is not trusted
     same, comp2 = compensated_job(job, plan, max_shift=1e-4)

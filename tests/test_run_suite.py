@@ -34,7 +34,8 @@ def _run(tmp_path, crash: str, body: str = CASES):
 
 def _env():
     import os
-    return {k: v for k, v in os.environ.items() if k != "DLO_TEST_TRACE"}
+    # not this run's trace, nor its xdist worker's identity (the plugin would take the child for a worker)
+    return {k: v for k, v in os.environ.items() if k != "DLO_TEST_TRACE" and not k.startswith("PYTEST_XDIST")}
 
 
 def test_a_crash_is_named_and_the_rest_runs_once_more(tmp_path):
@@ -101,5 +102,5 @@ def test_a_worker_crash_that_repeats_fails_the_suite(tmp_path):
 
 def test_a_bad_worker_count_is_one_line_and_exit_2(tmp_path):
     r = subprocess.run([sys.executable, str(RUNNER), "--workers", "two"], cwd=tmp_path,
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=60, env=_env())
     assert r.returncode == 2 and "--workers 'two'" in r.stderr and "Traceback" not in r.stderr, r.stderr
