@@ -221,14 +221,16 @@ def render_frame(rng: np.random.Generator, profiles: list[DLO], size=(320, 240),
 
         dlo = scene_dlo(scene_spec, dlo)
     shape = sample_strip_shape(rng, dlo.free_length, x_tip=rng.uniform(-0.06, 0.06), stage=stage)
+    # the draws in their former order (camera, tray, style): a seed renders the frame it always did
     if scene_spec is None:
         cam = random_camera(rng, shape.xyphi, size, cut_edge=cut_edge)
+        tray = random_tray(rng, shape.xyphi[0, 0])
         style = random_style(rng)
     else:
         cam = randomized_camera(rng, scene_spec.camera, shape.xyphi, size, cut_edge=cut_edge)
+        tray = random_tray(rng, shape.xyphi[0, 0])
         style = scene_style(scene_spec)
-    scene = SceneRenderer(cam, dlo, tray=random_tray(rng, shape.xyphi[0, 0]), style=style,
-                          rng=np.random.default_rng(int(rng.integers(2 ** 31))))
+    scene = SceneRenderer(cam, dlo, tray=tray, style=style, rng=np.random.default_rng(int(rng.integers(2 ** 31))))
     photo = int(rng.integers(2 ** 31))     # the same lighting and noise draws for every layer of this frame
     info = {"profile": dlo.name, "stage": shape.stage, "direction": shape.direction,
             "fx": round(float(cam.K[0, 0]), 2), "instances": 0}
