@@ -198,15 +198,22 @@ def _run(shared, tmp_path, fault, kw=None, then=None):
 
     ursim_process.start_simulator = start
     t0 = time.monotonic()
+    t_end = None
     try:
         rc = cli_main(["run", JOB, "--dry-run", "--wire", "--yes", "--quiet", "--log", str(log)])
+        t_end = time.monotonic()
     finally:
         ursim_process.start_simulator = shared.start
         inj = holder.get("inj")
         if inj is not None:
+            if t_end is not None and inj.at is not None and inj.is_alive():
+                # the run may end before the arm rests (a dead control child leaves the stop to
+                # the controller's watchdog, and the owner says "rest not confirmed" at once):
+                # the shared simulator outlives the run, so watch it to the end of the rest window
+                inj.join(max(0.0, inj.at + inj.rest_timeout - time.monotonic()) + 0.5)
             inj.quit.set()
             inj.join(5.0)
-    t_end = time.monotonic()
+    t_end = t_end if t_end is not None else time.monotonic()
     wall = t_end - t0
     assert inj is not None, f"run.py never started its simulator (rc {rc}): nothing was injected"
     assert inj.error is None, f"the injector failed: {inj.error!r}"
@@ -273,6 +280,18 @@ def test_a_wire_fault_mid_motion_ends_the_run_in_fault_with_its_reason_and_the_a
     assert to_rest is not None, (f"the simulated arm was not seen at rest within {inj.rest_timeout:.0f} s of the "
                                  f"injection: {end}")
     cause = end["cause"].lower()
+    if fault == "drop_connection" and "control process died (sigsegv)" in cause:
+        # ur_rtde 1.6.5 can segfault when its link drops under it (why it runs in the control
+        # child): the owner cannot confirm rest and says so; the controller's watchdog, no longer
+        # kicked, must have stopped the arm within its period (plus the deceleration)
+        assert "not confirmed" in cause and "watchdog" in cause, f"a dead child's FAULT must say so: {end['cause']}"
+        assert to_rest <= 1.0 / WIRE_WATCHDOG_HZ + 1.0, (
+            f"the controller's watchdog ({1.0 / WIRE_WATCHDOG_HZ:.2f} s) did not bring the arm to rest: "
+            f"at rest {to_rest:.2f} s after the injection")
+        assert "FAILED (FAULT:" in text, f"the CLI's summary line does not say FAILED (FAULT: ...): {text[-2000:]}"
+        st = shared.handle.status()          # the session's last state is from before the death
+        assert np.abs(st["dq"]).max() < REST, f"the simulated arm is still moving: {st}"
+        return
     assert any(w in cause for w in words), f"the FAULT's cause names none of {words}: {end['cause']}"
     assert "at rest" in cause and "not confirmed" not in cause, \
         f"the FAULT does not confirm the arm at rest (the simulated arm was, {to_rest:.2f} s after): {end['cause']}"
