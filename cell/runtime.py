@@ -789,14 +789,7 @@ class CellRun:
         vals, lines = [], []
         if at_load:
             self._load_views = []            # (shape, gripper pose) of the hanging strip: its curl
-        t_start = self.clock.now()
-        # real time: each look costs a perception step of the wall clock (0.1-0.3 s on 2 busy cores)
-        t_end = t_start + (max(window, 3.0) if self.realtime else window)
-        while self.clock.now() < t_end and len(vals) < frames:
-            self._tick()
-            frame = self._new_frame() if not self.realtime else self._latest_frame_rt()
-            if frame is None or (self.realtime and frame.t < t_start):
-                continue            # real time: the vision thread's frame may predate the grasp
+        for frame in self._fresh_frames(window, lambda: len(vals) < frames):
             st = self.loop.last_state
             at = self._start_node if at_load else self._planned_node(None if st is None else st.q)
             est, dt = self._perceive(frame, at)
@@ -907,6 +900,20 @@ class CellRun:
         self._slip_run = 0
         return (f"the hanging strip looks {(L - ref) * 1e3:+.1f} mm longer than at LOAD for "
                 f"{self.closed.params.n_frames} frame(s): it slid in the fingers")
+
+    def _fresh_frames(self, window: float, wanted):
+        """The frames taken from now on for ``window`` s of the cell's clock (at least 3 s on the
+        wall clock, where each look costs a perception step: 0.1-0.3 s on 2 busy cores), while
+        ``wanted()`` holds; on the wall clock none from before now (the vision thread's latest
+        frame may predate the grasp)."""
+        t_start = self.clock.now()
+        t_end = t_start + (max(window, 3.0) if self.realtime else window)
+        while self.clock.now() < t_end and wanted():
+            self._tick()
+            frame = self._new_frame() if not self.realtime else self._latest_frame_rt()
+            if frame is None or (self.realtime and frame.t < t_start):
+                continue
+            yield frame
 
     def _latest_frame_rt(self):
         seq, item = self.shared.latest()

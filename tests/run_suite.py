@@ -75,6 +75,16 @@ def _once_more(nodeids: list[str], trace: Path, tmp: str) -> int | None:
     return rc
 
 
+def _second_chance(nodeids: list[str], trace: Path, tmp: str, what: str) -> int:
+    """``nodeids`` once more in a fresh interpreter: its exit code (1 when it died again)."""
+    rc = _once_more(nodeids, trace, tmp)
+    if rc is None:
+        return 1
+    print(f"run_suite: the second run exited {rc}; {what} is a crash to investigate (not a test "
+          f"failure)", flush=True)
+    return rc
+
+
 def _run(argv: list[str], tmp: str, label: str) -> int:
     trace = Path(tmp) / f"trace-{label}"
     rc = _pytest(argv, trace)
@@ -89,21 +99,11 @@ def _run(argv: list[str], tmp: str, label: str) -> int:
             return 1
         print(f"run_suite: running that test and the {len(rest) - 1} not yet run once more, "
               f"in a fresh interpreter", flush=True)
-        rc2 = _once_more(rest, trace, tmp)
-        if rc2 is None:
-            return 1
-        print(f"run_suite: the second run exited {rc2}; the first run's {sig} in {running} is "
-              f"a crash to investigate (not a test failure)", flush=True)
-        return rc2
+        return _second_chance(rest, trace, tmp, f"the first run's {sig} in {running}")
     if crashed:
         print(f"\nrun_suite: a test worker died in {', '.join(crashed)}; running "
               f"{'it' if len(crashed) == 1 else 'them'} once more, in a fresh interpreter", flush=True)
-        rc2 = _once_more(crashed, trace, tmp)
-        if rc2 is None:
-            return 1
-        print(f"run_suite: the second run exited {rc2}; the worker's death is a crash to "
-              f"investigate (not a test failure)", flush=True)
-        return _combine(rc, rc2)
+        return _combine(rc, _second_chance(crashed, trace, tmp, "the worker's death"))
     return rc
 
 

@@ -205,6 +205,10 @@ class _Cell:
     def _tick(self):
         self._t += 0.05
 
+    from cell.runtime import CellRun
+    _fresh_frames = CellRun._fresh_frames      # the cell's own frame window, over this stand-in's clock
+    del CellRun
+
     def _new_frame(self):
         return self._frames.pop(0) if self._frames else None      # a new frame each tick
 

@@ -44,13 +44,7 @@ def at_load(cell, frames: int = 2, window: float = 1.0) -> str:
     if node is None or camera is None or setter is None:
         return ""
     images, index = [], []
-    t_start = cell.clock.now()
-    t_end = t_start + (max(window, 3.0) if cell.realtime else window)
-    while cell.clock.now() < t_end and len(images) < frames:
-        cell._tick()
-        frame = cell._new_frame() if not cell.realtime else cell._latest_frame_rt()
-        if frame is None or (cell.realtime and frame.t < t_start):
-            continue
+    for frame in cell._fresh_frames(window, lambda: len(images) < frames):
         # perceived and recorded as LOAD's frames are: the session then holds what was learned from
         est, dt = cell._perceive(frame, node)
         cell._record_estimate(frame, node, est, None, dt)
