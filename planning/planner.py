@@ -80,7 +80,11 @@ class PlannerSettings:
     max_expansions: int = 20000
     goal_expansions: int = 200    # stage II/III: a plan to the band takes ~100; past this the band is out
                                   # of reach (e.g. the bend radius forbids it) and the relaxed end is used
-    time_limit: float = 5.0       # s per search: a job with no plan fails fast, with its reason
+    # s per search, or None. The searches are bounded by their expansion budgets above, so the same
+    # job gives the same plan on any machine and under any load (a campaign's rows must not depend
+    # on its worker count); a wall-clock cap makes the plan depend on the host's speed, and a search
+    # it cuts is recorded in plan.meta.search.cut_by_time.
+    time_limit: float | None = None
     repair_rounds: int = 5        # lazy IK: re-searches after blocking unreachable nodes
     edge_rounds: int = 40         # lazy edges: re-searches after blocking an edge that fails between nodes
     # Check the midpoint of every multi-cell move while searching (one more batch per expansion).
@@ -219,8 +223,11 @@ class _Search:
                 self.expansions = expansions
                 return path[::-1]
             expansions += 1
-            if expansions > (budget or self.p.settings.max_expansions) or (
-                    expansions % 64 == 0 and time.perf_counter() - t_start > self.p.settings.time_limit):
+            if expansions > (budget or self.p.settings.max_expansions):
+                break
+            limit = self.p.settings.time_limit
+            if limit is not None and expansions % 64 == 0 and time.perf_counter() - t_start > limit:
+                self.cut_by_time = True
                 break
             be = self.blocked_edges
             nb = [n for n in self.neighbours(key) if n not in closed and (not be or (key, n) not in be)]
@@ -655,6 +662,8 @@ class Planner:
         for name, srch in (("I", s1), ("II+III", s23)):
             if srch is not None:
                 stats["expansions"][name], stats["evaluated"][name] = srch.expansions, srch.evaluated
+                if getattr(srch, "cut_by_time", False):
+                    stats.setdefault("cut_by_time", []).append(name)
         self._assign_times(nodes)
         elapsed = time.perf_counter() - t0
         meta = {
