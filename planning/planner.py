@@ -599,9 +599,9 @@ class Planner:
             self.setup = S.Setup(self.job, self.geometry)
         self._check_footprint()
         from planning import heavy as _hv            # issue 17: no gravity-free plan for a soft strip
-        why = _hv.gravity_free_refusal(self.job.dlo)
-        if why is not None:
-            raise PlanningError(why)
+        if _hv.gravity_free_refusal(self.job.dlo) is not None:
+            from planning import heavy_plan            # its weight shapes the strip: the heavy elastica
+            return heavy_plan.plan(self, obs, replan, t0)
         stats = {"expansions": {}, "evaluated": {}, "repairs": 0}
         q_start, pinned = self._ik_seed(obs, replan)
         s1 = _Stage1(self, np.asarray(obs.gripper, dtype=float), self.setup.touch_gripper_tray()) \
