@@ -306,7 +306,7 @@ class HeavyPath:
 def heavy_path(setup: S.Setup, *, EI: float, w: float, dphi: float, dl: float, tol: C.Tolerances,
                tcp_offset: float, contact_force_limit: float, mu: float, a_from: float | None = None,
                l_from: float | None = None, phi_g: float = math.pi / 2, M: int = M_DEFAULT,
-               max_step: float | None = None) -> HeavyPath:
+               max_step: float | None = None, dl_min: float | None = None) -> HeavyPath:
     """The heavy nodes from the touch to as far as the strip can be laid.
 
     Stage II from a = pi/2 (or ``a_from``) down to 0 in steps of ``dphi``, then stage III from l = 0
@@ -316,6 +316,7 @@ def heavy_path(setup: S.Setup, *, EI: float, w: float, dphi: float, dl: float, t
     a = pi/4, solved by continuation in the weight, and is continued up toward the touch."""
     L_f = setup.L_f
     max_step = max_step or 0.01 * setup.job.dlo.length
+    dl_min = dl_min or dl / 16
     times, solves = [], 0
 
     def solve(stage, a, guess):
@@ -384,29 +385,30 @@ def heavy_path(setup: S.Setup, *, EI: float, w: float, dphi: float, dl: float, t
         l = float(l_from)
     arcs3, reasons = [], []
     g = guess3
-    first = True
+    step = 0.0                 # the first stage III node is l itself (the last stage II shape, or l_from)
     while True:
-        l_next = l if first else l + dl
-        while True:
-            if l_next >= L_f - 1e-6:
-                nxt, r = None, "no suspended arc left"
-                break
+        l_next = l + step
+        r, nxt = None, None
+        if l_next >= L_f - 1e-6:
+            r = "no suspended arc left"
+        else:
             try:
                 nxt = solve(3, l_next, g)
-                r = None
+                if g is not None and step > dl_min and np.linalg.norm(grip(nxt)[:2] - grip(g)[:2]) > max_step:
+                    step = max(step / 2, dl_min)          # the arm moves in straight lines between nodes
+                    continue
+                r = check(nxt)
             except HeavyError as e:
-                nxt, r = None, str(e)
-                break
-            if g is None or np.linalg.norm(grip(nxt)[:2] - grip(g)[:2]) <= max_step or l_next - l < dl / 16:
-                break
-            l_next = (l + l_next) / 2
-        if nxt is not None:
-            r = check(nxt)
+                r = str(e)
         if r:
+            if step > dl_min * (1 + 1e-9):
+                step = max(step / 2, dl_min)              # close in on the end: the goal band is thin
+                continue
             reasons.append(f"stage III at l = {l_next:.4f} m: {r}")
             break
         arcs3.append(nxt)
-        g, l, first = nxt, l_next, False
+        g, l = nxt, l_next
+        step = dl if step == 0.0 else min(dl, 2 * step)
     if l_from is None:
         arcs3 = arcs3[1:]      # l = 0 is the last stage II node's shape (a = 0)
     return HeavyPath(arcs=arcs2 + arcs3, reasons=reasons, solve_s=times, solves=solves)
@@ -434,7 +436,7 @@ def plan(planner, obs, replan: bool, t0: float | None = None):
         l_from = float(obs.l)
     try:
         path = heavy_path(setup, EI=EI, w=w, dphi=st.dphi, dl=st.dl * d.length, tol=st.tol,
-                          max_step=HEAVY_STEP_DXYZ * st.dxyz * d.length,
+                          max_step=HEAVY_STEP_DXYZ * st.dxyz * d.length, dl_min=st.finish_dl * d.length / 2,
                           tcp_offset=planner.tcp_offset, contact_force_limit=float(d.contact_force_limit),
                           mu=float(job.surface.mu), a_from=a_from, l_from=l_from)
     except HeavyError as e:

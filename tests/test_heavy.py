@@ -134,11 +134,11 @@ def test_load_ratio_of_the_profiles():
 def test_food_profiles_cite_their_numbers_and_the_bundled_jobs_plan_the_mockup():
     """Item 4: the food profiles carry the foods' own EI (meat-soft, past the gravity-free planner)
     with a source; the bundled jobs say they plan the silicone mock-up; the planner refuses a food
-    profile in one line naming the load ratio and the fix, before any search."""
+    profile for the gravity-free model in one line naming the load ratio and the fix."""
     from pathlib import Path
 
     from planning.job import job_from_dict, load_job
-    from planning.planner import Planner, PlanningError
+    from planning.planner import Planner
     for name in ("steak", "salmon", "bass_fillet", "yellow_cheese"):
         d = load_dlo_profile(name)
         assert d.source and "E " in d.source, name
@@ -152,10 +152,10 @@ def test_food_profiles_cite_their_numbers_and_the_bundled_jobs_plan_the_mockup()
     doc = {"dlo": {"profile": "steak"}, "plane": {"x": -0.08}, "start": {"x": -0.16, "y": 0.06, "z": 0.3},
            "target": {"x": 0.0}}
     soft = job_from_dict(doc)
-    with pytest.raises(PlanningError) as e:
-        Planner(soft).plan()
-    msg = str(e.value)
+    msg = hv.gravity_free_refusal(soft.dlo)
     assert "\n" not in msg and "load ratio" in msg and f"{hv.load_ratio(soft.dlo):.0f}" in msg and "fix:" in msg
+    # the planner hands such a strip to the heavy elastica (tests/test_heavy_plan.py) instead of refusing it
+    assert Planner(soft).plan().meta["gravity"]["model"] == "heavy"
     # a job setting EI inline says so (the profile's citation is not its number)
     doc["dlo"]["EI"] = 0.05
     assert job_from_dict(doc).dlo.source == "EI set in the job"

@@ -1,0 +1,119 @@
+"""The heavy-elastica planner (planning/heavy_plan.py) against oracles it shares no code with: the
+gravity-free closed form as its w -> 0 limit (first order in the weight), the heavy arc shot from the
+tip with the solved tray force (planning.heavy.integrate: another integrator), and the discrete rod
+(drivers/sim/strip.py, an energy minimiser with friction) driven through the planned gripper poses."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from planning import elastica as el
+from planning import heavy as hv
+from planning import heavy_plan as hp
+from planning.job import job_from_dict
+from planning.plan import Plan
+from planning.planner import Planner, PlanningError
+
+LF = 0.18
+EI = 6.5e-5          # raw steak (config/dlo/steak.yaml)
+W = 3.708            # its rho A g, N/m: load ratio ~333
+
+STEAK_JOB = {"dlo": {"profile": "steak", "EI": EI}, "plane": {"x": -0.08}, "surface": {"mu_dlo_tray": 0.6},
+             "start": {"x": -0.16, "y": 0.06, "z": 0.3, "yaw": 0.35}, "target": {"x": 0.0, "direction": "right"},
+             "clearance": 0.01}
+
+
+@pytest.mark.parametrize("stage,a", [(2, 1.3), (2, 0.6), (2, 0.0), (3, 0.05), (3, 0.12)])
+def test_weightless_node_is_the_closed_form_limit(stage, a):
+    arc = hp.solve_arc(stage, a, EI=EI, w=0.0, L_f=LF)
+    k, Lt = hp.weightless_limit(stage, a, LF)
+    s = arc.s - arc.s[0]
+    sh = el.shape(k, Lt / 4, Lt, s, 0.0, 0.0, a if stage == 2 else 0.0)
+    assert np.max(np.hypot(arc.x - sh.x, arc.y - sh.y)) < 5e-5 * LF          # trapezoid, 100 intervals
+    assert arc.R[1] == pytest.approx(float(el.tip_force(EI, k, Lt / 4, Lt, a if stage == 2 else 0.0)[1]), rel=1e-3)
+
+
+def test_heavy_node_converges_to_the_gravity_free_one_as_the_load_ratio_goes_to_zero():
+    """The shape's distance from the w = 0 node falls in proportion to the weight (first order)."""
+    base = hp.solve_arc(2, 0.7, EI=EI, w=0.0, L_f=LF)
+    d = []
+    for lr in (1.0, 0.1, 0.01):
+        arc = hp.solve_arc(2, 0.7, EI=EI, w=lr * EI / LF ** 3, L_f=LF)
+        d.append(float(np.max(np.hypot(arc.x - base.x, arc.y - base.y))))
+    assert d[0] > 1e-4 * LF
+    assert d[0] / d[1] == pytest.approx(10.0, rel=0.05)
+    assert d[1] / d[2] == pytest.approx(10.0, rel=0.05)
+
+
+@pytest.mark.parametrize("stage,a", [(2, 0.4), (3, 0.06)])
+def test_collocation_agrees_with_shooting_from_the_tip(stage, a):
+    """At a load ratio of 30 (where shooting is still well conditioned) the RK4 arc shot from the
+    contact with the collocation's tray force reaches the same clamp."""
+    w = 30 * EI / LF ** 3
+    arc = hp.solve_arc(stage, a, EI=EI, w=w, L_f=LF)
+    s_a = 0.0 if stage == 2 else a
+    shot = hv.integrate(0.0, 0.0, a if stage == 2 else 0.0, 0.0, arc.R, EI=EI, w=w, s_a=s_a, L_f=LF, n=400)
+    assert math.hypot(shot.x[-1] - arc.x[-1], shot.y[-1] - arc.y[-1]) < 2e-4 * LF
+    assert abs(shot.phi[-1] - arc.phi[-1]) < 2e-3
+
+
+@pytest.fixture(scope="module")
+def steak_plan():
+    return Planner(job_from_dict(STEAK_JOB)).plan()
+
+
+def test_the_planner_plans_a_meat_soft_strip_on_the_heavy_model(steak_plan):
+    p = steak_plan
+    g = p.meta["gravity"]
+    assert g["model"] == "heavy" and g["load_ratio"] > 300
+    assert g["gravity_free_max_load_ratio"] == hv.GRAVITY_FREE_MAX_LOAD_RATIO
+    st = [n.stage for n in p.nodes]
+    assert st == sorted(st) and set(st) == {1, 2, 3}
+    assert all(n.q is not None for n in p.nodes)
+    assert p.meta["end"]["goal_reached"] and p.meta["end"]["laid_length_m"] > 0.7 * LF
+    h = g["heavy"]
+    assert len(h["nodes"]) == st.count(2) + st.count(3)
+    for nd, n in zip(h["nodes"], p.nodes[st.count(1):]):
+        assert nd["R"][1] >= 0.0 and abs(nd["R"][0]) < 1e-12 and nd["min_bend_radius_m"] > 0.006
+        assert float(np.min(n.shape[:, 1])) > -1e-5
+    # the plan JSON round-trips with the gravity-free keys; a second plan is the same (no clock)
+    q = Plan.from_json(p.to_json())
+    assert [n.gripper for n in q.nodes] == [n.gripper for n in p.nodes]
+    again = Planner(job_from_dict(STEAK_JOB)).plan()
+    assert [n.gripper for n in again.nodes] == [n.gripper for n in p.nodes]
+
+
+def test_the_rod_driven_through_the_heavy_plan_lands_on_its_shapes(steak_plan):
+    """The oracle: the discrete rod (gravity on, friction, 24 segments) through the planned gripper
+    poses stays within a millimetre of every planned stage II and III shape and does not slide."""
+    from cell.curl import expected_bow
+    from planning import continuation as K
+    job = job_from_dict(STEAK_JOB)
+    r = K.follow_case(job, steak_plan, K.Case("straight", 0.0 * expected_bow(job.direction)), stage3=True,
+                      n_segments=24, substeps=2)
+    assert len(r.errors) == sum(1 for n in steak_plan.nodes if n.stage >= 2)
+    assert max(r.errors) < 1.0e-3
+    assert r.slide < 0.5e-3 and r.wrong_bow < 0
+
+
+def test_a_force_bound_the_heavy_strip_cannot_keep_is_one_line():
+    doc = {**STEAK_JOB, "dlo": {**STEAK_JOB["dlo"], "max_contact_force": 0.05}}
+    with pytest.raises(PlanningError) as e:
+        Planner(job_from_dict(doc)).plan()
+    msg = str(e.value)
+    assert "\n" not in msg and "heavy elastica" in msg and "contact force" in msg
+
+
+def test_a_left_job_is_the_mirror_image():
+    right = Planner(job_from_dict(STEAK_JOB))
+    doc = {**STEAK_JOB, "target": {"x": 0.0, "direction": "left"}, "start": {"x": 0.16, "y": 0.06, "z": 0.3},
+           "plane": {"x": 0.08}}
+    setup_r = right.setup
+    setup_l = dataclasses.replace(setup_r, job=job_from_dict(doc))
+    arc = hp.solve_arc(2, 0.5, EI=EI, w=W, L_f=LF)
+    a, b = hp.node_shape(arc, setup_r), hp.node_shape(arc, setup_l)
+    assert np.allclose(b[:, 0] - setup_l.x_tip, -(a[:, 0] - setup_r.x_tip))
+    assert np.allclose(b[:, 2], math.pi - a[:, 2])
