@@ -147,15 +147,19 @@ def _extend_to_boundary(pts: np.ndarray, mask: np.ndarray, max_px: float, fit_px
     deg = min(max_deg, 2 if n >= 8 else 1)
     cu, cv = np.polyfit(sw, w[:, 0], deg), np.polyfit(sw, w[:, 1], deg)
     H, W = mask.shape
-    out, d = [], 0.5
-    while d <= max_px:
-        u, v = np.polyval(cu, -d), np.polyval(cv, -d)
-        iu, iv = int(round(u)), int(round(v))
-        if not (0 <= iv < H and 0 <= iu < W) or not mask[iv, iu]:
-            break
-        out.append((u, v))
-        d += 0.5
-    if not out:
+    # every half-pixel step at once (the same Horner arithmetic per element as one step at a
+    # time), kept up to the first that leaves the frame or the mask
+    d = 0.5 * np.arange(1, int(np.floor(2.0 * max_px)) + 1)
+    if not len(d):
+        return pts
+    u, v = np.polyval(cu, -d), np.polyval(cv, -d)
+    iu, iv = np.round(u), np.round(v)         # half to even, as round() of a float
+    inside = (iv >= 0) & (iv < H) & (iu >= 0) & (iu < W)
+    on = np.zeros(len(d), bool)
+    on[inside] = mask[iv[inside].astype(int), iu[inside].astype(int)]
+    n_on = int(np.argmin(on)) if not on.all() else len(on)
+    out = np.stack([u[:n_on], v[:n_on]], axis=1)
+    if not n_on:
         return pts
     # start the extension from the fitted end so there is no kink at the seam
     return np.vstack([pts[:-1], [[np.polyval(cu, 0.0), np.polyval(cv, 0.0)]], out])
