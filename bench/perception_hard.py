@@ -77,6 +77,9 @@ def main() -> int:
     ap.add_argument("--precision", choices=("int8", "fp32", "auto"), default="int8")
     ap.add_argument("--faults", default=",".join(FAULTS), help="comma-separated subset of " + ", ".join(FAULTS))
     ap.add_argument("--models", default=str(Path(__file__).resolve().parents[1] / "models"))
+    ap.add_argument("--checks-only", action="store_true", help="only the pipeline as it is (no 'no checks' run)")
+    ap.add_argument("--worst", type=float, default=None, metavar="MM",
+                    help="print every confident frame (with the checks) off by more than MM: frame, fault, checks")
     a = ap.parse_args()
     warnings.simplefilter("ignore")
     import cv2
@@ -103,7 +106,8 @@ def main() -> int:
     faults = [f for f in a.faults.split(",") if f]
     if set(faults) - set(FAULTS):
         ap.error(f"--faults: unknown {sorted(set(faults) - set(FAULTS))} (use {', '.join(FAULTS)})")
-    res = {(f, b): [] for f in faults for b in ("checks", "no checks")}
+    builds = ("checks",) if a.checks_only else ("checks", "no checks")
+    res = {(f, b): [] for f in faults for b in builds}
     for i, d in enumerate(labels):
         img = cv2.imread(str(folder / d["image"]), cv2.IMREAD_COLOR)
         node, job = sd.LabelNode.from_label(d), job_of(d)
@@ -112,19 +116,24 @@ def main() -> int:
         wpx = job.dlo.thickness / cam.metres_per_pixel(shp[50, :2])
         for f in faults:
             im = perturb(img, f, px, wpx, job.dlo.color_bgr, np.random.default_rng([a.seed, i, FAULTS.index(f)]))
-            for name, lim in (("checks", limits), ("no checks", off)):
+            for name, lim in (("checks", limits), ("no checks", off))[: len(builds)]:
                 for k, v in lim.items():
                     setattr(pl, k, v)
                 e = P.process(im, node, job)
                 res[(f, name)].append((e.ok, e.errors["shape"] * 1000 if e.ok else math.nan))
+                if name == "checks" and a.worst is not None and e.ok and e.errors["shape"] * 1000 > a.worst:
+                    print(f"  confident, {e.errors['shape'] * 1000:.1f} mm off: frame {i} ({d['image']}) {f}: "
+                          f"conf {e.confidence:.2f} rms {e.rms * 1000:.2f} mm centreline {e.centreline_length:.3f} "
+                          f"of {job.dlo.free_length:.3f} m, stage {e.stage} (plan {int(node.stage)}), "
+                          f"explained {e.explained}", flush=True)
         for k, v in limits.items():
             setattr(pl, k, v)
     print(f"perception on {len(labels)} frames of {folder} x {len(faults)} faults (segmenter {a.segmenter}"
           f"{' ' + seg.precision if seg is not None else ''}); judge: the dataset's rendered labels")
     print(f"  {'fault':<10} {'build':<10} usable   shape error of confident frames (mean / p95 / max mm)  > 10 mm")
-    tot = {b: [0, 0, 0] for b in ("checks", "no checks")}
+    tot = {b: [0, 0, 0] for b in builds}
     for f in faults:
-        for b in ("checks", "no checks"):
+        for b in builds:
             r = res[(f, b)]
             e = np.array([x for ok, x in r if ok])
             big = int((e > 10).sum())

@@ -55,6 +55,15 @@ def figures(records: list[dict]) -> dict:
             "confident_over_10mm": int((sh > BAD_MM).sum()), "reasons": _reasons(records)}
 
 
+def worst(records: list[dict], over_mm: float) -> list[dict]:
+    """The confident frames off by more than ``over_mm`` (what the checks let through), worst first."""
+    bad = [r for r in records if r["confidence"] >= 0.5 and r["refined"]["shape"] * 1000.0 > over_mm]
+    return [{"image": r["image"], "shape_mm": round(r["refined"]["shape"] * 1000.0, 2),
+             "confidence": round(r["confidence"], 3), "rms_mm": round(r["rms"] * 1000.0, 3),
+             "explained": r.get("explained"), "centreline_length": r.get("centreline_length")}
+            for r in sorted(bad, key=lambda r: -r["refined"]["shape"])]
+
+
 def _reasons(records: list[dict], top: int = 6) -> dict:
     """The commonest reasons a frame was not confident (the text before any number)."""
     import re
@@ -82,7 +91,8 @@ def perception_for(models: Path, folder: Path, segmenter: str, precision: str, t
     return Perception(None, ev.load_camera(folder), seg, regressor=reg, thresholds=None, threads=threads)
 
 
-def evaluate(models: Path, sets: list[Path], segmenter: str, precision: str, threads: int, limit: int | None):
+def evaluate(models: Path, sets: list[Path], segmenter: str, precision: str, threads: int, limit: int | None,
+             worst_mm: float | None = None):
     from vision import eval as ev
 
     rows, allrec = {}, []
@@ -92,6 +102,9 @@ def evaluate(models: Path, sets: list[Path], segmenter: str, precision: str, thr
         rows[folder.name] = figures(run["records"])
         allrec += run["records"]
         print(f"  {models} {folder.name}: {rows[folder.name]}", flush=True)
+        if worst_mm is not None:
+            for w in worst(run["records"], worst_mm):
+                print(f"    confident, {w['shape_mm']} mm off: {folder.name}/{w['image']} {w}", flush=True)
     return {"sets": rows, "all": figures(allrec)}
 
 
@@ -112,6 +125,8 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--limit", type=int, default=None)
     p.add_argument("--json", default=None)
+    p.add_argument("--worst", type=float, default=None, metavar="MM",
+                   help="list every confident frame off by more than MM (image, error, the explain checks)")
     a = p.parse_args(argv)
     sets = [Path(s) for s in a.sets]
     if a.make:
@@ -123,11 +138,11 @@ def main(argv=None) -> int:
     for m in models:
         r = {}
         if sets:
-            r["heldout"] = evaluate(m, sets, a.segmenter, a.precision, a.threads, a.limit)
+            r["heldout"] = evaluate(m, sets, a.segmenter, a.precision, a.threads, a.limit, a.worst)
             print(f"{m} held-out: {r['heldout']['all']}", flush=True)
         if a.protocol:
             r["protocol"] = evaluate(m, [Path(s) for s in a.protocol], a.protocol_segmenter or a.segmenter,
-                                     a.precision, a.threads, a.limit)
+                                     a.precision, a.threads, a.limit, a.worst)
             print(f"{m} protocol: {r['protocol']['all']}", flush=True)
         result["models"][str(m)] = r
     if a.json:

@@ -67,7 +67,8 @@ def run_dataset(folder: str | Path, perception, limit: int | None = None, progre
              "path": d.get("path"), "confidence": float(est.confidence), "reason": est.reason,
              "timings": dict(est.timings), "refined": {n: float(est.errors[n]) for n in NAMES},
              "resnet": {n: float(est.resnet.get("errors", {}).get(n, math.nan)) for n in NAMES},
-             "rms": float(est.rms)}
+             "rms": float(est.rms), "explained": dict(getattr(est, "explained", None) or {}),
+             "centreline_length": float(getattr(est, "centreline_length", math.nan) or math.nan)}
         recs.append(r)
     return {"records": recs, "n": len(recs)}
 
