@@ -120,6 +120,9 @@ def table(direction: str) -> KTable:
         return {"x": sh.x, "y": sh.y, "phi": sh.phi, "kappa": sh.kappa, "si": si}
     t = tablecache.load_or_build(f"ktable-{direction}", (K_STEP, K_MAX, W_MAX, N_W, N_SI), build)
     x, y, phi, kappa = (np.ascontiguousarray(t[n]) for n in ("x", "y", "phi", "kappa"))
+    if np.any(x[:, 0] != 0.0) or np.any(y[:, 0] != 0.0) or np.any(phi[:, 0] != 0.0):
+        # codes23 takes stage III's flat samples (w = 0) from the table: the tip-local origin
+        raise RuntimeError(f"per-k table ({direction}): the w = 0 sample is not the tip-local origin")
     return KTable(ks=ks, x=x, y=y, phi=phi, kappa=kappa, c_pc=cpc, si_ratio=t["si"], dw=w[1] - w[0],
                   xyphi=np.ascontiguousarray(np.stack([x, y, phi], axis=-1)),
                   kappa_max=np.maximum.accumulate(np.abs(kappa), axis=1))
@@ -189,16 +192,25 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
     # the grid value bit for bit takes them from there (a search node always is)
     theta0, k4 = _row_consts(setup.direction, setup.s0_frac)
     on_grid = bool(np.all(k == tab.ks[rows]))
+    # Only sums and products of each sample with per-configuration constants follow, so a row's
+    # extremes are the extremes' images (rounding is monotone): the checks on all 101 samples take
+    # min / max of the local arrays and the full (N, 101) shape is built for the configurations
+    # still OK at the strip-in-fingers check only. The table's w = 0 sample is exactly (0, 0, 0)
+    # (asserted in table()), so stage III's flat samples, where w = 0, give its flat Y = h and
+    # phi = phi_flat from the same expressions.
+    pos = bool(np.all(Lt > 0.0))
+    Ltc = Lt[:, None]
     if stage == 2:
         phi0 = a
-        w = s[None, :] / Lt[:, None]
+        w = s[None, :] / Ltc
         lx, ly, lp = _local(tab, k, w)
         ang = phi0[:, None]
         c, sn = np.cos(ang), np.sin(ang)
-        rx, ry = c * lx - sn * ly, sn * lx + c * ly
-        X = setup.x_tip + Lt[:, None] * rx
-        Y = h + Lt[:, None] * ry
-        P = phi0[:, None] + lp
+        ry = sn * lx + c * ly
+        c1, s1 = c[:, 0], sn[:, 0]
+        gx = setup.x_tip + Lt * (c1 * lx[:, -1] - s1 * ly[:, -1])
+        x0 = setup.x_tip + Lt * (c1 * lx[:, 0] - s1 * ly[:, 0])
+        p_off = phi0
         psi = phi0 - theta0[rows] if on_grid else \
             np.asarray(elastica.psi_from_tip(k, setup.s0_frac, 1.0, phi0), dtype=float)
         susp = np.full(n, L_f)
@@ -206,18 +218,19 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
         l = a
         s2 = s[None, :]
         flat = s2 <= l[:, None]
-        w = np.maximum(s2 - l[:, None], 0.0) / Lt[:, None]
+        w = np.maximum(s2 - l[:, None], 0.0) / Ltc
         lx, ly, lp = _local(tab, k, w)
         c, sn = np.cos(setup.phi_flat), np.sin(setup.phi_flat)
-        rx, ry = c * lx - sn * ly, sn * lx + c * ly
+        ry = sn * lx + c * ly
         x_lift = setup.x_tip + setup.sign * l
-        X = np.where(flat, setup.x_tip + setup.sign * s2, x_lift[:, None] + Lt[:, None] * rx)
-        Y = np.where(flat, h, h + Lt[:, None] * ry)
-        P = np.where(flat, setup.phi_flat, setup.phi_flat + lp)
+        gx = np.where(flat[:, -1], setup.x_tip + setup.sign * s[-1], x_lift + Lt * (c * lx[:, -1] - sn * ly[:, -1]))
+        x0 = np.where(flat[:, 0], setup.x_tip + setup.sign * s[0], x_lift + Lt * (c * lx[:, 0] - sn * ly[:, 0]))
+        p_off = setup.phi_flat
         psi = np.asarray(setup.phi_flat, dtype=float) - theta0[rows] if on_grid else \
             np.asarray(elastica.psi_from_tip(k, setup.s0_frac, 1.0, setup.phi_flat), dtype=float)
         susp = L_f - l
-    gx, gy, gp = X[:, -1].copy(), Y[:, -1].copy(), P[:, -1].copy()
+    gy = h + Lt * ry[:, -1]
+    gp = p_off + lp[:, -1]
     # batch_codes' checks in its order; a configuration's code is the first that fails, so the
     # masks are laid down last to first
     d = np.remainder(psi - job.surface.normal_angle + np.pi, 2 * np.pi) - np.pi
@@ -229,13 +242,14 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
     bad_st = ~(susp < cpc * Lt)
     si = tab.si_ratio[np.minimum(rows + off.astype(int), len(tab.ks) - 1)]
     bad_si = ~(susp < si * Lt)
-    bad_turn = P.max(axis=1) - P.min(axis=1) > tol.max_turn + 1e-9
+    bad_turn = (p_off + lp.max(axis=1)) - (p_off + lp.min(axis=1)) > tol.max_turn + 1e-9
     r_min = tol.bend_radius_factor * job.dlo.thickness
     kap = tab.max_curvature(k, susp / Lt) / Lt
     bad_bend = kap * r_min * (1.0 + 1e-4) > 1.0
-    bad_pen = Y.min(axis=1) < h - 0.5 * C.PEN_TOL
+    y_min = h + Lt * ry.min(axis=1) if pos else (h + Ltc * ry).min(axis=1)
+    bad_pen = y_min < h - 0.5 * C.PEN_TOL
     depth = h - (gy - susp * np.sin(gp))
-    need = C.anchor_need(L_f, gx - susp * np.cos(gp) - X[:, 0], gp, tol)      # C.straight_offset
+    need = C.anchor_need(L_f, gx - susp * np.cos(gp) - x0, gp, tol)      # C.straight_offset
     bad_anchor = (need > 0.0) & (depth < need + C.SEARCH_MARGIN)
     if on_grid:
         sg = k4[rows] / Lt                                                    # elastica.sigma
@@ -260,8 +274,13 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
     if len(live):
         later = np.zeros(len(live), dtype=np.int8)
         np.copyto(later, C.TILT, where=bad_tilt[live])
-        shp = np.stack([X[live], Y[live], P[live]], axis=-1)
-        np.copyto(later, C.FINGERS, where=C._strip_in_gripper(shp, gg, thk))
+        if stage == 2:
+            X = setup.x_tip + Ltc[live] * (c[live] * lx[live] - sn[live] * ly[live])
+        else:
+            X = np.where(flat[live], setup.x_tip + setup.sign * s2,
+                         x_lift[live, None] + Ltc[live] * (c * lx[live] - sn * ly[live]))
+        Y = h + Ltc[live] * ry[live]
+        np.copyto(later, C.FINGERS, where=_strip_in_gripper(X, Y, gx[live], gy[live], gp[live], gg, thk))
         code[live] = later
         live = live[later == C.OK]
     else:
@@ -270,11 +289,8 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
         t = np.stack([np.cos(gp[live]), np.sin(gp[live])], axis=-1)
         pts = np.stack([gx[live], gy[live]], axis=-1) + gg.tcp_depth * t
         bT = _base_T_tray(tuple(geom.base_T_tray))
-        p = setup.job.plane
-        yaw = np.full(len(live), p.yaw)
-        ex = np.stack([np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)], axis=-1)
+        ex, origin = _plane_axes(setup.job.plane)
         ey = np.array([0.0, 0.0, 1.0])
-        origin = np.tile(setup.plane_frame(), (len(live), 1))[:, :3]
         p_tray = origin + pts[:, 0:1] * ex + pts[:, 1:2] * ey
         z_tray = -(t[:, 0:1] * ex + t[:, 1:2] * ey)
         pb = p_tray @ bT[:3, :3].T + bT[:3, 3]
@@ -286,6 +302,44 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
         np.copyto(later, C.WORKSPACE, where=np.any(pb < box[:3], axis=1) | np.any(pb > box[3:], axis=1))
         code[live] = later
     return code, low, np.stack([gx, gy, gp], axis=-1)
+
+
+def _strip_in_gripper(X, Y, gx, gy, gp, gg, thickness: float) -> np.ndarray:
+    """constraints._strip_in_gripper on the shape's (X, Y) rows and exit poses (gx, gy, gp), the
+    same arithmetic: (N,) True where a sample but the exit point is inside a finger pad or the
+    body. A sample can be inside only with its along-exit coordinate in (-r, fl + bl + r) and its
+    across one within the widest part: the three regions are tested on those samples alone."""
+    t0, t1 = np.cos(gp)[:, None], np.sin(gp)[:, None]
+    dx = X[:, :-1] - gx[:, None]
+    dy = Y[:, :-1] - gy[:, None]
+    a = dx * t0 + dy * t1
+    r = 0.5 * thickness
+    fl, fw, bl, br = gg.finger_length, gg.finger_width, gg.body_length, gg.body_radius
+    near = (a > -r) & (a < fl + bl + r)
+    ri, ci = np.nonzero(near)
+    if len(ri) == 0:
+        return np.zeros(len(X), dtype=bool)
+    a = a[ri, ci]
+    dxn, dyn = dx[ri, ci], dy[ri, ci]
+    b = -dxn * t1[ri, 0] + dyn * t0[ri, 0]
+    ab = np.abs(b)
+    pad = (a > -r) & (a < fl + r) & (ab > 0.5 * thickness) & (ab < 0.5 * thickness + fw + r)
+    gap = (a > 0) & (a < fl + r) & (ab <= 0.5 * thickness)
+    body = (a > fl - r) & (a < fl + bl + r) & (ab < br + r)
+    out = np.zeros(len(X), dtype=bool)
+    out[ri[pad | gap | body]] = True
+    return out
+
+
+@lru_cache(maxsize=16)
+def _plane_axes(plane):
+    """The placement plane's x axis and origin in the tray frame, (1, 3) each (stages.tcp_poses'
+    rows, which are the same for every configuration)."""
+    ex = np.stack([np.cos(np.full(1, plane.yaw)), np.sin(np.full(1, plane.yaw)), np.zeros(1)], axis=-1)
+    origin = np.array([[plane.x, plane.y, plane.z]])
+    ex.flags.writeable = False
+    origin.flags.writeable = False
+    return ex, origin
 
 
 @lru_cache(maxsize=8)
