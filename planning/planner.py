@@ -91,6 +91,12 @@ class PlannerSettings:
     # Off: only the found path's edges are checked (densely, with local detours and re-searches);
     # the same ends on the bundled jobs and the sweep in ~2/3 of the time (bench/planning.py).
     eager_edges: bool = False
+    # A re-search after a lazy edge repair repeats the search before it up to the first expansion
+    # that the new block changes (same starts, costs, goal level, budget and blocked nodes): that
+    # prefix is replayed from the previous search's record of pushes instead of recomputed (the
+    # goal test still runs on every expansion). The same plan either way (tests/test_elastica.py);
+    # off: every search from scratch (bench/planning.py's baseline).
+    search_replay: bool = True
     # Stage III to the end (issue 13 item 3). The valid stage III set splits in two: tall arcs (the
     # suspended part spans most of a half period of L~, the strip curls up and back into the
     # fingers: high contact force, ~EI / L~^2, and the fingers stay high) and low arcs (suspended
@@ -187,9 +193,28 @@ class _Search:
         codes, fh = C.batch_codes(self.p.setup, b, self.p.settings.tol, self.p.tcp_offset, with_fingers=True)
         return codes, fh, b.gripper
 
+    def _replay_log(self, starts, start_g, budget):
+        """(record of the previous search, keys whose expansion differs now) when this search must
+        repeat it up to some expansion (PlannerSettings.search_replay), else (None, None). A search
+        is a function of its starts, their costs, the goal level, the budget, the blocked nodes
+        (their codes) and the blocked edges; the goal test runs live. Only the edges blocked since
+        change an expansion, and only that of their source key."""
+        s = self.p.settings
+        ident = (tuple(starts), tuple(start_g), getattr(self, "c_goal", None), budget, s.weight,
+                 frozenset(self.blocked))
+        prev = getattr(self, "_last_run", None)
+        self._run_ident = ident
+        if not s.search_replay or s.time_limit is not None or prev is None or prev[0] != ident \
+                or not prev[1] <= self.blocked_edges:
+            return None, None
+        return prev[2], {a for a, _ in self.blocked_edges - prev[1]}
+
     def run(self, starts: list[tuple], start_g: list[float], budget: int | None = None) -> list:
         self.evaluate(starts)
         w = self.p.settings.weight
+        prev, dirty = self._replay_log(starts, start_g, budget)
+        log = []                      # per expansion: (key, its pushes (n, g, f, h)) for the next search
+        self._last_run = (self._run_ident, frozenset(self.blocked_edges), log)
         heap = []
         g = {}
         parent = {}
@@ -229,6 +254,20 @@ class _Search:
             if limit is not None and expansions % 64 == 0 and time.perf_counter() - t_start > limit:
                 self.cut_by_time = True
                 break
+            if prev is not None:
+                # the same state as the previous search at this expansion: its pushes, unless an
+                # edge blocked since leaves this key (from here on the search is new)
+                e = prev[expansions - 1] if expansions <= len(prev) else None
+                if e is not None and e[0] == key and key not in dirty:
+                    for n, gn, f, hn in e[1]:
+                        g[n] = gn
+                        parent[n] = key
+                        heapq.heappush(heap, (f, hn, next(tie), n))
+                    log.append(e)
+                    continue
+                prev = None
+            pushes = []
+            log.append((key, pushes))
             be = self.blocked_edges
             nb = [n for n in self.neighbours(key) if n not in closed and (not be or (key, n) not in be)]
             self.evaluate(nb)
@@ -247,7 +286,10 @@ class _Search:
                 if gn < g.get(n, np.inf):
                     g[n] = gn
                     parent[n] = key
-                    heapq.heappush(heap, (gn + w * float(hn), float(hn), next(tie), n))
+                    hn = float(hn)
+                    f = gn + w * hn
+                    heapq.heappush(heap, (f, hn, next(tie), n))
+                    pushes.append((n, gn, f, hn))
         self.expansions = expansions
         self.fail_where = best[1] if best else None
         self.closed, self.parent = closed, parent

@@ -174,7 +174,8 @@ def test_codes23_matches_stage_builders_and_batch_codes():
 
 def test_fast_eval_plans_and_replans_identical_to_reference():
     """A bundled job's plan and two re-plans (stage II and III states off the plan) with the
-    fast path are the reference path's, JSON for JSON (planning time aside; the smallest job:
+    fast path (fasteval.codes23, the re-searches' replayed prefix) are the reference path's
+    (stage builders + batch_codes, every search from scratch), JSON for JSON (planning time aside; the smallest job:
     bench/planning.py compares every bundled and sweep job's)."""
     import json
     from pathlib import Path
@@ -190,7 +191,7 @@ def test_fast_eval_plans_and_replans_identical_to_reference():
     job = load_job(Path(__file__).resolve().parents[1] / "config/jobs/yellow_cheese.yaml")
     out = []
     for fast in (False, True):
-        pl = Planner(job, settings=PlannerSettings(fast_eval=fast))
+        pl = Planner(job, settings=PlannerSettings(fast_eval=fast, search_replay=fast))
         plan = pl.plan()
         docs = [doc(plan)]
         for stage, i in ((2, 5), (3, 10)):
