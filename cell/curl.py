@@ -78,6 +78,16 @@ def hanging_shape(dlo, surface, curl: float, gripper, gravity_scale: float = 1.0
     return p
 
 
+def hang_offset(dlo, surface, curl: float, gravity_scale: float = 1.0) -> tuple[float, float]:
+    """(dx, dz), m: where a strip of ``curl`` hanging from a vertical gripper has its tip, less where
+    the straight strip has it (plane x, up; the rod with gravity): the planner aims the touch with
+    it (PlannerSettings.touch_offset). A curl of 0.3 rad puts the steak's tip ~23 mm over and ~2 mm up."""
+    g = (0.0, 0.0, math.pi / 2)
+    a = hanging_shape(dlo, surface, curl, g, gravity_scale)[0]
+    b = hanging_shape(dlo, surface, 0.0, g, gravity_scale)[0]
+    return float(a[0] - b[0]), float(a[1] - b[1])
+
+
 def _across(shape_xy, gripper) -> np.ndarray:
     """Signed distance of each point from the line through the gripper along its tangent, > 0 on
     the tangent's right (plane +x for a vertical gripper; a positive curl swings the tip to < 0)."""
@@ -167,6 +177,20 @@ def touch_shifted(job, tip_offset_x: float):
     hanging tip sits ``tip_offset_x`` (plane x) off the gripper's vertical, so the plan aims the
     gripper that much the other way."""
     return dataclasses.replace(job, target=dataclasses.replace(job.target, x=job.target.x - float(tip_offset_x)))
+
+
+def aimed_factory(factory, offset):
+    """A planner factory whose planners aim the touch for the curled strip: ``offset()`` gives
+    (dx, dz) (planning.planner.PlannerSettings.touch_offset), read as each planner is made (the
+    wrist turn mirrors it); the same planner where it already has that offset or no such setting."""
+    def make(job):
+        p = factory(job)
+        off = tuple(float(v) for v in offset())
+        s = getattr(p, "settings", None)
+        if s is None or not hasattr(s, "touch_offset") or off == tuple(s.touch_offset):
+            return p
+        return type(p)(job, p.geometry, p.kin, settings=dataclasses.replace(s, touch_offset=off))
+    return make
 
 
 def turned_factory(factory, geometry):

@@ -773,6 +773,9 @@ class CellRun:
         off = 0.0 if est is None or not math.isfinite(est.tip_offset) else float(est.tip_offset)
         self._touch_offset = -off if turned else off
         self._bow_decision = dec
+        if not getattr(self, "_touch_aimed", False):     # every plan from here on pins the tip where it touches
+            self._touch_aimed = True
+            self.p.planner_factory = C.aimed_factory(self.p.planner_factory, self._touch_aim)
         self._event("curl_measured", **({} if est is None else est.to_json()), decision=dec.action,
                     curl_in_plane=dec.curl_in_plane, planned_bow=dec.planned_bow, reason=dec.reason,
                     tool_turned=bool(geo is not None and geo.tool_turned), touch_offset=self._touch_offset)
@@ -945,8 +948,25 @@ class CellRun:
             return
         # where the curled tip will touch down relative to the plan's pinned tip (m, plane x): the
         # plan aims the gripper that much the other way (_touch_job)
-        plan.meta["touch_offset"] = float(getattr(self, "_touch_offset", 0.0) or 0.0) if job is not self.job else 0.0
+        # (a plan with meta.touch_return pins the tip where the curled tip touches: no offset)
+        plan.meta["touch_offset"] = (float(getattr(self, "_touch_offset", 0.0) or 0.0)
+                                     if job is not self.job and "touch_return" not in plan.meta else 0.0)
         self._start_plan(plan, cause)
+
+    def _touch_aim(self) -> tuple:
+        """(dx, dz) for PlannerSettings.touch_offset: where the curled tip hangs from the straight
+        strip's (dx as LOAD measured it, dz from the rod for the measured curl); (0, 0) where
+        ``_touch_job`` does not aim either."""
+        from cell import curl as C
+        dx = float(getattr(self, "_touch_offset", 0.0) or 0.0)
+        if abs(dx) < C.TOUCH_SHIFT_MIN:
+            return (0.0, 0.0)
+        dec = getattr(self, "_bow_decision", None)
+        curl = float(dec.curl_in_plane) if dec is not None and math.isfinite(dec.curl_in_plane) else 0.0
+        memo = self.__dict__.setdefault("_hang_memo", {})
+        if curl not in memo:
+            memo[curl] = C.hang_offset(self.job.dlo, self.job.surface, curl)[1]
+        return (dx, memo[curl])
 
     def _touch_job(self):
         """The job the plan aims with: a curled strip's tip hangs ``_touch_offset`` off the gripper's

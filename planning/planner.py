@@ -121,6 +121,17 @@ class PlannerSettings:
     # constraints.batch_codes, tests/test_elastica.py). Off: the reference path (bench/planning.py's
     # baseline, the plan-JSON equivalence test).
     fast_eval: bool = True
+    # A curled strip (cell/curl.py measures the curl at LOAD) hangs with its tip off where the
+    # straight strip's would be: touch_offset = (dx, dz), m, along the plane's x and up. The
+    # transport aims at the job's target as for a straight strip (the cell moves the target by
+    # -dx, cell/curl.touch_shifted, so that the curled tip lands on the true one); the plan pins
+    # the tip where the curled tip then touches down, dx further, goes dz deeper at the touch (the
+    # curl shortens the hanging strip), and over the first touch_return of tip roll brings the
+    # gripper onto the straight-strip poses about that tip. Pinning the tip at the target instead
+    # (where the curled tip is not) made the low arcs' soft stage II drag an agreeing curl 1.6-17 mm
+    # over the tray (rod; 0.13-0.15 mm with this, the straight strip's figure). From stage I only.
+    touch_offset: tuple = (0.0, 0.0)
+    touch_return: float = math.radians(5.0)
     out_step: float = 0.005       # m: gripper travel between output nodes
     out_rot: float = math.radians(3.0)
     # m: the transport runs this much higher and ends above the first stage II node, from which
@@ -635,8 +646,11 @@ class Planner:
     def _plan(self, obs: ObservedState, replan: bool) -> Plan:
         t0 = time.perf_counter()
         self.observed_code = None
+        dx, dz = (float(v) for v in self.settings.touch_offset) if obs.stage == 1 else (0.0, 0.0)
         if obs.base is not None and obs.stage in (2, 3):
             self.setup = S.Setup(self.job, self.geometry, tip_x=float(obs.base[0]))
+        elif dx:
+            self.setup = S.Setup(self.job, self.geometry, tip_x=self.job.target.x + dx, touch_shift=dx)
         else:
             self.setup = S.Setup(self.job, self.geometry)
         self._check_footprint()
@@ -681,7 +695,10 @@ class Planner:
                 nodes1 = nodes1 + [self._above(n23[0], self.settings.touch_lift)]
                 cfgs1 = list(cfgs1) + [cfgs1[-1]]      # (the lazy IK repair indexes nodes by cfg)
             nodes = nodes1 + n23
-            bad = self._solve_ik(nodes, q_start, pinned)
+            unchecked = set()
+            if cfgs1 and (dx or dz):
+                nodes, unchecked = self._touch_return(nodes, len(nodes1), dx, dz)
+            bad = self._solve_ik(nodes, q_start, pinned, unchecked)
             if bad is None:
                 break
             round_ += 1
@@ -721,6 +738,9 @@ class Planner:
             "stage_boundaries": _boundaries(nodes),
             "gravity": _hv.gravity_meta(self.job.dlo),
         }
+        if dx or dz:
+            meta["touch_return"] = {"offset_m": [dx, dz], "nodes": len(unchecked),
+                                    "roll_rad": float(self.settings.touch_return)}
         self._last_nodes = nodes
         return Plan(job=self.job, nodes=nodes, direction=self.job.direction, meta=meta)
 
@@ -828,6 +848,46 @@ class Planner:
         pts = _shortcut(raw, scale, valid)
         out_scale = np.array([self.settings.out_step] * 3 + [self.settings.out_rot])
         return [tuple(p) for p in _resample(pts, out_scale)]
+
+    def _touch_return(self, nodes: list, n1: int, dx: float, dz: float):
+        """(nodes, indices of the moved ones): the touch for a curled strip (PlannerSettings.
+        touch_offset). The transport's last node (above the first stage II node) moves dx the other
+        way; the stage II nodes within touch_return of roll move (dx, dz) the other way, less in
+        proportion to their roll, so the gripper presses the curled strip where its tip hangs and
+        comes back onto the planned poses about the pinned tip. Their shapes are the planned ones
+        sheared to the moved gripper (the tip stays): what the curled strip looks like, roughly; the
+        closed-form checks do not apply to them (the continuation check follows them in the rod)."""
+        out, moved = list(nodes), set()
+        sign, ramp = self.setup.sign, max(float(self.settings.touch_return), 1e-9)
+        for i in range(n1 - 1, len(nodes)):
+            n = nodes[i]
+            if n.stage == 1:
+                if i != n1 - 1 or self.settings.touch_lift <= 0.0:
+                    continue
+                f, lower = 1.0, 0.0              # the touch-lift node: hanging clear, dx over
+            elif n.stage == 2:
+                f, lower = 1.0 - min(1.0, sign * (math.pi / 2 - float(n.base[2])) / ramp), 1.0
+                if f <= 0.0:
+                    break
+            else:
+                break
+            d = np.array([-dx * f, -dz * f * lower])
+            out[i] = self._moved_node(n, d)
+            moved.add(i)
+        return out, moved
+
+    def _moved_node(self, n: S.PlanNode, d: np.ndarray) -> S.PlanNode:
+        """``n`` with the gripper moved by ``d`` (plane x, y), its shape sheared with it about the tip."""
+        import types
+        g = np.asarray(n.gripper, dtype=float).copy()
+        g[:2] += d
+        sh = np.asarray(n.shape, dtype=float).copy()
+        u = np.linspace(0.0, 1.0, len(sh))[:, None]
+        tip_fixed = n.stage != 1                  # a hanging strip moves with the gripper
+        sh[:, :2] += d * (u if tip_fixed else 1.0)
+        tcp = S.tcp_poses(self.setup, types.SimpleNamespace(gripper=g[None, :], frame=np.asarray([n.frame])))[0]
+        base = list(n.base) if tip_fixed else sh[0].tolist()
+        return dataclasses.replace(n, gripper=g.tolist(), tcp=tcp.tolist(), shape=sh, base=base, q=None)
 
     def _above(self, node: S.PlanNode, lift: float) -> S.PlanNode:
         """``node`` raised by ``lift`` (the strip hanging clear of the tray at its clamp angle), as
@@ -1137,7 +1197,7 @@ class Planner:
         return nodes
 
     # --- final checks
-    def _solve_ik(self, nodes: list, q_start: np.ndarray, pinned: bool = False):
+    def _solve_ik(self, nodes: list, q_start: np.ndarray, pinned: bool = False, unchecked=()):
         """Exact checks and IK along the path, warm-started node to node. None or (index, reason).
 
         The arm's branch is chosen at the first node: the seed q_start first, then the
@@ -1150,6 +1210,8 @@ class Planner:
         if len(memo) > 20000:
             memo.clear()
         for i, n in enumerate(nodes):
+            if i in unchecked:
+                continue
             key = (n.stage, n.k, n.Ltilde, n.l, tuple(n.base), tuple(n.gripper), tuple(n.frame), tuple(n.tcp),
                    self.setup.x_tip, self.settings.tol)
             r = memo.get(key, False)

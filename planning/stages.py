@@ -35,6 +35,10 @@ class Setup:
     job: Job
     geometry: CellGeometry
     tip_x: float | None = None      # tip x in the plane (default: the job target); replans may move it
+    # m, plane x: a curled strip's hanging tip sits this far from where the straight strip's would
+    # (PlannerSettings.touch_offset): the transport ends this much the other way, so that it
+    # touches down on the pinned tip
+    touch_shift: float = 0.0
 
     @property
     def L_f(self) -> float:
@@ -87,7 +91,8 @@ class Setup:
         """Stage I goal: gripper (x, y, z, yaw) in the tray frame with the tip on the target."""
         p = self.job.plane
         c, s = math.cos(p.yaw), math.sin(p.yaw)
-        return np.array([p.x + self.x_tip * c, p.y + self.x_tip * s, p.z + self.h + self.L_f, p.yaw])
+        x = self.x_tip - self.touch_shift
+        return np.array([p.x + x * c, p.y + x * s, p.z + self.h + self.L_f, p.yaw])
 
 
 def frame_pose(frame) -> PlanePose:

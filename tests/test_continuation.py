@@ -195,6 +195,77 @@ def test_the_world_mirrors_the_strip_when_the_wrist_turns(default):
     assert w._target_x(job) == pytest.approx(job.target.x)
 
 
+@pytest.fixture(scope="module")
+def aimed():
+    """The low-arc plan (PlannerSettings' default stage III) of the default job, aimed for an
+    agreeing curl of 0.1 rad as the cell aims it (cell/runtime.py: the job moved by the hanging
+    tip's offset, cell/curl.touch_shifted, and the touch for that tip, PlannerSettings.touch_offset),
+    and the same job aimed the old way (the job moved, the tip pinned where the gripper aims)."""
+    job = load_job(JOBS / "default.yaml")
+    rc = RecoveryConfig()
+    pj, _ = planned_job_for_length(job, job.dlo.free_length, rc)
+    curl = 0.1
+    dx, dz = C.hang_offset(job.dlo, job.surface, curl)
+    moved = C.touch_shifted(pj, dx)
+    base = PlannerSettings(touch_lift=rc.touch_lift(pj.dlo.free_length))
+    planner = Planner(moved, settings=dataclasses.replace(base, touch_offset=(dx, dz)))
+    return job, moved, planner, planner.plan(), Planner(moved, settings=base).plan(), curl, (dx, dz)
+
+
+def test_the_curled_tip_hangs_off_and_up(aimed):
+    job, *_, (dx, dz) = aimed
+    # a positive curl swings the tip to -x and shortens the hanging strip: ~L_f a / 2 and ~L_f a^2 / 6
+    a = 0.1 * job.dlo.free_length / job.dlo.length
+    assert -1.3 * job.dlo.free_length * a / 2 < dx < -0.7 * job.dlo.free_length * a / 2
+    assert 0.0 < dz < 1.5 * job.dlo.free_length * a * a / 6
+    mx, mz = C.hang_offset(job.dlo, job.surface, -0.1)
+    assert mx == pytest.approx(-dx, rel=1e-6) and mz == pytest.approx(dz, rel=1e-6)
+
+
+def test_the_aimed_touch_pins_the_tip_where_the_curled_tip_lands(aimed):
+    from planning import stages as S
+    job, moved, planner, plan, _, _, (dx, dz) = aimed
+    meta = plan.meta["touch_return"]
+    assert meta["offset_m"] == [dx, dz] and meta["nodes"] >= 2
+    first2 = min(i for i, n in enumerate(plan.nodes) if n.stage == 2)
+    # stage II/III pin the tip on the true target (the moved job's + dx); the transport aims as for a
+    # straight strip at the moved target: its last node hangs dx back from above the first stage II node
+    for n in plan.nodes[first2:]:
+        assert n.base[0] == pytest.approx(job.target.x, abs=0.002) and n.base[0] == pytest.approx(
+            moved.target.x + dx, abs=1e-9)
+    lift, press = plan.nodes[first2 - 1], plan.nodes[first2]
+    assert lift.stage == 1 and lift.gripper[0] == pytest.approx(press.gripper[0], abs=1e-9)
+    assert lift.gripper[1] - press.gripper[1] == pytest.approx(planner.settings.touch_lift + dz, abs=1e-9)
+    # the first stage II nodes: the closed-form gripper less (dx, dz) x (1 - roll / touch_return)
+    ramp = planner.settings.touch_return
+    seen = 0
+    for n in plan.nodes[first2:]:
+        roll = math.pi / 2 - n.base[2]
+        b = S.stage2(planner.setup, np.array([n.base[2]]), np.array([n.k]), np.array([n.Ltilde]), fast=False)
+        f = max(0.0, 1.0 - roll / ramp)
+        np.testing.assert_allclose(n.gripper[:2], b.gripper[0, :2] - f * np.array([dx, dz]), atol=1e-9)
+        assert n.shape[0][0] == pytest.approx(n.base[0], abs=1e-9)      # the tip stays, the shape shears
+        seen += f > 0.0
+        if n.stage != 2 or f <= 0.0:
+            break
+    assert seen == meta["nodes"] - 1
+    # every node has its IK (the moved ones too) and the plan stays deterministic
+    assert all(n.q is not None for n in plan.nodes)
+    again = Planner(moved, settings=planner.settings).plan()
+    assert [n.gripper for n in again.nodes] == [n.gripper for n in plan.nodes]
+
+
+def test_the_aimed_touch_keeps_an_agreeing_curl_stuck_on_the_low_arcs(aimed):
+    """Rod (gravity on): the curl the plan was aimed for keeps its bow and its tip through stage II
+    (0.15 mm, the straight strip's figure); aimed the old way the tip pinned dx off drags it (7 mm)."""
+    job, moved, _, plan, old, curl, _ = aimed
+    assert plan.meta["stage3_strategy"] == "low arc"
+    new = K.follow_case(moved, plan, K.Case("agree", curl), true_job=job)
+    assert new.branch_ok and new.slide < 0.5e-3, new.to_json()
+    was = K.follow_case(moved, old, K.Case("agree", curl), true_job=job, fail_fast=True)
+    assert was.slide > K.SLIDE_TOL, was.to_json()
+
+
 @pytest.mark.slow
 def test_dry_run_turns_the_wrist_for_an_opposing_curl_and_places(tmp_path):
     """End to end on the simulated clock: a steak curled against the default plan's bow is measured at
