@@ -187,16 +187,33 @@ class _Search:
     def heuristic(self, keys, ib) -> np.ndarray: ...
     def is_goal(self, key, i) -> bool: ...
 
-    def evaluate(self, keys: list) -> None:
+    # A search from many starts (stage II from the straight strip: every L~) expands a run of them
+    # in their order, each needing its own few neighbours: when it reaches a start, the neighbours
+    # of the next prefetch_starts starts are evaluated with its own in one batch (the codes are a
+    # function of the key alone, so the plan is the same; ``evaluated`` still counts a key when
+    # the search first asks for it).
+    prefetch_starts = 32
+
+    def evaluate(self, keys: list, prefetch: list = ()) -> None:
+        spec = self.__dict__.setdefault("_prefetched", set())
+        if spec:
+            asked = [k for k in keys if k in spec]
+            spec.difference_update(asked)
+            self.evaluated += len(asked)
         new = [k for k in keys if k not in self.info]
-        if not new:
-            return
-        codes, fh, g = self.codes(new)
-        blocked = self.blocked
-        for k, c, x, y, ph, f in zip(new, codes.tolist(), g[:, 0].tolist(), g[:, 1].tolist(), g[:, 2].tolist(),
-                                     fh.tolist()):
-            self.info[k] = (C.REACH if k in blocked else c, x, y, ph, f)
         self.evaluated += len(new)
+        extra = []
+        if prefetch:
+            asked_now = set(new)
+            extra = [k for k in dict.fromkeys(prefetch) if k not in self.info and k not in asked_now]
+        if not new and not extra:
+            return
+        codes, fh, g = self.codes(new + extra)
+        blocked = self.blocked
+        for k, c, x, y, ph, f in zip(new + extra, codes.tolist(), g[:, 0].tolist(), g[:, 1].tolist(),
+                                     g[:, 2].tolist(), fh.tolist()):
+            self.info[k] = (C.REACH if k in blocked else c, x, y, ph, f)
+        spec.update(extra)
 
     def codes(self, keys: list):
         """(codes, finger heights, gripper poses (N, 3)) of the keys' configurations."""
@@ -244,6 +261,8 @@ class _Search:
         closed = set()
         expansions = 0
         t_start = time.perf_counter()
+        start_pos = {k: i for i, k in reversed(list(enumerate(starts)))} if len(starts) > 1 else {}
+        pre_upto = 0
         while heap:
             _, h, _, key = heapq.heappop(heap)
             if key in closed:
@@ -281,7 +300,12 @@ class _Search:
             log.append((key, pushes))
             be = self.blocked_edges
             nb = [n for n in self.neighbours(key) if n not in closed and (not be or (key, n) not in be)]
-            self.evaluate(nb)
+            j = start_pos.get(key)
+            if j is not None and j >= pre_upto:
+                pre_upto = j + 1 + self.prefetch_starts
+                self.evaluate(nb, [n for k in starts[j + 1:pre_upto] for n in self.neighbours(k)])
+            else:
+                self.evaluate(nb)
             info = self.info
             nb = [n for n in nb if info[n][0] == C.OK]
             if nb and self.p.settings.eager_edges:
