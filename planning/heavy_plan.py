@@ -213,9 +213,10 @@ def node_shape(arc: Arc, setup: S.Setup) -> np.ndarray:
     L_f, sg = setup.L_f, setup.sign
     s = np.linspace(0.0, L_f, S.N_SHAPE)
     l = 0.0 if arc.stage == 2 else arc.a
-    x = np.where(s <= l, s, l + np.interp(s, arc.s, arc.x))
-    y = np.where(s <= l, 0.0, np.interp(s, arc.s, arc.y))
-    ph = np.where(s <= l, 0.0, np.interp(s, arc.s, arc.phi))
+    flat = (s <= l) if arc.stage == 3 else np.zeros(len(s), dtype=bool)   # stage II: the tip's own angle
+    x = np.where(flat, s, l + np.interp(s, arc.s, arc.x))
+    y = np.where(flat, 0.0, np.interp(s, arc.s, arc.y))
+    ph = np.where(flat, 0.0, np.interp(s, arc.s, arc.phi))
     out = np.empty((S.N_SHAPE, 3))
     out[:, 0] = setup.x_tip + sg * x
     out[:, 1] = setup.h + y

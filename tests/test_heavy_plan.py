@@ -117,3 +117,66 @@ def test_a_left_job_is_the_mirror_image():
     a, b = hp.node_shape(arc, setup_r), hp.node_shape(arc, setup_l)
     assert np.allclose(b[:, 0] - setup_l.x_tip, -(a[:, 0] - setup_r.x_tip))
     assert np.allclose(b[:, 2], math.pi - a[:, 2])
+
+
+def _rod_through(plan, job, upto: int, n_segments: int = 24):
+    """The discrete rod driven through the plan's stage II/III gripper poses up to node ``upto``."""
+    from drivers.sim.engine import make_strip
+    from drivers.sim.model_error import ModelError
+    strip = make_strip("rod", job.dlo, job.surface, ModelError(), n_segments)
+    touch = [n for n in plan.nodes if n.stage == 1][-1]
+    g0 = np.asarray(touch.gripper, dtype=float)
+    strip.reset(g0 + np.array([0.0, 0.01, 0.0]))
+    strip.update(g0)
+    prev = g0
+    for n in plan.nodes[plan.nodes.index(touch) + 1:upto + 1]:
+        g = np.asarray(n.gripper, dtype=float)
+        for f in (0.5, 1.0):
+            strip.update(prev + f * (g - prev))
+        prev = g
+    return strip.shape()[:, :2]
+
+
+@pytest.mark.parametrize("stage", [2, 3])
+def test_heavy_refinement_lands_on_the_rod_from_another_planned_node(steak_plan, stage):
+    """Perception's heavy path (vision/heavy_refine.py): the rod's true centreline (stage II mid-roll,
+    stage III mid-lay), fitted from a planned node 6 nodes off, lands on the rod within 0.5 mm and
+    beats a gravity-free result; the estimate's parameters are the fitted node's."""
+    from vision import characterize as ch
+    from vision import heavy_refine as hr
+    job = job_from_dict(STEAK_JOB)
+    idx = [i for i, n in enumerate(steak_plan.nodes) if n.stage == stage]
+    i = idx[len(idx) // 2]
+    rod = _rod_through(steak_plan, job, i)
+    seen = rod[::-1][::-1]                                   # tip first, the rod's 25 nodes
+    node = steak_plan.nodes[i - 6 if stage == 2 else i + 6]
+    if node.stage != stage:
+        node = steak_plan.nodes[idx[0] + 2]
+    ctx = ch.Context(L_f=job.dlo.free_length, surface_h=0.0, direction="right", thickness=job.dlo.thickness)
+    gf = ch.Result(stage=stage, x=np.zeros(7), shape=np.asarray(node.shape), rms=0.01, resnet_x=None,
+                   resnet_shape=None, start="plan")
+    node = dataclasses.replace(node, gripper=list(steak_plan.nodes[i].gripper))   # the robot is at node i
+    out = hr.refine(seen, node, ctx, job, gf)
+    assert isinstance(out, hr.HeavyResult) and out.rms < 0.5e-3
+    s = np.linspace(0, 1, len(rod))
+    sh = np.asarray(out.shape)
+    d = np.hypot(np.interp(s, np.linspace(0, 1, len(sh)), sh[:, 0]) - rod[:, 0],
+                 np.interp(s, np.linspace(0, 1, len(sh)), sh[:, 1]) - rod[:, 1])
+    assert float(np.mean(d)) < 0.5e-3
+    p = out.params(ctx.L_f)
+    planned_i = steak_plan.nodes[i]
+    if stage == 2:
+        assert p["base"][2] == pytest.approx(planned_i.base[2], abs=0.05)
+    else:
+        assert p["l"] == pytest.approx(planned_i.l, abs=3e-3)
+    # a gravity-free fit that explains the strip better is kept
+    good = dataclasses.replace(gf, rms=1e-6)
+    assert hr.refine(seen, node, ctx, job, good) is good
+
+
+def test_plan_nodes_carry_the_heavy_tip_angle(steak_plan):
+    """base[2] is phi(0) (the re-planner's stage II coordinate, ObservedState.from_node)."""
+    s2 = [n for n in steak_plan.nodes if n.stage == 2]
+    a = [n.base[2] for n in s2]
+    assert a[0] > 1.3 and a[-1] == pytest.approx(0.0, abs=1e-9) and all(x >= y for x, y in zip(a, a[1:]))
+    assert all(n.shape[0][2] == n.base[2] for n in s2)
