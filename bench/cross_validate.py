@@ -3,12 +3,14 @@ MuJoCo cable, node by node.
 
     .venv/bin/python bench/cross_validate.py [--jobs config/jobs/default.yaml ...] [--every 1]
         [--substeps 2] [--rest-curvature 0.0 | --curl-agree A] [--bow-agree B] [--gravity 1.0] [--json OUT.json]
+        [--mj-timestep DT] [--mj-contact K B] [--nodes N]
 
 Each job is planned as bench/plan_follow.py plans it (planning.planner.Planner with the cell's touch
 lift), then, in each engine, the strip hangs straight below the transport's last pose, the gripper
 poses of the stage II/III nodes move its clamp (``--substeps`` per node) and the fingers open. Per
 node it prints the shape distance between the engines and from each engine to the plan (max over
-the free part, mm, shapes compared at equal arclength), the tip's slide since the touch (mm), and at
+the free part, mm, shapes compared at equal arclength), the tip's slide since the touch (mm: its
+contact point's, so MuJoCo's contact sphere rolling as the tip turns is not counted), and at
 stage II nodes the bow: the signed distance of the mid-strip from the tip-gripper chord (mm, + to
 the chord's left). After the release: tip error, flat, folded. Nothing is tuned to agree and
 nothing is asserted: a disagreement is a finding (DESIGN §5: the touch is a pitchfork).
@@ -79,8 +81,11 @@ def drive(engine, job, plan, model_error, substeps, every=1, max_nodes=None, eng
         prev = g
         if i % every == 0 or i == len(nodes) - 1:
             sh = strip.shape()
+            # the tip's slide is its contact point's: the MuJoCo node is a contact sphere's centre,
+            # which rolls r da as the tip turns on the tray without slipping (mujoco_strip's doc)
+            cx = float(strip.contact_x()[0]) if hasattr(strip, "contact_x") else float(sh[0, 0])
             out.append({"node": i, "stage": int(n.stage), "xy": resample(sh[:, :2], strip.s, s101),
-                        "tip_x": float(sh[0, 0]), "slip": float(strip.slip_total)})
+                        "tip_x": float(sh[0, 0]), "tip_contact_x": cx, "slip": float(strip.slip_total)})
     held_slip = float(strip.slip_total)
     cm = np.asarray(strip.contact_mask[: strip.N + 1], dtype=bool)
     # what the fingers let go of: the bending energy stored in the strip and how much of it lies on the tray
@@ -100,7 +105,7 @@ def cross_validate(job, model_error, substeps=2, every=1, engines=ENGINES, max_n
     nodes = [n for n in plan.nodes if n.stage >= 2]
     runs = {e: drive(e, job, plan, model_error, substeps, every, max_nodes, engine_kw, release) for e in engines}
     rows = []
-    first = {e: runs[e][0][0]["tip_x"] for e in engines}
+    first = {e: runs[e][0][0]["tip_contact_x"] for e in engines}
     for k, rec in enumerate(runs[engines[0]][0]):
         i = rec["node"]
         planned = np.asarray(nodes[i].shape, dtype=float)[:, :2]
@@ -108,7 +113,7 @@ def cross_validate(job, model_error, substeps=2, every=1, engines=ENGINES, max_n
         xy = {e: runs[e][0][k]["xy"] for e in engines}
         for e in engines:
             row[f"to_plan_{e}_mm"] = float(np.max(np.linalg.norm(xy[e] - planned, axis=1))) * 1e3
-            row[f"slide_{e}_mm"] = abs(runs[e][0][k]["tip_x"] - first[e]) * 1e3
+            row[f"slide_{e}_mm"] = abs(runs[e][0][k]["tip_contact_x"] - first[e]) * 1e3
             row[f"bow_{e}_mm"] = bow(xy[e]) * 1e3
         if len(engines) == 2:
             row["between_mm"] = float(np.max(np.linalg.norm(xy[engines[0]] - xy[engines[1]], axis=1))) * 1e3
@@ -169,6 +174,9 @@ def main(argv=None) -> int:
                     help="m: each job's initial bow (stress-free out-of-straightness) of B, signed the plan's way")
     ap.add_argument("--gravity", type=float, default=1.0, help="gravity_scale (model_error)")
     ap.add_argument("--damping-ratio", type=float, default=None, help="MujocoStrip damping_ratio (its default if unset)")
+    ap.add_argument("--mj-timestep", type=float, default=None, help="s: MujocoStrip timestep (its default if unset)")
+    ap.add_argument("--mj-contact", type=float, nargs=2, default=None, metavar=("K", "B"),
+                    help="the MuJoCo tray's stiffness (1/s^2) and damping (1/s) (its default if unset)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     from drivers.sim.model_error import ModelError
@@ -180,7 +188,12 @@ def main(argv=None) -> int:
         curl = args.rest_curvature if args.curl_agree is None else agreeing_curl(plan, args.curl_agree)
         b = planned_bow_sign(plan) * abs(args.bow_agree)     # initial_bow > 0 bows left of the chord
         me = ModelError(gravity_scale=args.gravity, rest_curvature=curl, initial_bow=b)
-        kw = {"mujoco": {} if args.damping_ratio is None else {"damping_ratio": args.damping_ratio}}
+        mj = {} if args.damping_ratio is None else {"damping_ratio": args.damping_ratio}
+        if args.mj_timestep is not None:
+            mj["timestep"] = args.mj_timestep
+        if args.mj_contact is not None:
+            mj["contact_stiffness"], mj["contact_damping"] = args.mj_contact
+        kw = {"mujoco": mj}
         _, rows, after = cross_validate(job, me, args.substeps, args.every, max_nodes=args.nodes, engine_kw=kw,
                                         plan=plan)
         print(f"\n== {job.name}  (gravity {args.gravity:g}, rest curvature {curl:+g} rad, initial bow {b * 1e3:+g} mm; "

@@ -74,10 +74,15 @@ resolve it at different nodes. The engine itself has no handedness: a mirrored c
 mirrored bow to 0.1 mm. A strip curled or bowed the plan's way (the cell's LOAD turn) takes the
 planned bow in both.
 
-Slip is measured on the nodes: a contact node's slip is the farthest it has moved along the tray
-from where it touched down, summed over its contact episodes (a node that lifts off and lands again
-starts a new one); under ``SLIP_RESOLUTION`` it is the contacts' own compliance and counts as none.
-A path length would book the pressed tip's rocking (~0.3 mm to and fro) over and over.
+Slip is measured on the nodes: a contact node's slip is the farthest its contact point has moved
+along the tray from where it touched down, summed over its contact episodes (a node that lifts off
+and lands again starts a new one); under ``SLIP_RESOLUTION`` it is the contacts' own compliance and
+counts as none. A path length would book the pressed tip's rocking (~0.3 mm to and fro) over and
+over. The contact point, not the node: a node is the centre of a contact sphere of radius
+``NODE_RADIUS`` fixed to its segment, so a node whose segment turns by da on the tray rolls r da
+without slipping (the tip turning from vertical to flat through stage II: 0.39 mm), a length the
+rod, a line, has not. ``contact_x`` is the node's x less that rolling (x + r theta, theta its
+segment's angle accumulated since the reset), the coordinate a no-slip contact keeps.
 """
 from __future__ import annotations
 
@@ -136,10 +141,11 @@ class MujocoStrip:
 
     def __init__(self, dlo: DLO, surface: Surface, model_error: ModelError | None = None,
                  n_segments: int = 40, *, gripper=None, slip_event_threshold: float = 5e-4,
-                 timestep: float = 5e-4, max_speed: float = 0.05, max_turn_rate: float = 1.0,
+                 timestep: float = 2.5e-4, max_speed: float = 0.05, max_turn_rate: float = 1.0,
                  settle_speed: float = 5e-4, settle_time: float = 1.5, incline: float = 0.0,
                  noslip_iterations: int = 20, solver: int = 2, damping_ratio: float = 1.0,
-                 integrator: str = "discrete"):
+                 integrator: str = "discrete", contact_stiffness: float = CONTACT_STIFFNESS,
+                 contact_damping: float = CONTACT_DAMPING):
         import mujoco
         if n_segments < 4:
             raise ValueError(f"n_segments must be >= 4, got {n_segments}")
@@ -175,6 +181,9 @@ class MujocoStrip:
         # pinned tip slid at force ratios far inside the cone under implicitfast)
         self.integrator = integrator
         self.damping_ratio = float(damping_ratio)
+        if not (contact_stiffness > 0 and contact_damping > 0):
+            raise ValueError(f"contact stiffness and damping must be > 0, got {contact_stiffness}, {contact_damping}")
+        self.contact_stiffness, self.contact_damping = float(contact_stiffness), float(contact_damping)
         self.slip_event_threshold = float(slip_event_threshold)
         self.rest_angle = self._rest_angles()        # segment tangent angles (tip first) relative to the clamp
         self._build()
@@ -190,6 +199,8 @@ class MujocoStrip:
         self.release_slip = 0.0
         self.pre_release_tip = None
         self._slip_reported = 0.0
+        self._roll = np.zeros(self.M + 1)            # r * (segment turn) of each node's sphere since reset
+        self._theta_prev = None
         self._latched: set[str] = set()
         self._touched = False
         self._initialised = False
@@ -322,8 +333,11 @@ class MujocoStrip:
         # the tray, which then slid with the rolling contact (default plan: 58 mm by the end of
         # stage III). This one sinks 0.02-0.07 mm; critically damped (b = 2 sqrt k) the pressed tip
         # bounced off the tray (2 kN impacts) and jumped 1-2 mm per node; at timestep 1e-3 the loaded
-        # patch still slid 4.5 mm over the last stage III nodes, at 5e-4 0.3 mm (the default step)
-        self.contact_solref = f"-{CONTACT_STIFFNESS:g} -{CONTACT_DAMPING:g}"
+        # patch still slid 4.5 mm over the last stage III nodes, at 5e-4 0.3 mm. The step is 2.5e-4
+        # (the default): a curled strip laid by a tall-arc plan (campaign job 0, steak, curl -0.14,
+        # ~450 N at the lift-off) slid 26 mm at the end of stage III at 5e-4, 0.8 mm at 2.5e-4 and
+        # 0.9 mm at 1.25e-4 (the rod: 0.1 mm); the bowed default plan is the same at all three
+        self.contact_solref = f"-{self.contact_stiffness:g} -{self.contact_damping:g}"
         self.contact_solimp = "0.95 0.99 0.001 0.5 2"
         self._models = {}
         self._use(True)
@@ -419,6 +433,8 @@ class MujocoStrip:
         self.release_slip = 0.0
         self.pre_release_tip = None
         self._slip_reported = 0.0
+        self._roll[:] = 0.0
+        self._theta_prev = None
         self.events.clear()
         self._latched.clear()
         self._touched = False
@@ -552,10 +568,30 @@ class MujocoStrip:
         if not np.all(np.isfinite(d.qpos)):
             raise FloatingPointError("the MuJoCo strip diverged (non-finite state)")
 
+    def _node_segment(self) -> np.ndarray:
+        """(M+1,) the segment (``seg_angles`` index) each node's contact sphere is fixed to."""
+        i = np.arange(self.M + 1)
+        # held: node 0 on the tip segment, node i on segment i - 1 (body b{i-1}), node M on the fingers;
+        # released: node i on segment i, the end node on the last segment
+        return np.maximum(i - 1, 0) if self.held else np.minimum(i, self.M - 1)
+
+    def contact_x(self) -> np.ndarray:
+        """(M+1,) each node's x less its sphere's rolling since the reset (module doc): what moves
+        when a contact slips, not when it rolls."""
+        self._update_roll()
+        return self.nodes()[:, 0] + self._roll
+
+    def _update_roll(self) -> None:
+        # angle increments wrapped to (-pi, pi]: called every few steps, a segment turns far less
+        th = self.seg_angles()[self._node_segment()]
+        if self._theta_prev is not None:
+            self._roll += NODE_RADIUS * (np.mod(th - self._theta_prev + math.pi, 2 * math.pi) - math.pi)
+        self._theta_prev = th
+
     def _book_slip(self) -> None:
         """Contacts' anchors and slip (module doc); called every few steps."""
         n = self.N + 1 if self.held else self.M + 1
-        x = self.nodes()[:, 0]
+        x = self.contact_x()
         on = self._contact_nodes()
         on[n:] = False
         new = on & np.isnan(self.anchor)
@@ -660,6 +696,7 @@ class MujocoStrip:
         self.held = False
         self._use(False)
         self._set_shape(ang, tip)           # the same strip, now free (it was at rest: no velocity)
+        self._theta_prev = self.seg_angles()[self._node_segment()]     # the nodes' spheres as the free model fixes them
         self.data.time = t_sim
         self._event("release", float(self.Lf), 0.0, "gripper opened")
         self._step(50)                     # let it start moving before judging rest
