@@ -136,11 +136,11 @@ def _grid_s(L_f: float, n: int = 101) -> np.ndarray:
     return s
 
 
-def _local(tab: KTable, k, w):
+def _local(tab: KTable, kf, w):
     """stages._local(fast=True) on the interleaved table: the same gathers and blends (bit for
-    bit), np.clip's values by np.minimum/np.maximum, the between-rows blend only for off-grid k."""
+    bit), np.clip's values by np.minimum/np.maximum, the between-rows blend only for off-grid k.
+    ``kf``: the fractional table row of each k, min(max(k / K_STEP - 1, 0), nk - 1)."""
     nk = len(tab.ks)
-    kf = np.minimum(np.maximum(np.asarray(k, dtype=float) / K_STEP - 1.0, 0.0), nk - 1.0)
     r0 = np.minimum(kf.astype(int), nk - 2)
     tk = kf - r0
     tk[tk < 1e-9] = 0.0
@@ -186,12 +186,18 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
     job, geom = setup.job, setup.geometry
     L_f, h = setup.L_f, setup.h
     s = _grid_s(L_f)
-    tab = table(setup.direction)
-    rows = tab.row(k)
+    direction = setup.direction
+    tab = table(direction)
+    nk = len(tab.ks)
+    # KTable.row's, _local's and KTable.max_curvature's expressions of k, shared
+    q = k / K_STEP
+    kf = np.minimum(np.maximum(q - 1.0, 0.0), nk - 1.0)
+    rows = np.minimum(np.maximum(np.rint(q).astype(int) - 1, 0), nk - 1)
+    k_row = tab.ks[rows]
     # theta(0) and 4 K(m) per grid row: elastica's own expressions on the table's k, so a k that is
     # the grid value bit for bit takes them from there (a search node always is)
-    theta0, k4 = _row_consts(setup.direction, setup.s0_frac)
-    on_grid = bool(np.all(k == tab.ks[rows]))
+    theta0, k4 = _row_consts(direction, setup.s0_frac)
+    on_grid = bool(np.all(k == k_row))
     # Only sums and products of each sample with per-configuration constants follow, so a row's
     # extremes are the extremes' images (rounding is monotone): the checks on all 101 samples take
     # min / max of the local arrays and the full (N, 101) shape is built for the configurations
@@ -203,7 +209,7 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
     if stage == 2:
         phi0 = a
         w = s[None, :] / Ltc
-        lx, ly, lp = _local(tab, k, w)
+        lx, ly, lp = _local(tab, kf, w)
         ang = phi0[:, None]
         c, sn = np.cos(ang), np.sin(ang)
         ry = sn * lx + c * ly
@@ -219,7 +225,7 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
         s2 = s[None, :]
         flat = s2 <= l[:, None]
         w = np.maximum(s2 - l[:, None], 0.0) / Ltc
-        lx, ly, lp = _local(tab, k, w)
+        lx, ly, lp = _local(tab, kf, w)
         c, sn = np.cos(setup.phi_flat), np.sin(setup.phi_flat)
         ry = sn * lx + c * ly
         x_lift = setup.x_tip + setup.sign * l
@@ -235,7 +241,7 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
     # masks are laid down last to first
     d = np.remainder(psi - job.surface.normal_angle + np.pi, 2 * np.pi) - np.pi
     bad_fr = (np.abs(d) > math.atan(job.surface.mu) - tol.friction_margin + 1e-12) | (np.cos(d) <= 0)
-    off = np.abs(k - tab.ks[rows]) > 1e-9
+    off = np.abs(k - k_row) > 1e-9
     cpc = tab.c_pc[rows]
     if off.any():
         cpc = np.where(off, stability.c_pc_conservative(k), cpc)
@@ -244,7 +250,7 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
     bad_si = ~(susp < si * Lt)
     bad_turn = (p_off + lp.max(axis=1)) - (p_off + lp.min(axis=1)) > tol.max_turn + 1e-9
     r_min = tol.bend_radius_factor * job.dlo.thickness
-    kap = tab.max_curvature(k, susp / Lt) / Lt
+    kap = _max_curvature(tab, kf, susp / Lt) / Lt
     bad_bend = kap * r_min * (1.0 + 1e-4) > 1.0
     y_min = h + Lt * ry.min(axis=1) if pos else (h + Ltc * ry).min(axis=1)
     bad_pen = y_min < h - 0.5 * C.PEN_TOL
@@ -286,22 +292,43 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
     else:
         np.copyto(code, C.TILT, where=bad_tilt & (code == C.OK))
     if len(live):
-        t = np.stack([np.cos(gp[live]), np.sin(gp[live])], axis=-1)
-        pts = np.stack([gx[live], gy[live]], axis=-1) + gg.tcp_depth * t
+        g_phi = gp[live]
+        t0, t1 = np.cos(g_phi)[:, None], np.sin(g_phi)[:, None]
         bT = _base_T_tray(tuple(geom.base_T_tray))
         ex, origin = _plane_axes(setup.job.plane)
-        ey = np.array([0.0, 0.0, 1.0])
-        p_tray = origin + pts[:, 0:1] * ex + pts[:, 1:2] * ey
-        z_tray = -(t[:, 0:1] * ex + t[:, 1:2] * ey)
+        ey = _EY
+        p_tray = origin + (gx[live, None] + gg.tcp_depth * t0) * ex + (gy[live, None] + gg.tcp_depth * t1) * ey
+        z_tray = -(t0 * ex + t1 * ey)
         pb = p_tray @ bT[:3, :3].T + bT[:3, 3]
         zb = z_tray @ bT[:3, :3].T
-        box = np.asarray(geom.workspace, dtype=float)
+        box = _box(tuple(geom.workspace))
         later = np.zeros(len(live), dtype=np.int8)
         np.copyto(later, C.REACH, where=~C.reach_envelope(pb, zb, tcp_offset, tol.reach_margin,
                                                            2.0 * tol.wrist_margin, q1_ref))
-        np.copyto(later, C.WORKSPACE, where=np.any(pb < box[:3], axis=1) | np.any(pb > box[3:], axis=1))
+        np.copyto(later, C.WORKSPACE, where=(pb < box[:3]).any(axis=1) | (pb > box[3:]).any(axis=1))
         code[live] = later
-    return code, low, np.stack([gx, gy, gp], axis=-1)
+    grip = np.empty((n, 3))
+    grip[:, 0], grip[:, 1], grip[:, 2] = gx, gy, gp
+    return code, low, grip
+
+
+@lru_cache(maxsize=16)
+def _box(workspace: tuple) -> np.ndarray:
+    box = np.asarray(workspace, dtype=float)
+    box.flags.writeable = False
+    return box
+
+
+_EY = np.array([0.0, 0.0, 1.0])
+_EY.flags.writeable = False
+
+
+def _max_curvature(tab: KTable, kf, ratio) -> np.ndarray:
+    """KTable.max_curvature from the fractional rows ``kf`` (the same expressions)."""
+    lo = np.floor(kf + 1e-9).astype(int)
+    hi = np.minimum(np.ceil(kf - 1e-9).astype(int), len(tab.ks) - 1)
+    j = np.minimum(np.maximum(np.ceil(np.asarray(ratio, dtype=float) / tab.dw).astype(int), 0), N_W - 1)
+    return np.maximum(tab.kappa_max[lo, j], tab.kappa_max[np.maximum(hi, lo), j])
 
 
 def _strip_in_gripper(X, Y, gx, gy, gp, gg, thickness: float) -> np.ndarray:
