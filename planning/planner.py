@@ -978,11 +978,14 @@ class Planner:
         frontier = [a]
         while frontier and b not in prev:
             pairs = []
+            cands = []
             for key in frontier:
                 cand = [(key[0], key[1] + d[0], key[2] + d[1], key[3] + d[2]) for d in steps]
-                cand = [c for c in cand if c not in prev
-                        and all(lo[j] <= c[j + 1] <= hi[j] for j in range(3)) and c[2] >= 1 and c[3] >= 1]
-                srch.evaluate(cand)
+                cands.append([c for c in cand if c not in prev
+                              and all(lo[j] <= c[j + 1] <= hi[j] for j in range(3)) and c[2] >= 1 and c[3] >= 1])
+            # the layer's candidates in one batch (prev does not change within the layer)
+            srch.evaluate(list(dict.fromkeys(c for cand in cands for c in cand)))
+            for key, cand in zip(frontier, cands):
                 pairs += [(key, c) for c in cand if srch.info[c][0] == C.OK]
             if not pairs:
                 break
