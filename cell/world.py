@@ -24,6 +24,8 @@ import threading
 
 import numpy as np
 
+from drivers.gripper import width_from_pos
+from drivers.sim.strip import SimStrip
 from planning import frames
 
 GRASP_SLIP_TRAVEL = 0.05   # m of gripper travel with the strip in the air before a grasp slip
@@ -79,7 +81,12 @@ class SimWorld:
         elif event == "release" and self.grasped and not self.released:
             self.sync()
             self.released = True
-            self.strip.release(t)
+            if isinstance(self.strip, SimStrip):
+                # the cell opens the fingers fully (runtime RELEASE): the rod says whether the strip,
+                # laying itself down, sweeps into the open pads (it has no pad to hit)
+                self.strip.release(t, fingers=(self.geometry.gripper, width_from_pos(0)))
+            else:
+                self.strip.release(t)
 
     # -- geometry --------------------------------------------------------------------
     def gripper_in_plane(self) -> np.ndarray:
@@ -224,7 +231,11 @@ class SimWorld:
         release_slip = float(s.release_slip)
         slip = float(s.slip_total) - release_slip if self.released else float(s.slip_total)
         folded = bool(s.folded())
-        return {"tip_error": abs(tip_err), "tip_error_signed": tip_err, "flat": flat, "slip": slip,
+        # the free part's nodes on the tray: when the fingers opened, and now (the rod as judge)
+        laid = {"laid_before_release": float(getattr(s, "laid_before_release", math.nan)),
+                "laid_fraction": float(np.mean(np.asarray(s.contact_mask)[:getattr(s, "N", len(s.s) - 1) + 1])),
+                "finger_contact": float(getattr(s, "finger_contact", 0.0))}
+        return laid | {"tip_error": abs(tip_err), "tip_error_signed": tip_err, "flat": flat, "slip": slip,
                 "release_slip": release_slip, "slip_total": float(s.slip_total),
                 "folded": folded, "released": self.released,
                 "events": [f"{e.kind}@{e.t:.2f}s" for e in s.events][-20:],

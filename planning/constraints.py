@@ -64,7 +64,7 @@ class Tolerances:
     anchor_fallback_ramp: float = 2.0e-3  # m
     # The contact force stays this far inside the friction cone: the true strip's force differs
     # from the model's (gravity, stiffness error, a discrete contact patch) by a few degrees.
-    friction_margin: float = math.radians(5.0)
+    friction_margin: float = math.radians(10.0)
 
 
 # ---------------------------------------------------------------- single-node checks
@@ -258,6 +258,23 @@ def _outline(g: np.ndarray, geom: GripperGeometry, thickness: float) -> np.ndarr
     ], dtype=float)
     return (g[:, None, None, :2] + ab[None, :, :, 0:1] * t[:, None, None, :]
             + ab[None, :, :, 1:2] * n[:, None, None, :])
+
+
+def open_pad_penetration(points, gripper, geom: GripperGeometry, width: float, thickness: float) -> float:
+    """How deep (m) the strip's points (N, 2) reach into the finger pads opened to ``width`` at the
+    gripper pose (x, y, phi): the largest overlap across the jaw axis of a point (inflated by half
+    the strip's thickness) inside a pad's extent along the fingers; 0 where all are clear. The
+    released strip sweeps through the open fingers as it lays down (drivers/sim/strip.py
+    ``release(fingers=...)``): the pads are not an obstacle of the rod, so this says where they
+    would have been one."""
+    g = np.asarray(gripper, dtype=float)
+    t = np.array([math.cos(g[2]), math.sin(g[2])])
+    n = np.array([-t[1], t[0]])
+    d = np.asarray(points, dtype=float)[:, :2] - g[:2]
+    a, b = d @ t, np.abs(d @ n)
+    r, w = 0.5 * thickness, 0.5 * width
+    inside = (a > -r) & (a < geom.finger_length + r) & (b > w - r) & (b < w + geom.finger_width + r)
+    return float(np.max(np.where(inside, b - (w - r), 0.0), initial=0.0))
 
 
 def _strip_in_gripper(shape: np.ndarray, geom: GripperGeometry, thickness: float) -> np.ndarray:

@@ -320,3 +320,17 @@ def test_contact_force_bound_comes_from_the_food():
     from planning.validate import Fields
     with pytest.raises(ConfigError, match="crush_pressure"):
         _dlo_from(Fields(doc, "dlo", ""))
+
+
+def test_open_pad_penetration_is_the_overlap_across_the_jaw_axis():
+    geom = GripperGeometry()
+    g = (0.1, 0.05, math.pi / 2)            # vertical: pads from the exit point up, across plane x
+    w, t = 0.04, 0.006
+    clear = np.array([[0.1, 0.06], [0.1 + 0.5 * w - 0.5 * t - 1e-4, 0.07], [0.1 + 0.03, 0.04]])
+    assert C.open_pad_penetration(clear, g, geom, w, t) == 0.0      # between the pads, and below them
+    hit = np.array([[0.1 + 0.5 * w + 0.002, 0.07]])                 # 2 mm into the +x pad's face
+    assert C.open_pad_penetration(hit, g, geom, w, t) == pytest.approx(0.002 + 0.5 * t)
+    mirrored = np.array([[0.1 - 0.5 * w - 0.002, 0.07]])
+    assert C.open_pad_penetration(mirrored, g, geom, w, t) == pytest.approx(0.002 + 0.5 * t)
+    beyond = np.array([[0.1 + 0.5 * w + geom.finger_width + t, 0.07], [0.1 + 0.5 * w, 0.05 + geom.finger_length + t]])
+    assert C.open_pad_penetration(beyond, g, geom, w, t) == 0.0     # past the pad's outer face or its tip

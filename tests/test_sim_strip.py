@@ -390,3 +390,31 @@ def test_initial_bow_is_a_half_sine_imperfection_that_stays_while_held():
     np.testing.assert_allclose(g[0] - p[:, 0], b * np.sin(math.pi * sim.s / sim.Lf) ** 2, atol=5e-3 * b)
     sim.update(g + np.array([0.01, 0.0, 0.0]))
     assert g[0] + 0.01 - sim.shape()[20, 0] == pytest.approx(b, rel=0.01)
+
+
+def test_release_reports_a_strip_that_sweeps_into_the_open_fingers():
+    """The rod has no finger pads: release(fingers=...) watches the strip lay itself down through
+    where the open pads are. A vertical gripper 12 mm above the tray lets go of a strip lying forward:
+    its held end falls forward into a pad opened 4 mm past the strip, clear of one opened fully."""
+    import copy
+
+    from _cell_util import JOBS
+
+    from planning.frames import CellGeometry
+    from planning.job import load_job
+    job = load_job(JOBS / "yellow_cheese.yaml")
+    dlo = job.dlo
+    sim = SimStrip(dlo, job.surface, ModelError(), 20)
+    Lf = sim.Lf
+    sim.reset(np.array([0.0, Lf + 0.002, math.pi / 2]))
+    for f in np.linspace(0.0, 1.0, 41)[1:]:
+        sim.update(np.array([f * 0.8 * Lf, Lf + 0.002 - f * (Lf - 0.012), math.pi / 2]))
+    assert 0.5 < float(np.mean(sim.contact_mask)) < 1.0
+    geom = CellGeometry().gripper
+    narrow, wide = copy.deepcopy(sim), sim
+    narrow.release(fingers=(geom, dlo.thickness + 0.004))
+    assert narrow.finger_contact > 0.005 and "finger_contact" in [e.kind for e in narrow.events]
+    wide.release(fingers=(geom, 0.085))
+    assert wide.finger_contact == 0.0 and "finger_contact" not in [e.kind for e in wide.events]
+    assert wide.laid_before_release == pytest.approx(narrow.laid_before_release) and wide.laid_before_release < 1.0
+    assert np.all(wide.contact_mask)          # it lies down whole

@@ -50,7 +50,7 @@ _STICK_TOL = 1e-7           # m: a node must reach the surface this close to sti
 
 @dataclass(frozen=True)
 class StripEvent:
-    kind: str        # touchdown | slip | fold | snap | release
+    kind: str        # touchdown | slip | fold | snap | release | finger_contact
     t: float         # time of the update that found it (s)
     s: float         # arclength where it happened (m)
     value: float     # slip: total slip (m); fold: measure (m or rad); snap: jump (m)
@@ -138,6 +138,8 @@ class SimStrip:
         self.slip_total = 0.0
         self.release_slip = 0.0             # part of slip_total that happened while laying down
         self.pre_release_tip = None         # tip position when the fingers opened (where the roll left it)
+        self.finger_contact = 0.0           # m the released strip swept into the open fingers (release(fingers=))
+        self.laid_before_release = math.nan  # fraction of the free part's nodes on the tray when they opened
         self._slip_reported = 0.0
         self._latched: set[str] = set()
         self._touched = False
@@ -204,6 +206,8 @@ class SimStrip:
         self.slip[:] = 0.0
         self.slip_total = 0.0
         self.release_slip = 0.0
+        self.finger_contact = 0.0
+        self.laid_before_release = math.nan
         self._slip_reported = 0.0
         self.events.clear()
         self._latched.clear()
@@ -631,13 +635,31 @@ class SimStrip:
         self._check_events(self.t)
         return self.shape()
 
-    def release(self, t: float | None = None, step: float = 2e-3, max_steps: int = 600) -> np.ndarray:
+    def release(self, t: float | None = None, step: float = 2e-3, max_steps: int = 600, watch=None,
+                fingers=None) -> np.ndarray:
         """Open the gripper: the clamp goes, the strip lays itself down (overdamped flow under
-        gravity and elasticity; nodes stick where they touch down). Returns ``full_shape()``."""
+        gravity and elasticity; nodes stick where they touch down). Returns ``full_shape()``.
+        ``watch(nodes)`` is called with the node positions (M+1, 2) after every flow step.
+        ``fingers`` = (GripperGeometry, open width m): the open pads are no obstacle here, so the
+        flow is watched for them: ``finger_contact`` is how deep (m) the strip swept into them
+        (planning.constraints.open_pad_penetration; event ``finger_contact``), 0 when it laid down
+        clear of them -- a strip that would have hit a pad is reported, not laid through it."""
         self.t = float(t) if t is not None else self.t
         if not self.held:
             return self.full_shape()
         self.held = False
+        self.laid_before_release = float(np.mean(self.contact_mask[:self.N + 1]))
+        self.finger_contact = 0.0
+        if fingers is not None:
+            from planning.constraints import open_pad_penetration
+            geom, width = fingers
+            pose, inner = self.gripper.copy(), watch
+
+            def watch(nodes, inner=inner):
+                self.finger_contact = max(self.finger_contact, open_pad_penetration(
+                    nodes, pose, geom, width, self.dlo.thickness))
+                if inner is not None:
+                    inner(nodes)
         slip_held = self.slip_total
         self.pre_release_tip = self.tip_position().copy()
         self.theta[self.N:] = self.gripper[2]
@@ -659,11 +681,16 @@ class SimStrip:
                     saved[0].copy(), saved[1].copy(), saved[2].copy(), saved[3].copy(), saved[4],
                     saved[5].copy())
                 kd = kd * 4.0
+            if watch is not None:
+                watch(self.nodes())
             if moved < 1e-7:
                 break
             if moved < 0.25 * step:
                 kd = np.maximum(kd * 0.5, load / step)
         self._equilibrate()
+        if self.finger_contact > 0.0:
+            self._event("finger_contact", float(self.Lf), self.finger_contact,
+                        f"the strip swept {self.finger_contact * 1e3:.1f} mm into the open fingers")
         self.release_slip = self.slip_total - slip_held
         self._check_events(self.t)
         return self.full_shape()
