@@ -1,11 +1,11 @@
 """Does the strip take the planned bow? Every bundled job's stage II against rest curvatures.
 
     .venv/bin/python bench/continuation.py [--curls -0.3 -0.1 0 0.1 0.3] [--engine rod|mujoco]
-                                          [--jobs config/jobs/*.yaml] [--mirror] [--turn] [--bow-mm 1.0]
+                                          [--jobs config/jobs/*.yaml] [--mirror] [--turn] [--bow-mm 1.0] [--no-aim]
 
 Each job is planned as the cell plans it (LOAD's hanging length less the press margin, the
-touch lift), then its gripper poses are driven into a strip with each natural curl (gravity on,
-the nominal strip otherwise) by planning/continuation.py: the largest shape deviation from the
+touch lift; a curled row aimed for its curl as the cell aims it, unless ``--no-aim``), then its
+gripper poses are driven into a strip with each natural curl (gravity on, the nominal strip otherwise) by planning/continuation.py: the largest shape deviation from the
 planned stage II shapes (mm) and the tip's slide while held (mm). ``--mirror``: as the cell does
 with the curl LOAD measures (cell/curl.py): a curl that disagrees with the plan's bow is seen
 mirrored (the wrist turned by pi). The curl 0 row has an initial bow of either sign (``--bow-mm``).
@@ -25,14 +25,24 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
-def cell_plan(job):
-    """(planned job, plan) as the cell's LOAD and PLAN make them for the nominal strip."""
+def cell_plan(job, curl: float = 0.0):
+    """(planned job, plan) as the cell's LOAD and PLAN make them for the nominal strip; for a strip
+    of ``curl`` (rad, as LOAD measured it) aimed as the cell aims it: the job moved by the hanging
+    tip's offset (cell/curl.touch_shifted) and the touch made for that tip (PlannerSettings.
+    touch_offset, cell/runtime.py ``_touch_aim``), where the offset is one LOAD acts on."""
+    import dataclasses
+
+    from cell import curl as C
     from cell.config import RecoveryConfig
     from cell.runtime import planned_job_for_length
     from planning.planner import Planner, PlannerSettings
     rc = RecoveryConfig()
     pj, _ = planned_job_for_length(job, job.dlo.free_length, rc)
     settings = PlannerSettings(touch_lift=rc.touch_lift(pj.dlo.free_length))
+    dx, dz = C.hang_offset(job.dlo, job.surface, curl) if curl else (0.0, 0.0)
+    if abs(dx) >= C.TOUCH_SHIFT_MIN:
+        pj = C.touch_shifted(pj, dx)
+        settings = dataclasses.replace(settings, touch_offset=(dx, dz))
     return pj, Planner(pj, settings=settings).plan()
 
 
@@ -45,6 +55,8 @@ def main(argv=None) -> int:
     ap.add_argument("--stage3", action="store_true", help="compare the stage III shapes too")
     ap.add_argument("--turn", action="store_true", help="re-run a wrong bow mirrored (the cell's wrist turn)")
     ap.add_argument("--bow-mm", type=float, default=1.0, help="the straight rows' initial bow, mm")
+    ap.add_argument("--no-aim", action="store_true",
+                    help="plan every row as for a straight strip (the cell aims the touch for a measured curl)")
     args = ap.parse_args(argv)
     from planning import continuation as cont
     from planning.job import load_job
@@ -53,8 +65,8 @@ def main(argv=None) -> int:
           f"{'bow_ok':>6s} {'turned':>6s} {'s':>5s}")
     for path in args.jobs:
         job = load_job(Path(path))
-        pj, plan = cell_plan(job)
-        bow = cont.planned_bow(plan)
+        pj0, plan0 = cell_plan(job)
+        bow = cont.planned_bow(plan0)
         for curl in args.curls:
             b = args.bow_mm * 1e-3
             cases = [cont.Case(f"{curl:+.2f}", curl)] if curl else [cont.Case(f"bow {b * 1e3:+.2f} mm", 0.0, b),
@@ -63,6 +75,8 @@ def main(argv=None) -> int:
                 if args.mirror and c.rest_curvature * bow < 0:
                     c = cont.mirrored(c)
                 t0 = time.perf_counter()
+                # a curl LOAD measured (the cell then aims the touch for it) or, --no-aim, the plan as for a straight strip
+                pj, plan = (cell_plan(job, c.rest_curvature) if c.rest_curvature and not args.no_aim else (pj0, plan0))
                 r = cont.check(pj, plan, [c], turn=args.turn, engine=args.engine, true_job=job,
                                stage3=args.stage3).results[0]
                 turned = "-" if r.after_turn is None else "y" if r.turn_ok else "n"

@@ -978,10 +978,11 @@ class CellRun:
         return C.touch_shifted(self.job, off)
 
     def _plain_fallback(self) -> bool:
-        """Once: plan with the plain stage III search from here on (PlannerSettings.low_arc 0). The
-        low-arc plans roll stage II further, and a curled strip that keeps its bow there can still
-        slide past the non-slip bound (1.1-2.4 mm for the bundled jobs' agreeing 0.03-0.3 rad curls);
-        the plain plans keep it (0.0 mm). False when already plain."""
+        """Once: plan with the plain stage III search from here on (PlannerSettings.low_arc 0), a
+        last resort: with the touch aimed for the measured curl (``_touch_aim``) the low-arc plans
+        keep the bundled jobs' agreeing 0.03-0.3 rad curls stuck (0.0-0.15 mm, rod; aimed as for a
+        straight strip they slid 1.6-17 mm); the plain plans roll stage II less far. False when
+        already plain."""
         probe = self.p.planner_factory(self.job)
         if getattr(self, "_plain_planner", False) or float(getattr(probe.settings, "low_arc", 0.0)) <= 0.0:
             return False

@@ -21,9 +21,9 @@ from planning.planner import Planner, PlannerSettings, PlanningError
 
 
 def _settings(pj, rc):
-    # the plain search's plan (low_arc 0): the check's physics and verdicts are tested on it. The
-    # low-arc plans roll stage II much further (P1's stage III strategy): there an agreeing curl
-    # keeps the bow but its tip slides 1.1-2.4 mm, so the check refuses them (B1's report)
+    # the plain search's plan (low_arc 0): the check's physics and verdicts are tested on it (the
+    # figures below were measured on it). The low-arc plans (the default) are tested with the touch
+    # aimed for the curl, as the cell plans them (the ``aimed`` fixture)
     return PlannerSettings(touch_lift=rc.touch_lift(pj.dlo.free_length), low_arc=0.0)
 
 
