@@ -9,11 +9,13 @@ Targets (issue 13 item 5): a bundled job's whole plan <= 0.3 s, re-plan from sta
 p90 <= 30 ms, ``dlo-cell plan`` as a process <= 1.5 s.
 
 The baseline runs in the same process, interleaved job by job: the planner on the reference
-evaluation path (``PlannerSettings(fast_eval=False)``: stages.stage2/3 + constraints.batch_codes
-instead of fasteval.codes23), whose plans and re-plans must be the fast path's, JSON for JSON (the
-count of differing ones is printed); and ``dlo-cell plan`` as a process with the table cache off
-(DLO_CELL_CACHE=off: the tables built in the process, as before planning/tablecache.py).
-``--no-baseline`` skips it.
+path (``PlannerSettings(fast_eval=False, search_replay=False, prefetch_starts=0)``: stages.stage2/3
++ constraints.batch_codes instead of fasteval.codes23, every re-search from scratch, no batched
+start neighbourhoods), whose plans and re-plans must be the fast path's, JSON for JSON (the count of
+differing ones is printed); and ``dlo-cell plan`` as a process with the table cache off
+(DLO_CELL_CACHE=off: the tables built in the process, as before planning/tablecache.py), beside the
+imports alone (what no planning speed-up can remove). ``--no-baseline`` skips it. The last lines
+put each target beside the fast path's and the baseline's CPU figure.
 """
 from __future__ import annotations
 
@@ -125,33 +127,39 @@ def stage3_ceiling(job, force: float, n_bisect: int = 8) -> tuple[float, str]:
     return lo / st.L_f, ", ".join(C.CODES[i] for i in np.argsort(-c)[:3] if c[i] and i != C.OK)
 
 
-def process_times(root: Path, runs: int, baseline: bool = True) -> str:
+def process_times(root: Path, runs: int, baseline: bool = True) -> tuple[str, dict]:
     """`dlo-cell plan config/jobs/default.yaml` as a process (imports, tables, plan, summary),
-    wall seconds; with the table cache on, and (baseline) off, interleaved."""
+    wall seconds and CPU (user + system); with the table cache on, and (baseline) off and the
+    imports alone, interleaved. Returns the line and the CPU samples per variant."""
     import subprocess
     exe = Path(sys.executable).with_name("dlo-cell")
     cmd = [str(exe), "plan", str(root / "config/jobs/default.yaml")] if exe.exists() else \
         [sys.executable, "-m", "cell.cli", "plan", str(root / "config/jobs/default.yaml")]
+    imports = [sys.executable, "-c", "import cell.cli, cell.commands.plan, planning.job, planning.planner, "
+               "planning.ur5e, planning.plan"]
     import resource
-    out = {"cache": [], "off": []}
-    cpu = {"cache": [], "off": []}
+    out = {"cache": [], "off": [], "imports": []}
+    cpu = {"cache": [], "off": [], "imports": []}
     for _ in range(runs):
-        for variant in (("cache", "off") if baseline else ("cache",)):
+        for variant in (("cache", "off", "imports") if baseline else ("cache",)):
             env = dict(os.environ)
             if variant == "off":
                 env["DLO_CELL_CACHE"] = "off"
             r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
             t = time.perf_counter()
-            subprocess.run(cmd, cwd=root, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False)
+            subprocess.run(imports if variant == "imports" else cmd, cwd=root, env=env, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL, check=False)
             out[variant].append(time.perf_counter() - t)
             r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
             cpu[variant].append(r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime)
     line = (f"`dlo-cell plan` process: wall median {statistics.median(out['cache']):.2f} s, cpu median "
-            f"{statistics.median(cpu['cache']):.2f} s over {runs} runs (target <= 1.5 s)")
+            f"{statistics.median(cpu['cache']):.2f} s (range {min(cpu['cache']):.2f}-{max(cpu['cache']):.2f}) "
+            f"over {runs} runs (target <= 1.5 s)")
     if out["off"]:
         line += (f"; baseline (tables built in the process) wall median {statistics.median(out['off']):.2f} s, "
-                 f"cpu median {statistics.median(cpu['off']):.2f} s")
-    return line
+                 f"cpu median {statistics.median(cpu['off']):.2f} s; the imports alone cpu median "
+                 f"{statistics.median(cpu['imports']):.2f} s")
+    return line, cpu
 
 
 def main(argv=None) -> int:
@@ -192,7 +200,8 @@ def main(argv=None) -> int:
               f"for a core; cpu = this process's CPU time)")
     except OSError:
         pass
-    base_settings = None if a.no_baseline else dataclasses.replace(settings or PlannerSettings(), fast_eval=False)
+    base_settings = None if a.no_baseline else dataclasses.replace(
+        settings or PlannerSettings(), fast_eval=False, search_replay=False, prefetch_starts=0)
     differ = compared = 0
     fast_b = {2: [], 3: [], "cpu2": [], "cpu3": []}    # the fast path's re-plans of the bundled jobs
     base = {"plan": [], "plan_cpu": [], 2: [], 3: [], "cpu2": [], "cpu3": []}
@@ -265,7 +274,7 @@ def main(argv=None) -> int:
         line = (f"bundled jobs' whole plan: wall median {statistics.median(w):.3f} s, max {max(w):.3f} s; "
                 f"cpu median {statistics.median(c):.3f} s, max {max(c):.3f} s (target <= 0.3 s)")
         if base["plan"]:
-            line += (f"; baseline (reference evaluation) wall median {statistics.median(base['plan']):.3f} s, "
+            line += (f"; baseline (reference path) wall median {statistics.median(base['plan']):.3f} s, "
                      f"cpu median {statistics.median(base['plan_cpu']):.3f} s")
         print(line)
     for st in (2, 3):
@@ -279,14 +288,38 @@ def main(argv=None) -> int:
                   f"median {1e3 * statistics.median(base[st]):.0f} ms, p90 {1e3 * np.percentile(base[st], 90):.0f} ms, "
                   f"cpu median {1e3 * statistics.median(base[f'cpu{st}']):.0f} ms, "
                   f"p90 {1e3 * np.percentile(base[f'cpu{st}'], 90):.0f} ms")
+    proc = None
     if a.process_runs > 0:
-        print(process_times(root, a.process_runs, baseline=base_settings is not None))
+        line, proc = process_times(root, a.process_runs, baseline=base_settings is not None)
+        print(line)
     for st in (2, 3):
         if rtimes[st]:
             print(f"re-plan from stage {'II' if st == 2 else 'III'}: {len(rtimes[st])} runs, median "
                   f"{1e3 * statistics.median(rtimes[st]):.0f} ms, p90 {1e3 * np.percentile(rtimes[st], 90):.0f} ms, "
                   f"cpu median {1e3 * statistics.median(rcpus[st]):.0f} ms, p90 {1e3 * np.percentile(rcpus[st], 90):.0f} ms "
                   f"(target p90 <= 30 ms)")
+    print()
+    print("targets (issue 13 item 5; CPU seconds of this process, bundled jobs; fast path | baseline | target):")
+    rows = []
+    if bundled_t:
+        c = [x[1] for x in bundled_t]
+        rows.append(("whole plan, median / max", f"{statistics.median(c):.3f} / {max(c):.3f} s",
+                     f"{statistics.median(base['plan_cpu']):.3f} / {max(base['plan_cpu']):.3f} s" if base["plan_cpu"]
+                     else "-", "<= 0.3 s", max(c) <= 0.3))
+    for st in (2, 3):
+        v = fast_b[f"cpu{st}"]
+        if v:
+            bv = base[f"cpu{st}"]
+            rows.append((f"re-plan from stage {'II' if st == 2 else 'III'}, median / p90",
+                         f"{1e3 * statistics.median(v):.0f} / {1e3 * np.percentile(v, 90):.0f} ms",
+                         f"{1e3 * statistics.median(bv):.0f} / {1e3 * np.percentile(bv, 90):.0f} ms" if bv else "-",
+                         "p90 <= 30 ms", np.percentile(v, 90) <= 0.030))
+    if proc and proc["cache"]:
+        rows.append(("`dlo-cell plan` process, median", f"{statistics.median(proc['cache']):.2f} s",
+                     f"{statistics.median(proc['off']):.2f} s (cache off; imports {statistics.median(proc['imports']):.2f} s)"
+                     if proc["off"] else "-", "<= 1.5 s", statistics.median(proc["cache"]) <= 1.5))
+    for what, f, b, t, ok in rows:
+        print(f"  {what:38s} {f:>18s} | {b:>40s} | {t:12s} {'met' if ok else 'NOT met'}")
     return 0
 
 

@@ -97,6 +97,12 @@ class PlannerSettings:
     # goal test still runs on every expansion). The same plan either way (tests/test_elastica.py);
     # off: every search from scratch (bench/planning.py's baseline).
     search_replay: bool = True
+    # A search from many starts (stage II from the straight strip: every L~) expands a run of them
+    # in their order, each needing its own few neighbours: when it reaches a start, the neighbours
+    # of the next prefetch_starts starts are evaluated with its own in one batch (the codes are a
+    # function of the key alone, so the plan is the same; meta.search.evaluated still counts a key
+    # when the search first asks for it). 0: none.
+    prefetch_starts: int = 32
     # Stage III to the end (issue 13 item 3). The valid stage III set splits in two: tall arcs (the
     # suspended part spans most of a half period of L~, the strip curls up and back into the
     # fingers: high contact force, ~EI / L~^2, and the fingers stay high) and low arcs (suspended
@@ -186,13 +192,6 @@ class _Search:
     def step_cost(self, a, ia, keys, ib) -> np.ndarray: ...
     def heuristic(self, keys, ib) -> np.ndarray: ...
     def is_goal(self, key, i) -> bool: ...
-
-    # A search from many starts (stage II from the straight strip: every L~) expands a run of them
-    # in their order, each needing its own few neighbours: when it reaches a start, the neighbours
-    # of the next prefetch_starts starts are evaluated with its own in one batch (the codes are a
-    # function of the key alone, so the plan is the same; ``evaluated`` still counts a key when
-    # the search first asks for it).
-    prefetch_starts = 32
 
     def evaluate(self, keys: list, prefetch: list = ()) -> None:
         spec = self.__dict__.setdefault("_prefetched", set())
@@ -301,8 +300,8 @@ class _Search:
             be = self.blocked_edges
             nb = [n for n in self.neighbours(key) if n not in closed and (not be or (key, n) not in be)]
             j = start_pos.get(key)
-            if j is not None and j >= pre_upto:
-                pre_upto = j + 1 + self.prefetch_starts
+            if j is not None and j >= pre_upto and self.p.settings.prefetch_starts > 0:
+                pre_upto = j + 1 + self.p.settings.prefetch_starts
                 self.evaluate(nb, [n for k in starts[j + 1:pre_upto] for n in self.neighbours(k)])
             else:
                 self.evaluate(nb)
