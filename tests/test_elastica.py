@@ -175,7 +175,7 @@ def test_codes23_matches_stage_builders_and_batch_codes():
 def test_fast_eval_plans_and_replans_identical_to_reference():
     """A bundled job's plan and two re-plans (stage II and III states off the plan) with the
     fast path (fasteval.codes23, the re-searches' replayed prefix) are the reference path's
-    (stage builders + batch_codes, every search from scratch), JSON for JSON (planning time aside; the smallest job:
+    (stage builders + batch_codes, every search from scratch, no batched start neighbourhoods), JSON for JSON (planning time aside; the smallest job:
     bench/planning.py compares every bundled and sweep job's)."""
     import json
     from pathlib import Path
@@ -191,7 +191,7 @@ def test_fast_eval_plans_and_replans_identical_to_reference():
     job = load_job(Path(__file__).resolve().parents[1] / "config/jobs/yellow_cheese.yaml")
     out = []
     for fast in (False, True):
-        pl = Planner(job, settings=PlannerSettings(fast_eval=fast, search_replay=fast))
+        pl = Planner(job, settings=PlannerSettings(fast_eval=fast, search_replay=fast, prefetch_starts=32 if fast else 0))
         plan = pl.plan()
         docs = [doc(plan)]
         for stage, i in ((2, 5), (3, 10)):
