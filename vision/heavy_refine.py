@@ -27,7 +27,11 @@ SAME_S_WEIGHT = 0.3
 
 
 def applies(job) -> bool:
-    """The plan for this job is a heavy one (the planner's own test)."""
+    """The plan for this job is a heavy one (the planner's own test). A job that does not give the
+    strip's material (eval-vision's jobs read from dataset labels: length, thickness, colour) was
+    not planned heavy."""
+    if not all(hasattr(job.dlo, a) for a in ("density", "width", "EI")):
+        return False
     return hv.gravity_free_refusal(job.dlo) is not None
 
 
