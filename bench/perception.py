@@ -197,7 +197,11 @@ def main() -> int:
 
     for i, (img, (job, node)) in enumerate(zip(frames, nodes)):
         for name, p in runs.items():     # interleaved: both see the same machine load
+            c0 = time.process_time()
             e = p.process(img, node, job)
+            # this process's CPU time for the frame: on a loaded host the wall clock also counts
+            # the other jobs' turns (ONNX Runtime runs on this thread: --threads 1)
+            T[name].setdefault("cpu", []).append((time.process_time() - c0) * 1000)
             for k, v in e.timings.items():
                 T[name].setdefault(k, []).append(v * 1000)
             # the judge: the simulated strip for a session's frames, else the rendered label (the node)
@@ -232,8 +236,10 @@ def main() -> int:
     for name in runs:
         if name not in ("this build", "baseline"):
             tv = np.asarray(T[name]["total"])
+            cv, c1 = np.asarray(T[name]["cpu"]), np.asarray(T["this build"]["cpu"])
             print(f"  {name} / this build: mean x{tv.mean() / t1.mean():.2f}, "
-                  f"p95 x{np.quantile(tv, 0.95) / np.quantile(t1, 0.95):.2f}")
+                  f"p95 x{np.quantile(tv, 0.95) / np.quantile(t1, 0.95):.2f}; CPU mean x{cv.mean() / c1.mean():.2f}, "
+                  f"p95 x{np.quantile(cv, 0.95) / np.quantile(c1, 0.95):.2f}")
             # equal? frame by frame, on the frames both are confident on
             ev, eb = np.asarray(err[name]) * 1000, np.asarray(err["this build"]) * 1000
             both = np.isfinite(ev) & np.isfinite(eb)

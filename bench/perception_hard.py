@@ -101,7 +101,8 @@ def main() -> int:
         seg = YoloSegmenter(Path(a.models) / "segmenter.pt", precision=a.precision)
     P = pl.Perception(None, cam, seg, regressor=rg.load(Path(a.models) / "regressor.pt", threads=1), threads=1)
     off = {"MASK_EXPLAINED_MIN": 0.0, "BAND_COVERED_MIN": 0.0, "GRIPPER_GAP_MAX_FRAC": math.inf, "END_GAP_MAX": math.inf,
-           "END_GAP_SOFT": math.inf}
+           "END_GAP_SOFT": math.inf, "END_GAP_OFF_PLAN": math.inf,
+           "END_ANGLE_OFF_PLAN": math.inf}
     limits = {k: getattr(pl, k) for k in off}
     faults = [f for f in a.faults.split(",") if f]
     if set(faults) - set(FAULTS):

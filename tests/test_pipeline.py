@@ -321,8 +321,65 @@ def _limits_off(monkeypatch):
     from vision import pipeline as pl
 
     for k, v in (("MASK_EXPLAINED_MIN", 0.0), ("BAND_COVERED_MIN", 0.0), ("GRIPPER_GAP_MAX_FRAC", math.inf),
-                 ("END_GAP_MAX", math.inf), ("END_GAP_SOFT", math.inf)):
+                 ("END_GAP_MAX", math.inf), ("END_GAP_SOFT", math.inf), ("END_GAP_OFF_PLAN", math.inf),
+                 ("END_ANGLE_OFF_PLAN", math.inf)):
         monkeypatch.setattr(pl, k, v)
+
+
+def test_a_shape_off_the_plan_whose_end_misses_the_fingers_is_not_the_held_strip():
+    """The checks as numbers (vision.pipeline.unexplained): a look-alike fitted with the fingers'
+    anchor ends a few mm from them (held-out frames: 6-13 mm, off by 11-19 mm) on a shape that is
+    not the plan's (another stage, a short centreline); a right shape off the plan ends <= 2.3 mm
+    from them, and on the plan's shape the loose limits stay (a dry run's loop: up to 3.5 mm)."""
+    from vision import pipeline as pl
+    from vision.explain import Explained
+
+    def x(end_gap, gripper_gap=0.0005, end_angle=0.01):
+        return Explained(1.0, 1.0, 0.8, gripper_gap, end_gap, 2.0, end_angle)
+
+    t, L = 0.005, 0.135
+    assert pl.off_plan(2, 2, 0.134, L) == ""
+    assert pl.off_plan(1, 3, 0.134, L) == "stage 1 where the plan has 3"
+    short = pl.off_plan(1, 1, 0.122, L)
+    assert "90 % of the strip" in short and "stage" not in short
+    assert "stage 1 where the plan has 2 and a centreline" in pl.off_plan(1, 2, 0.12, L)
+    # the same 6 mm end gap: the plan's shape is explained, an off-plan one is not
+    assert pl.unexplained(x(0.006), t, L) == []
+    assert pl.unexplained(x(0.006), t, L, pl.off_plan(2, 2, 0.134, L)) == []
+    why = pl.unexplained(x(0.006), t, L, pl.off_plan(1, 2, 0.134, L))
+    assert len(why) == 1 and "6.0 mm from the fingers on stage 1 where the plan has 2" in why[0]
+    assert pl.unexplained(x(0.0046), t, L, short) and not pl.unexplained(x(0.0023), t, L, short)
+    # the fingers unknown (no anchor): nan gaps never refuse
+    assert pl.unexplained(x(math.nan, math.nan, math.nan), t, L, short) == []
+    # the fingers clamp the strip: an estimate of another shape than the plan's leaving them at
+    # another angle is not the held strip (a look-alike 14.5 mm off ended 2.2 mm from them, 0.77 rad
+    # off their angle); on the plan's shape the loop's touch frames reach 0.29 rad: no limit
+    assert pl.unexplained(x(0.0022, 0.003, 0.06), t, L, short) == []
+    why = pl.unexplained(x(0.0022, 0.003, 0.77), t, L, short)
+    assert len(why) == 1 and "0.77 rad off their angle on a centreline 90 % of the strip" in why[0]
+    assert pl.unexplained(x(0.0022, 0.003, 0.77), t, L, "") == []
+
+
+def test_explain_measures_the_estimates_angle_at_the_fingers():
+    """end_angle: the estimate's tangent at its gripper end against the fingers' angle (wrapped)."""
+    import cv2
+
+    from vision.explain import explain
+
+    sh = np.asarray(NODE2.shape, float)
+    t = JOB.dlo.thickness
+    m = np.zeros((CAM.height, CAM.width), np.uint8)
+    px = CAM.project(sh[:, :2])
+    cv2.polylines(m, [np.round(px).astype(np.int32).reshape(-1, 1, 2)], False, 1,
+                  max(1, round(t / CAM.metres_per_pixel(sh[50, :2]))))
+    args = {"width_m": t, "hide_m": 1.5 * t + 0.003, "tol_m": 0.5 * t + 0.002}
+    g = np.asarray(NODE2.gripper, float)
+    assert explain(m.astype(bool), CAM, sh, gripper_xy=g, **args).end_angle < 1e-6   # the plan: clamped
+    turned = g.copy()
+    turned[2] += 2 * np.pi - 0.4                                                      # wraps to -0.4
+    assert explain(m.astype(bool), CAM, sh, gripper_xy=turned, **args).end_angle == pytest.approx(0.4, abs=1e-9)
+    assert math.isnan(explain(m.astype(bool), CAM, sh, gripper_xy=g[:2], **args).end_angle)   # no angle given
+    assert math.isnan(explain(m.astype(bool), CAM, sh[:, :2], gripper_xy=g, **args).end_angle)
 
 
 def test_the_estimate_must_explain_the_mask_band_centreline_and_fingers():

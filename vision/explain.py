@@ -13,7 +13,9 @@ image, each in the camera's own pixels:
   camera sees no strip was extrapolated, not seen. ``iou`` of the band and the mask is reported.
 - the fingers: the gripper holds the strip, so the mask must reach the fingers' projection
   (``gripper_gap``, metres in the plane from the fingers to the nearest mask pixel), and the
-  estimate's gripper end must be at the fingers (``end_gap``).
+  estimate's gripper end must be at the fingers (``end_gap``) and leave them along the fingers'
+  own angle (``end_angle``: the fingers clamp the strip, so its tangent there is theirs; a
+  look-alike that the fit bends to reach the fingers arrives at another angle).
 
 Pure functions of the mask, the camera and the estimate (numbers, no decisions): vision.pipeline
 turns them into confidence with its limits.
@@ -34,12 +36,13 @@ class Explained:
     gripper_gap: float         # m, fingers' projection to the nearest mask pixel, in the plane (nan: not known)
     end_gap: float             # m, the estimate's gripper end to the fingers, in the plane (nan: not known)
     tol_px: float              # the tolerance the band and the mask were grown by
+    end_angle: float = math.nan  # rad, |estimate's tangent at the gripper end - the fingers' angle| (nan: not known)
 
     def as_dict(self) -> dict:
         return {k: (round(float(v), 4) if math.isfinite(v) else float(v)) for k, v in asdict(self).items()}
 
 
-NOT_EXPLAINED = Explained(0.0, 0.0, 0.0, math.inf, math.inf, 0.0)
+NOT_EXPLAINED = Explained(0.0, 0.0, 0.0, math.inf, math.inf, 0.0, math.inf)
 
 
 def _polyline(img: np.ndarray, px: np.ndarray, width: float) -> None:
@@ -54,7 +57,8 @@ def explain(mask: np.ndarray, camera, shape_xy: np.ndarray, width_m: float, grip
             tol_m: float, box=None, far_m: float = 0.05) -> Explained:
     """How well the estimated shape ``shape_xy`` ((N, 2+) plane metres, tip first, the gripper end
     last, evenly spaced in arclength) explains the full-frame ``mask``; ``gripper_xy`` the fingers in
-    the plane (None: not known, the finger checks give nan). ``width_m``: the strip's
+    the plane, (x, y, phi) with the fingers' angle (None: not known, the finger checks give nan;
+    no angle, or a shape without its tangent column: ``end_angle`` nan). ``width_m``: the strip's
     width in the plane; ``hide_m``: the stretch next to the fingers that they may hide; ``tol_m``:
     how far the mask may lie from the band (blur, the mask's own pixel error); ``box``: the region
     (x0, y0, x1, y1) px that holds the mask, where the drawing is done (the mask's box when None);
@@ -65,10 +69,15 @@ def explain(mask: np.ndarray, camera, shape_xy: np.ndarray, width_m: float, grip
 
     mask = np.asarray(mask, bool)
     H, W = mask.shape
-    shp = np.asarray(shape_xy, float)[:, :2]
+    shp3 = np.asarray(shape_xy, float)
+    shp = shp3[:, :2]
     # without the fingers' pose (the strip is not where the plan holds it) the band alone is judged
     known = gripper_xy is not None
-    g = np.asarray(gripper_xy if known else shp[-1], float).reshape(-1)[:2]
+    g3 = np.asarray(gripper_xy if known else shp[-1], float).reshape(-1)
+    g = g3[:2]
+    end_angle = math.nan
+    if known and len(g3) >= 3 and shp3.shape[1] >= 3:
+        end_angle = abs(float((shp3[-1, 2] - g3[2] + math.pi) % (2 * math.pi) - math.pi))
     if box is None:
         box = mask_box(mask)
     if box is None or len(shp) < 2 or not np.all(np.isfinite(shp)) or not np.all(np.isfinite(g)):
@@ -122,4 +131,4 @@ def explain(mask: np.ndarray, camera, shape_xy: np.ndarray, width_m: float, grip
     end_gap = float(np.hypot(*(shp[-1] - g)))
     return Explained(mask_explained=float(explained), band_covered=float(covered), iou=float(iou),
                      gripper_gap=float(gap) if known else math.nan, end_gap=end_gap if known else math.nan,
-                     tol_px=float(tol_px))
+                     tol_px=float(tol_px), end_angle=end_angle)

@@ -50,6 +50,21 @@ GRIPPER_GAP_MAX_FRAC = 0.15
 END_GAP_MAX = 0.015           # m
 END_GAP_SOFT = 0.005          # m
 FINGER_GAP_SOFT = 0.004       # m
+# a shape that is not the plan's (another stage than the plan's, or a centreline shorter than
+# SHORT_FRAC of the strip) whose gripper end misses the fingers by more than END_GAP_OFF_PLAN is
+# not the held strip: a look-alike (a strip-coloured band beside the strip, a decoy) fitted with
+# the anchor pulling its end part of the way to the fingers. On 318 confident frames (a dry run's
+# loop, protocol and held-out renders with blur, dim light, look-alikes and decoys) the off-plan
+# ones that were right (<= 5 mm) ended <= 2.3 mm from the fingers; the 9 off by 11-19 mm, 6-13 mm
+# (the dry run's loop, plan or not: <= 3.5 mm)
+END_GAP_OFF_PLAN = 0.004      # m
+SHORT_FRAC = 0.95
+# the fingers clamp the strip: its tangent at the gripper end is the fingers' angle. Off the plan's
+# shape (as above) the right estimates (<= 5 mm; 25 of them: protocol, held-out, a dry run's loop)
+# left the fingers within 0.045 rad of it, look-alikes the fit bent to reach them (> 10 mm off)
+# mostly 0.1-2.2 rad off (one confident, 14.5 mm off, ended 2.2 mm from them at 0.77 rad). On the
+# plan's shape the loop's own frames at the touch reach 0.29 rad: no limit there
+END_ANGLE_OFF_PLAN = 0.15     # rad
 
 
 # the longest camera time a mask is carried to the next frame without the segmenter, and the
@@ -70,8 +85,9 @@ def _job_key(job) -> tuple:
             float(job.dlo.free_length), getattr(job, "direction", ""))
 
 
-def unexplained(xp: Explained, thickness: float, free_length: float) -> list[str]:
-    """The reasons a frame's estimate does not explain its image (none: it does)."""
+def unexplained(xp: Explained, thickness: float, free_length: float, off_plan: str = "") -> list[str]:
+    """The reasons a frame's estimate does not explain its image (none: it does). ``off_plan``: how
+    the estimated shape is not the plan's (another stage, a short centreline; empty: it is)."""
     out = []
     if xp.mask_explained < MASK_EXPLAINED_MIN:
         out.append(f"the estimate explains {xp.mask_explained * 100:.0f} % of the mask (another shape or "
@@ -86,7 +102,23 @@ def unexplained(xp: Explained, thickness: float, free_length: float) -> list[str
     elif xp.end_gap > END_GAP_SOFT and xp.gripper_gap > FINGER_GAP_SOFT + thickness:
         out.append(f"the estimate's gripper end {xp.end_gap * 1000:.0f} mm from the fingers and the mask "
                    f"{xp.gripper_gap * 1000:.0f} mm (not the held strip?)")
+    elif off_plan and xp.end_gap > END_GAP_OFF_PLAN:
+        out.append(f"the estimate's gripper end {xp.end_gap * 1000:.1f} mm from the fingers on {off_plan} "
+                   f"(not the held strip?)")
+    if off_plan and xp.end_angle > END_ANGLE_OFF_PLAN:
+        out.append(f"the estimate leaves the fingers {xp.end_angle:.2f} rad off their angle on {off_plan} "
+                   f"(not the held strip?)")
     return out
+
+
+def off_plan(stage: int, planned_stage: int, centreline_length: float, free_length: float) -> str:
+    """How an estimate's shape is not the plan's, in words (empty: it is the plan's)."""
+    out = []
+    if int(stage) != int(planned_stage):
+        out.append(f"stage {int(stage)} where the plan has {int(planned_stage)}")
+    if centreline_length < SHORT_FRAC * free_length:
+        out.append(f"a centreline {centreline_length / free_length * 100:.0f} % of the strip")
+    return " and ".join(out)
 
 
 @dataclass
@@ -788,7 +820,7 @@ class Perception:
                      EXPLAIN_TOL_FRAC * job.dlo.thickness + EXPLAIN_TOL_M, box,
                      far_m=2 * (GRIPPER_GAP_MAX_FRAC * L_f + job.dlo.thickness))
         tm["explain"] = time.perf_counter() - t
-        reasons += unexplained(xp, job.dlo.thickness, L_f)
+        reasons += unexplained(xp, job.dlo.thickness, L_f, off_plan(res.stage, node.stage, L_obs, L_f))
         if self.regressor is not None and res.resnet_x is None:
             reasons.append("regressor output not finite (refined from the plan)")
         # confidence: the fit must explain the centreline to a fraction of the strip thickness,
