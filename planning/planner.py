@@ -1304,11 +1304,12 @@ class Planner:
         """Smallest margin of each constraint over the plan (SI units; positive = satisfied)."""
         job, st = self.job, self.setup
         mu = math.atan(job.surface.mu) - self.settings.tol.friction_margin
-        stab, fric, fing, pen = [], [], [], []
+        stab, fric, pen = [], [], []
         from planning.stability import c_pc_conservative
+        # every node's lowest finger corner in one batch (C.finger_height is elementwise per row)
+        fing = (C.finger_height(np.array([n.gripper for n in nodes], dtype=float).reshape(-1, 3), self.geometry.gripper,
+                                job.dlo.thickness, st.h) - job.clearance).tolist() if nodes else []
         for n in nodes:
-            fing.append(float(C.finger_height(n.gripper, self.geometry.gripper, job.dlo.thickness, st.h)[0])
-                        - job.clearance)
             if n.stage == 1:
                 continue
             susp = st.L_f - n.l if n.stage == 3 else st.L_f
@@ -1449,12 +1450,18 @@ def _pick_by_gripper(grip: np.ndarray, step: float, rot: float) -> list:
     """Indices of dense samples so the gripper moves at most ``step`` / ``rot`` between picks."""
     keep = [0]
     acc_d = acc_r = 0.0
+    # the per-step distance and turn of every sample at once (the same floats: np.hypot and the
+    # subtraction are elementwise), then the running sums in Python as before
+    dd = np.diff(grip[:, :2], axis=0)
+    dist = np.hypot(dd[:, 0], dd[:, 1]).tolist()
+    turn = [abs(math.remainder(x, 2 * math.pi)) for x in np.diff(grip[:, 2]).tolist()]
+    last = len(grip) - 1
     for i in range(1, len(grip)):
-        acc_d += float(np.hypot(*(grip[i, :2] - grip[i - 1, :2])))
-        acc_r += abs(math.remainder(grip[i, 2] - grip[i - 1, 2], 2 * math.pi))
-        nxt_d = acc_d + (float(np.hypot(*(grip[i + 1, :2] - grip[i, :2]))) if i + 1 < len(grip) else 0.0)
-        nxt_r = acc_r + (abs(math.remainder(grip[i + 1, 2] - grip[i, 2], 2 * math.pi)) if i + 1 < len(grip) else 0)
-        if i == len(grip) - 1 or nxt_d > step or nxt_r > rot:
+        acc_d += dist[i - 1]
+        acc_r += turn[i - 1]
+        nxt_d = acc_d + (dist[i] if i < last else 0.0)
+        nxt_r = acc_r + (turn[i] if i < last else 0)
+        if i == last or nxt_d > step or nxt_r > rot:
             keep.append(i)
             acc_d = acc_r = 0.0
     return keep
