@@ -48,6 +48,7 @@ def main(argv=None) -> int:
     ap.add_argument("--threshold", action="store_true", help="the gravity-free plan against the rod over load ratios")
     ap.add_argument("--plan", action="store_true", help="plan the job at --EI and drive the rod through it")
     ap.add_argument("--EI", type=float, default=6.5e-5)
+    ap.add_argument("--engine", default="rod", choices=("rod", "mujoco"), help="the judge of --plan")
     ap.add_argument("--perception", metavar="SESSION", help="heavy vs gravity-free perception on a session's frames")
     ap.add_argument("--every", type=int, default=3)
     ap.add_argument("--job", default=str(Path(__file__).resolve().parent.parent / "config" / "jobs" / "default.yaml"))
@@ -55,7 +56,7 @@ def main(argv=None) -> int:
     if a.threshold:
         return threshold(a.job)
     if a.plan:
-        return plan_bench(a.job, a.EI)
+        return plan_bench(a.job, a.EI, a.engine)
     if a.perception:
         return perception_bench(a.perception, a.every)
     steak = load_dlo_profile("stiff_mockup")       # the steak's geometry, the mock-up's EI first
@@ -141,7 +142,7 @@ def threshold(job_path: str) -> int:
     return 0
 
 
-def plan_bench(job_path: str, EI: float) -> int:
+def plan_bench(job_path: str, EI: float, engine: str = "rod") -> int:
     import dataclasses
 
     from cell.curl import expected_bow
@@ -166,10 +167,10 @@ def plan_bench(job_path: str, EI: float) -> int:
               f"{h['solve_cpu_s_p95'] * 1e3:.2f} ms; heavy stages {h['cpu_s']:.2f} s CPU")
     st = [n.stage for n in plan.nodes if n.stage >= 2]
     for name, curl in (("straight", 0.0), ("agreeing curl", 0.03), ("opposing curl", -0.03)):
-        r = K.follow_case(job, plan, K.Case(name, curl * expected_bow(job.direction)), stage3=True)
+        r = K.follow_case(job, plan, K.Case(name, curl * expected_bow(job.direction)), stage3=True, engine=engine)
         e = np.array(r.errors) * 1e3
         s_ = np.array(st[:len(e)])
-        print(f"  rod, {name:14s}: stage II max {e[s_ == 2].max():.2f} mm (median {np.median(e[s_ == 2]):.2f}), "
+        print(f"  {engine}, {name:14s}: stage II max {e[s_ == 2].max():.2f} mm (median {np.median(e[s_ == 2]):.2f}), "
               f"stage III max {e[s_ == 3].max():.2f} mm (median {np.median(e[s_ == 3]):.2f}), slide "
               f"{r.slide * 1e3:.2f} mm, {'kept its bow' if r.wrong_bow < 0 else f'other bow at node {r.wrong_bow}'}")
     return 0

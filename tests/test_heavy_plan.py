@@ -180,3 +180,17 @@ def test_plan_nodes_carry_the_heavy_tip_angle(steak_plan):
     a = [n.base[2] for n in s2]
     assert a[0] > 1.3 and a[-1] == pytest.approx(0.0, abs=1e-9) and all(x >= y for x, y in zip(a, a[1:]))
     assert all(n.shape[0][2] == n.base[2] for n in s2)
+
+
+def test_a_re_plan_from_a_heavy_node_continues_the_path(steak_plan):
+    """The runtime re-plans from the planned node nearest the arm (ObservedState.from_node with the
+    arm's joints): the heavy re-plan starts next to it, on the same path, and still ends in the band."""
+    from planning.plan import ObservedState
+    pl = Planner(job_from_dict(STEAK_JOB))
+    pl.plan()
+    for i in (len(steak_plan.nodes) // 2, len(steak_plan.nodes) - 25):
+        n = steak_plan.nodes[i]
+        r = pl.replan(dataclasses.replace(ObservedState.from_node(n), q=tuple(n.q)))
+        assert r.meta["from_stage"] == n.stage and r.meta["end"]["goal_reached"]
+        assert np.hypot(*(np.subtract(r.nodes[0].gripper[:2], n.gripper[:2]))) < 3e-3
+        assert r.nodes[-1].gripper == steak_plan.nodes[-1].gripper or abs(r.nodes[-1].l - steak_plan.nodes[-1].l) < 2e-3
