@@ -989,9 +989,11 @@ class Planner:
             if not pairs:
                 break
             # every candidate edge of this BFS layer densified and checked in one batch
-            segs = [_resample(np.array([cfg(key), cfg(c)]), 0.5 * scale) for key, c in pairs]
-            ok = valid(np.concatenate(segs), per_point=True)
-            ends = np.cumsum([len(x) for x in segs])
+            at = {k: cfg(k) for k in dict.fromkeys(x for pr in pairs for x in pr)}
+            dense, lens = _resample_pairs(np.array([at[key] for key, _ in pairs]), np.array([at[c] for _, c in pairs]),
+                                          0.5 * scale)
+            ok = valid(dense, per_point=True)
+            ends = np.cumsum(lens)
             edge_ok = np.logical_and.reduceat(ok, np.concatenate([[0], ends[:-1]]))
             nxt = []
             for (key, c), good in zip(pairs, edge_ok):
@@ -1444,6 +1446,22 @@ def _resample(pts: np.ndarray, scale: np.ndarray) -> np.ndarray:
         t = np.linspace(0.0, 1.0, n + 1)[1:, None]
         out.append(a + t * (b - a))
     return np.concatenate(out)
+
+
+def _resample_pairs(A: np.ndarray, B: np.ndarray, scale: np.ndarray):
+    """_resample of each two-point segment (A[i], B[i]), concatenated in order, and each one's
+    number of points: the same points (the start itself, then a + t (b - a) with _resample's t),
+    all segments at once when they take the same number of steps (a BFS layer's unit moves do)."""
+    d = B - A
+    n = np.maximum(1, np.ceil(np.max(np.abs(d) / scale, axis=1) - 1e-9)).astype(int)
+    if len(n) == 0 or np.any(n != n[0]):
+        segs = [_resample(np.array([a, b]), scale) for a, b in zip(A, B)]
+        return np.concatenate(segs), [len(x) for x in segs]
+    t = np.linspace(0.0, 1.0, int(n[0]) + 1)[1:, None]
+    out = np.empty((len(A), len(t) + 1, A.shape[1]))
+    out[:, 0] = A
+    out[:, 1:] = A[:, None, :] + t[None] * d[:, None, :]
+    return out.reshape(-1, A.shape[1]), [len(t) + 1] * len(A)
 
 
 def _pick_by_gripper(grip: np.ndarray, step: float, rot: float) -> list:
