@@ -186,6 +186,8 @@ def solve_arc(stage: int, a: float, *, EI: float, w: float, L_f: float, phi_g: f
             return _with(arc, nrm, it)
     z = np.concatenate([np.linspace(a_ang, phi_g, M + 1), np.full(M + 1, phi_g - a_ang), [1.0]])
     its = 0
+    # the weight up by at most 50 % a step (a meat-soft strip's w is 10^3-10^4 EI / L_s^3)
+    ramp = max(ramp, math.ceil(math.log(max(wb, 1e-3) / 1e-3) / math.log(1.5)) + 1)
     for wi in ([0.0] + list(np.geomspace(1e-3, wb, ramp)) if wb > 1e-3 else [wb]):
         z, nrm, it = _newton(z, a_ang, phi_g, float(wi), rxb, M)
         its += it
@@ -435,8 +437,10 @@ def plan(planner, obs, replan: bool, t0: float | None = None):
         a_from = float(obs.phi0) if setup.sign > 0 else math.pi - float(obs.phi0)
     elif obs.stage == 3:
         l_from = float(obs.l)
+    # the hanging part's boundary layer at the clamp is L_f / sqrt(load ratio) long: three intervals in it
+    M = max(M_DEFAULT, math.ceil(3.0 * math.sqrt(w * setup.L_f ** 3 / EI)))
     try:
-        path = heavy_path(setup, EI=EI, w=w, dphi=st.dphi, dl=st.dl * d.length, tol=st.tol,
+        path = heavy_path(setup, EI=EI, w=w, M=M, dphi=st.dphi, dl=st.dl * d.length, tol=st.tol,
                           max_step=HEAVY_STEP_DXYZ * st.dxyz * d.length, dl_min=st.finish_dl * d.length / 2,
                           tcp_offset=planner.tcp_offset, contact_force_limit=float(d.contact_force_limit),
                           mu=float(job.surface.mu), a_from=a_from, l_from=l_from)
@@ -472,7 +476,7 @@ def plan(planner, obs, replan: bool, t0: float | None = None):
     grav["heavy"] = {
         "model": "heavy elastica, trapezoidal collocation (planning/heavy_plan.py): tip pinned (II) or "
                  "lift-off on the tray (III), clamp angle fixed, no horizontal tray force",
-        "clamp_angle": math.pi / 2, "collocation_intervals": M_DEFAULT, "w_N_per_m": w,
+        "clamp_angle": math.pi / 2, "collocation_intervals": M, "w_N_per_m": w,
         "solves": path.solves, "solve_cpu_s_p50": float(np.percentile(ts, 50)),
         "solve_cpu_s_p95": float(np.percentile(ts, 95)), "cpu_s": heavy_cpu,
         "ended_by": path.reasons[-1] if path.reasons else "",
