@@ -63,8 +63,11 @@ class Tolerances:
     anchor_ramp_offset: float = 0.0      # m
     anchor_fallback_ramp: float = 2.0e-3  # m
     # The contact force stays this far inside the friction cone: the true strip's force differs
-    # from the model's (gravity, stiffness error, a discrete contact patch) by a few degrees.
-    friction_margin: float = math.radians(10.0)
+    # from the model's (gravity, stiffness error, a discrete contact patch) by a few degrees. (The
+    # low arcs ride this edge in stage III, k ~0.82: 10 deg took a straight strip's slide at the
+    # II -> III transition from 1.13 / 1.24 to 0.74 / 0.81 mm, rod / MuJoCo, default job, but its
+    # salmon_left dry run then FAULTed on perception's false tip slips at the end of stage III.)
+    friction_margin: float = math.radians(5.0)
 
 
 # ---------------------------------------------------------------- single-node checks
