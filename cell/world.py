@@ -231,9 +231,16 @@ class SimWorld:
         release_slip = float(s.release_slip)
         slip = float(s.slip_total) - release_slip if self.released else float(s.slip_total)
         folded = bool(s.folded())
-        # the free part's nodes on the tray: when the fingers opened, and now (the rod as judge)
-        laid = {"laid_before_release": float(getattr(s, "laid_before_release", math.nan)),
-                "laid_fraction": float(np.mean(np.asarray(s.contact_mask)[:getattr(s, "N", len(s.s) - 1) + 1])),
+        # the free part's nodes on the tray (within the flatness tolerance: a curled strip lies
+        # curled), when the fingers opened and now: the rod as the judge of how much was laid
+        tol = 1e-3 + natural
+        if isinstance(s, SimStrip):
+            hb = getattr(s, "release_heights", None)
+            before = float(np.mean(hb <= tol)) if self.released and hb is not None else math.nan
+            now = float(np.mean(s.nodes()[:s.N + 1, 1] - s.h <= tol))
+        else:
+            before, now = math.nan, float(np.mean(np.asarray(s.contact_mask)[:getattr(s, "N", len(s.s) - 1) + 1]))
+        laid = {"laid_before_release": before, "laid_fraction": now,
                 "finger_contact": float(getattr(s, "finger_contact", 0.0))}
         return laid | {"tip_error": abs(tip_err), "tip_error_signed": tip_err, "flat": flat, "slip": slip,
                 "release_slip": release_slip, "slip_total": float(s.slip_total),

@@ -649,6 +649,7 @@ class SimStrip:
             return self.full_shape()
         self.held = False
         self.laid_before_release = float(np.mean(self.contact_mask[:self.N + 1]))
+        self.release_heights = self.nodes()[:self.N + 1, 1] - self.h     # the free part when they opened
         self.finger_contact = 0.0
         if fingers is not None:
             from planning.constraints import open_pad_penetration
