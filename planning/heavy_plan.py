@@ -506,7 +506,12 @@ def plan(planner, obs, replan: bool, t0: float | None = None):
     meta = {
         "planning_time_s": time.perf_counter() - t0, "replan": replan, "from_stage": obs.stage,
         "nodes_per_stage": {str(s_): sum(1 for n in nodes if n.stage == s_) for s_ in (1, 2, 3)},
+        # stability_m is the gravity-free rule's length margin (c_PC L~ - suspended), which a heavy arc has
+        # not: its own margin is the discrete Hessian's lowest eigenvalue (scaled by L / EI, > 0 stable)
         "margins": {"stability_m": float("nan"),
+                    "stability_heavy_min_eigenvalue": min(
+                        hv.stability(hv.HeavyArc(s=a.s, x=a.x, y=a.y, phi=a.phi, kappa=a.m / EI), EI=EI, w=w)
+                        for a in path.arcs),
                     "friction_rad": min(cone - math.atan2(abs(a.R[0]), a.R[1] + w * (a.a if a.stage == 3 else 0.0))
                                         for a in path.arcs),
                     "finger_clearance_m": min(fing),
