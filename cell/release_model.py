@@ -62,17 +62,23 @@ class Compensation:
     reason: str = ""    # why not, when not
 
 
-def compensated_job(job, plan, threshold: float = 3e-4, max_shift: float = 0.01, follow_tol: float = 0.002):
+def compensated_job(job, plan, threshold: float = 3e-4, max_shift: float = 0.01, follow_tol: float = 0.002,
+                    model_error=None):
     """(the job with its target moved against the predicted release shift, Compensation).
 
     The prediction is trusted only when the model's strip followed the plan (no slip, the tip
     within ``follow_tol`` of the planned one before the release: a strip that bowed the other
     way at the press says nothing about the release) and the shift is below ``max_shift``.
+    ``model_error``: the strip the cell measured (its curl: a plan aimed for a curled strip,
+    meta.touch_return, pins the tip where that strip lands, dx past the job's target; a straight
+    model strip would touch dx off it and be dragged).
     """
     t0 = time.perf_counter()
-    s, held = follow(job, plan)
-    off, dt = s.tip_offset(job.target.x), time.perf_counter() - t0
-    roll_err = abs(float(s.pre_release_tip[0]) - job.target.x)
+    s, held = follow(job, plan, model_error=model_error)
+    aim = float(((plan.meta or {}).get("touch_return") or {}).get("offset_m", [0.0])[0])
+    ref = job.target.x + aim               # the plan's pinned tip
+    off, dt = s.tip_offset(ref), time.perf_counter() - t0
+    roll_err = abs(float(s.pre_release_tip[0]) - ref)
     why = ""
     if held > 1e-3:
         why = f"the model's strip slipped {held * 1e3:.1f} mm while rolling"

@@ -1038,7 +1038,12 @@ class CellRun:
         from cell.release_model import compensated_job
         from planning.planner import PlanningError
         try:
-            job, comp = compensated_job(self.job if aimed is None else aimed, plan)
+            dec = getattr(self, "_bow_decision", None)
+            me = None
+            if "touch_return" in (plan.meta or {}) and dec is not None and math.isfinite(dec.curl_in_plane):
+                from drivers.sim.model_error import ModelError     # the aimed plan's strip: the measured curl
+                me = ModelError(rest_curvature=float(dec.curl_in_plane))
+            job, comp = compensated_job(self.job if aimed is None else aimed, plan, model_error=me)
         except (ValueError, ArithmeticError) as e:
             self._event("release_compensation", error=f"{type(e).__name__}: {e}")
             return plan, "; release not predicted"

@@ -266,6 +266,17 @@ def test_the_aimed_touch_keeps_an_agreeing_curl_stuck_on_the_low_arcs(aimed):
     assert was.slide > K.SLIDE_TOL, was.to_json()
 
 
+def test_the_release_prediction_of_an_aimed_plan_uses_the_measured_curl(aimed):
+    """cell/release_model.compensated_job on the aimed plan with the curl the cell measured: the
+    model strip lands where the plan pins the tip (the moved target + dx) and its release shift is
+    trusted and small (a straight model strip would touch dx off and be dragged: not trusted)."""
+    from cell.release_model import compensated_job
+    job, moved, _, plan, _, curl, (dx, _) = aimed
+    shifted, comp = compensated_job(moved, plan, model_error=ModelError(rest_curvature=curl))
+    assert comp.applied and abs(comp.offset) < 0.003, comp
+    assert shifted.target.x == pytest.approx(moved.target.x - comp.offset)
+
+
 @pytest.mark.slow
 def test_dry_run_turns_the_wrist_for_an_opposing_curl_and_places(tmp_path):
     """End to end on the simulated clock: a steak curled against the default plan's bow is measured at
