@@ -198,7 +198,8 @@ class _Search:
         if spec:
             asked = [k for k in keys if k in spec]
             spec.difference_update(asked)
-            self.evaluated += len(asked)
+            # (one dropped from info since, a blocked key at a new plan, is counted below as new)
+            self.evaluated += sum(1 for k in asked if k in self.info)
         new = [k for k in keys if k not in self.info]
         self.evaluated += len(new)
         extra = []
@@ -295,8 +296,7 @@ class _Search:
                     log.append(e)
                     continue
                 prev = None
-            pushes = []
-            log.append((key, pushes))
+            pushes = []               # logged once complete (an exception leaves no partial entry)
             be = self.blocked_edges
             nb = [n for n in self.neighbours(key) if n not in closed and (not be or (key, n) not in be)]
             j = start_pos.get(key)
@@ -310,6 +310,7 @@ class _Search:
             if nb and self.p.settings.eager_edges:
                 nb = self.edge_filter(key, nb)
             if not nb:
+                log.append((key, pushes))
                 continue
             ib = [info[n] for n in nb]
             cost = self.step_cost(key, ik, nb, ib).tolist()
@@ -324,6 +325,7 @@ class _Search:
                     f = gn + w * hn
                     heapq.heappush(heap, (f, hn, next(tie), n))
                     pushes.append((n, gn, f, hn))
+            log.append((key, pushes))
         self.expansions = expansions
         self.fail_where = best[1] if best else None
         self.closed, self.parent = closed, parent
