@@ -262,7 +262,7 @@ class _Search:
         expansions = 0
         t_start = time.perf_counter()
         start_pos = {k: i for i, k in reversed(list(enumerate(starts)))} if len(starts) > 1 else {}
-        pre_upto = 0
+        pre_upto, last_j = 0, None
         while heap:
             _, h, _, key = heapq.heappop(heap)
             if key in closed:
@@ -299,8 +299,11 @@ class _Search:
             pushes = []               # logged once complete (an exception leaves no partial entry)
             be = self.blocked_edges
             nb = [n for n in self.neighbours(key) if n not in closed and (not be or (key, n) not in be)]
+            # only in a run of starts taken in order (the straight strip's L~): a re-plan's few
+            # snapped starts are left to the search, which mostly goes on from the first
             j = start_pos.get(key)
-            if j is not None and j >= pre_upto and self.p.settings.prefetch_starts > 0:
+            streak, last_j = j is not None and j - 1 == last_j, j
+            if streak and j >= pre_upto and self.p.settings.prefetch_starts > 0:
                 pre_upto = j + 1 + self.p.settings.prefetch_starts
                 self.evaluate(nb, [n for k in starts[j + 1:pre_upto] for n in self.neighbours(k)])
             else:
