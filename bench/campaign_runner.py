@@ -55,6 +55,7 @@ TIMING_KEYS = frozenset({"wall", "cpu", "worker", "plan_s"})
 SHIP_EXCLUDES = [".venv", ".git", "runs", "*.mcap", "__pycache__", ".hypothesis", ".pytest_cache",
                  "*.egg-info", ".ruff_cache"]
 FORMAT = "dlo-cell-campaign/1"
+LOCAL_START_TRIES = 3      # starts of a local Ray before its start-up timeout is the run's error
 
 
 def job_rng(seed: int, index: int, stream: int) -> np.random.Generator:
@@ -282,7 +283,19 @@ def _init_ray(workers: int, address: str | None):
         paths = [p for p in (before or "").split(os.pathsep) if p]
         os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT), *[p for p in paths if p != str(ROOT)]])
         try:
-            ray.init(address="local", num_cpus=workers, **common)
+            for attempt in range(LOCAL_START_TRIES):
+                try:
+                    ray.init(address="local", num_cpus=workers, **common)
+                    break
+                except Exception as e:  # Ray raises a bare Exception for this
+                    # Ray 2.61 waits a fixed 30 s for its raylet to register (ray/_private/node.py); on a
+                    # host loaded 6x over its cores that can run out: start it again, the same way
+                    if "timed out during startup" not in str(e) or attempt == LOCAL_START_TRIES - 1:
+                        raise
+                    ray.shutdown()
+                    print(f"campaign_runner: the local Ray did not start in time (try {attempt + 1} of "
+                          f"{LOCAL_START_TRIES}, host load {os.getloadavg()[0]:.1f}); starting it again",
+                          file=sys.stderr)
         finally:
             if before is None:
                 os.environ.pop("PYTHONPATH", None)

@@ -3,7 +3,7 @@
     .venv/bin/python bench/plan_follow.py [--n 50] [--seed 0] [--config config/mock.yaml]
         [--engine rod|mujoco] [--rest-curvature A] [--friction-scale LO HI]
         [--workers N | --address HOST:PORT] [--out runs/plan_follow.jsonl] [--resume] [--compare]
-        [--only I ...] [--draws per-job|sequential]
+        [--only I ...] [--draws per-job|sequential] [--plan-only]
 
 The same randomised jobs and model errors as ``bench/campaign.py`` (four food profiles, random
 targets, directions and start poses, model errors drawn within ``sim.bounds``, the same
@@ -14,7 +14,9 @@ onto the stage I touch, the gripper poses of the planned stage II/III nodes move
 (4 sub-steps per node), and the fingers open. What fails here fails because of the plan and the
 physics, not the closed loop: the campaign's success rate cannot exceed this. The jobs run as Ray
 tasks (bench/campaign_runner.py); ``--compare`` times the sequential loop against 1 and 2 local
-Ray workers in one run. Printed figures only; nothing is asserted.
+Ray workers in one run. ``--plan-only`` plans the jobs and drives nothing: each row names its plan
+by a digest of its nodes, so two runs (other worker counts, other machines) can be compared for
+the same plans. Printed figures only; nothing is asserted.
 """
 from __future__ import annotations
 
@@ -31,6 +33,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 ENTRY = "bench.plan_follow:run_open_loop"
+PLAN_ENTRY = "bench.plan_follow:run_plan_only"
 
 
 def load_check(job, model_error, recovery, measure_error: float):
@@ -91,6 +94,44 @@ def run_open_loop(context: dict, spec: dict) -> dict:
             **base}
 
 
+def plan_digest(plan) -> str:
+    """sha256 of the plan's nodes as the plan JSON writes them: equal digests, the same plan to the bit."""
+    import hashlib
+    import json
+    return hashlib.sha256(json.dumps([n.to_json() for n in plan.nodes], sort_keys=True).encode()).hexdigest()
+
+
+def run_plan_only(context: dict, spec: dict) -> dict:
+    """The runner's entry for ``--plan-only``: the job planned as ``run_open_loop`` plans it (LOAD's
+    length, the release compensation), no physics; its row says which plan (``digest``) the search
+    found and how far it searched, so runs on other worker counts or machines can be compared."""
+    from cell.config import RecoveryConfig
+    from cell.release_model import compensated_job
+    from drivers.sim.model_error import ModelError
+    from planning.job import job_from_dict
+    from planning.planner import Planner, PlannerSettings, PlanningError
+    job = job_from_dict(spec["job"], spec["name"])
+    planned = load_check(job, ModelError(**spec["model_error"]), RecoveryConfig(**context["recovery"]),
+                         spec["length_error"])
+    settings = PlannerSettings(touch_lift=RecoveryConfig().touch_lift(planned.dlo.free_length))
+    base = {"engine": None, "model_error": spec["model_error"], "length_error": spec["length_error"]}
+    t0 = time.perf_counter()
+    try:
+        plan = Planner(planned, settings=settings).plan()
+        if context["compensate"]:
+            moved, comp = compensated_job(planned, plan)
+            if comp.applied:
+                plan = Planner(moved, settings=settings).plan()
+    except PlanningError as e:
+        return {"ok": False, "success": False, "state": "NO_PLAN", "tip": math.nan, "why": str(e), **base}
+    search = plan.meta.get("search", {})
+    end = plan.meta.get("end", {})
+    return {"ok": True, "success": True, "state": "PLANNED", "digest": plan_digest(plan), "nodes": len(plan.nodes),
+            "expansions": search.get("expansions"), "cut_by_time": search.get("cut_by_time", []),
+            "goal": bool(end.get("goal_reached", False)), "plan_s": time.perf_counter() - t0,
+            "planned_laid_fraction": float(end.get("laid_length_m", math.nan)) / planned.dlo.free_length, **base}
+
+
 HEADER = (f"{'#':>4s} {'job':34s} {'ok':3s} {'tip_mm':>7s} {'slip_mm':>7s} {'rel_mm':>7s} {'flat':>4s} {'fold':>4s} "
           f"{'goal':>5s} {'laid':>5s} {'k0':>6s} {'plan_s':>6s}")
 
@@ -99,6 +140,10 @@ def print_row(r: dict) -> None:
     k0 = (r.get("model_error") or {}).get("rest_curvature", 0.0)
     if r.get("state") == "CRASH":
         print(f"{r['index']:4d} {r['job']:34s} CRASH {r.get('infra_error') or r.get('reason')}")
+    elif r.get("state") == "PLANNED":
+        print(f"{r['index']:4d} {r['job']:34s} planned {r['nodes']} nodes, laid {r['planned_laid_fraction']:.2f}, "
+              f"expansions {r['expansions']}, plan {r['digest'][:12]}{' CUT BY TIME' if r['cut_by_time'] else ''} "
+              f"{r['plan_s']:6.2f} s")
     elif r.get("state") == "NO_PLAN":
         print(f"{r['index']:4d} {r['job']:34s} no  planning failed: {str(r['why'])[:80]}")
     else:
@@ -149,6 +194,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--config", default=str(ROOT / "config" / "mock.yaml"))
     ap.add_argument("--no-compensation", action="store_true", help="without the release compensation")
+    ap.add_argument("--plan-only", action="store_true",
+                    help="plan the jobs only (no physics): each row names its plan by a digest, to compare runs")
     ap.add_argument("--length-error", type=float, default=0.0007,
                     help="m, LOAD's vision error on the hanging length (+/- uniform; the dry run measures ~0.7 mm)")
     cr.add_arguments(ap, str(ROOT / "runs" / "plan_follow.jsonl"))
@@ -181,7 +228,8 @@ def _main(args, cr) -> int:
                                    .uniform(-args.length_error, args.length_error))
     context = {"recovery": dataclasses.asdict(cfg.recovery), "engine": args.engine,
                "compensate": not args.no_compensation}
-    identity = {"script": "plan_follow", "seed": args.seed, "draws": args.draws, "bounds": bdoc,
+    entry = PLAN_ENTRY if args.plan_only else ENTRY
+    identity = {"script": "plan_follow" + (" --plan-only" if args.plan_only else ""), "seed": args.seed, "draws": args.draws, "bounds": bdoc,
                 "engine": args.engine, "compensate": not args.no_compensation, "length_error": args.length_error,
                 "recovery": context["recovery"]}
     out = Path(args.out)
@@ -189,11 +237,11 @@ def _main(args, cr) -> int:
         print(f"plan_follow: {note}", file=sys.stderr)
     print(HEADER)
     if args.compare:
-        stats = cr.compare(ENTRY, context, specs, out, identity, on_row=print_row)[0]
+        stats = cr.compare(entry, context, specs, out, identity, on_row=print_row)[0]
     else:
         print(f"--- {len(specs)} jobs, " + (f"Ray cluster {args.address}" if args.address else
                                            f"{workers} local Ray workers" if workers else "sequential"))
-        stats = cr.run_jobs(ENTRY, context, specs, workers=workers, address=args.address, out=out,
+        stats = cr.run_jobs(entry, context, specs, workers=workers, address=args.address, out=out,
                             identity=identity, resume=args.resume, on_row=print_row)
         if stats.ran < len(specs):
             print(f"(resumed: {len(specs) - stats.ran} jobs from {out})")

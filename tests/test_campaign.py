@@ -4,8 +4,9 @@ Without Ray: a job's draws depend on (seed, index) alone (any subset, any length
 bounds), ``--draws sequential`` is the older single stream (reference values from the bench as
 it was), results stream to JSON lines and a torn or partial file resumes without re-running what
 it holds, bad options exit 2 with one line, and a real open-loop job runs on the sequential path.
-With Ray (``pip install -e '.[scale]'``): the same campaign through a local 2-worker Ray gives
-the sequential path's row for the same job.
+With Ray (``pip install -e '.[scale]'``): the same campaign through a local Ray gives the
+sequential path's row for the same job, and the same seed plans the same jobs to the bit
+sequentially and on 1 and 2 local Ray workers.
 """
 from __future__ import annotations
 
@@ -220,12 +221,35 @@ def test_open_loop_job_on_the_sequential_path(sequential_job0):
 def test_the_campaign_on_a_local_ray_gives_the_sequential_rows(sequential_job0, tmp_path):
     from bench import plan_follow
     out = tmp_path / "ray.jsonl"
-    rc = plan_follow.main(["--n", "2", "--workers", "2", "--no-compensation", "--out", str(out)])
+    rc = plan_follow.main(["--n", "2", "--only", "0", "--workers", "1", "--no-compensation", "--out", str(out)])
     assert rc == 0
     rows = {json.loads(v)["index"]: json.loads(v) for v in out.read_text().splitlines()[1:]}
-    assert sorted(rows) == [0, 1]
-    assert json.loads(cr.summary_path(out).read_text())["mode"] == "ray-local-2"
+    assert sorted(rows) == [0]
+    assert json.loads(cr.summary_path(out).read_text())["mode"] == "ray-local-1"
     seq = json.loads(sequential_job0.read_text().splitlines()[1])
     assert cr.comparable(rows[0]) == cr.comparable(seq)               # the same job whatever the worker count
-    pids = {rows[i]["worker"] for i in rows}
-    assert all(p.split(":")[1] != str(__import__("os").getpid()) for p in pids)    # ran in Ray's workers
+    assert rows[0]["worker"].split(":")[1] != str(__import__("os").getpid())    # ran in Ray's worker
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(cr.ray_available() is not None, reason=str(cr.ray_available()))
+def test_the_same_seed_plans_the_same_jobs_sequentially_and_on_1_and_2_ray_workers(tmp_path):
+    # the planner has no wall-clock cut (its searches stop at expansion budgets), so a job's plan
+    # does not depend on the load, the process it runs in, what that process planned before (the
+    # sequential run plans job 1 after job 0 in one process; Ray plans each in its own worker) or
+    # the worker count: the rows name each plan by the digest of its nodes
+    from bench import plan_follow
+    rows = {}
+    for w in (0, 1, 2):
+        out = tmp_path / f"w{w}.jsonl"
+        assert plan_follow.main(["--n", "2", "--plan-only", "--no-compensation", "--workers", str(w),
+                                 "--out", str(out)]) == 0
+        rows[w] = [json.loads(v) for v in out.read_text().splitlines()[1:]]
+        assert json.loads(cr.summary_path(out).read_text())["mode"] == ("sequential" if w == 0 else f"ray-local-{w}")
+    assert [r["state"] for r in rows[0]] == ["PLANNED", "PLANNED"] and rows[0][0]["digest"] != rows[0][1]["digest"]
+    assert all(not r["cut_by_time"] for r in rows[0])
+    for w in (1, 2):
+        assert sorted(r["index"] for r in rows[w]) == [0, 1]
+        by_index = {r["index"]: r for r in rows[w]}
+        assert [cr.comparable(by_index[i]) for i in (0, 1)] == [cr.comparable(r) for r in rows[0]], w
+        assert all(r["worker"].split(":")[1] != str(__import__("os").getpid()) for r in rows[w])
