@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 import time
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,6 +45,7 @@ M_DEFAULT = 100         # collocation intervals per arc
 NEWTON_MAX = 30
 # the largest gripper move between heavy nodes, in grid steps dxyz (a longer step is halved)
 HEAVY_STEP_DXYZ = 3.0
+HEAVY_V_PLACE = 0.01     # m/s, the TCP speed in stages II and III (``plan`` says why)
 
 
 class HeavyError(RuntimeError):
@@ -469,14 +471,23 @@ def plan(planner, obs, replan: bool, t0: float | None = None):
         n = nodes[i]
         raise PlanningError(reason, f"stage {n.stage} node {i} of the heavy plan (gripper "
                                     f"{', '.join(f'{v:.3f}' for v in n.gripper)})")
-    planner._assign_times(nodes)
+    # a soft strip follows a moving clamp with a lag (its slowest bending mode is ~1 rad/s for meat):
+    # stages II and III at HEAVY_V_PLACE (the MuJoCo cable, which has the dynamics the quasi-static rod
+    # lacks, driven through the steak's plan: at 0.05 m/s its tip slid 3.3 mm by stage II node 24, at
+    # 0.03 m/s it lagged 2-3 mm, at 0.01 m/s it stayed within 0.6 mm and did not slide)
+    kept = planner.settings
+    planner.settings = dataclasses.replace(kept, v_place=min(kept.v_place, HEAVY_V_PLACE))
+    try:
+        planner._assign_times(nodes)
+    finally:
+        planner.settings = kept
     stats["expansions"]["II+III"] = stats["evaluated"]["II+III"] = path.solves
     ts = np.array(path.solve_s) if path.solve_s else np.zeros(1)
     grav = hv.gravity_meta(d)
     grav["heavy"] = {
         "model": "heavy elastica, trapezoidal collocation (planning/heavy_plan.py): tip pinned (II) or "
                  "lift-off on the tray (III), clamp angle fixed, no horizontal tray force",
-        "clamp_angle": math.pi / 2, "collocation_intervals": M, "w_N_per_m": w,
+        "clamp_angle": math.pi / 2, "collocation_intervals": M, "v_place_m_per_s": min(st.v_place, HEAVY_V_PLACE), "w_N_per_m": w,
         "solves": path.solves, "solve_cpu_s_p50": float(np.percentile(ts, 50)),
         "solve_cpu_s_p95": float(np.percentile(ts, 95)), "cpu_s": heavy_cpu,
         "ended_by": path.reasons[-1] if path.reasons else "",
