@@ -42,7 +42,8 @@ Model (placement plane (x, y) = MuJoCo world (x, z); gravity along -z; the plane
 - the fingers: a body with three planar joints (x, z, rotation about y) whose position and velocity
   are prescribed every step (a heavy armature: the solver treats them as the arm), so the strip is
   moved through velocities and the tray's friction sees the motion (a teleported mocap parent drags
-  the tip along unresisted; welds to a mocap body were unstable at the stiffness a clamp needs). A
+  the tip along unresisted; welds to a mocap body were unstable at the stiffness a clamp needs;
+  the armature is heavy enough that the fingers' recoil within a step does not ratchet the strip). A
   stiff damped slide at the finger exit gives the grip 0.05 mm under ~100 EI / L_f^2: without it an
   inextensible column teleported into the tray has no way to shorten but to whip sideways.
   ``release`` hands the strip to the free model (the fingers open).
@@ -101,6 +102,7 @@ CONTACT_TOL = 2e-4             # m: a node this close to the tray (centreline) c
 INTEGRATORS = ("discrete", "implicitfast", "Euler")   # MJCF names; RK4 diverges at this damping
 CONTACT_STIFFNESS = 1e7        # 1/s^2: the tray's normal impedance (``_build`` says why)
 CONTACT_DAMPING = 1e5          # 1/s
+FINGER_ARMATURE = 1e4          # kg (kg m^2): the fingers' joints, prescribed every step (``_xml`` says why)
 NODE_RADIUS = 2.5e-4           # m: the contact spheres (a node turning by a rolls r a along the tray)
 
 
@@ -145,7 +147,8 @@ class MujocoStrip:
                  settle_speed: float = 5e-4, settle_time: float = 1.5, incline: float = 0.0,
                  noslip_iterations: int = 20, solver: int = 2, damping_ratio: float = 1.0,
                  integrator: str = "discrete", contact_stiffness: float = CONTACT_STIFFNESS,
-                 contact_damping: float = CONTACT_DAMPING):
+                 contact_damping: float = CONTACT_DAMPING, impratio: float = 1.0,
+                 finger_armature: float = FINGER_ARMATURE):
         import mujoco
         if n_segments < 4:
             raise ValueError(f"n_segments must be >= 4, got {n_segments}")
@@ -184,6 +187,8 @@ class MujocoStrip:
         if not (contact_stiffness > 0 and contact_damping > 0):
             raise ValueError(f"contact stiffness and damping must be > 0, got {contact_stiffness}, {contact_damping}")
         self.contact_stiffness, self.contact_damping = float(contact_stiffness), float(contact_damping)
+        self.impratio = float(impratio)
+        self.finger_armature = float(finger_armature)
         self.slip_event_threshold = float(slip_event_threshold)
         self.rest_angle = self._rest_angles()        # segment tangent angles (tip first) relative to the clamp
         self._build()
@@ -258,8 +263,12 @@ class MujocoStrip:
             # the fingers: three planar joints whose position and velocity are prescribed every step
             # (``_drive``; a heavy armature so the solver treats them as the arm they are), so the clamp
             # moves the strip through velocities and the tray's friction sees the motion (a teleported
-            # mocap parent would drag the tip along unresisted)
-            arm = 'armature="100"'
+            # mocap parent would drag the tip along unresisted). Within a step the fingers recoil under
+            # the strip's load by F dt^2 / armature and are put back at the next: at armature 100 that
+            # ratchet carried a loaded strip along the tray at 0.16 mm/s with the clamp still (curled
+            # steak, 174 N on the tray, force ratio 0.35 of mu; the same at 5x mu, 100 noslip iterations
+            # or impratio 100; half at half the step), which the campaign's LAY slips were; at 1e4 0.003 mm/s
+            arm = f'armature="{self.finger_armature:g}"'
             parts.append(f'<body name="fingers"><joint name="fx" type="slide" axis="1 0 0" {arm}/>'
                          f'<joint name="fz" type="slide" axis="0 0 1" {arm}/>'
                          f'<joint name="fr" type="hinge" axis="0 1 0" {arm}/>'
@@ -309,7 +318,7 @@ class MujocoStrip:
   </extension>
   <option timestep="{dt}" integrator="{self.integrator}" cone="elliptic"
           solver="{("PGS", "CG", "Newton")[self.solver]}" jacobian="dense"
-          noslip_iterations="{self.noslip_iterations}" gravity="{_fmt(gvec)}"/>
+          noslip_iterations="{self.noslip_iterations}" impratio="{self.impratio:g}" gravity="{_fmt(gvec)}"/>
   <size memory="20M"/>
   <worldbody>
     <geom name="tray" type="plane" pos="0 0 {self.h - r:.12g}" size="0 0 1" contype="0" conaffinity="1"
