@@ -65,6 +65,18 @@ def test_learned_model_separates_the_unseen_strip(scene):
         assert s[far].mean() < 0.01
 
 
+def test_the_learned_model_does_not_depend_on_opencvs_rng_before_it(scene):
+    """GrabCut starts its colour models from k-means on OpenCV's process-wide RNG: the same frames
+    give the same model whatever drew from that RNG earlier in the process (an earlier dry run's
+    LOAD did, and the next run's learned appearance, and with it which frames were usable, changed)."""
+    def again():
+        return ad.learn(scene["load"], [scene["load_node"].shape] * 2, scene["cam"], scene["job"].dlo,
+                        grippers=[scene["load_node"].gripper] * 2, source="test").to_dict()
+    first = again()
+    cv2.randu(np.zeros((1000, 1)), 0.0, 1.0)            # another user of the RNG in between
+    assert again() == first == scene["model"].to_dict()
+
+
 def test_a_strip_the_colour_of_its_scene_gives_no_model(scene):
     """Fault: the strip is the background's colour; GrabCut cannot tell them: not used, and why."""
     job, cam, nd = scene["job"], scene["cam"], scene["load_node"]

@@ -269,6 +269,11 @@ def band_seed(image: np.ndarray, shape_xy: np.ndarray, camera, thickness: float,
     # at half resolution where the strip is 6 px or more across (GrabCut's cost is per pixel)
     half = w >= 6.0
     g_in = gc[::2, ::2].copy() if half else gc
+    # GrabCut's colour models start from k-means on OpenCV's process-wide RNG: seeded here, the
+    # seed is a function of this frame alone, not of what else used that RNG in the process before
+    # (unseeded, the dry run's learned appearance, and so which frames it found usable, depended on
+    # which tests had run in the interpreter before it)
+    cv2.setRNGSeed(0)
     try:
         cv2.grabCut(cv2.resize(crop, (g_in.shape[1], g_in.shape[0]), interpolation=cv2.INTER_AREA) if half else crop,
                     g_in, None, bgd, fgd, iters, cv2.GC_INIT_WITH_MASK)
