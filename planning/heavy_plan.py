@@ -465,7 +465,7 @@ def plan(planner, obs, replan: bool, t0: float | None = None):
             n23 += S.nodes_from_batch(setup, batch_of(arcs, setup))
     nodes = nodes1 + n23
     q_start, pinned = planner._ik_seed(obs, replan)
-    bad = _solve_ik(planner, nodes, q_start, pinned)
+    bad = planner._ik_branches(nodes, q_start, pinned)   # the model's checks were made per node
     if bad is not None:
         i, reason = bad
         n = nodes[i]
@@ -536,28 +536,3 @@ def plan(planner, obs, replan: bool, t0: float | None = None):
     }
     planner._last_nodes = nodes
     return Plan(job=job, nodes=nodes, direction=job.direction, meta=meta)
-
-
-def _solve_ik(planner, nodes: list, q_start, pinned: bool):
-    """IK along the path (the planner's ``_ik_path``), the seed first, then the closed-form
-    branches of the first pose nearest it: None or (index, reason). The model's checks were made
-    per node by ``heavy_path``."""
-    from planning.planner import _pose_matrices
-    T = list(_pose_matrices([n.tcp for n in nodes]))
-    q_start = np.asarray(q_start, dtype=float)
-    seeds = [q_start]
-    kin = planner.kin
-    if not pinned and hasattr(kin, "ik_analytic"):
-        sols, ok = kin.ik_analytic(T[0])
-        seeds += sorted((q for q in sols[ok]), key=lambda q: float(np.linalg.norm(
-            np.remainder(q - q_start + np.pi, 2 * np.pi) - np.pi)))
-    first_fail = None
-    for seed0 in seeds:
-        qs, bad = planner._ik_path(T, seed0, seed0 if pinned else None)
-        if bad is None:
-            for n, q in zip(nodes, qs):
-                n.q = q.tolist()
-            return None
-        if first_fail is None or bad[0] > first_fail[0]:
-            first_fail = bad
-    return first_fail

@@ -1252,8 +1252,15 @@ class Planner:
                 r = memo[key] = self.check_node(n)
             if r:
                 return i, r
+        return self._ik_branches(nodes, q_start, pinned)
+
+    def _ik_branches(self, nodes: list, q_start, pinned: bool):
+        """IK along the nodes, the seed q_start first, then the closed-form branches of the first
+        pose nearest it; the joints written into the nodes. None or (index, reason) of the branch
+        that got furthest."""
+        q_start = np.asarray(q_start, dtype=float)
         T = list(_pose_matrices([n.tcp for n in nodes]))
-        seeds = [np.asarray(q_start, dtype=float)]
+        seeds = [q_start]
         if not pinned and hasattr(self.kin, "ik_analytic"):
             sols, ok = self.kin.ik_analytic(T[0])
             seeds += sorted((q for q in sols[ok]), key=lambda q: float(np.linalg.norm(
