@@ -92,6 +92,13 @@ class RecoveryConfig:
     # LOAD measures the held strip's EI from its cantilever sag (cell/measure_stiffness.py) and
     # PLAN plans with it (the plan's forces scale with EI); the session records both EIs
     measure_stiffness: bool = False
+    # PLAN pins a curled strip's tip where LOAD sees it will land (PlannerSettings.touch_offset)
+    # instead of shifting the straight-strip plan by that much. Off: open loop it keeps agreeing
+    # curls from sliding (bench/continuation.py), but in closed loop perception read the aimed
+    # touch's first nodes as tip slips the rod did not make (0.0 mm), identified a friction of
+    # 0.03-0.13 and the re-plans were blocked: the same campaign jobs placed 8/22 with it, 16/22
+    # without (docs/BENCHMARKS.md, session 10)
+    aim_touch: bool = False
 
     def touch_lift(self, free_length: float) -> float:
         """m: how far above the first stage II node the transport ends (PlannerSettings.touch_lift)."""
@@ -321,6 +328,7 @@ def config_from_dict(doc: dict, source: str, rel: Path) -> CellConfig:
         observe_frames=r.integer("observe_frames", dr.observe_frames, ge=1, le=100),
         observe_s=r.num("observe_s", dr.observe_s, gt=0.0, le=30.0),
         measure_stiffness=r.boolean("measure_stiffness", dr.measure_stiffness),
+        aim_touch=r.boolean("aim_touch", dr.aim_touch),
     )
     se = f.sub("session", {})
     se.unknown(set(SessionConfig.__dataclass_fields__))

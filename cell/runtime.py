@@ -773,7 +773,8 @@ class CellRun:
         off = 0.0 if est is None or not math.isfinite(est.tip_offset) else float(est.tip_offset)
         self._touch_offset = -off if turned else off
         self._bow_decision = dec
-        if not getattr(self, "_touch_aimed", False):     # every plan from here on pins the tip where it touches
+        if self.cfg.recovery.aim_touch and not getattr(self, "_touch_aimed", False):
+            # every plan from here on pins the tip where it touches
             self._touch_aimed = True
             self.p.planner_factory = C.aimed_factory(self.p.planner_factory, self._touch_aim)
         self._event("curl_measured", **({} if est is None else est.to_json()), decision=dec.action,

@@ -296,3 +296,18 @@ def test_dry_run_turns_the_wrist_for_an_opposing_curl_and_places(tmp_path):
     assert events["bow_check"]["branch_ok"] and parts.world.mirrored and parts.world.mirror_turns == 1
     assert res.state is State.DONE and res.placement["success"], (res.reason, res.placement)
     assert res.recoveries == 0
+
+
+def test_the_aimed_touch_is_a_recovery_setting_off_by_default(tmp_path):
+    """The runtime aims a curled strip's touch only with ``recovery.aim_touch`` (closed loop, the
+    aimed first nodes read as false slips: docs/BENCHMARKS.md); a bad value is one line naming it."""
+    from cell.config import ROOT, load_config
+    from planning.validate import ConfigError
+    p = tmp_path / "c.yaml"
+    p.write_text(f"base: {ROOT / 'config' / 'mock.yaml'}\n")
+    assert load_config(p, dry_run=True).recovery.aim_touch is False
+    p.write_text(f"base: {ROOT / 'config' / 'mock.yaml'}\nrecovery: {{aim_touch: true}}\n")
+    assert load_config(p, dry_run=True).recovery.aim_touch is True
+    p.write_text(f"base: {ROOT / 'config' / 'mock.yaml'}\nrecovery: {{aim_touch: 3}}\n")
+    with pytest.raises(ConfigError, match="recovery.aim_touch"):
+        load_config(p, dry_run=True)
