@@ -44,7 +44,9 @@ class PlanCache:
 
         def make(job):
             planner = factory(job)
-            key = (job.name, job.dlo, job.target, job.start)
+            # the whole job and the planner's settings and geometry: a test that plans with another
+            # touch offset, budget or tray must not be handed a plan made without it
+            key = (repr(job), repr(getattr(planner, "settings", None)), repr(getattr(planner, "geometry", None)))
             orig = planner.plan
 
             def plan():

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from cell.cli import main as cli
-from drivers.camera_model import PinholeCamera
+from drivers.camera_model import PinholeCamera, looking_at_plane
 from planning import stability
 from vision import shape_dataset as sd
 
@@ -95,3 +95,16 @@ def test_rendered_and_analytic_skeletons_agree(nodes):
 def test_bad_arguments_exit_2(tmp_path):
     assert cli(["dataset", "shapes", str(tmp_path / "x"), "--n", "0"]) == 2
     assert cli(["dataset", "skeleton", str(tmp_path / "y"), "--size", "8"]) == 2
+
+
+def test_fallback_drawing_depends_on_its_generator_alone(nodes):
+    """The plain drawing (no renderer) draws its noise from the caller's generator: the same seed gives
+    the same image whatever drew from OpenCV's process-wide RNG in between, another seed another one."""
+    job, node = nodes[0]
+    cam = looking_at_plane((-0.2, 0.2, -0.02, 0.3), width=160, height=120)
+    draw = lambda seed: sd._fallback_render(cam, np.asarray(node.shape), job.dlo, np.asarray(node.gripper),
+                                            np.random.default_rng(seed), job.surface.height)[0]
+    a = draw(3)
+    cv2.randn(np.zeros((64, 64), np.int16), 0, 50)     # another OpenCV user in the same process
+    assert np.array_equal(a, draw(3))
+    assert not np.array_equal(a, draw(4))

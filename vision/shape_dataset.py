@@ -245,8 +245,9 @@ def _fallback_render(camera, xyphi, dlo, gripper, rng, surface_h=0.0, image=True
     col = np.clip(np.asarray(dlo.color_bgr) + rng.normal(0, 4, 3), 0, 255).astype(np.uint8)
     img[mask] = col
     img[fm > 0] = (40, 40, 40)
-    noise = np.zeros(img.shape, np.int16)
-    cv2.randn(noise, 0, 2)
+    # from the caller's generator, not OpenCV's process-wide RNG: the same seed gives the same image
+    # whatever else ran in the process
+    noise = np.round(rng.normal(0.0, 2.0, img.shape)).astype(np.int16)
     img = np.clip(img.astype(np.int16) + noise, 0, 255).astype(np.uint8)
     return img, mask
 
