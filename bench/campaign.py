@@ -4,11 +4,19 @@
         [--no-models] [--engine rod|mujoco] [--rest-curvature A] [--friction-scale LO HI]
         [--workers N | --address HOST:PORT] [--out runs/campaign.jsonl] [--resume] [--compare]
         [--log-dir DIR] [--only I ...] [--draws per-job|sequential]
+        [--ei LO HI] [--planner heavy|gravity-free] [--measure-stiffness]
 
 Each job: one of the four food profiles, a random placement plane on the tray (position, yaw),
 a random target along it, a random rolling direction and start pose, and a random model error
 of the simulated strip drawn within ``sim.bounds`` of the config (``--rest-curvature`` and
-``--friction-scale`` override two of them). Success as the simulated strip reports it: the run
+``--friction-scale`` override two of them). ``--ei LO HI`` draws each job's EI log-uniformly in
+[LO, HI] N m^2 (its own stream of (seed, index): the other draws stay as they were) in place of
+the food's mock-up EI: the job plans with the drawn EI and its contact force bound follows it,
+and the true strip is that EI times the model error's ``stiffness_scale`` (or the cell measures
+it at LOAD with ``--measure-stiffness``, recovery.measure_stiffness). ``--planner gravity-free``
+keeps the closed-form planner past the load ratio where the planner hands over to the heavy
+elastica (PlannerSettings.gravity_model; the baseline of issue 17's campaign); rows record the
+EI, the load ratio and the model that planned, and the summary splits success by load-ratio band. Success as the simulated strip reports it: the run
 ends DONE and the tip lies within 5 mm of the target, the strip is flat on the tray, slip <= 1 mm,
 no fold. Per job also: each recovery with its kind (accuracy, no_estimate, grasp_slip, ...) and
 the stage it left, and the fraction of the free length laid down when the fingers open (the
@@ -32,6 +40,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from planning.validate import ConfigError  # noqa: E402
+
 FOODS = ("steak", "salmon", "bass_fillet", "yellow_cheese")
 # EI (N m^2) the campaign plans, per food: the silicone mock-ups' that the bundled jobs state inline
 # (config/jobs/*.yaml). The food profiles now carry the foods' own EI (issue 17), 100-1000x softer,
@@ -39,13 +49,52 @@ FOODS = ("steak", "salmon", "bass_fillet", "yellow_cheese")
 # outside its regime, not the placement
 MOCKUP_EI = {"steak": 0.08, "salmon": 0.05, "bass_fillet": 0.015, "yellow_cheese": 0.010}
 ENTRY = "bench.campaign:run_cell_job"
+# job_rng stream of the --ei draw (campaign_runner's STREAM_JOB 0 and STREAM_MODEL_ERROR 1 are the others)
+STREAM_EI = 2
+PLANNERS = ("heavy", "gravity-free")     # --planner: the planner's own choice (heavy past the threshold) / closed form
+LOAD_RATIO_BANDS = (3.0, 30.0, 100.0)    # the summary's band edges of rho A g L_f^3 / EI (30: the hand-over)
 
 
-def random_job_doc(rng: np.random.Generator, i: int) -> dict:
-    """The job document (planning.job.job_from_dict) of campaign job ``i``, drawn from ``rng``."""
+def ei_range(values) -> tuple[float, float] | None:
+    """--ei LO HI validated: 0 < LO <= HI, finite (N m^2)."""
+    if values is None:
+        return None
+    try:
+        lo, hi = (float(v) for v in values)
+    except ValueError:
+        lo = hi = math.nan
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 < lo <= hi):
+        raise ConfigError(f"--ei: needs 0 < LO <= HI in N m^2, got {values[0]} {values[1]} "
+                          "(fix: e.g. --ei 1e-3 1e-1)")
+    return lo, hi
+
+
+def draw_ei(seed: int, index: int, lo: float, hi: float) -> float:
+    """Job ``index``'s EI, log-uniform in [lo, hi], from its own stream of (seed, index)."""
+    from bench.campaign_runner import job_rng
+    u = float(job_rng(seed, index, STREAM_EI).random())
+    return float(math.exp(math.log(lo) + u * (math.log(hi) - math.log(lo))))
+
+
+def load_ratio_band(lr: float) -> str:
+    """The summary's band of a load ratio: '<3', '3-30', '30-100', '>100' (edges LOAD_RATIO_BANDS)."""
+    e = LOAD_RATIO_BANDS
+    if not math.isfinite(lr):
+        return "?"
+    if lr < e[0]:
+        return f"<{e[0]:g}"
+    for a, b in zip(e, e[1:]):
+        if lr < b:
+            return f"{a:g}-{b:g}"
+    return f">{e[-1]:g}"
+
+
+def random_job_doc(rng: np.random.Generator, i: int, EI: float | None = None) -> dict:
+    """The job document (planning.job.job_from_dict) of campaign job ``i``, drawn from ``rng``;
+    ``EI`` (N m^2) in place of the food's mock-up EI (the draws from ``rng`` are the same)."""
     from planning.job import load_dlo_profile
     food = FOODS[i % len(FOODS)]
-    dlo = dataclasses.replace(load_dlo_profile(food), EI=MOCKUP_EI[food])
+    dlo = dataclasses.replace(load_dlo_profile(food), EI=MOCKUP_EI[food] if EI is None else float(EI))
     L_f = dlo.free_length
     direction = "right" if rng.random() < 0.5 else "left"
     s = 1.0 if direction == "right" else -1.0
@@ -79,22 +128,25 @@ def random_job(rng: np.random.Generator, i: int):
     return job_from_dict(doc, doc["name"])
 
 
-def job_specs(seed: int, n: int, bounds, draws: str = "per-job", only=None) -> list[dict]:
+def job_specs(seed: int, n: int, bounds, draws: str = "per-job", only=None, ei=None) -> list[dict]:
     """Campaign jobs 0..n-1 (or ``only`` of them) as specs: the job document and the model error.
 
     ``per-job``: job i's geometry from ``job_rng(seed, i, STREAM_JOB)`` and its model error from
     ``job_rng(seed, i, STREAM_MODEL_ERROR)``, so a job is the same whatever else is run or drawn.
     ``sequential``: one generator of ``seed`` through the jobs, job then model error, as this
-    bench drew before the runner (the older figures' jobs, for the same bounds)."""
+    bench drew before the runner (the older figures' jobs, for the same bounds). ``ei`` = (lo, hi):
+    each job's EI drawn by ``draw_ei`` (its own stream in both modes)."""
     from bench.campaign_runner import STREAM_JOB, STREAM_MODEL_ERROR, job_rng
     seq = np.random.default_rng(seed) if draws == "sequential" else None
     keep = None if only is None else set(only)
     specs = []
     for i in range(n):
+        EI = None if ei is None else draw_ei(seed, i, *ei)
         if seq is not None:
-            doc, me = random_job_doc(seq, i), bounds.sample(seq)
+            doc, me = random_job_doc(seq, i, EI), bounds.sample(seq)
         else:
-            doc, me = random_job_doc(job_rng(seed, i, STREAM_JOB), i), bounds.sample(job_rng(seed, i, STREAM_MODEL_ERROR))
+            doc, me = (random_job_doc(job_rng(seed, i, STREAM_JOB), i, EI),
+                       bounds.sample(job_rng(seed, i, STREAM_MODEL_ERROR)))
         if keep is None or i in keep:
             specs.append({"index": i, "name": doc["name"], "job": doc, "model_error": dataclasses.asdict(me)})
     return specs
@@ -109,6 +161,7 @@ class ReleaseWatch:
         self.laid = self.touching = math.nan
         self.plan_end: dict = {}
         self.planned_Lf = math.nan
+        self.gravity: dict = {}
 
     def __call__(self, tr) -> None:
         from bench.campaign_runner import laid_fraction, touching_fraction
@@ -122,10 +175,23 @@ class ReleaseWatch:
         plan = self.run.plan
         if plan is not None:
             self.plan_end = dict(plan.meta.get("end", {}))
+            self.gravity = dict(plan.meta.get("gravity", {}))
         self.planned_Lf = float(self.run.job.dlo.free_length)
 
 
-def run_one(job, cfg, model_error_doc: dict, log: Path | None = None):
+def forced_model(factory, gravity_model: str):
+    """The cell's planner factory with PlannerSettings.gravity_model set (the cell's wrappers,
+    cell/curl.py and the low-arc fallback, copy the settings they are given)."""
+    if gravity_model in (None, "auto", "heavy"):
+        return factory
+
+    def make(job):
+        p = factory(job)
+        return type(p)(job, p.geometry, p.kin, settings=dataclasses.replace(p.settings, gravity_model=gravity_model))
+    return make
+
+
+def run_one(job, cfg, model_error_doc: dict, log: Path | None = None, planner: str = "heavy"):
     """(RunResult, wall seconds, ReleaseWatch) of one dry-run job with this model error."""
     import time
 
@@ -134,6 +200,7 @@ def run_one(job, cfg, model_error_doc: dict, log: Path | None = None):
     sim = dataclasses.replace(cfg.sim, model_error=model_error_doc)
     c = dataclasses.replace(cfg, sim=sim)
     parts = build_parts(job, c)
+    parts.planner_factory = forced_model(parts.planner_factory, planner)
     session = None
     if log is not None:
         from cell.session import SessionWriter
@@ -178,7 +245,7 @@ def run_cell_job(context: dict, spec: dict) -> dict:
         log = Path(context["log_dir"]) / f"{job.name}.mcap"
     with tempfile.TemporaryDirectory(prefix="dlo-campaign-") as tmp:
         cfg = cell_config(context, Path(tmp))
-        res, _, watch = run_one(job, cfg, spec["model_error"], log)
+        res, _, watch = run_one(job, cfg, spec["model_error"], log, context.get("planner", "heavy"))
     p = res.placement or {}
     recs = recoveries(res.transitions)
     by_cause: dict[str, int] = {}
@@ -192,7 +259,21 @@ def run_cell_job(context: dict, spec: dict) -> dict:
             "slip": p.get("slip"), "folded": p.get("folded"), "released": p.get("released"),
             "laid_fraction": watch.laid, "touching_fraction": watch.touching, "planned_laid_fraction": planned_laid,
             "planned_finger_height": end.get("finger_height_m"), "goal_reached": end.get("goal_reached"),
-            "engine": context["engine"], "model_error": spec["model_error"]}
+            "engine": context["engine"], "model_error": spec["model_error"], **gravity_columns(job, spec, watch)}
+
+
+def gravity_columns(job, spec: dict, watch) -> dict:
+    """The row's EI and load ratio: planned (the job's EI), true (times the model error's
+    stiffness_scale), the EI the last plan used (a LOAD measurement's where the cell measured)
+    and the model that planned it."""
+    from planning import heavy as hv
+    EI = float(job.dlo.EI)
+    scale = float(spec["model_error"].get("stiffness_scale", 1.0))
+    lr = hv.load_ratio(job.dlo)
+    g = watch.gravity or {}
+    return {"EI": EI, "EI_true": EI * scale, "load_ratio": lr, "load_ratio_true": lr / scale,
+            "EI_planned": g.get("EI"), "load_ratio_planned": g.get("load_ratio"),
+            "planned_model": g.get("model"), "planner_option": g.get("planner_option")}
 
 
 HEADER = (f"{'#':>4s} {'job':34s} {'state':7s} {'ok':3s} {'rec':>3s} {'t_sim':>6s} {'tip_mm':>7s} {'flat':>4s} "
@@ -209,7 +290,8 @@ def print_row(r: dict) -> None:
     else:
         me = r["model_error"]
         me_s = (f"EI x{me['stiffness_scale']:.2f} L x{me['length_scale']:.3f} g {me['grasp_offset'] * 1000:+.1f}mm "
-                f"mu x{me['friction_scale']:.2f} k0 {me.get('rest_curvature', 0.0):+.2f}")
+                f"mu x{me['friction_scale']:.2f} k0 {me.get('rest_curvature', 0.0):+.2f}"
+                + (f" EI {r['EI']:.2g} lr {r['load_ratio']:.0f} {r.get('planned_model') or '?'}" if "EI" in r else ""))
         rec = "".join(f" {k}:{v}" for k, v in r["recoveries_by_cause"].items())
         print(f"{r['index']:4d} {r['job']:34s} {r['state']:7s} {'yes' if r['success'] else 'no':3s} "
               f"{r['recoveries']:3d} {_f(r['elapsed']):6.1f} {_f(r['tip_error'], 1000):7.1f} "
@@ -244,7 +326,23 @@ def summarise(rows: list[dict]) -> dict:
             "tip_within_5mm": float(np.mean(tips <= 0.005)) if tips.size else None,
             "laid_fraction_median": float(np.median(laid)) if laid.size else None,
             "laid_fraction_min": float(laid.min()) if laid.size else None,
-            "laid_fraction_ge_90": int(np.sum(laid >= 0.9)), "laid_fraction_n": int(laid.size)}
+            "laid_fraction_ge_90": int(np.sum(laid >= 0.9)), "laid_fraction_n": int(laid.size),
+            "by_load_ratio": by_band(rows)}
+
+
+def by_band(rows: list[dict]) -> dict:
+    """{band: {"jobs", "success", "heavy"}} of the rows with a load ratio (the job's planned EI)."""
+    out: dict[str, dict] = {}
+    for r in rows:
+        lr = r.get("load_ratio")
+        if lr is None:
+            continue
+        b = out.setdefault(load_ratio_band(float(lr)), {"jobs": 0, "success": 0, "heavy": 0})
+        b["jobs"] += 1
+        b["success"] += int(bool(r.get("success")))
+        b["heavy"] += int(r.get("planned_model") == "heavy")
+    order = [load_ratio_band(v) for v in (0.0, *LOAD_RATIO_BANDS)]
+    return {k: out[k] for k in sorted(out, key=lambda k: order.index(k) if k in order else len(order))}
 
 
 def print_summary(s: dict) -> None:
@@ -262,6 +360,9 @@ def print_summary(s: dict) -> None:
     if s["laid_fraction_n"]:
         print(f"laid fraction at release (true strip): median {s['laid_fraction_median']:.2f}, "
               f"min {s['laid_fraction_min']:.2f}, >= 0.9 in {s['laid_fraction_ge_90']}/{s['laid_fraction_n']}")
+    if s.get("by_load_ratio"):
+        print("success by load ratio rho A g L_f^3 / EI (the job's EI): " + ", ".join(
+            f"{k}: {v['success']}/{v['jobs']} ({v['heavy']} heavy plans)" for k, v in s["by_load_ratio"].items()))
 
 
 def main(argv=None) -> int:
@@ -275,6 +376,13 @@ def main(argv=None) -> int:
     ap.add_argument("--no-models", action="store_true",
                     help="perception without learned models (colour segmenter + refinement), eps from --eps")
     ap.add_argument("--eps", type=float, default=8.0, help="with --no-models: accuracy threshold")
+    ap.add_argument("--ei", nargs=2, metavar=("LO", "HI"),
+                    help="draw each job's EI log-uniformly in [LO, HI] N m^2 (in place of the mock-up EI)")
+    ap.add_argument("--planner", default="heavy",
+                    help="heavy: the planner's choice (the heavy elastica past load ratio 30); gravity-free: "
+                         "the closed form at any load ratio (the baseline)")
+    ap.add_argument("--measure-stiffness", action="store_true",
+                    help="LOAD measures EI from the cantilever sag and plans with it (recovery.measure_stiffness)")
     ap.add_argument("--log-dir", help="write each job's session MCAP here (replay or open in Foxglove); "
                                       "on a cluster, on the node that ran the job")
     cr.add_arguments(ap, str(ROOT / "runs" / "campaign.jsonl"))
@@ -291,6 +399,10 @@ def _main(args, cr) -> int:
     from drivers.sim.model_error import ModelErrorBounds
     from planning.validate import ConfigError
     cr.validate_run_options(args)
+    ei = ei_range(args.ei)
+    if args.planner not in PLANNERS:
+        raise ConfigError(f"--planner: must be one of {', '.join(PLANNERS)}, got {args.planner!r} "
+                          "(fix: --planner gravity-free for the baseline)")
     workers, note = cr.resolve_workers(args)
     cfg_path = Path(args.config)
     over = {"base": str(cfg_path.resolve()), "camera": {"type": "mock", "fps": args.fps}}
@@ -300,6 +412,8 @@ def _main(args, cr) -> int:
                       "eps": args.eps, "n_frames": 3, "model_sha256": "0" * 64}
         over["perception"] = {"models_dir": None}
         over["recovery"] = {"stale_limit": 2.0}
+    if args.measure_stiffness:
+        over.setdefault("recovery", {})["measure_stiffness"] = True
     import yaml
     with tempfile.TemporaryDirectory(prefix="dlo-campaign-") as tmp:
         merged = Path(tmp) / "campaign-config.yaml"
@@ -311,11 +425,12 @@ def _main(args, cr) -> int:
     bdoc = cr.bounds_doc(cfg.sim.bounds, args)
     bounds = ModelErrorBounds.from_config(bdoc, "sim.bounds")
     context = {"config_doc": cfg.raw, "source": str(cfg_path), "thresholds": thresholds, "engine": args.engine,
-               "log_dir": str(Path(args.log_dir).resolve()) if args.log_dir else None}
+               "log_dir": str(Path(args.log_dir).resolve()) if args.log_dir else None, "planner": args.planner}
     identity = {"script": "campaign", "seed": args.seed, "draws": args.draws, "bounds": bdoc,
                 "engine": args.engine, "fps": args.fps, "no_models": args.no_models,
-                "eps": args.eps if args.no_models else None, "config": cfg.raw}
-    specs = job_specs(args.seed, args.n, bounds, args.draws, args.only)
+                "eps": args.eps if args.no_models else None, "config": cfg.raw,
+                **({"ei": list(ei), "planner": args.planner} if ei is not None or args.planner != "heavy" else {})}
+    specs = job_specs(args.seed, args.n, bounds, args.draws, args.only, ei)
     out = Path(args.out)
     if note:
         print(f"campaign: {note}", file=sys.stderr)

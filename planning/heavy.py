@@ -63,11 +63,13 @@ GRAVITY_FREE_EVIDENCE = ("bench/heavy.py --threshold (default job, the rod with 
                          "The mock cell placed the default job at 28 and faulted at 100 (issue 17)")
 
 
-def gravity_meta(dlo, gravity: float = G) -> dict:
+def gravity_meta(dlo, gravity: float = G, planner: str = "auto") -> dict:
     """What the plan meta says about gravity: the strip's load ratio, the model planned with and
-    the threshold it was chosen by."""
+    the threshold it was chosen by (``planner``: PlannerSettings.gravity_model; "gravity-free"
+    plans the closed form past the threshold too)."""
     lr = load_ratio(dlo, gravity)
-    return {"load_ratio": lr, "model": "gravity-free" if lr <= GRAVITY_FREE_MAX_LOAD_RATIO else "heavy",
+    heavy = lr > GRAVITY_FREE_MAX_LOAD_RATIO and planner != "gravity-free"
+    return {"load_ratio": lr, "model": "heavy" if heavy else "gravity-free", "planner_option": planner,
             "gravity_free_max_load_ratio": GRAVITY_FREE_MAX_LOAD_RATIO, "threshold_source": GRAVITY_FREE_EVIDENCE,
             "EI": float(dlo.EI), "EI_source": getattr(dlo, "source", "")}
 

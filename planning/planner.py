@@ -138,6 +138,10 @@ class PlannerSettings:
     # over the tray (rod; 0.13-0.15 mm with this, the straight strip's figure). From stage I only.
     touch_offset: tuple = (0.0, 0.0)
     touch_return: float = math.radians(5.0)
+    # Which model plans stages II/III: "auto" hands a strip past heavy.GRAVITY_FREE_MAX_LOAD_RATIO
+    # to the heavy elastica (planning/heavy_plan.py); "gravity-free" keeps the closed form at any
+    # load ratio (the baseline a soft-food campaign compares against, bench/campaign.py --planner).
+    gravity_model: str = "auto"
     out_step: float = 0.005       # m: gripper travel between output nodes
     out_rot: float = math.radians(3.0)
     # m: the transport runs this much higher and ends above the first stage II node, from which
@@ -683,7 +687,7 @@ class Planner:
             self.setup = S.Setup(self.job, self.geometry)
         self._check_footprint()
         from planning import heavy as _hv            # issue 17: no gravity-free plan for a soft strip
-        if _hv.gravity_free_refusal(self.job.dlo) is not None:
+        if self.settings.gravity_model != "gravity-free" and _hv.gravity_free_refusal(self.job.dlo) is not None:
             from planning import heavy_plan            # its weight shapes the strip: the heavy elastica
             return heavy_plan.plan(self, obs, replan, t0)
         stats = {"expansions": {}, "evaluated": {}, "repairs": 0}
@@ -764,7 +768,7 @@ class Planner:
             "goal": getattr(self, "goal_note", ""),
             "end": self._end_meta(nodes),
             "stage_boundaries": _boundaries(nodes),
-            "gravity": _hv.gravity_meta(self.job.dlo),
+            "gravity": _hv.gravity_meta(self.job.dlo, planner=self.settings.gravity_model),
         }
         if dx or dz:
             meta["touch_return"] = {"offset_m": [dx, dz], "nodes": len(unchecked),

@@ -118,6 +118,79 @@ def test_mujoco_engine_not_importable_is_one_line(script, monkeypatch, capsys, t
     assert rc == 2 and len(err.splitlines()) == 1 and "--engine mujoco" in err and "fix:" in err, err
 
 
+def test_ei_draw_is_log_uniform_per_job_and_leaves_the_other_draws():
+    from bench import campaign as C
+    from planning import heavy as hv
+    from planning.job import job_from_dict
+    b = _bounds(rest_curvature=[-0.3, 0.3])
+    plain = job_specs(2, 40, b)
+    soft = job_specs(2, 40, b, ei=(1e-3, 1e-1))
+    assert job_specs(2, 44, b, ei=(1e-3, 1e-1))[:40] == soft                  # (seed, index) alone
+    assert job_specs(2, 40, b, ei=(1e-3, 1e-1), only=[7]) == [soft[7]]
+    ei = np.array([s["job"]["dlo"]["EI"] for s in soft])
+    assert np.all((ei >= 1e-3) & (ei <= 1e-1))
+    u = np.log(ei / 1e-3) / np.log(100.0)                                    # uniform in log EI
+    assert abs(u.mean() - 0.5) < 0.12 and (u < 0.25).sum() >= 5 and (u > 0.75).sum() >= 5
+    assert soft[0]["job"]["dlo"]["EI"] == C.draw_ei(2, 0, 1e-3, 1e-1) != C.draw_ei(3, 0, 1e-3, 1e-1)
+    for a, c in zip(plain, soft):                                               # only the EI and its force bound
+        assert a["model_error"] == c["model_error"]
+        ja, jc = dict(a["job"]), dict(c["job"])
+        da, dc = ja.pop("dlo"), jc.pop("dlo")
+        assert ja == jc and da["profile"] == dc["profile"]
+        assert dc["max_contact_force"] == pytest.approx(da["max_contact_force"] * dc["EI"] / da["EI"], rel=0.02, abs=0.1)
+    lr = [hv.load_ratio(job_from_dict(s["job"], s["name"]).dlo) for s in soft]
+    # the issue's range reaches the hand-over (30) only for the salmon's section near 1e-3 (41 at 1e-3)
+    assert min(lr) < 3 and 10 < max(lr) <= 41.5
+
+
+def test_load_ratio_bands_and_the_summary_by_band():
+    from bench import campaign as C
+    assert [C.load_ratio_band(v) for v in (0.2, 2.99, 3.0, 29.9, 30.0, 99.0, 100.0, 5400.0, math.nan)] == \
+        ["<3", "<3", "3-30", "3-30", "30-100", "30-100", ">100", ">100", "?"]
+    rows = [{"load_ratio": 0.5, "success": True, "planned_model": "gravity-free"},
+            {"load_ratio": 50.0, "success": False, "planned_model": "heavy"},
+            {"load_ratio": 40.0, "success": True, "planned_model": "heavy"},
+            {"state": "CRASH"}]
+    assert C.by_band(rows) == {"<3": {"jobs": 1, "success": 1, "heavy": 0},
+                               "30-100": {"jobs": 2, "success": 1, "heavy": 2}}
+
+
+def test_the_gravity_free_baseline_is_the_planners_option():
+    from bench import campaign as C
+    from planning import heavy as hv
+    from planning.planner import PlannerSettings
+    d = SimpleNamespace(density=1050.0, width=0.05, thickness=0.01, free_length=0.2, EI=1e-4)
+    assert hv.gravity_meta(d)["model"] == "heavy"
+    assert hv.gravity_meta(d, planner="gravity-free")["model"] == "gravity-free"
+    made = []
+
+    class P:                                                    # the planner's constructor signature
+        def __init__(self, job, geometry, kin, settings):
+            self.job, self.geometry, self.kin, self.settings = job, geometry, kin, settings
+            made.append(self)
+    base = C.forced_model(lambda j: P(j, "geo", "kin", PlannerSettings(touch_lift=0.004)), "gravity-free")
+    p = base("job")
+    assert p.settings.gravity_model == "gravity-free" and p.settings.touch_lift == 0.004 and p.geometry == "geo"
+    assert PlannerSettings().gravity_model == "auto"
+    f = lambda j: j                                             # noqa: E731
+    assert C.forced_model(f, "heavy") is f
+
+
+@pytest.mark.parametrize("argv,field", [
+    (["--ei", "0", "1e-1"], "--ei"),
+    (["--ei", "1e-1", "1e-3"], "--ei"),
+    (["--ei", "nan", "1"], "--ei"),
+    (["--ei", "soft", "1"], "--ei"),
+    (["--planner", "weightless"], "--planner"),
+])
+def test_bad_ei_or_planner_exit_2_with_one_line(argv, field, capsys, tmp_path):
+    from bench import campaign
+    rc = campaign.main(["--n", "1", "--workers", "0", "--out", str(tmp_path / "r.jsonl"), *argv])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and field in err and "fix:" in err, err
+    assert not (tmp_path / "r.jsonl").exists()
+
+
 def probe_job(context: dict, spec: dict) -> dict:
     """A job that costs nothing: its row from the spec; logs that it ran; fails where told."""
     with open(context["log"], "a") as fh:
