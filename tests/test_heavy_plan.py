@@ -194,3 +194,28 @@ def test_a_re_plan_from_a_heavy_node_continues_the_path(steak_plan):
         assert r.meta["from_stage"] == n.stage and r.meta["end"]["goal_reached"]
         assert np.hypot(*(np.subtract(r.nodes[0].gripper[:2], n.gripper[:2]))) < 3e-3
         assert r.nodes[-1].gripper == steak_plan.nodes[-1].gripper or abs(r.nodes[-1].l - steak_plan.nodes[-1].l) < 2e-3
+
+
+def test_a_heavy_plan_for_the_turned_tool_keeps_its_shapes_and_turns_the_wrist(steak_plan):
+    """A curl that opposes the planned bow turns the wrist by pi at LOAD (cell/curl.py: the cell's
+    planners from then on get the turned geometry, curl.turned_factory): the heavy plan made for
+    it has the same shapes in the plane (the bow the curl, now seen mirrored, agrees with) and TCP
+    poses whose tool normal is reversed, every node reachable."""
+    from cell.curl import turned_factory
+    base = Planner(job_from_dict(STEAK_JOB))
+    geo = dataclasses.replace(base.geometry, tool_turned=True)
+    turned = turned_factory(lambda j: Planner(j, base.geometry, base.kin, settings=base.settings), geo)(
+        job_from_dict(STEAK_JOB)).plan()
+    assert turned.meta["gravity"]["model"] == "heavy"
+    a = [n for n in steak_plan.nodes if n.stage >= 2]
+    b = [n for n in turned.nodes if n.stage >= 2]
+    assert len(a) == len(b) and all(n.q is not None for n in b)
+    for na, nb in zip(a, b):
+        assert np.allclose(np.asarray(na.shape), np.asarray(nb.shape), atol=1e-12)
+        assert np.allclose(np.asarray(na.tcp)[:3], np.asarray(nb.tcp)[:3], atol=1e-9)   # the same TCP point
+    # every tool frame turned by pi about its own z (the tool axis): x and y reversed, z kept
+    from scipy.spatial.transform import Rotation
+    for na, nb in zip(a[::10], b[::10]):
+        Ra = Rotation.from_rotvec(np.asarray(na.tcp)[3:]).as_matrix()
+        Rb = Rotation.from_rotvec(np.asarray(nb.tcp)[3:]).as_matrix()
+        assert np.allclose(Rb, Ra @ np.diag([-1.0, -1.0, 1.0]), atol=1e-9)
