@@ -162,6 +162,7 @@ class ReleaseWatch:
         self.plan_end: dict = {}
         self.planned_Lf = math.nan
         self.gravity: dict = {}
+        self.tip_at_release = math.nan      # signed true tip offset from the target as the fingers open (m)
 
     def __call__(self, tr) -> None:
         from bench.campaign_runner import laid_fraction, touching_fraction
@@ -172,6 +173,9 @@ class ReleaseWatch:
         if world is not None:
             world.sync()                    # the strip where the arm is now
             self.laid, self.touching = laid_fraction(world.strip), touching_fraction(world.strip)
+            # with the tip after release (the row's tip_error_signed): how far the release moved it, where
+            # the engines part (the rod lays the strip down in an overdamped flow, MuJoCo springs it back)
+            self.tip_at_release = world.placement_report(self.run.job).get("tip_error_signed", math.nan)
         plan = self.run.plan
         if plan is not None:
             self.plan_end = dict(plan.meta.get("end", {}))
@@ -257,6 +261,10 @@ def run_cell_job(context: dict, spec: dict) -> dict:
             "recoveries": res.recoveries, "recoveries_by_cause": by_cause, "recovery_list": recs,
             "elapsed": res.elapsed, "tip_error": p.get("tip_error", math.nan), "flat": p.get("flat"),
             "slip": p.get("slip"), "folded": p.get("folded"), "released": p.get("released"),
+            "tip_error_signed": p.get("tip_error_signed"), "tip_at_release": watch.tip_at_release,
+            "release_shift": (p["tip_error_signed"] - watch.tip_at_release
+                              if p.get("released") and p.get("tip_error_signed") is not None else math.nan),
+            "release_slip": p.get("release_slip"),
             "laid_fraction": watch.laid, "touching_fraction": watch.touching, "planned_laid_fraction": planned_laid,
             "planned_finger_height": end.get("finger_height_m"), "goal_reached": end.get("goal_reached"),
             "engine": context["engine"], "model_error": spec["model_error"], **gravity_columns(job, spec, watch)}

@@ -15,8 +15,9 @@ are also the same kind (the same end state and, for a DONE not placed, the same 
 ``tip`` (true tip > 5 mm off), ``slip`` (> 1 mm while held), ``flat``, ``fold``, ``released``,
 ``laid_check`` (the cell's own look at the laid tip refused it)). Printed: the table, the
 agreement counts, each side's placement and recoveries by cause on the common jobs, paired
-differences (tip error, slip, laid fraction), and every job whose outcome differs with both
-sides' reasons. Nothing is asserted; it is a reading aid for two campaigns' figures.
+differences (tip error, slip, laid fraction; where the rows carry them, the tip's signed offset
+as the fingers open and at rest: how far the release moved it), and every job whose outcome
+differs with both sides' reasons. Nothing is asserted; it is a reading aid for two campaigns' figures.
 """
 from __future__ import annotations
 
@@ -127,6 +128,15 @@ def outcome_detail(row: dict) -> str:
     return o
 
 
+def release_text(row: dict) -> str:
+    """The true tip's signed offset from the target as the fingers opened and at rest after, when the
+    row has them (bench/campaign.py rows since session 11): where the engines part at release."""
+    a, e = _num(row.get("tip_at_release")), _num(row.get("tip_error_signed"))
+    if not (math.isfinite(a) and math.isfinite(e)):
+        return ""
+    return f"tip {a * 1e3:+.1f} mm at release -> {e * 1e3:+.1f} mm at rest (release moved it {(e - a) * 1e3:+.1f} mm)"
+
+
 def short_reason(row: dict, width: int = 150) -> str:
     r = str(row.get("reason", ""))
     if row.get("state") == "DONE":
@@ -203,6 +213,8 @@ def summary(pairs: list[JobPair], names=("a", "b")) -> dict:
 
     pa, pb = (outcome(p.a) == "placed" for p in pairs), (outcome(p.b) == "placed" for p in pairs)
     both = [(x, y) for x, y in zip(pa, pb)]
+    shifts = [(p.index, _num(p.a.get("release_shift")), _num(p.b.get("release_shift"))) for p in pairs]
+    shifts = [x for x in shifts if math.isfinite(x[1]) and math.isfinite(x[2])]
     return {"names": list(names), "jobs": n, "agree": sum(p.agree for p in pairs),
             "agree_exactly": sum(p.exact for p in pairs),
             "both_placed": sum(x and y for x, y in both), "neither": sum((not x) and (not y) for x, y in both),
@@ -210,6 +222,9 @@ def summary(pairs: list[JobPair], names=("a", "b")) -> dict:
             "sides": side, "both_done": len(done),
             "paired_median_abs_diff": {"tip_mm": dmed("tip_error", 1e3), "slip_mm": dmed("slip", 1e3),
                                        "laid_fraction": dmed("laid_fraction")},
+            "release_shift_mm": {"jobs": len(shifts), names[0] + "_median": 1e3 * _median([x[1] for x in shifts]),
+                                 names[1] + "_median": 1e3 * _median([x[2] for x in shifts]),
+                                 "median_abs_diff": 1e3 * _median([abs(x[1] - x[2]) for x in shifts])},
             "disagree": [p.index for p in pairs if not p.agree],
             "differ_in_kind": [p.index for p in pairs if p.agree and not p.exact]}
 
@@ -253,6 +268,10 @@ def print_summary(s: dict, pairs: list[JobPair], out=None) -> None:
     d = s["paired_median_abs_diff"]
     print(f"paired |{a} - {b}| on jobs both DONE (median): tip {d['tip_mm']:.2f} mm, slip {d['slip_mm']:.2f} mm, "
           f"laid fraction {d['laid_fraction']:.3f}", file=out)
+    r = s["release_shift_mm"]
+    if r["jobs"]:
+        print(f"release shift of the tip (both released, {r['jobs']} jobs): median {a} {r[a + '_median']:+.2f} mm, "
+              f"{b} {r[b + '_median']:+.2f} mm; paired |difference| median {r['median_abs_diff']:.2f} mm", file=out)
     by = {p.index: p for p in pairs}
     if s["disagree"]:
         print(f"\njobs whose outcome differs ({len(s['disagree'])}):", file=out)
@@ -260,7 +279,9 @@ def print_summary(s: dict, pairs: list[JobPair], out=None) -> None:
             p = by[i]
             print(f"  {i:3d} {p.job} (k0 {p.rest_curvature:+.2f})", file=out)
             for name, r in ((a, p.a), (b, p.b)):
-                print(f"      {name:8s} {outcome_detail(r)}: {short_reason(r) or '-'}", file=out)
+                rel = release_text(r)
+                print(f"      {name:8s} {outcome_detail(r)}: {short_reason(r) or '-'}" + (f"; {rel}" if rel else ""),
+                      file=out)
     if s["differ_in_kind"]:
         print(f"\nboth failed, differently ({len(s['differ_in_kind'])}): " + "; ".join(
             f"{i} {outcome_detail(by[i].a)} / {outcome_detail(by[i].b)}" for i in s["differ_in_kind"]), file=out)

@@ -30,11 +30,13 @@ def write(path, rows, **head):
 def sides(tmp_path):
     a0 = write(tmp_path / "a0.jsonl", [row(0), row(2, success=False, slip=0.0054)])
     a1 = write(tmp_path / "a1.jsonl", [row(1), row(3, state="FAULT", success=False, reason="blocked by friction"),
-                                       row(4), row(9)])
+                                       row(4, tip_at_release=-0.004, tip_error_signed=-0.0007, release_shift=0.0033),
+                                       row(9)])
     b = write(tmp_path / "b.jsonl", [
         row(0, success=False, tip=0.0039, reason="50 mm above the release; NOT PLACED: laid tip -5.8 mm from the target"),
         row(1), row(2, success=False, slip=0.0014), row(3, success=False, tip=0.012, causes={"accuracy": 1}),
-        row(4, success=False, tip=0.019, slip=0.0012, flat=False)], engine="mujoco")
+        row(4, success=False, tip=0.019, slip=0.0012, flat=False, tip_at_release=-0.0042, tip_error_signed=-0.019,
+            release_shift=-0.0148)], engine="mujoco")
     return [a0, a1], [b]
 
 
@@ -60,6 +62,10 @@ def test_agreement_counts_the_placed_disagreements_and_the_failures_of_another_k
     assert s["both_done"] == 4                                # job 3 FAULTed on the rod
     # |tip| differences on the jobs both DONE (0, 1, 2, 4): 2.9, 0, 0, 18 mm
     assert s["paired_median_abs_diff"]["tip_mm"] == pytest.approx(1.45)
+    # the release's move of the tip, where rows carry it (job 4 only)
+    assert s["release_shift_mm"]["jobs"] == 1
+    assert s["release_shift_mm"]["rod_median"] == pytest.approx(3.3)
+    assert s["release_shift_mm"]["median_abs_diff"] == pytest.approx(18.1)
 
 
 def test_the_failed_criteria_are_read_from_the_truth_and_the_cells_own_laid_check():
@@ -79,6 +85,7 @@ def test_the_command_prints_the_table_and_the_disagreeing_jobs_with_both_reasons
     text = capsys.readouterr().out
     assert "outcome agrees on 3/5" in text and "placed by rod only 2, by mujoco only 0" in text
     assert "NOT PLACED: laid tip -5.8 mm" in text and "in one side only: 1 jobs" in text
+    assert "tip -4.2 mm at release -> -19.0 mm at rest (release moved it -14.8 mm)" in text
     doc = json.loads(out.read_text())
     assert [j["index"] for j in doc["jobs"] if not j["agree"]] == [0, 4]
     assert doc["jobs"][4]["mujoco"] == "not placed: tip+slip+flat"
