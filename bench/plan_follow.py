@@ -80,14 +80,21 @@ def run_open_loop(context: dict, spec: dict) -> dict:
     try:
         plan, s, held, t_plan = follow(planned, me, true_job=job, compensate=context["compensate"],
                                        engine=context["engine"],
-                                       on_release=lambda st: laid.append((laid_fraction(st), touching_fraction(st))))
+                                       on_release=lambda st: laid.append((laid_fraction(st), touching_fraction(st),
+                                                                          st.tip_offset(job.target.x))))
     except PlanningError as e:
         return {"ok": False, "success": False, "state": "NO_PLAN", "tip": math.nan, "why": str(e), **base}
-    tip = abs(s.tip_offset(job.target.x))
+    signed = float(s.tip_offset(job.target.x))
+    tip = abs(signed)
+    at_release = float(laid[0][2]) if laid else math.nan
     ok = tip <= 0.005 and held <= 0.001 and s.is_flat() and not s.folded()
     end = plan.meta.get("end", {})
     return {"ok": bool(ok), "success": bool(ok), "state": "PLACED" if ok else "MISSED", "tip": tip,
-            "slip": float(held), "rel": float(s.release_slip), "flat": bool(s.is_flat()), "fold": bool(s.folded()),
+            "slip": float(held), "rel": float(s.release_slip),
+            # the tip's signed offset from the target as the fingers open and how far the release moved it
+            # (the rod's overdamped lay-down and MuJoCo's springback part there)
+            "tip_signed": signed, "tip_at_release": at_release, "release_shift": signed - at_release,
+            "flat": bool(s.is_flat()), "fold": bool(s.folded()),
             "goal": bool(end.get("goal_reached", False)), "plan_s": t_plan,
             "laid_fraction": laid[0][0] if laid else math.nan, "touching_fraction": laid[0][1] if laid else math.nan,
             "planned_laid_fraction": float(end.get("laid_length_m", math.nan)) / planned.dlo.free_length,
@@ -133,7 +140,7 @@ def run_plan_only(context: dict, spec: dict) -> dict:
 
 
 HEADER = (f"{'#':>4s} {'job':34s} {'ok':3s} {'tip_mm':>7s} {'slip_mm':>7s} {'rel_mm':>7s} {'flat':>4s} {'fold':>4s} "
-          f"{'goal':>5s} {'laid':>5s} {'k0':>6s} {'plan_s':>6s}")
+          f"{'goal':>5s} {'laid':>5s} {'k0':>6s} {'plan_s':>6s} {'shift_mm':>8s}")
 
 
 def print_row(r: dict) -> None:
@@ -150,7 +157,7 @@ def print_row(r: dict) -> None:
         print(f"{r['index']:4d} {r['job']:34s} {'yes' if r['ok'] else 'no':3s} {r['tip'] * 1e3:7.2f} "
               f"{r['slip'] * 1e3:7.2f} {r['rel'] * 1e3:7.2f} {'y' if r['flat'] else 'n':>4s} "
               f"{'y' if r['fold'] else 'n':>4s} {'y' if r['goal'] else 'n':>5s} {r['laid_fraction']:5.2f} "
-              f"{k0:+6.2f} {r['plan_s']:6.2f}")
+              f"{k0:+6.2f} {r['plan_s']:6.2f} {r.get('release_shift', math.nan) * 1e3:+8.2f}")
     sys.stdout.flush()
 
 
