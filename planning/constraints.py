@@ -68,6 +68,18 @@ class Tolerances:
     # II -> III transition from 1.13 / 1.24 to 0.74 / 0.81 mm, rod / MuJoCo, default job, but its
     # salmon_left dry run then FAULTed on perception's false tip slips at the end of stage III.)
     friction_margin: float = math.radians(5.0)
+    # ... and this much more at the stage II -> III hand-over (the tip within handover_phi of flat
+    # in stage II, the laid part shorter than handover_l L_f in stage III). There the tip force's
+    # direction is ill-conditioned: 7-9 deg per mm of gripper-to-tip error at the last stage II
+    # nodes, 13-24 deg/mm in early stage III, against 2 deg/mm at mid stage II (finite differences
+    # of the closed form, default job). A real strip touches down ~0.35 mm off the planned tip and
+    # with a 1 mm bow its tip stands ~1.3 deg steeper, which turns that force 3-15 deg: the low
+    # arcs rode the cone there (k 0.82, 21 deg off the normal) and the tip slid 0.8-1.0 mm in the
+    # one node where k rose at a flat tip (rod and MuJoCo alike). 15 deg more there: rod held slip
+    # 0.16-0.35 mm on the bundled jobs (was 0.32-1.43), MuJoCo default 0.00 (was 0.70).
+    handover_friction_margin: float = math.radians(15.0)
+    handover_phi: float = math.radians(15.0)
+    handover_l: float = 0.2
 
 
 # ---------------------------------------------------------------- single-node checks
@@ -222,6 +234,22 @@ def approach(shape, height: float, dist_to_target: float, margin: float, radius:
     if tip < need - 1e-9:
         return f"penetration: the hanging tip is {need - tip:.4f} m too low {dist_to_target:.3f} m from the target"
     return None
+
+
+def friction_margin_at(stage, a, L_f: float, tol: Tolerances):
+    """The friction margin (rad) of stage II/III configurations: ``a`` is the tip angle phi(0)
+    (stage II) or the laid length l (stage III); Tolerances.friction_margin, plus
+    handover_friction_margin at the stage II -> III hand-over (the tip within handover_phi of
+    flat, or less than handover_l L_f laid). Elementwise over arrays."""
+    a = np.asarray(a, dtype=float)
+    if stage == 2:
+        near = np.minimum(np.abs(np.remainder(a, np.pi)), np.pi - np.abs(np.remainder(a, np.pi))) \
+            <= tol.handover_phi + 1e-12
+    elif stage == 3:
+        near = a < tol.handover_l * L_f - 1e-12
+    else:
+        near = np.zeros(a.shape, dtype=bool)
+    return tol.friction_margin + np.where(near, tol.handover_friction_margin, 0.0)
 
 
 def friction(stage: int, psi: float, mu: float, normal_angle: float = math.pi / 2,
@@ -404,11 +432,14 @@ def reachability(kin, T, q_seed, q_prev=None, tol: Tolerances = Tolerances()):
 
 def batch_codes(setup: Setup, batch: Batch, tol: Tolerances = Tolerances(),
                 tcp_offset: float = 0.174, target_tray_xy=None, q1_ref: float | None = -1.7832,
-                with_fingers: bool = False):
+                with_fingers: bool = False, masks: dict | None = None):
     """Code per configuration: OK or the first failing constraint (cheapest checks first).
 
     With ``with_fingers`` also the fingers' lowest height above the tray (the planner's goal
-    test and heuristic use it).
+    test and heuristic use it). ``masks``: a dict that receives, per constraint name (CODES),
+    where that constraint alone fails (every check runs on every configuration, so a
+    configuration blocked by several constraints shows in each: planning/release_reach.py asks
+    which constraints bind).
     """
     n = len(batch)
     code = np.zeros(n, dtype=np.int8)
@@ -417,10 +448,13 @@ def batch_codes(setup: Setup, batch: Batch, tol: Tolerances = Tolerances(),
     def mark(bad, c):
         nonlocal code
         code = np.where((code == OK) & bad, c, code).astype(np.int8)
+        if masks is not None:
+            masks[CODES[c]] = masks.get(CODES[c], np.zeros(n, dtype=bool)) | np.broadcast_to(bad, (n,))
 
     if batch.stage != 1:
         d = np.remainder(batch.psi - job.surface.normal_angle + np.pi, 2 * np.pi) - np.pi
-        mark((np.abs(d) > math.atan(job.surface.mu) - tol.friction_margin + 1e-12) | (np.cos(d) <= 0), FRICTION)
+        marg = friction_margin_at(batch.stage, batch.phi0 if batch.stage == 2 else batch.l, setup.L_f, tol)
+        mark((np.abs(d) > math.atan(job.surface.mu) - marg + 1e-12) | (np.cos(d) <= 0), FRICTION)
         tab = fasteval.table(setup.direction)
         rows = tab.row(batch.k)
         off = np.abs(batch.k - tab.ks[rows]) > 1e-9   # off the grid: conservative c_PC

@@ -65,6 +65,9 @@ class CaseResult:
     wrong_bow: int = -1   # plan index of the first stage II node where the strip bowed the other way (-1: none)
     touch_offset: float = 0.0   # m: where the tip touched down, along the plane's x, less the planned touch
     after_turn: CaseResult | None = None   # the same strip through the turned tool (turn=True, wrong bow only)
+    # m: the slide up to the node where it bowed the other way (where the cell sees it and lifts;
+    # nan: as ``slide``). Without fail_fast ``slide`` goes on to the end of the plan
+    slide_to_wrong: float = math.nan
 
     @property
     def max_error(self) -> float:
@@ -76,10 +79,15 @@ class CaseResult:
         return bool(self.errors) and self.wrong_bow < 0 and self.slide <= SLIDE_TOL
 
     @property
+    def slide_seen(self) -> float:
+        """m: the slide the cell lets happen: up to the wrong bow where there is one."""
+        return self.slide if self.wrong_bow < 0 or not math.isfinite(self.slide_to_wrong) else self.slide_to_wrong
+
+    @property
     def turn_ok(self) -> bool:
         """It took the other bow before its tip slid (the cell sees it, lifts it and turns the wrist)
         and, mirrored, it keeps the planned bow."""
-        return (self.wrong_bow >= 0 and self.slide <= SLIDE_TOL and self.after_turn is not None
+        return (self.wrong_bow >= 0 and self.slide_seen <= SLIDE_TOL and self.after_turn is not None
                 and self.after_turn.branch_ok)
 
     @property
@@ -100,7 +108,7 @@ class CaseResult:
                 "initial_bow": self.case.initial_bow, "max_error": self.max_error, "slide": self.slide,
                 "worst_node": self.worst_node, "wrong_bow": self.wrong_bow, "touch_offset": self.touch_offset,
                 "branch_ok": self.branch_ok, "ok": self.ok, "seconds": self.seconds,
-                "guaranteed": self.guaranteed,
+                "guaranteed": self.guaranteed, "slide_to_wrong": self.slide_seen,
                 "after_turn": None if self.after_turn is None else self.after_turn.to_json()}
 
 
@@ -129,7 +137,7 @@ class ContinuationReport:
         def one(r):
             if r.turn_ok:        # the figures of the turned strip, the one the cell goes on with
                 a = r.after_turn
-                return (f"{r.case.label}: the other bow at node {r.wrong_bow} (slide {r.slide * 1e3:.1f} mm), "
+                return (f"{r.case.label}: the other bow at node {r.wrong_bow} (slide {r.slide_seen * 1e3:.1f} mm), "
                         f"turned {a.max_error * 1e3:.1f} mm, slide {a.slide * 1e3:.1f} mm")
             return (f"{r.case.label}: {r.max_error * 1e3:.1f} mm, slide {r.slide * 1e3:.1f} mm"
                     f"{'' if r.branch_ok else ' (wrong bow)'}")
@@ -221,7 +229,7 @@ def follow_case(job, plan, case: Case, *, substeps: int = 4, gravity_scale: floa
     strip.reset(g0 + np.array([0.0, 0.01, 0.0]))      # hanging 1 cm above the transport's end
     strip.update(g0)
     prev = g0
-    errors, idx, wrong, touch_off = [], [], -1, math.nan
+    errors, idx, wrong, touch_off, slide_wrong = [], [], -1, math.nan, math.nan
     for i, n in later:
         g = np.asarray(n.gripper, dtype=float)
         for f in np.linspace(0.0, 1.0, substeps + 1)[1:]:
@@ -235,11 +243,12 @@ def follow_case(job, plan, case: Case, *, substeps: int = 4, gravity_scale: floa
         b_plan = bow_of(n.shape)
         if n.stage == 2 and wrong < 0 and abs(b_plan) > BOW_VISIBLE and bow_of(p[:, :2]) * b_plan <= 0.0:
             wrong = i
+            slide_wrong = float(strip.slip_total)
         if fail_fast and (wrong >= 0 or strip.slip_total > SLIDE_TOL):
             break
     worst = idx[int(np.argmax(errors))]
     return CaseResult(case, errors, float(strip.slip_total), worst, time.perf_counter() - t0, tol, wrong,
-                      touch_off)
+                      touch_off, slide_to_wrong=slide_wrong)
 
 
 def check(job, plan, cases=None, turn: bool = False, **kw) -> ContinuationReport:
@@ -251,7 +260,7 @@ def check(job, plan, cases=None, turn: bool = False, **kw) -> ContinuationReport
     results = []
     for c in cases:
         r = follow_case(job, plan, c, **kw)
-        if turn and r.wrong_bow >= 0 and r.slide <= SLIDE_TOL:
+        if turn and r.wrong_bow >= 0 and r.slide_seen <= SLIDE_TOL:
             r = replace(r, after_turn=follow_case(job, plan, mirrored(c), **kw))
         results.append(r)
     return ContinuationReport(results, time.perf_counter() - t0)

@@ -240,7 +240,8 @@ def codes23(setup, stage: int, a, k, Lt, tol, tcp_offset: float = 0.174, q1_ref:
     # batch_codes' checks in its order; a configuration's code is the first that fails, so the
     # masks are laid down last to first
     d = np.remainder(psi - job.surface.normal_angle + np.pi, 2 * np.pi) - np.pi
-    bad_fr = (np.abs(d) > math.atan(job.surface.mu) - tol.friction_margin + 1e-12) | (np.cos(d) <= 0)
+    from planning.constraints import friction_margin_at
+    bad_fr = (np.abs(d) > math.atan(job.surface.mu) - friction_margin_at(stage, a, L_f, tol) + 1e-12) | (np.cos(d) <= 0)
     off = np.abs(k - k_row) > 1e-9
     cpc = tab.c_pc[rows]
     if off.any():

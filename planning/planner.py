@@ -1311,17 +1311,21 @@ class Planner:
             r = r or C.penetration(n.shape, st.h)
             r = r or C.anchoring(n.stage, n.gripper, st.L_f - n.l if n.stage == 3 else st.L_f, st.h, st.L_f,
                                  float(n.shape[0][0]), self.settings.tol)
-        r = r or C.friction(n.stage, n.psi, job.surface.mu, job.surface.normal_angle, self.settings.tol.friction_margin)
+        r = r or C.friction(n.stage, n.psi, job.surface.mu, job.surface.normal_angle, self._friction_margin(n))
         r = r or C.finger_clearance(n.gripper, n.shape, self.geometry.gripper, job.dlo.thickness, st.h,
                                     job.clearance)
         r = r or C.gripper_tilt(n.gripper[2], job.direction, self.settings.tol.back_tilt)
         r = r or C.workspace(n.tcp, self.geometry.workspace)
         return r
 
+    def _friction_margin(self, n: S.PlanNode) -> float:
+        """The node's friction margin (C.friction_margin_at: more at the stage II -> III hand-over)."""
+        return float(C.friction_margin_at(n.stage, n.base[2] if n.stage == 2 else n.l, self.setup.L_f,
+                                          self.settings.tol))
+
     def margins(self, nodes: list) -> dict:
         """Smallest margin of each constraint over the plan (SI units; positive = satisfied)."""
         job, st = self.job, self.setup
-        mu = math.atan(job.surface.mu) - self.settings.tol.friction_margin
         stab, fric, pen = [], [], []
         from planning.stability import c_pc_conservative
         # every node's lowest finger corner in one batch (C.finger_height is elementwise per row)
@@ -1332,7 +1336,8 @@ class Planner:
                 continue
             susp = st.L_f - n.l if n.stage == 3 else st.L_f
             stab.append(float(c_pc_conservative(n.k)) * n.Ltilde - susp)
-            fric.append(mu - abs(math.remainder(n.psi - job.surface.normal_angle, 2 * math.pi)))
+            fric.append(math.atan(job.surface.mu) - self._friction_margin(n)
+                        - abs(math.remainder(n.psi - job.surface.normal_angle, 2 * math.pi)))
             pen.append(float(np.min(n.shape[:, 1])) - st.h)
         mn = (lambda v: float(min(v)) if v else float("nan"))
         return {"stability_m": mn(stab), "friction_rad": mn(fric), "finger_clearance_m": mn(fing),

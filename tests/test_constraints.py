@@ -143,7 +143,7 @@ def test_batch_codes_agree_with_single_checks(setup):
     tol = C.Tolerances()
     seen = set()
     for i, nd in enumerate(nodes):
-        r = (C.friction(2, nd.psi, job.surface.mu, margin=tol.friction_margin)
+        r = (C.friction(2, nd.psi, job.surface.mu, margin=float(C.friction_margin_at(2, nd.base[2], setup.L_f, tol)))
              or C.stability_check(2, nd.k, nd.Ltilde, setup.L_f)
              or C.contact_force(2, job.dlo.EI, nd.k, nd.Ltilde, job.dlo.contact_force_limit)
              or C.anchoring(2, nd.gripper, setup.L_f, setup.h, setup.L_f, float(nd.shape[0][0]), tol)

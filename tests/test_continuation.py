@@ -14,6 +14,7 @@ from cell.config import RecoveryConfig
 from cell.runtime import planned_job_for_length
 from drivers.sim.model_error import ModelError
 from drivers.sim.strip import SimStrip
+from planning import constraints as Cn
 from planning import continuation as K
 from planning import frames
 from planning.job import load_job
@@ -311,3 +312,75 @@ def test_the_aimed_touch_is_a_recovery_setting_off_by_default(tmp_path):
     p.write_text(f"base: {ROOT / 'config' / 'mock.yaml'}\nrecovery: {{aim_touch: 3}}\n")
     with pytest.raises(ConfigError, match="recovery.aim_touch"):
         load_config(p, dry_run=True)
+
+
+def test_the_handover_margin_is_where_the_tip_is_flat_or_barely_laid():
+    """planning/constraints.friction_margin_at: the extra margin only at the stage II -> III hand-over
+    (either rolling direction), nowhere else."""
+    tol = Cn.Tolerances()
+    base, extra, L_f = tol.friction_margin, tol.handover_friction_margin, 0.18
+    assert extra > 0.0 and tol.handover_phi > 0.0 and 0.0 < tol.handover_l < 1.0
+    phi = np.array([math.pi / 2, tol.handover_phi + 0.01, tol.handover_phi - 0.01, 0.0,
+                    math.pi - tol.handover_phi + 0.01, math.pi, math.pi - tol.handover_phi - 0.01])
+    np.testing.assert_allclose(Cn.friction_margin_at(2, phi, L_f, tol),
+                               base + extra * np.array([0, 0, 1, 1, 1, 1, 0]))
+    l = np.array([0.0, tol.handover_l * L_f - 1e-4, tol.handover_l * L_f + 1e-4, L_f])
+    np.testing.assert_allclose(Cn.friction_margin_at(3, l, L_f, tol), base + extra * np.array([1, 1, 0, 0]))
+    assert float(Cn.friction_margin_at(1, 0.0, L_f, tol)) == base
+    off = dataclasses.replace(tol, handover_friction_margin=0.0)
+    np.testing.assert_allclose(Cn.friction_margin_at(2, phi, L_f, off), base)
+
+
+@pytest.fixture(scope="module")
+def handover():
+    """The default job's low-arc plans (PlannerSettings' defaults) with and without the hand-over
+    margin, planned for the strip's own length as bench/cross_validate plans them, and the rod
+    through each (gravity on, bowed 1 mm the plan's way, stages II and III)."""
+    job = load_job(JOBS / "default.yaml")
+    base = PlannerSettings(touch_lift=RecoveryConfig().touch_lift(job.dlo.free_length))
+    out = {}
+    for name, extra in (("with", None), ("without", 0.0)):
+        s = base if extra is None else dataclasses.replace(
+            base, tol=dataclasses.replace(base.tol, handover_friction_margin=extra))
+        planner = Planner(job, settings=s)
+        plan = planner.plan()
+        case = K.Case("straight, bowed the plan's way", 0.0, -1e-3 * K.planned_bow(plan))
+        out[name] = (planner, plan, K.follow_case(job, plan, case, stage3=True))
+    return job, out
+
+
+def test_the_low_arcs_hand_over_to_stage_iii_without_the_slide(handover):
+    """Rod: the low arcs took the contact force to the friction cone in the one node where k rose at
+    a flat tip (21 deg off the normal, 1 mm of slide); with the hand-over margin every node there
+    keeps it and the tip holds within 0.3 mm through stages II and III."""
+    job, out = handover
+    planner, plan, r = out["with"]
+    assert plan.meta["stage3_strategy"] == "low arc" and plan.meta["end"]["goal_reached"]
+    tol = planner.settings.tol
+    cone = math.atan(job.surface.mu)
+    seen = 0
+    for n in plan.nodes:
+        if n.stage == 1:
+            continue
+        at = n.base[2] if n.stage == 2 else n.l
+        m = float(Cn.friction_margin_at(n.stage, at, job.dlo.free_length, tol))
+        off = abs(math.remainder(n.psi - job.surface.normal_angle, 2 * math.pi))
+        assert off <= cone - m + 1e-9, (n.stage, at, math.degrees(off))
+        seen += m > tol.friction_margin
+    assert seen >= 3                                     # the hand-over has nodes, and they keep it
+    assert planner.margins(plan.nodes)["friction_rad"] >= -1e-9
+    assert r.branch_ok and r.slide <= 0.3e-3, r.to_json()
+    _, _, was = out["without"]
+    assert was.slide > 0.6e-3, was.to_json()             # the slide the margin removes
+
+
+def test_the_turn_counts_the_slide_up_to_the_wrong_bow_only():
+    """Without fail_fast a case runs on past the wrong bow; the cell lifts there, so the turn's
+    verdict uses the slide up to that node."""
+    c = K.Case("c", 0.0, 0.001)
+    kept = _result(K.mirrored(c))
+    late = dataclasses.replace(_result(c, 28, 0.02, kept), slide_to_wrong=0.0)
+    assert late.slide_seen == 0.0 and late.turn_ok and late.guaranteed
+    early = dataclasses.replace(_result(c, 28, 0.02, kept), slide_to_wrong=0.002)
+    assert not early.turn_ok and not early.guaranteed
+    assert _result(c, 28, 0.02, kept).slide_seen == 0.02          # not recorded: the whole slide
