@@ -190,12 +190,21 @@ def solve_arc(stage: int, a: float, *, EI: float, w: float, L_f: float, phi_g: f
     its = 0
     # the weight up by at most 50 % a step (a meat-soft strip's w is 10^3-10^4 EI / L_s^3)
     ramp = max(ramp, math.ceil(math.log(max(wb, 1e-3) / 1e-3) / math.log(1.5)) + 1)
+    reached = 0.0
     for wi in ([0.0] + list(np.geomspace(1e-3, wb, ramp)) if wb > 1e-3 else [wb]):
         z, nrm, it = _newton(z, a_ang, phi_g, float(wi), rxb, M)
         its += it
+        if nrm > tol * 10:
+            break
+        reached = float(wi)
     if nrm > tol * 10:
+        # the family (clamp at phi_g, R_x fixed, tip moment-free) folds in the weight: on the
+        # vertical-clamp stage II family at load ratio ~3200-3600 for every tip angle tried (finer
+        # weight steps and 2-3x the intervals move it by < 10 %), so no continuation gets past it
         raise HeavyError(f"stage {'II' if stage == 2 else 'III'} node {a:.4f}: the heavy arc did not converge "
-                         f"(residual {nrm:.2g})")
+                         f"(residual {nrm:.2g}; the weight continuation stopped at load ratio "
+                         f"{reached * (L_f / Ls) ** 3:.0f} of {w * L_f ** 3 / EI:.0f}: past its fold this node "
+                         f"family has no equilibrium)")
     return _with(_arc_from(z, stage, a, s_a, L_f, EI, M, rxb), nrm, its)
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 
 import numpy as np
 import pytest
@@ -219,3 +220,15 @@ def test_a_heavy_plan_for_the_turned_tool_keeps_its_shapes_and_turns_the_wrist(s
         Ra = Rotation.from_rotvec(np.asarray(na.tcp)[3:]).as_matrix()
         Rb = Rotation.from_rotvec(np.asarray(nb.tcp)[3:]).as_matrix()
         assert np.allclose(Rb, Ra @ np.diag([-1.0, -1.0, 1.0]), atol=1e-9)
+
+
+def test_past_the_families_fold_the_plan_says_where_the_continuation_stopped():
+    # load ratio ~5400: the vertical-clamp stage II family has no equilibrium (a fold in the weight
+    # at ~3200-3600; tests at 333 and the campaign's 3221 plan): one line naming the load ratios
+    doc = {**STEAK_JOB, "dlo": {**STEAK_JOB["dlo"], "EI": 4e-6}}
+    with pytest.raises(PlanningError) as e:
+        Planner(job_from_dict(doc)).plan()
+    msg = str(e.value)
+    assert "\n" not in msg and "heavy elastica" in msg and "fold" in msg
+    stopped, of = (float(v) for v in re.search(r"load ratio (\d+) of (\d+)", msg).groups())
+    assert 1000 < stopped < 3700 and of == pytest.approx(hv.load_ratio(job_from_dict(doc).dlo), abs=1)
