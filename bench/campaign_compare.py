@@ -137,6 +137,12 @@ def release_text(row: dict) -> str:
     return f"tip {a * 1e3:+.1f} mm at release -> {e * 1e3:+.1f} mm at rest (release moved it {(e - a) * 1e3:+.1f} mm)"
 
 
+def food_of(job: str) -> str:
+    """The food of a campaign job's name (``campaign-004-steak-left`` -> ``steak``)."""
+    parts = str(job).split("-")
+    return "-".join(parts[2:-1]) if len(parts) >= 4 and parts[0] == "campaign" else "?"
+
+
 def short_reason(row: dict, width: int = 150) -> str:
     r = str(row.get("reason", ""))
     if row.get("state") == "DONE":
@@ -215,6 +221,14 @@ def summary(pairs: list[JobPair], names=("a", "b")) -> dict:
     both = [(x, y) for x, y in zip(pa, pb)]
     shifts = [(p.index, _num(p.a.get("release_shift")), _num(p.b.get("release_shift"))) for p in pairs]
     shifts = [x for x in shifts if math.isfinite(x[1]) and math.isfinite(x[2])]
+    foods: dict[str, list[int]] = {}
+    for p in pairs:
+        f = food_of(p.job)
+        c = foods.setdefault(f, [0, 0, 0, 0])     # jobs, placed by a, placed by b, outcome agrees
+        c[0] += 1
+        c[1] += outcome(p.a) == "placed"
+        c[2] += outcome(p.b) == "placed"
+        c[3] += p.agree
     return {"names": list(names), "jobs": n, "agree": sum(p.agree for p in pairs),
             "agree_exactly": sum(p.exact for p in pairs),
             "both_placed": sum(x and y for x, y in both), "neither": sum((not x) and (not y) for x, y in both),
@@ -225,6 +239,7 @@ def summary(pairs: list[JobPair], names=("a", "b")) -> dict:
             "release_shift_mm": {"jobs": len(shifts), names[0] + "_median": 1e3 * _median([x[1] for x in shifts]),
                                  names[1] + "_median": 1e3 * _median([x[2] for x in shifts]),
                                  "median_abs_diff": 1e3 * _median([abs(x[1] - x[2]) for x in shifts])},
+            "by_food": {f: {"jobs": c[0], names[0]: c[1], names[1]: c[2], "agree": c[3]} for f, c in sorted(foods.items())},
             "disagree": [p.index for p in pairs if not p.agree],
             "differ_in_kind": [p.index for p in pairs if p.agree and not p.exact]}
 
@@ -268,6 +283,8 @@ def print_summary(s: dict, pairs: list[JobPair], out=None) -> None:
     d = s["paired_median_abs_diff"]
     print(f"paired |{a} - {b}| on jobs both DONE (median): tip {d['tip_mm']:.2f} mm, slip {d['slip_mm']:.2f} mm, "
           f"laid fraction {d['laid_fraction']:.3f}", file=out)
+    print("by food (placed " + f"{a}/{b}, outcome agrees): " + "; ".join(
+        f"{f} {c[a]}/{c[b]} of {c['jobs']}, agree {c['agree']}" for f, c in s["by_food"].items()), file=out)
     r = s["release_shift_mm"]
     if r["jobs"]:
         print(f"release shift of the tip (both released, {r['jobs']} jobs): median {a} {r[a + '_median']:+.2f} mm, "

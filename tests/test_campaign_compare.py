@@ -60,6 +60,8 @@ def test_agreement_counts_the_placed_disagreements_and_the_failures_of_another_k
     assert s["sides"]["rod"]["placed"] == 3 and s["sides"]["mujoco"]["placed"] == 1
     assert s["sides"]["mujoco"]["recoveries_by_cause"] == {"accuracy": 1}
     assert s["both_done"] == 4                                # job 3 FAULTed on the rod
+    assert s["by_food"] == {"steak": {"jobs": 5, "rod": 3, "mujoco": 1, "agree": 3}}
+    assert cc.food_of("campaign-002-bass_fillet-right") == "bass_fillet" and cc.food_of("default") == "?"
     # |tip| differences on the jobs both DONE (0, 1, 2, 4): 2.9, 0, 0, 18 mm
     assert s["paired_median_abs_diff"]["tip_mm"] == pytest.approx(1.45)
     # the release's move of the tip, where rows carry it (job 4 only)
