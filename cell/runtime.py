@@ -773,6 +773,8 @@ class CellRun:
         off = 0.0 if est is None or not math.isfinite(est.tip_offset) else float(est.tip_offset)
         self._touch_offset = -off if turned else off
         self._bow_decision = dec
+        # perception's fit gives the curled tip the curvature it has with no moment on it
+        self._set_rest_curvature(dec.curl_in_plane)
         if self.cfg.recovery.aim_touch and not getattr(self, "_touch_aimed", False):
             # every plan from here on pins the tip where it touches
             self._touch_aimed = True
@@ -781,6 +783,18 @@ class CellRun:
                     curl_in_plane=dec.curl_in_plane, planned_bow=dec.planned_bow, reason=dec.reason,
                     tool_turned=bool(geo is not None and geo.tool_turned), touch_offset=self._touch_offset)
         return f"; {dec.reason}"
+
+    def _set_rest_curvature(self, curl_in_plane: float) -> None:
+        """Tell perception the held strip's natural curl as the plane now sees it (rad over the
+        strip's length, cell/curl.py; the wrist turned by pi sees it mirrored): its estimates of a
+        curled strip then give the tip (free or pinned, no moment on it) the curl's curvature."""
+        c = float(curl_in_plane) if curl_in_plane is not None and math.isfinite(curl_in_plane) else 0.0
+        self._curl_in_plane = c
+        setter = getattr(self.p.perception, "set_rest_curvature", None)
+        if setter is not None:
+            kappa0 = c / float(self.job.dlo.length)
+            setter(kappa0)
+            self._event("rest_curvature", curl_in_plane=c, kappa0=kappa0)
 
     def _measure_length(self, at_load: bool = True, frames: int = 3, window: float = 1.0) -> float | None:
         """The hanging length vision sees with the arm at rest: the median over up to ``frames``
@@ -1419,6 +1433,7 @@ class CellRun:
         shift = 2.0 * off if abs(off) >= C.TOUCH_SHIFT_MIN else 0.0
         job = planner.job
         self._touch_offset = -off
+        self._set_rest_curvature(-float(getattr(self, "_curl_in_plane", 0.0)))
         self.planner = self.p.planner_factory(dataclasses.replace(
             job, target=dataclasses.replace(job.target, x=job.target.x + shift)))
         self._event("bow_turn", recovery=self.recoveries, tool_turned=bool(geo.tool_turned),

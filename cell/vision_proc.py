@@ -57,6 +57,13 @@ def _child(conn, models_dir, camera_doc, threads, segment_window=True, segmenter
             except (OSError, BrokenPipeError):
                 return
             continue
+        if isinstance(msg[0], str) and msg[0] == "rest_curvature":  # VisionProcess.set_rest_curvature
+            perception.set_rest_curvature(msg[1])
+            try:
+                conn.send(("ok", None))
+            except (OSError, BrokenPipeError):
+                return
+            continue
         image, t, index, node_doc, job_doc = msg
         key = repr(job_doc)
         if key not in jobs:
@@ -175,6 +182,17 @@ class VisionProcess:
                 raise RuntimeError(f"vision process gone ({type(e).__name__})") from None
         if kind == "error":
             raise RuntimeError(out)
+
+    def set_rest_curvature(self, kappa0: float) -> None:
+        """Perception.set_rest_curvature in the child."""
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("vision process closed")
+            try:
+                self._conn.send(("rest_curvature", float(kappa0)))
+                self._conn.recv()
+            except (EOFError, OSError) as e:
+                raise RuntimeError(f"vision process gone ({type(e).__name__})") from None
 
     def close(self, timeout: float = 5.0) -> None:
         """Ask the child to exit after the request in flight (if any) has its reply; kill it if it

@@ -502,3 +502,24 @@ def test_the_segmenter_runs_every_nth_frame_while_the_last_mask_tracks_the_strip
     for _ in range(3):
         every.process(frame(NODE2), NODE2, JOB)
     assert every._segmenter.calls == 3                                        # the default: every frame
+
+
+def test_the_strips_rest_curvature_reaches_the_fit(monkeypatch):
+    from vision import characterize as ch
+    p = Perception(None, CAM, regressor=None)
+    seen = []
+    real = ch.characterize
+
+    def spy(obs, node, ctx, *a, **kw):
+        seen.append(ctx.kappa0)
+        return real(obs, node, ctx, *a, **kw)
+    monkeypatch.setattr(ch, "characterize", spy)
+    img = frame(NODE2)
+    p.process(img, NODE2, JOB)
+    p.set_rest_curvature(0.65)
+    est = p.process(img, NODE2, JOB)
+    p.set_rest_curvature(float("nan"))          # an unmeasured curl is a straight strip
+    p.process(img, NODE2, JOB)
+    assert seen == [0.0, 0.65, 0.0]
+    # a straight strip's frame seen as slightly curled: the tip stays where it is (no flat prior pull)
+    assert est.reason == "" and est.errors["shape"] < 1.5e-3

@@ -23,6 +23,12 @@ from vision.skeleton_image import ImageSpec, skeleton_image
 
 N_FIT = 24        # centreline samples the fit uses
 N_SHAPE = 101     # samples of the estimated shape, s = 0 .. L_f
+# a polished fit left farther than CONTINUE_FACTOR x the good residual from the points goes on
+# for CONTINUE_NFEV more evaluations from where it stopped (kept when that lowers its cost): from
+# an aimed touch's first stage II node (a straight column's parameters, the strip bowed, k 0.005
+# -> 0.1) 12 evaluations ended with the tip slid 5-6 mm at 2.2 mm residual; 40 reached it
+CONTINUE_FACTOR = 2.0
+CONTINUE_NFEV = 30
 
 
 @dataclass(frozen=True)
@@ -33,6 +39,7 @@ class Context:
     surface_h: float = 0.0     # tray height in the plane
     direction: str = "right"
     thickness: float = 0.01    # strip thickness seen in the plane (m)
+    kappa0: float = 0.0        # 1/m: the strip's rest curvature in the plane (vision.refine.Problem)
 
     @property
     def phi_flat(self) -> float:
@@ -181,7 +188,7 @@ def node_vector(node, ctx: Context) -> np.ndarray:
 
 def characterize(obs_xy: np.ndarray, node, ctx: Context, regressor: Regressor | None = None,
                  spec: ImageSpec | None = None, n_polish: int = 3, max_nfev: int = 12,
-                 gripper_known: bool = True) -> Result:
+                 gripper_known: bool = True, continue_nfev: int = CONTINUE_NFEV) -> Result:
     """Estimate the elastica of the observed centreline ``obs_xy`` (tip first, plane metres).
 
     ``gripper_known``: the node's gripper pose is where the robot holds the strip (it tracks the
@@ -229,6 +236,9 @@ def characterize(obs_xy: np.ndarray, node, ctx: Context, regressor: Regressor | 
             cands["resnet_inflection"] = _vec(pr.k, ctx.p_inflection, pr.q, base_img, l0)
             cands["resnet_mirror"] = _vec(pr.k, (pr.p + 0.5) % 1.0, pr.q, base_img, l0)
     cands["plan"] = planned.copy()
+    turned = _turned_to_gripper(planned, grip, ctx.L_f) if stage == 2 == int(node.stage) else None
+    if turned is not None:
+        cands["plan_to_gripper"] = turned
     if stage != int(node.stage):
         ob = _observed_base(obs, stage, l0, ctx, gap)
         cands["plan_observed_base"] = _vec(planned[refine.IK], ctx.p_inflection, planned[refine.IQ], ob, l0)
@@ -253,9 +263,14 @@ def characterize(obs_xy: np.ndarray, node, ctx: Context, regressor: Regressor | 
             if keep.sum() >= N_FIT // 2:
                 p_, s_ = pts[keep], s_obs[keep]
         pb = refine.Problem(obs=p_, s=s_, L_f=ctx.L_f, base_prior=prior, sigma_y=sig_y, sigma_phi=sig_phi,
-                            free_l=(stage == 3), l_prior=l0, sigma_l=0.5 * ctx.L_f, gripper=grip)
+                            free_l=(stage == 3), l_prior=l0, sigma_l=0.5 * ctx.L_f, gripper=grip,
+                            kappa0=float(ctx.kappa0))
         # a fit within a fraction of the strip's thickness needs no second opinion
         f = refine.best_fit(pb, cands, n_polish=n_polish, max_nfev=max_nfev, good_rms=good)
+        if f.rms > CONTINUE_FACTOR * good and continue_nfev > 0:
+            # a fit that ended far from the points may still be on its way from a distant start
+            g = refine.fit(pb, f.x, f.start, continue_nfev)
+            f = g if g.cost < f.cost else f
         return f, (float(s_obs[0]), float(s_obs[-1])), tag
 
     fits = [solve(s_fit, "tip")]
@@ -269,6 +284,28 @@ def characterize(obs_xy: np.ndarray, node, ctx: Context, regressor: Regressor | 
     rshape = refine.model_points(resnet_x[None], s_out, ctx.L_f)[0] if resnet_x is not None else None
     return Result(stage=stage, x=best.x, shape=shape, rms=best.rms, resnet_x=resnet_x,
                   resnet_shape=rshape, start=best.start, candidates=cands, seen=seen)
+
+
+GRIPPER_MISS = 0.001   # m: a planned node's elastica whose end misses its own gripper by more
+
+
+def _turned_to_gripper(x: np.ndarray, grip, L_f: float) -> np.ndarray | None:
+    """The planned 7-vector turned about its tip so that its end meets the node's gripper, where
+    it misses it by more than GRIPPER_MISS (else None). An aimed touch's first stage II nodes
+    (planning.planner.Planner._touch_return) have the gripper moved off the pose their (k, s0, L~,
+    base) describe, by up to the curled tip's offset (8-23 mm): from the plan's vector alone the
+    fit starts that far from its gripper anchor and within its evaluations ended with the tip slid
+    by 5-6 mm, which the slip watch read as the tip's position at the touch."""
+    if grip is None:
+        return None
+    g = np.asarray(grip, float)[:2]
+    pts = refine.model_points(x[None], np.array([0.0, L_f]), L_f)[0, :, :2]
+    if not np.all(np.isfinite(g)) or np.hypot(*(pts[1] - g)) <= GRIPPER_MISS:
+        return None
+    a = np.arctan2(*(g - pts[0])[::-1]) - np.arctan2(*(pts[1] - pts[0])[::-1])
+    out = x.copy()
+    out[refine.IBF] += (a + np.pi) % (2 * np.pi) - np.pi
+    return out
 
 
 def _cut(xy: np.ndarray, length: float) -> np.ndarray:

@@ -529,6 +529,8 @@ class Perception:
         # 0.36 segmenting every frame; bench/perception.py --variant ...,trackw=)
         self.track_width = float(track_width)
         self.refine_nfev, self.refine_polish = int(refine_nfev), int(refine_polish)
+        # 1/m: the held strip's natural curvature in the plane (set_rest_curvature; 0: straight)
+        self.rest_kappa = 0.0
         self.window_margin = float(window_margin)
         # the job's appearance learned in this cell (vision.adapt): a second opinion on a frame the
         # segmenter gives no usable estimate for. None: the models folder's appearance-*.json
@@ -549,6 +551,15 @@ class Perception:
             model = AppearanceModel.from_dict(model)
         self._appearance[model.dlo] = model
         self._adapted[model.dlo] = AdaptedSegmenter(model)
+
+    def set_rest_curvature(self, kappa0: float) -> None:
+        """The held strip's natural curvature in the plane, 1/m (kappa = dphi/ds, s = 0 at the
+        tip; the cell's LOAD measures the curl, cell/curl.py, and divides by the strip's length).
+        The fit then gives the tip the curvature it has with no moment on it (vision.refine.Problem
+        .kappa0): a curled strip's tip is not an inflection, and the straight strip's prior slid the
+        estimated tip by mm to make it one. Non-finite: 0."""
+        k = float(kappa0)
+        self.rest_kappa = k if math.isfinite(k) else 0.0
 
     def appearance_for(self, job):
         """The adapted segmenter for ``job``'s strip (a model learned for its profile, else one for
@@ -774,7 +785,7 @@ class Perception:
             return failed(f"mask {t_seen * 1000:.0f} mm thick, the strip {job.dlo.thickness * 1000:.0f} mm: it holds "
                           f"more than the strip (clutter of its colour)", node, tm, ft, fi)
         ctx = ch.Context(L_f=L_f, surface_h=job.surface.height, direction=job.direction,
-                         thickness=max(job.dlo.thickness, t_seen))
+                         thickness=max(job.dlo.thickness, t_seen), kappa0=self.rest_kappa)
         L_obs = float(np.hypot(*np.diff(xy, axis=0).T).sum())
         len_err = abs(L_obs - L_f) / L_f
         if len_err > 0.3:

@@ -107,6 +107,12 @@ class Problem:
     free_l: bool = False    # stage III: the flat length is a parameter
     l_prior: float = 0.0
     sigma_l: float = 0.05
+    # 1/m: the strip's natural (rest) curvature in the plane (kappa = dphi/ds, s = 0 at the tip;
+    # cell/curl.py measures it at LOAD). With a uniform one the equilibrium is the same elastica
+    # (M = EI (kappa - kappa0)), only a free or pinned tip's zero moment means kappa = kappa0 there,
+    # not 0: sigma_p then pulls s0/L~ to the phase where the model's tip has that curvature. The
+    # lift-off point (free_l) keeps kappa = 0: the flat part's curvature is continuous into it
+    kappa0: float = 0.0
 
 
 def _free_index(pb: Problem) -> np.ndarray:
@@ -133,9 +139,44 @@ def _residuals_batch(pb: Problem, X: np.ndarray) -> np.ndarray:
     if pb.sigma_p is not None:
         # the tip (free or pinned) and the lift-off point carry no moment: kappa = 0 there,
         # i.e. s0/L~ = 1/4 or 3/4; a soft pull, so a real strip that is no exact elastica still fits
-        dp = (X[:, IP] - 0.25 + 0.25) % 0.5 - 0.25
+        if pb.kappa0 == 0.0 or pb.free_l:
+            dp = (X[:, IP] - 0.25 + 0.25) % 0.5 - 0.25
+        else:
+            dp = tip_phase_offset(X, pb.L_f, pb.kappa0)
         parts.append((dp / pb.sigma_p)[:, None])
     return np.concatenate(parts, axis=1)
+
+
+def tip_phase_offset(X: np.ndarray, L_f: float, kappa0: float) -> np.ndarray:
+    """Rows X (N, 7) -> s0/L~ less the nearest phase (mod 1) at which the model's tip (s = 0) has
+    curvature ``kappa0``. The elastica's curvature is kappa(s) = -2 k sg cn(sg (s + s0) | k^2),
+    sg = 4 K / L~, so the tip's is kappa0 where cn(4 K p) = -kappa0 L~ / (8 k K): p = F(acos c) / 4K
+    or 1 - that (1/4 and 3/4 for kappa0 = 0). Where |c| > 1 no phase reaches it (a strip bent less
+    than its own curl): the tip's curvature is largest at p = 0 or 1/2, the nearer of those."""
+    X = np.atleast_2d(np.asarray(X, float))
+    k = np.clip(X[:, IK], 1e-9, None)
+    l = np.clip(X[:, IL], 0.0, L_f * 0.999)
+    Lt = (L_f - l) / np.maximum(X[:, IQ], 1e-4)
+    m = np.minimum(k ** 2, elastica.M_MAX)
+    K = special.ellipk(m)
+    c = np.clip(-float(kappa0) * Lt / (8.0 * k * K), -1.0, 1.0)
+    a = special.ellipkinc(np.arccos(c), m) / (4.0 * K)
+    p = X[:, IP]
+    d1 = (p - a + 0.5) % 1.0 - 0.5
+    d2 = (p - (1.0 - a) + 0.5) % 1.0 - 0.5
+    return np.where(np.abs(d1) <= np.abs(d2), d1, d2)
+
+
+def tip_curvature(X: np.ndarray, L_f: float) -> np.ndarray:
+    """Rows X (N, 7) -> the model's curvature at s = 0 (1/m; the tip where l = 0)."""
+    X = np.atleast_2d(np.asarray(X, float))
+    k = X[:, IK]
+    l = np.clip(X[:, IL], 0.0, L_f * 0.999)
+    Lt = (L_f - l) / np.maximum(X[:, IQ], 1e-4)
+    m = np.minimum(k ** 2, elastica.M_MAX)
+    sg = 4.0 * special.ellipk(m) / Lt
+    _, cn, _, _ = special.ellipj(sg * X[:, IP] * Lt, m)
+    return -2.0 * k * sg * cn
 
 
 def fit(pb: Problem, x0: np.ndarray, start: str = "", max_nfev: int = 40) -> Fit:
