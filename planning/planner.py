@@ -783,6 +783,7 @@ class Planner:
         laid = float(last.l) if last.stage == 3 else 0.0
         out = {"goal_reached": bool(getattr(self, "goal_end", {}).get("reached", True)),
                "finger_height_m": fh, "laid_length_m": laid, "suspended_m": self.setup.L_f - laid,
+               "laid_fraction": laid / self.setup.L_f,
                "min_bend_radius_m": self.settings.tol.bend_radius_factor * self.job.dlo.thickness}
         if "blocked_by" in getattr(self, "goal_end", {}):
             out["blocked_by"] = self.goal_end["blocked_by"]

@@ -162,6 +162,29 @@ def test_batch_codes_agree_with_single_checks(setup):
     assert {"ok", "friction", "stability"} <= seen
 
 
+def test_batch_masks_say_each_failing_constraint(setup):
+    """batch_codes(masks=): each constraint's own failures, which the code (the first failing
+    check) hides behind an earlier one: no mask on an OK node, the code's own mask on every other,
+    and a node can fail several at once (what planning/release_reach.py's binding test reads)."""
+    rng = np.random.default_rng(5)
+    n = 400
+    l = rng.uniform(0.7, 0.95, n) * setup.L_f
+    k = rng.integers(60, 190, n) * 0.005
+    Lt = rng.uniform(0.05, 0.6, n)
+    b = S.stage3(setup, l, k, Lt)
+    masks = {}
+    codes = C.batch_codes(setup, b, masks=masks)
+    assert np.array_equal(codes, C.batch_codes(setup, b))        # asking for masks changes nothing
+    assert set(masks) <= set(C.CODES[1:]) and all(m.shape == (n,) and m.dtype == bool for m in masks.values())
+    any_bad = np.zeros(n, dtype=bool)
+    for m in masks.values():
+        any_bad |= m
+    assert np.array_equal(any_bad, codes != C.OK)
+    for i in np.flatnonzero(codes != C.OK):
+        assert masks[C.CODES[codes[i]]][i]
+    assert (sum(m.astype(int) for m in masks.values()) >= 2).any()
+
+
 def test_anchoring_needs_the_strip_pressed_onto_the_tray(setup):
     """The straight strip touching the tray is the swing limit: turned at the same height it hangs
     clear and its tip would swing off the contact; pressed lower it would reach into the tray."""

@@ -250,12 +250,46 @@ def test_stage3_ends_low_and_far(plans, name):
     assert s3[-1].l > max(n.l for n in s3 if abs(n.l / dl - round(n.l / dl)) < 1e-6) - 1e-12
 
 
+@pytest.mark.parametrize("name", [p.stem for p in JOBS])
+def test_stage3_end_is_the_closed_finger_ceiling(plans, name):
+    """Issue 13 item 3: with the fingers closed every state is a stage III configuration (tilt and
+    wrist roll included), so the plan can lay no more than the most-rolled valid one with the
+    fingers in the goal band. On a dense (k, L~) grid no configuration 1.5 % of L_f past the plan's
+    end is valid, and the finger clearance is among what blocks it (the pads reach across the
+    strip in the plane: any lean lowers one of them, planning/release_reach.py)."""
+    from planning import release_reach as RR
+    planner, plan = plans[name]
+    job, end, L_f = planner.job, plan.meta["end"], planner.setup.L_f
+    assert abs(end["laid_fraction"] - end["laid_length_m"] / L_f) < 1e-12
+    band = job.clearance + planner.settings.goal_tol * job.dlo.length
+    ks, ratio = np.arange(0.40, 0.95, 0.005), np.geomspace(0.2, 3.0, 120)
+    r = RR.ceiling(planner.setup, planner.settings.tol, planner.tcp_offset, band,
+                   start=end["laid_length_m"] + 0.015 * L_f, ks=ks, Lt_ratio=ratio)
+    assert r.laid_m == 0.0 and "finger clearance" in r.binding
+    # the same grid does find the plan's own end level valid (the check can fail)
+    r0 = RR.ceiling(planner.setup, planner.settings.tol, planner.tcp_offset, band,
+                    start=end["laid_length_m"] - 0.01 * L_f, step=0.03, ks=ks, Lt_ratio=ratio)
+    assert r0.laid_m > 0.0 and r0.finger_height_m <= band
+
+
+@pytest.mark.xfail(strict=True, reason="issue 13 item 3: the closed fingers at a 10 mm clearance cap stage III "
+                   "at 84-87 % (test above); the rest is laid by the release")
+@pytest.mark.parametrize("name", [p.stem for p in JOBS])
+def test_stage3_lays_90_percent_before_the_fingers_open(plans, name):
+    planner, plan = plans[name]
+    end = plan.meta["end"]
+    assert end["laid_fraction"] >= 0.9 and end["finger_height_m"] <= planner.job.clearance + 0.005
+
+
 def test_low_arc_off_is_the_plain_search():
-    """low_arc = 0 and finish_dl = 0 plan as before: the tall arcs, ending higher with less laid."""
+    """low_arc = 0 and finish_dl = 0 plan as before: the tall arcs, ending higher with less laid.
+    Both without the hand-over friction margin (the tall arcs of the cheese's 0.4 tray find no
+    hand-over inside a cone 20 deg narrower): the comparison is of the searches."""
     from planning.planner import PlannerSettings
     job = load_job("config/jobs/yellow_cheese.yaml")
-    plain = Planner(job, settings=PlannerSettings(low_arc=0.0, finish_dl=0.0)).plan()
-    low = Planner(job).plan()
+    tol = dataclasses.replace(C.Tolerances(), handover_friction_margin=0.0)
+    plain = Planner(job, settings=PlannerSettings(low_arc=0.0, finish_dl=0.0, tol=tol)).plan()
+    low = Planner(job, settings=PlannerSettings(tol=tol)).plan()
     assert "stage3_strategy" not in plain.meta
     assert plain.meta["end"]["laid_length_m"] < low.meta["end"]["laid_length_m"]
     assert plain.meta["end"]["finger_height_m"] > low.meta["end"]["finger_height_m"]
