@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 def frames_against_truth(data, stages, perception=None):
     """[(frame, stage, logged error m, logged usable, rerun error m, rerun usable)] of one session."""
-    from cell.replay import decode_image, session_job, session_loop_params
+    from cell.replay import apply_rest_curvature, decode_image, rest_curvatures, session_job, session_loop_params
     from drivers.camera import Frame
     from planning.stages import PlanNode
     from vision.errors import shape_error
@@ -37,8 +37,11 @@ def frames_against_truth(data, stages, perception=None):
     job0 = job = session_job(data)
     lengths = sorted((t, float(m["planned_now"])) for t, m in data.topic("/cell/events")
                      if m and m.get("kind") == "length_measured" and m.get("planned_now") is not None)
+    curls = rest_curvatures(data)
     rows = []
     for t, est in data.topic("/vision/estimate"):
+        if est:
+            apply_rest_curvature(curls, perception, int(est.get("frame", -1)))
         while lengths and lengths[0][0] < t:      # LOAD perceives its frames, then re-plans
             L_f = lengths.pop(0)[1]
             job = dataclasses.replace(job0, dlo=dataclasses.replace(job0.dlo, length=L_f + job0.dlo.grasp_length))

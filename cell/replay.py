@@ -110,6 +110,20 @@ def session_camera(data: SessionData):
     return PinholeCamera.from_dict(data.provenance["camera_model"], "session camera_model")
 
 
+def rest_curvatures(data) -> list:
+    """[(frame index, kappa0)]: the rest curvature the cell gave perception (LOAD's measured curl,
+    CellRun._set_rest_curvature; a wrist turn mirrors it) and the last frame perceived without it:
+    a replay perceives the frames after that one with it."""
+    return sorted((int(m.get("after_frame", -1)), float(m["kappa0"])) for t, m in data.topic("/cell/events")
+                  if m is not None and m.get("kind") == "rest_curvature" and m.get("kappa0") is not None)
+
+
+def apply_rest_curvature(curls: list, perception, frame_index: int) -> None:
+    """Give ``perception`` the rest curvature the cell had set by frame ``frame_index`` (pops ``curls``)."""
+    while curls and curls[0][0] < frame_index and hasattr(perception, "set_rest_curvature"):
+        perception.set_rest_curvature(curls.pop(0)[1])
+
+
 def replay(data: SessionData, perception, *, realtime: bool = False, on_frame=None) -> ReplayResult:
     """Re-run perception and the decisions; ``realtime`` paces the frames at their logged timing."""
     from drivers.camera import Frame
@@ -122,6 +136,7 @@ def replay(data: SessionData, perception, *, realtime: bool = False, on_frame=No
     # that job from then on, and so does the replay
     lengths = sorted((t, float(m["planned_now"])) for t, m in data.topic("/cell/events")
                      if m is not None and m.get("kind") == "length_measured" and m.get("planned_now") is not None)
+    curls = rest_curvatures(data)
     from vision.adapt_load import recorded
     adapted = recorded(data)
     params = session_loop_params(data)
@@ -154,6 +169,7 @@ def replay(data: SessionData, perception, *, realtime: bool = False, on_frame=No
                 time.sleep(delay)
         while adapted and adapted[0][0] <= t and hasattr(perception, "set_appearance"):
             perception.set_appearance(adapted.pop(0)[1])     # the appearance LOAD installed, when it did
+        apply_rest_curvature(curls, perception, int(est.get("frame", -1)))
         while lengths and lengths[0][0] < t:      # LOAD perceives its frames, then re-plans
             Lf = lengths.pop(0)[1]
             job = dataclasses.replace(job0, dlo=dataclasses.replace(job0.dlo, length=Lf + job0.dlo.grasp_length))

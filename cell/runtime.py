@@ -794,7 +794,8 @@ class CellRun:
         if setter is not None:
             kappa0 = c / float(self.job.dlo.length)
             setter(kappa0)
-            self._event("rest_curvature", curl_in_plane=c, kappa0=kappa0)
+            # the frames perceived from the next one on see it (a replay applies it there)
+            self._event("rest_curvature", curl_in_plane=c, kappa0=kappa0, after_frame=int(self._last_frame_index))
 
     def _measure_length(self, at_load: bool = True, frames: int = 3, window: float = 1.0) -> float | None:
         """The hanging length vision sees with the arm at rest: the median over up to ``frames``
