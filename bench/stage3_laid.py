@@ -6,8 +6,8 @@ tray before the fingers open, and how it lies after.
     .venv/bin/python bench/stage3_laid.py --ceiling-only [--clearance 0.006] [--force-scale 100]
 
 Each job is planned and driven open loop node by node as bench/cross_validate.py does (its
-``drive``, the fingers kept closed), then per engine: the free part's nodes within ``--tol`` of the
-tray before opening (the laid fraction the issue asks for, against the plan's meta.end.laid_fraction),
+``drive``, the fingers kept closed), then per engine: the free part's nodes within ``--tol`` (plus the imposed bow) of
+the tray before opening (the laid fraction the issue asks for, against the plan's meta.end.laid_fraction),
 the plan's finger height, the tip's slide while held; then the fingers open and the strip's tip
 error, flat, folded. Beside them the closed-finger ceiling of planning/release_reach.py (the most
 any closed-finger state could lay with the fingers in the goal band) and the constraints that bind
@@ -65,14 +65,18 @@ def main(argv=None) -> int:
               f"{reach.blocked_at_m / pl.setup.L_f * 100:.1f} % by {', '.join(reach.binding) or '-'}", flush=True)
         for e in args.engines:
             _, strip, held, wall = drive(e, job, plan, me, 2, every=10 ** 6, release=False)
+            # within the tolerance plus the imposed stress-free bow, as cell/world.py judges it: a
+            # stiff mock-up (default's EI 0.08) lies with that bow on the tray, its weight does not
+            # flatten it
+            tol = args.tol + abs(me.initial_bow)
             h = strip.nodes()[:strip.N + 1, 1] - strip.h
-            before = float(np.mean(h <= args.tol))
+            before = float(np.mean(h <= tol))
             strip.release()
             r = {"job": job.name, "engine": e, "before": before, "plan": end["laid_fraction"],
                  "fingers_mm": end["finger_height_m"] * 1e3, "slip_held_mm": held * 1e3,
-                 "tip_mm": strip.tip_offset(job.target.x) * 1e3, "flat": bool(strip.is_flat(args.tol)),
+                 "tip_mm": strip.tip_offset(job.target.x) * 1e3, "flat": bool(strip.is_flat(tol)),
                  "folded": bool(strip.folded()), "after": float(np.mean(strip.nodes()[:strip.N + 1, 1] - strip.h
-                                                                      <= args.tol)), "wall_s": wall}
+                                                                      <= tol)), "wall_s": wall}
             rows.append(r)
             print(f"   [{e}] on the tray before opening {before * 100:.0f} % of the free nodes, held slide "
                   f"{r['slip_held_mm']:.2f} mm; after: {r['after'] * 100:.0f} %, tip {r['tip_mm']:+.1f} mm, flat "
