@@ -278,7 +278,8 @@ def gravity_columns(job, spec: dict, watch) -> dict:
     EI = float(job.dlo.EI)
     scale = float(spec["model_error"].get("stiffness_scale", 1.0))
     lr = hv.load_ratio(job.dlo)
-    g = watch.gravity or {}
+    plan = getattr(watch.run, "plan", None)          # a run that never reached RELEASE: its last plan
+    g = watch.gravity or (dict((plan.meta or {}).get("gravity", {})) if plan is not None else {})
     return {"EI": EI, "EI_true": EI * scale, "load_ratio": lr, "load_ratio_true": lr / scale,
             "EI_planned": g.get("EI"), "load_ratio_planned": g.get("load_ratio"),
             "planned_model": g.get("model"), "planner_option": g.get("planner_option")}

@@ -176,6 +176,24 @@ def test_the_gravity_free_baseline_is_the_planners_option():
     assert C.forced_model(f, "heavy") is f
 
 
+def test_a_rows_gravity_columns_come_from_the_plan_even_without_a_release():
+    from bench import campaign as C
+    from planning import heavy as hv
+    from planning.job import job_from_dict
+    spec = job_specs(0, 2, _bounds(), ei=(1e-5, 1e-3))[1]
+    job = job_from_dict(spec["job"], spec["name"])
+    meta = {"gravity": hv.gravity_meta(job.dlo)}
+    faulted = SimpleNamespace(gravity={}, run=SimpleNamespace(plan=SimpleNamespace(meta=meta)))
+    row = C.gravity_columns(job, spec, faulted)
+    scale = spec["model_error"]["stiffness_scale"]
+    assert row["planned_model"] == "heavy" and row["planner_option"] == "auto"
+    assert row["EI"] == spec["job"]["dlo"]["EI"] and row["EI_true"] == pytest.approx(row["EI"] * scale)
+    assert row["load_ratio"] == pytest.approx(hv.load_ratio(job.dlo)) == row["load_ratio_planned"]
+    assert row["load_ratio_true"] == pytest.approx(row["load_ratio"] / scale)
+    unplanned = C.gravity_columns(job, spec, SimpleNamespace(gravity={}, run=SimpleNamespace(plan=None)))
+    assert unplanned["planned_model"] is None and unplanned["load_ratio"] == row["load_ratio"]
+
+
 @pytest.mark.parametrize("argv,field", [
     (["--ei", "0", "1e-1"], "--ei"),
     (["--ei", "1e-1", "1e-3"], "--ei"),
