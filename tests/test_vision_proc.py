@@ -79,3 +79,19 @@ def test_the_child_takes_the_appearance_learned_in_the_parent(proc):
     after = proc.process(fr, NODE, JOB)
     assert not before.ok and after.ok, (before.reason, after.reason)
     assert after.timings.get("adapted") == 1.0 and after.errors["shape"] < 0.003
+
+
+def test_the_child_perceives_with_the_rest_curvature_set_in_the_parent(proc):
+    img = sd.render(CAM, JOB, NODE, np.random.default_rng(4))[0]
+    fr = Frame(image=img, t=2.0, index=9)
+    local = Perception("models", CAM, threads=1)
+    local.set_rest_curvature(1.2)
+    proc.set_rest_curvature(1.2)
+    try:
+        want, got = local.process(fr, NODE, JOB), proc.process(fr, NODE, JOB)
+    finally:
+        proc.set_rest_curvature(0.0)
+    np.testing.assert_allclose(got.shape, want.shape, atol=1e-9)
+    assert got.confidence == pytest.approx(want.confidence)
+    local.set_rest_curvature(0.0)        # the curvature changes the estimate: the child did take it
+    assert np.abs(local.process(fr, NODE, JOB).shape - got.shape).max() > 1e-7
