@@ -656,6 +656,26 @@ class Planner:
         return self._plan_anchored(observed, replan=True)
 
     def _plan_anchored(self, obs: ObservedState, replan: bool) -> Plan:
+        """Plan with the hand-over's wider friction margin (Tolerances.handover_friction_margin);
+        on a tray too slippery for it (the cone at atan(mu) leaves no room for 5 + 15 deg), once
+        more with the plain margin, and say so: a plan that may slide ~1 mm at the hand-over beats
+        no plan on a slippery tray, and re-plans keep the plain margin."""
+        try:
+            return self._plan_pressed(obs, replan)
+        except PlanningError as e:
+            tol = self.settings.tol
+            if tol.handover_friction_margin <= 0.0 or "friction" not in str(e):
+                raise
+            self.settings = dataclasses.replace(
+                self.settings, tol=dataclasses.replace(tol, handover_friction_margin=0.0))
+            self._s23_cache = None
+            plan = self._plan_pressed(obs, replan)
+            plan.meta["handover_margin"] = (
+                f"plain {math.degrees(tol.friction_margin):.0f} deg: the hand-over's "
+                f"+{math.degrees(tol.handover_friction_margin):.0f} deg left no path on this tray ({e})")
+            return plan
+
+    def _plan_pressed(self, obs: ObservedState, replan: bool) -> Plan:
         """Plan with the straight-down press after the touch; when the grid has no such press
         for this strip, once more with the proportional anchoring (tolerances), and say so."""
         try:

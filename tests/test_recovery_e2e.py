@@ -95,7 +95,10 @@ def test_a_wrong_bow_at_the_touch_is_lifted_and_touched_again(tmp_path):
     sees the other branch, lifts the strip back to hanging and touches again."""
     res, ev, d = _run(tmp_path, push=lambda box: _push(box, -0.01, 2, 1))
     assert _kinds(ev, "fault_injected")
-    assert _over_eps(d, 2), "the accuracy error never crossed eps in stage II"
+    # the divergence is seen in stage II: the accuracy error over eps, or first the tip pushed
+    # along the tray (the slip watch), whichever comes first; the wrong bow is then seen at rest
+    slid = [m for m in _kinds(ev, "friction_identified") if m["recovery"] == 1]
+    assert _over_eps(d, 2) or slid, "stage II's divergence was seen neither as an error over eps nor as a slip"
     _rested_then(res)
     wb = _kinds(ev, "wrong_bow")
     assert wb and wb[0]["observed_bow"] * wb[0]["planned_sign"] < 0 and abs(wb[0]["observed_bow"]) > 0.003
@@ -146,15 +149,28 @@ def test_done_with_the_tip_off_target_says_so(tmp_path):
 
 @pytest.mark.slow
 def test_a_push_mid_stage_iii_is_seen_and_the_strip_placed_from_the_observed_shape(tmp_path):
-    """(c) mid stage III the laid part is pushed 15 mm along the tray. On the low-arc stage III
-    (planning/planner.py low_arc) the plan's tangential pull drags the pushed strip most of the
-    way back, so the tip the cell sees at rest lies within the placement tolerance of where the
-    plan pins it: the cell rests, re-plans stage III from the observed shape (not a re-touch:
-    rolling on lays the tip on the target) and the judge finds the strip on the target, flat.
-    Known weakness: the tip's motion is read as a slip (the friction lowered for the re-plan),
-    which is conservative, not as the push it was."""
+    """(c) mid stage III the laid part is pushed 15 mm along the tray. Either the push holds long
+    enough for the camera to see it, and the cell rests, re-plans stage III from the observed shape
+    (not a re-touch: rolling on lays the tip on the target) and the judge finds the strip on the
+    target, flat; or the strip springs back under the plan's own contact force before the next
+    frames (the plan with the hand-over's wider friction margin, planning/constraints.py, does:
+    the rod's tip is 2.5 mm off one frame after the push), and then the cell must neither recover
+    nor see an error over eps, and the judge must find the tip back on the target. What may never
+    happen: a push that holds and goes unseen. Known weakness: the tip's motion is read as a slip
+    (the friction lowered for the re-plan), which is conservative, not as the push it was."""
     res, ev, d = _run(tmp_path, push=lambda box: _push(box, 0.015, 3, 8, whole=True))
-    assert _kinds(ev, "fault_injected")
+    fi = _kinds(ev, "fault_injected")
+    assert fi
+    pl = res.placement
+    if not any(t.dst is State.RECOVER for t in res.transitions):
+        t_push = fi[0]["t"]
+        after = [np.asarray(m["shape"])[0, 0] for t, m in d.topic("/sim/truth") if t > t_push][:3]
+        before = [np.asarray(m["shape"])[0, 0] for t, m in d.topic("/sim/truth") if t <= t_push][-1]
+        assert after and abs(after[-1] - before) < 0.005, \
+            f"the push held ({(after[-1] - before) * 1e3:+.1f} mm three frames on) and the cell did not recover"
+        assert not _over_eps(d, 3), "the error crossed eps in stage III and the cell did not recover"
+        assert res.state is State.DONE and pl["tip_error"] <= 0.005 and pl["flat"] and not pl["folded"], pl
+        return
     rec = _rested_then(res)
     # the slip watch sees the tip move two frames after the push, before the accuracy error
     # reaches eps (the push moves the strip without bending it much)
@@ -169,7 +185,6 @@ def test_a_push_mid_stage_iii_is_seen_and_the_strip_placed_from_the_observed_sha
         # placed on the target, flat, unfolded by the judge; its slip count (<= 1 mm for its
         # "success") holds the push itself, so "success" is not asked for here
         assert res.state is State.DONE, res.reason
-        pl = res.placement
         assert pl["tip_error"] <= 0.005 and pl["flat"] and not pl["folded"], pl
         assert pl["laid_check"]["ok"] is True
 
