@@ -773,8 +773,9 @@ class CellRun:
         off = 0.0 if est is None or not math.isfinite(est.tip_offset) else float(est.tip_offset)
         self._touch_offset = -off if turned else off
         self._bow_decision = dec
-        # perception's fit gives the curled tip the curvature it has with no moment on it
-        self._set_rest_curvature(dec.curl_in_plane)
+        # perception's fit gives the curled tip the curvature it has with no moment on it; a curl
+        # within its noise of straight is no curl (its sign is the noise's)
+        self._set_rest_curvature(0.0 if dec.action == "unresolved" else dec.curl_in_plane)
         if self.cfg.recovery.aim_touch and not getattr(self, "_touch_aimed", False):
             # every plan from here on pins the tip where it touches
             self._touch_aimed = True
@@ -899,7 +900,9 @@ class CellRun:
         no more than the grasped length: more could not have slid out) is perceived again as that
         length; if that estimate is usable and its hanging length is longer than LOAD's by the same
         margin, the frame counts. N such frames in a row: the strip slid in the fingers and the
-        planned touch no longer fits it."""
+        planned touch no longer fits it. A frame that cannot tell (no centreline length, or the
+        longer look not usable) neither counts nor breaks the row: a slipped strip's frames are
+        often the ones perception refuses (its end no longer where the fingers are)."""
         ref, base = self._loaded_centreline, self._loaded_length
         if dec is None or ref is None or base is None or dec.verdict is Verdict.STALE or self._frame_seen is None:
             return None
@@ -908,11 +911,15 @@ class CellRun:
             return None
         tol = self.cfg.recovery.length_tolerance * base
         L = float(getattr(est, "centreline_length", math.nan))
-        longer = math.isfinite(L) and tol < L - ref <= self.job.dlo.grasp_length + tol
+        if not math.isfinite(L):
+            return None
+        longer = tol < L - ref <= self.job.dlo.grasp_length + tol
         if longer:
             again = self._as_observed_length(frame, node, est)
             hang = self._hanging_length(again) if self._usable(again) else None
-            longer = hang is not None and hang - base > tol
+            if hang is None:
+                return None
+            longer = hang - base > tol
         self._slip_run = self._slip_run + 1 if longer else 0
         if self._slip_run < self.closed.params.n_frames:
             return None
