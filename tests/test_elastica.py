@@ -71,8 +71,10 @@ def test_carlson_fixes_the_known_bad_point():
 @settings(max_examples=40, deadline=None)
 @given(phi=st.floats(-20.0, 20.0), m=st.floats(0.0, 0.999))
 def test_ellipe_inc_vs_quadrature(phi, m):
+    # epsrel too: quad's default relative 1.5e-8 stops short near m = 1 over several periods (phi
+    # 10.29, m 0.9805: the oracle 1.7e-9 off mpmath, ellipe_inc 2e-15)
     exact = integrate.quad(lambda t: math.sqrt(1.0 - m * math.sin(t) ** 2), 0.0, phi, limit=200,
-                           epsabs=1e-13)[0]
+                           epsabs=1e-13, epsrel=1e-13)[0]
     assert abs(float(E.ellipe_inc(phi, m)) - exact) < 1e-10 * max(1.0, abs(phi))
 
 
