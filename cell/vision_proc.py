@@ -46,21 +46,17 @@ def _child(conn, models_dir, camera_doc, threads, segment_window=True, segmenter
             # nothing to flush: skip the interpreter's teardown (torch's takes over a second)
             conn.close()
             os._exit(0)
-        if isinstance(msg[0], str) and msg[0] == "appearance":     # VisionProcess.set_appearance
+        # VisionProcess.set_appearance / set_rest_curvature: a setting that fails leaves the child
+        # as it was and says why
+        setters = {"appearance": perception.set_appearance, "rest_curvature": perception.set_rest_curvature}
+        if isinstance(msg[0], str) and msg[0] in setters:
             try:
-                perception.set_appearance(msg[1])
+                setters[msg[0]](msg[1])
                 reply = ("ok", None)
-            except Exception as e:  # noqa: BLE001 -- a bad model leaves the child as it was
+            except Exception as e:  # noqa: BLE001
                 reply = ("error", f"{type(e).__name__}: {e}")
             try:
                 conn.send(reply)
-            except (OSError, BrokenPipeError):
-                return
-            continue
-        if isinstance(msg[0], str) and msg[0] == "rest_curvature":  # VisionProcess.set_rest_curvature
-            perception.set_rest_curvature(msg[1])
-            try:
-                conn.send(("ok", None))
             except (OSError, BrokenPipeError):
                 return
             continue
@@ -172,27 +168,23 @@ class VisionProcess:
 
     def set_appearance(self, model_doc: dict) -> None:
         """Perception.set_appearance in the child (vision.adapt.AppearanceModel.to_dict())."""
+        self._set("appearance", dict(model_doc))
+
+    def set_rest_curvature(self, kappa0: float) -> None:
+        """Perception.set_rest_curvature in the child."""
+        self._set("rest_curvature", float(kappa0))
+
+    def _set(self, what: str, value) -> None:
         with self._lock:
             if self._closed:
                 raise RuntimeError("vision process closed")
             try:
-                self._conn.send(("appearance", dict(model_doc)))
+                self._conn.send((what, value))
                 kind, out = self._conn.recv()
             except (EOFError, OSError) as e:
                 raise RuntimeError(f"vision process gone ({type(e).__name__})") from None
         if kind == "error":
             raise RuntimeError(out)
-
-    def set_rest_curvature(self, kappa0: float) -> None:
-        """Perception.set_rest_curvature in the child."""
-        with self._lock:
-            if self._closed:
-                raise RuntimeError("vision process closed")
-            try:
-                self._conn.send(("rest_curvature", float(kappa0)))
-                self._conn.recv()
-            except (EOFError, OSError) as e:
-                raise RuntimeError(f"vision process gone ({type(e).__name__})") from None
 
     def close(self, timeout: float = 5.0) -> None:
         """Ask the child to exit after the request in flight (if any) has its reply; kill it if it
